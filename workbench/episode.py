@@ -105,8 +105,10 @@ class TactileSample:
     """One tactile reading of the whole hand at time ``t`` [s].
 
     ``fingers[i]`` is in contact at ``ps_palm[i]`` (palm frame, metres). ``ps_sensor[i]``, when
-    known, is the same contact on the fingertip sensor surface in the fingertip frame (what the
-    Eq 18 contact sensing measures); its change between readings is the rolling displacement.
+    known, is the same contact on the fingertip sensor surface in the sensor (fingertip) frame
+    (what the Eq 18 contact sensing measures), and ``Rs_palm_sensor[i]`` (3, 3) that frame's
+    orientation in the palm (from finger kinematics, Eq 17); the change of ``ps_sensor`` between
+    readings is the rolling displacement the tracker moves anchored contacts by.
     ``normals_palm`` and ``forces_palm`` (N, 3) are optional.
     """
 
@@ -114,6 +116,7 @@ class TactileSample:
     fingers: tuple[str, ...]
     ps_palm: Array
     ps_sensor: Array | None = None
+    Rs_palm_sensor: Array | None = None
     normals_palm: Array | None = None
     forces_palm: Array | None = None
 
@@ -132,6 +135,13 @@ class TactileSample:
                 if v.shape != (n, 3):
                     raise ValueError(f"{name} must have shape ({n}, 3) at t={self.t}, got {v.shape}")
                 object.__setattr__(self, name, v)
+        if self.Rs_palm_sensor is not None:
+            Rs = np.asarray(self.Rs_palm_sensor, dtype=float)
+            if Rs.shape != (n, 3, 3):
+                raise ValueError(
+                    f"Rs_palm_sensor must have shape ({n}, 3, 3) at t={self.t}, got {Rs.shape}"
+                )
+            object.__setattr__(self, "Rs_palm_sensor", Rs)
 
     def as_dict(self) -> dict[str, Array]:
         return {f: self.ps_palm[i] for i, f in enumerate(self.fingers)}

@@ -1,0 +1,289 @@
+"""The online tracker: prior pose + tactile sample -> object-frame contacts -> new pose.
+
+This is the loop of Fig. 2 and Fig. 4a. At time ``t + dt`` only the palm-frame contacts are
+measured (Eq 17); their object-frame counterparts come from the prior pose (A5 gives the first
+one), in one of two modes:
+
+``"anchored"`` (the paper's reading, A2 no slip): a finger that touches down gets its
+    object-frame point by projecting its palm contact onto the object surface placed at the
+    prior pose (closest point, Fig. 2b). While it stays in contact that point stays anchored to
+    the object; it moves only by the displacement of the contact on the fingertip sensor
+    between readings (rolling: ``Delta_object = R_object_palm R_palm_sensor (s_t - s_{t-1})``)
+    and is re-projected onto the surface. Anchors carry the object's motion, so the tracker sees
+    a cylinder turn about its own axis.
+``"reproject"`` (ICP-like): every palm contact is projected onto the surface at the prior pose
+    at every update. It tolerates fingers sliding over the object but cannot see motion along a
+    symmetry of the surface (a cylinder turning about its axis looks still).
+
+Fingers may lift off and touch down between updates (finger gaiting): anchors of fingers that
+lift off are forgotten, and a finger that touches down is anchored by projection at the prior
+pose. With fewer than three contacts (or contacts that cannot fix a pose) the tracker keeps the
+prior pose and reports ``"underdetermined"``, never a guess. With the ``"robust"`` estimator, a
+finger whose contact is rejected as slipping is re-anchored by projection at the new pose.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ..episode import TactileSample
+from ..errors import DegenerateContacts
+from ..geometry import check_transform, inv_T
+from .estimate import Array, PoseEstimate
+from .paper import solve_paper
+from .rigid import solve_rigid
+from .robust import DEFAULT_THRESHOLD, solve_robust
+from .surfaces import Surface
+
+EstimatorName = Literal["paper", "rigid", "robust"]
+ModeName = Literal["anchored", "reproject"]
+ESTIMATORS: tuple[str, ...] = ("paper", "rigid", "robust")
+MODES: tuple[str, ...] = ("anchored", "reproject")
+
+
+@dataclass(frozen=True)
+class TrackerUpdate:
+    """What one :meth:`Tracker.update` produced.
+
+    Attributes:
+        t: sample time [s].
+        T_palm_object: (4, 4) the new pose; the prior, unchanged, when not ``"ok"``.
+        status: ``"ok"`` or ``"underdetermined"`` (fewer than three usable contacts).
+        estimate: the estimator's :class:`PoseEstimate`, or None when underdetermined.
+        fingers: fingers whose contacts were given to the estimator, in order.
+        ps_object: (N, 3) their object-frame contacts (anchored or projected) [m].
+        ps_palm: (N, 3) their palm-frame contacts [m].
+        dropped_fingers: fingers the robust estimator rejected (then re-anchored).
+        touched_down: fingers anchored in this update.
+        lifted_off: fingers whose anchors were forgotten in this update.
+        latency_s: wall time of the update [s].
+        message: why the update is underdetermined, when it is.
+    """
+
+    t: float
+    T_palm_object: Array
+    status: str
+    estimate: PoseEstimate | None
+    fingers: tuple[str, ...]
+    ps_object: Array
+    ps_palm: Array
+    dropped_fingers: tuple[str, ...] = ()
+    touched_down: tuple[str, ...] = ()
+    lifted_off: tuple[str, ...] = ()
+    latency_s: float = 0.0
+    message: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+@dataclass
+class _Anchor:
+    p_object: Array
+    s_sensor: Array | None = None
+
+
+@dataclass
+class Tracker:
+    """Online object-pose tracker from fingertip contacts (see the module docstring).
+
+    Args:
+        surface: the object model (closest-point queries in the object frame).
+        T_palm_object_initial: (4, 4) the initial pose (A5).
+        estimator: ``"rigid"`` (default, least-squares optimal), ``"paper"`` (Eq 5-14) or
+            ``"robust"`` (rigid with one-outlier rejection).
+        mode: ``"anchored"`` (default) or ``"reproject"``.
+        lift: ``u`` of Eq 14 [m] for the paper's estimator with three contacts.
+        refine_iterations: Eq 12 iterations for the paper's estimator.
+        robust_threshold: outlier residual [m] for the robust estimator.
+        perturb_object: optional ``f(finger, p_object) -> p_object`` applied to every
+            object-frame point the tracker obtains by projection (simulation of the Eq 16
+            projection noise); None in normal use.
+    """
+
+    surface: Surface
+    T_palm_object_initial: ArrayLike
+    estimator: EstimatorName = "rigid"
+    mode: ModeName = "anchored"
+    lift: float = 0.01
+    refine_iterations: int = 80
+    robust_threshold: float = DEFAULT_THRESHOLD
+    perturb_object: Callable[[str, Array], Array] | None = None
+    _T: Array = field(init=False, repr=False)
+    _anchors: dict[str, _Anchor] = field(init=False, repr=False, default_factory=dict)
+    _t: float | None = field(init=False, repr=False, default=None)
+
+    def __post_init__(self) -> None:
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        self._T = check_transform(self.T_palm_object_initial, name="T_palm_object_initial")
+
+    @property
+    def T_palm_object(self) -> Array:
+        """The current pose estimate (4, 4)."""
+        return self._T.copy()
+
+    @property
+    def anchors(self) -> dict[str, Array]:
+        """Object-frame anchor of every finger in contact (anchored mode)."""
+        return {f: a.p_object.copy() for f, a in self._anchors.items()}
+
+    def reset(self, T_palm_object: ArrayLike) -> None:
+        """Restart from a known pose: forget every anchor."""
+        self._T = check_transform(T_palm_object, name="T_palm_object")
+        self._anchors.clear()
+        self._t = None
+
+    def _project(self, T_palm_object: Array, fingers: list[str], ps_palm: Array) -> Array:
+        T_object_palm = inv_T(T_palm_object)
+        guess = ps_palm @ T_object_palm[:3, :3].T + T_object_palm[:3, 3]
+        ps, _normals = self.surface.closest_points(guess)
+        if self.perturb_object is not None:
+            ps = np.array([self.perturb_object(f, p) for f, p in zip(fingers, ps, strict=True)])
+        return ps
+
+    def _solve(self, P: Array, Q: Array) -> PoseEstimate:
+        if self.estimator == "rigid":
+            return solve_rigid(P, Q)
+        if self.estimator == "paper":
+            return solve_paper(P, Q, lift=self.lift, refine_iterations=self.refine_iterations)
+        return solve_robust(P, Q, threshold=self.robust_threshold)
+
+    def update(
+        self,
+        sample: TactileSample | Mapping[str, ArrayLike],
+        *,
+        t: float | None = None,
+    ) -> TrackerUpdate:
+        """Fold one tactile sample into the estimate.
+
+        Args:
+            sample: a :class:`TactileSample`, or a mapping finger -> palm-frame contact (3,)
+                (then pass ``t``).
+            t: sample time [s] when ``sample`` is a mapping.
+
+        Returns:
+            :class:`TrackerUpdate`. Raises nothing for too few or degenerate contacts: those
+            give ``status="underdetermined"`` with the prior pose kept.
+        """
+        start = time.perf_counter()
+        if not isinstance(sample, TactileSample):
+            if t is None:
+                raise ValueError("t is required when the sample is a mapping")
+            fingers = tuple(sample.keys())
+            ps = np.array([np.asarray(sample[f], dtype=float) for f in fingers]).reshape(-1, 3)
+            sample = TactileSample(t=float(t), fingers=fingers, ps_palm=ps)
+        if self._t is not None and not sample.t > self._t:
+            raise ValueError(f"sample time must increase: got t={sample.t} after t={self._t}")
+        if not np.isfinite(sample.ps_palm).all():
+            bad = [f for f, p in zip(sample.fingers, sample.ps_palm, strict=True)
+                   if not np.isfinite(p).all()]
+            raise DegenerateContacts(f"palm contacts must be finite at t={sample.t}: {bad}")
+        self._t = sample.t
+        fingers = list(sample.fingers)
+        Q = sample.ps_palm
+        lifted = tuple(f for f in self._anchors if f not in sample.fingers)
+        for f in lifted:
+            del self._anchors[f]
+        touched: list[str] = []
+        if self.mode == "reproject":
+            P = self._project(self._T, fingers, Q) if fingers else np.zeros((0, 3))
+        else:
+            new = [i for i, f in enumerate(fingers) if f not in self._anchors]
+            if new:
+                Pn = self._project(self._T, [fingers[i] for i in new], Q[new])
+                for k, i in enumerate(new):
+                    s = None if sample.ps_sensor is None else sample.ps_sensor[i].copy()
+                    self._anchors[fingers[i]] = _Anchor(Pn[k], s)
+                    touched.append(fingers[i])
+            if sample.ps_sensor is not None and sample.Rs_palm_sensor is not None:
+                self._roll(sample, set(touched))
+            P = (
+                np.array([self._anchors[f].p_object for f in fingers])
+                if fingers
+                else np.zeros((0, 3))
+            )
+        if len(fingers) < 3:
+            return self._underdetermined(
+                sample.t, fingers, P, Q, start, touched, lifted,
+                f"{len(fingers)} finger(s) in contact; a pose needs 3",
+            )
+        try:
+            est = self._solve(P, Q)
+        except DegenerateContacts as e:
+            return self._underdetermined(sample.t, fingers, P, Q, start, touched, lifted, str(e))
+        self._T = est.T_palm_object
+        dropped = tuple(fingers[i] for i in est.dropped)
+        if dropped and self.mode == "anchored":
+            idx = [fingers.index(f) for f in dropped]
+            Pd = self._project(self._T, list(dropped), Q[idx])
+            for k, f in enumerate(dropped):
+                a = self._anchors[f]
+                a.p_object = Pd[k]
+        return TrackerUpdate(
+            t=sample.t,
+            T_palm_object=self._T.copy(),
+            status="ok",
+            estimate=est,
+            fingers=tuple(fingers),
+            ps_object=P,
+            ps_palm=Q,
+            dropped_fingers=dropped,
+            touched_down=tuple(touched),
+            lifted_off=lifted,
+            latency_s=time.perf_counter() - start,
+        )
+
+    def _roll(self, sample: TactileSample, fresh: set[str]) -> None:
+        """Move anchors by the contact's displacement on the fingertip sensor (rolling)."""
+        assert sample.ps_sensor is not None and sample.Rs_palm_sensor is not None
+        R_object_palm = self._T[:3, :3].T
+        moved: list[str] = []
+        guesses = []
+        for i, f in enumerate(sample.fingers):
+            a = self._anchors[f]
+            s_now = sample.ps_sensor[i]
+            if f not in fresh and a.s_sensor is not None:
+                delta_palm = sample.Rs_palm_sensor[i] @ (s_now - a.s_sensor)
+                if np.any(delta_palm != 0.0):
+                    moved.append(f)
+                    guesses.append(a.p_object + R_object_palm @ delta_palm)
+            a.s_sensor = s_now.copy()
+        if moved:
+            ps, _ = self.surface.closest_points(np.array(guesses))
+            for f, p in zip(moved, ps, strict=True):
+                self._anchors[f].p_object = p
+
+    def _underdetermined(
+        self,
+        t: float,
+        fingers: list[str],
+        P: Array,
+        Q: Array,
+        start: float,
+        touched: list[str],
+        lifted: tuple[str, ...],
+        message: str,
+    ) -> TrackerUpdate:
+        return TrackerUpdate(
+            t=t,
+            T_palm_object=self._T.copy(),
+            status="underdetermined",
+            estimate=None,
+            fingers=tuple(fingers),
+            ps_object=P,
+            ps_palm=Q,
+            touched_down=tuple(touched),
+            lifted_off=lifted,
+            latency_s=time.perf_counter() - start,
+            message=message,
+        )
