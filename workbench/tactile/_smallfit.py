@@ -15,6 +15,10 @@ import math
 
 Vec = list[float]
 
+#: Cofactor norm (relative to lambda^3) below which the top eigenvalue is too close to the
+#: next for the cofactor eigenvector to be accurate; callers then use the SVD.
+ILL_POSED = 1e-3
+
 
 def check_small(Pl: list[Vec], Ql: list[Vec], dup_tol: float, collinear_ratio: float) -> str | None:
     """Return None if the contacts are usable, else a message naming the problem."""
@@ -83,12 +87,20 @@ def _null4(r0: Vec, r1: Vec, r2: Vec) -> Vec:
 
 
 def rigid_fit_small(
-    Pl: list[Vec], Ql: list[Vec], wl: list[float] | None
-) -> tuple[list[Vec], Vec, Vec, Vec] | None:
-    """Weighted rigid fit ``min sum w |R p + d - q|^2`` on Python floats.
+    Pl: list[Vec],
+    Ql: list[Vec],
+    wl: list[float] | None,
+    *,
+    dup_tol: float | None = None,
+    collinear_ratio: float | None = None,
+) -> tuple[list[Vec], Vec, list[float]] | str | None:
+    """Weighted rigid fit ``min sum w |R p + d - q|^2`` on Python floats, with input checks.
 
-    Returns ``(R rows, d, c_object, c_palm)`` or None when the quaternion eigenvector is
-    ill-defined (then use the SVD, which also diagnoses rank deficiency).
+    With ``dup_tol`` and ``collinear_ratio`` given, the checks of :func:`check_small` run
+    inside the same passes over the data (finite values, duplicates, collinearity in each frame).
+
+    Returns ``(R rows, d, residuals)``, or a message (str) naming what is wrong with the input,
+    or None when the quaternion eigenvector is ill-defined (then use the SVD).
     """
     n = len(Pl)
     if wl is None:
@@ -103,13 +115,18 @@ def rigid_fit_small(
         cpx += w * q[0]
         cpy += w * q[1]
         cpz += w * q[2]
+    if dup_tol is not None and not math.isfinite(cox + coy + coz + cpx + cpy + cpz):
+        return check_small(Pl, Ql, dup_tol, collinear_ratio or 0.0) or "contacts not finite"
     Sxx = Sxy = Sxz = Syx = Syy = Syz = Szx = Szy = Szz = 0.0
+    axx = ayy = azz = axy = axz = ayz = 0.0  # object-frame scatter
+    bxx = byy = bzz = bxy = bxz = byz = 0.0  # palm-frame scatter
     go = gp = 0.0
     for i in range(n):
         w = wl[i]
         p, q = Pl[i], Ql[i]
         px, py, pz = p[0] - cox, p[1] - coy, p[2] - coz
-        qx, qy, qz = w * (q[0] - cpx), w * (q[1] - cpy), w * (q[2] - cpz)
+        ux, uy, uz = q[0] - cpx, q[1] - cpy, q[2] - cpz
+        qx, qy, qz = w * ux, w * uy, w * uz
         Sxx += px * qx
         Sxy += px * qy
         Sxz += px * qz
@@ -119,8 +136,44 @@ def rigid_fit_small(
         Szx += pz * qx
         Szy += pz * qy
         Szz += pz * qz
+        axx += px * px
+        ayy += py * py
+        azz += pz * pz
+        axy += px * py
+        axz += px * pz
+        ayz += py * pz
+        bxx += ux * ux
+        byy += uy * uy
+        bzz += uz * uz
+        bxy += ux * uy
+        bxz += ux * uz
+        byz += uy * uz
         go += w * (px * px + py * py + pz * pz)
-        gp += (qx * (q[0] - cpx) + qy * (q[1] - cpy) + qz * (q[2] - cpz))
+        gp += qx * ux + qy * uy + qz * uz
+    if dup_tol is not None:
+        tol2 = dup_tol * dup_tol
+        for i in range(n):
+            a, qa = Pl[i], Ql[i]
+            for j in range(i + 1, n):
+                b, qb = Pl[j], Ql[j]
+                dx, dy, dz = a[0] - b[0], a[1] - b[1], a[2] - b[2]
+                ex, ey, ez = qa[0] - qb[0], qa[1] - qb[1], qa[2] - qb[2]
+                if dx * dx + dy * dy + dz * dz < tol2 or ex * ex + ey * ey + ez * ez < tol2:
+                    return check_small(Pl, Ql, dup_tol, collinear_ratio or 0.0)
+        cr = collinear_ratio or 0.0
+        for name, (xx, yy, zz, xy, xz, yz) in (
+            ("object", (axx, ayy, azz, axy, axz, ayz)),
+            ("palm", (bxx, byy, bzz, bxy, bxz, byz)),
+        ):
+            tr = xx + yy + zz
+            i2 = xx * yy - xy * xy + xx * zz - xz * xz + yy * zz - yz * yz
+            ratio = math.sqrt(max(i2, 0.0)) / tr if tr > 0.0 else 0.0
+            if ratio <= cr:
+                X = Pl if name == "object" else Ql
+                return (
+                    f"contacts are collinear in the {name} frame (spread ratio {ratio:.2e} <= "
+                    f"{cr:g}); a line leaves the rotation about it free. Got {X}"
+                )
     k00 = Sxx + Syy + Szz
     k01 = Syz - Szy
     k02 = Szx - Sxz
@@ -174,29 +227,19 @@ def rigid_fit_small(
     if nv2 > nv:
         v, nv = v2, nv2
     nv = math.sqrt(nv)
-    if not nv > 1e-8 * scale**3:
+    if not nv > ILL_POSED * scale**3:
         return None
     qw, qx, qy, qz = v[0] / nv, v[1] / nv, v[2] / nv, v[3] / nv
-    R = [
-        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-        [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-        [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
-    ]
-    d = [
-        cpx - (R[0][0] * cox + R[0][1] * coy + R[0][2] * coz),
-        cpy - (R[1][0] * cox + R[1][1] * coy + R[1][2] * coz),
-        cpz - (R[2][0] * cox + R[2][1] * coy + R[2][2] * coz),
-    ]
-    return R, d, [cox, coy, coz], [cpx, cpy, cpz]
-
-
-def residuals_small(Pl: list[Vec], Ql: list[Vec], R: list[Vec], d: Vec) -> list[float]:
-    """|R p_i + d - q_i| for each contact [m]."""
-    out = []
-    R0, R1, R2 = R
+    R0 = [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)]
+    R1 = [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)]
+    R2 = [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]
+    d0 = cpx - (R0[0] * cox + R0[1] * coy + R0[2] * coz)
+    d1 = cpy - (R1[0] * cox + R1[1] * coy + R1[2] * coz)
+    d2 = cpz - (R2[0] * cox + R2[1] * coy + R2[2] * coz)
+    res = []
     for p, q in zip(Pl, Ql, strict=True):
-        ex = R0[0] * p[0] + R0[1] * p[1] + R0[2] * p[2] + d[0] - q[0]
-        ey = R1[0] * p[0] + R1[1] * p[1] + R1[2] * p[2] + d[1] - q[1]
-        ez = R2[0] * p[0] + R2[1] * p[1] + R2[2] * p[2] + d[2] - q[2]
-        out.append(math.sqrt(ex * ex + ey * ey + ez * ez))
-    return out
+        ex = R0[0] * p[0] + R0[1] * p[1] + R0[2] * p[2] + d0 - q[0]
+        ey = R1[0] * p[0] + R1[1] * p[1] + R1[2] * p[2] + d1 - q[1]
+        ez = R2[0] * p[0] + R2[1] * p[1] + R2[2] * p[2] + d2 - q[2]
+        res.append(math.sqrt(ex * ex + ey * ey + ez * ez))
+    return [R0, R1, R2], [d0, d1, d2], res

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..errors import DegenerateContacts
-from ._smallfit import check_small, residuals_small, rigid_fit_small
+from ._smallfit import ILL_POSED, rigid_fit_small
 from .estimate import (
     COLLINEAR_RATIO,
     DUPLICATE_TOL,
@@ -80,14 +80,18 @@ def solve_rigid(
     n = P.shape[0] if P.ndim == 2 else -1
     if 3 <= n <= SMALL_N and P.shape == (n, 3) and Q.shape == (n, 3):
         Pl, Ql = P.tolist(), Q.tolist()
-        problem = check_small(Pl, Ql, DUPLICATE_TOL, COLLINEAR_RATIO)
-        if problem is not None:
-            raise DegenerateContacts(problem)
-        w = _check_weights(weights, n)
-        fit = rigid_fit_small(Pl, Ql, None if w is None else w.tolist())
+        w = None if weights is None else _check_weights(weights, n)
+        fit = rigid_fit_small(
+            Pl,
+            Ql,
+            None if w is None else w.tolist(),
+            dup_tol=DUPLICATE_TOL,
+            collinear_ratio=COLLINEAR_RATIO,
+        )
+        if isinstance(fit, str):
+            raise DegenerateContacts(fit)
         if fit is not None:
-            Rl, dl, _, _ = fit
-            r = residuals_small(Pl, Ql, Rl, dl)
+            Rl, dl, r = fit
             T = np.array([[*Rl[0], dl[0]], [*Rl[1], dl[1]], [*Rl[2], dl[2]], [0.0, 0.0, 0.0, 1.0]])
             return PoseEstimate(
                 T_palm_object=T,
@@ -243,6 +247,17 @@ def _solve_chunk(
     Pc = Pt - c_o[:, None, :]
     Qc = Qt - c_p[:, None, :]
     Qw = Qc * w
+    for name, Xc in (("object", Pc), ("palm", Qc)):
+        C = np.einsum("inb,jnb->ijb", Xc, Xc)
+        tr = C[0, 0] + C[1, 1] + C[2, 2]
+        i2 = (
+            C[0, 0] * C[1, 1] - C[0, 1] ** 2
+            + C[0, 0] * C[2, 2] - C[0, 2] ** 2
+            + C[1, 1] * C[2, 2] - C[1, 2] ** 2
+        )
+        line = np.sqrt(np.maximum(i2, 0.0)) <= COLLINEAR_RATIO * tr
+        if line.any():
+            raise _BadMembers(np.nonzero(line)[0][:10].tolist(), f"collinear in the {name} frame")
     Hm = np.einsum("inb,jnb->ijb", Pc, Qw)  # (3, 3, B): sum w p~ q~^T
     Sxx, Sxy, Sxz = Hm[0]
     Syx, Syy, Syz = Hm[1]
@@ -289,14 +304,15 @@ def _solve_chunk(
             break
     a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
     rows = [[a00, k01, k02, k03], [k01, a11, k12, k13], [k02, k12, a22, k23], [k03, k13, k23, a33]]
+    # adj(K - lam I) = prod_j (lam_j - lam) q q^T; two of its columns suffice here: a small
+    # pair only sends the member to the SVD (exact collinearity was rejected above).
     v1 = _null4(rows[1], rows[2], rows[3])
     v2 = _null4(rows[0], rows[1], rows[2])
     n1 = v1[0] ** 2 + v1[1] ** 2 + v1[2] ** 2 + v1[3] ** 2
     n2 = v2[0] ** 2 + v2[1] ** 2 + v2[2] ** 2 + v2[3] ** 2
     pick1 = n1 >= n2
     nv = np.sqrt(np.where(pick1, n1, n2))
-    # Cofactors scale like lam^3; a tiny one means a repeated top eigenvalue (ill-posed).
-    ok = nv > 1e-8 * scale**3
+    ok = nv > ILL_POSED * scale**3
     inv = 1.0 / np.where(ok, nv, 1.0)
     qw, qx, qy, qz = (np.where(pick1, a, b) * inv for a, b in zip(v1, v2, strict=True))
     Ts = np.zeros((nb, 4, 4))

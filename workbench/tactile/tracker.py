@@ -17,13 +17,16 @@ one), in one of two modes:
 
 Fingers may lift off and touch down between updates (finger gaiting): anchors of fingers that
 lift off are forgotten, and a finger that touches down is anchored by projection at the prior
-pose. With fewer than three contacts (or contacts that cannot fix a pose) the tracker keeps the
+pose -- or, when at least three other fingers stay anchored, at the pose those fix in the same
+update (an improvement over projecting at the prior, which lags by one update). With fewer
+than three contacts (or contacts that cannot fix a pose) the tracker keeps the
 prior pose and reports ``"underdetermined"``, never a guess. With the ``"robust"`` estimator, a
 finger whose contact is rejected as slipping is re-anchored by projection at the new pose.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -184,7 +187,7 @@ class Tracker:
             sample = TactileSample(t=float(t), fingers=fingers, ps_palm=ps)
         if self._t is not None and not sample.t > self._t:
             raise ValueError(f"sample time must increase: got t={sample.t} after t={self._t}")
-        if not np.isfinite(sample.ps_palm).all():
+        if not math.isfinite(float(sample.ps_palm.sum())):
             bad = [f for f, p in zip(sample.fingers, sample.ps_palm, strict=True)
                    if not np.isfinite(p).all()]
             raise DegenerateContacts(f"palm contacts must be finite at t={sample.t}: {bad}")
@@ -199,14 +202,25 @@ class Tracker:
             P = self._project(self._T, fingers, Q) if fingers else np.zeros((0, 3))
         else:
             new = [i for i, f in enumerate(fingers) if f not in self._anchors]
+            if sample.ps_sensor is not None and sample.Rs_palm_sensor is not None:
+                self._roll(sample, {fingers[i] for i in new})
             if new:
-                Pn = self._project(self._T, [fingers[i] for i in new], Q[new])
+                # Anchor new fingers at the freshest pose available: the one the fingers
+                # already anchored fix in this update when there are 3 of them, else the prior
+                # (Fig. 2b). The former removes the one-step lag of gaiting.
+                T_anchor = self._T
+                held = [i for i in range(len(fingers)) if i not in new]
+                if len(held) >= 3:
+                    try:
+                        P_held = np.array([self._anchors[fingers[i]].p_object for i in held])
+                        T_anchor = self._solve(P_held, Q[held]).T_palm_object
+                    except DegenerateContacts:
+                        pass
+                Pn = self._project(T_anchor, [fingers[i] for i in new], Q[new])
                 for k, i in enumerate(new):
                     s = None if sample.ps_sensor is None else sample.ps_sensor[i].copy()
                     self._anchors[fingers[i]] = _Anchor(Pn[k], s)
                     touched.append(fingers[i])
-            if sample.ps_sensor is not None and sample.Rs_palm_sensor is not None:
-                self._roll(sample, set(touched))
             P = (
                 np.array([self._anchors[f].p_object for f in fingers])
                 if fingers
@@ -250,9 +264,11 @@ class Tracker:
         moved: list[str] = []
         guesses = []
         for i, f in enumerate(sample.fingers):
+            if f in fresh:
+                continue
             a = self._anchors[f]
             s_now = sample.ps_sensor[i]
-            if f not in fresh and a.s_sensor is not None:
+            if a.s_sensor is not None:
                 delta_palm = sample.Rs_palm_sensor[i] @ (s_now - a.s_sensor)
                 if np.any(delta_palm != 0.0):
                     moved.append(f)

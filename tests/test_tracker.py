@@ -1,0 +1,223 @@
+"""The online tracker: the two object-frame modes, finger gaiting, slip, rolling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from workbench.episode import TactileSample
+from workbench.geometry import inv_T, make_T, rot_x, rot_z, rotation_error_deg, transform_points
+from workbench.tactile import Box, Cylinder, MeshSurface, Sphere, Tracker
+from workbench.testing import assert_poses_close
+
+FINGERS = ("th", "ff", "mf", "rf")
+CYL = Cylinder(radius=0.03, height=0.12)
+
+
+def cylinder_contacts() -> np.ndarray:
+    ang = np.radians([0.0, 100.0, 180.0, 260.0])
+    return np.c_[0.03 * np.cos(ang), 0.03 * np.sin(ang), [0.02, -0.015, 0.03, -0.01]]
+
+
+def turn_about_axis(k: int, steps: int, deg: float = 25.0) -> np.ndarray:
+    return make_T(rot_x(0.3) @ rot_z(np.radians(deg) * k / steps), [0.01, -0.02, 0.1])
+
+
+def run(tracker: Tracker, Ts: list[np.ndarray], ps_object: np.ndarray, fingers=FINGERS):
+    out = []
+    for k, T in enumerate(Ts):
+        sample = TactileSample(t=0.01 * k, fingers=fingers, ps_palm=transform_points(T, ps_object))
+        out.append(tracker.update(sample))
+    return out
+
+
+@pytest.mark.parametrize("estimator", ["paper", "rigid", "robust"])
+def test_anchored_mode_sees_a_cylinder_turn_about_its_axis(estimator):
+    Ts = [turn_about_axis(k, 100) for k in range(101)]
+    tr = Tracker(CYL, Ts[0], estimator=estimator, mode="anchored")
+    ups = run(tr, Ts, cylinder_contacts())
+    assert all(u.ok for u in ups)
+    for u, T in zip(ups, Ts, strict=True):
+        assert_poses_close(u.T_palm_object, T, atol_m=1e-9, atol_rad=1e-9)
+
+
+def test_reproject_mode_is_blind_to_the_turn():
+    """The failure case of the ICP-like mode: motion along a symmetry is invisible."""
+    Ts = [turn_about_axis(k, 100) for k in range(101)]
+    tr = Tracker(CYL, Ts[0], mode="reproject")
+    last = run(tr, Ts, cylinder_contacts())[-1]
+    err = rotation_error_deg(last.T_palm_object[:3, :3], Ts[-1][:3, :3])
+    assert err > 20.0  # the turn was 25 deg, the tracker saw (almost) none of it
+
+
+def sliding_fingers(steps: int = 50):
+    """Box held still while the fingertips slide 1 cm along its faces."""
+    box = Box(extents=(0.05, 0.05, 0.08))
+    base = np.array([[0.025, 0.0, 0.0], [-0.025, 0.005, 0.01], [0.0, 0.025, -0.02],
+                     [0.0, -0.025, 0.02]])
+    slide = np.array([[0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 0, -1.0]]) * 0.01
+    T = make_T(rot_x(0.2), [0.0, 0.0, 0.1])
+    samples = [
+        TactileSample(t=0.01 * k, fingers=FINGERS,
+                      ps_palm=transform_points(T, base + slide * k / steps))
+        for k in range(steps + 1)
+    ]
+    return box, T, samples
+
+
+def test_reproject_mode_tolerates_sliding_fingers():
+    box, T, samples = sliding_fingers()
+    tr = Tracker(box, T, mode="reproject")
+    for s in samples:
+        u = tr.update(s)
+    assert_poses_close(u.T_palm_object, T, atol_m=1e-9, atol_rad=1e-9)
+
+
+def test_anchored_mode_is_fooled_by_sliding_fingers():
+    """The failure case of the anchored mode: slip (A2 violated) reads as object motion."""
+    box, T, samples = sliding_fingers()
+    tr = Tracker(box, T, mode="anchored")
+    for s in samples:
+        u = tr.update(s)
+    moved = np.linalg.norm(u.T_palm_object[:3, 3] - T[:3, 3])
+    assert moved > 2e-3 or rotation_error_deg(u.T_palm_object[:3, :3], T[:3, :3]) > 5.0
+
+
+def test_fewer_than_three_contacts_keep_the_prior():
+    Ts = [turn_about_axis(k, 10) for k in range(11)]
+    tr = Tracker(CYL, Ts[0])
+    P = cylinder_contacts()
+    run(tr, Ts[:5], P)
+    prior = tr.T_palm_object
+    u = tr.update(TactileSample(t=1.0, fingers=("th", "ff"), ps_palm=transform_points(Ts[8], P[:2])))
+    assert u.status == "underdetermined" and u.estimate is None
+    assert "3" in u.message
+    np.testing.assert_array_equal(u.T_palm_object, prior)
+    u = tr.update(TactileSample(t=1.1, fingers=(), ps_palm=np.zeros((0, 3))))
+    assert u.status == "underdetermined"
+
+
+def test_collinear_contacts_are_underdetermined_not_a_guess():
+    T = make_T(np.eye(3), [0, 0, 0.1])
+    tr = Tracker(CYL, T)
+    line = np.array([[0.03, 0, -0.02], [0.03, 0, 0.0], [0.03, 0, 0.02]])
+    u = tr.update(TactileSample(t=0.0, fingers=("a", "b", "c"), ps_palm=transform_points(T, line)))
+    assert u.status == "underdetermined" and "collinear" in u.message
+    np.testing.assert_array_equal(u.T_palm_object, T)
+
+
+def test_finger_gaiting_keeps_tracking():
+    """Fingers lift off and touch down (at new places) while the object turns."""
+    steps = 120
+    Ts = [turn_about_axis(k, steps, deg=30) for k in range(steps + 1)]
+    ang = np.radians([0, 70, 140, 210, 290])
+    P = np.c_[0.03 * np.cos(ang), 0.03 * np.sin(ang), [0.02, -0.01, 0.03, -0.02, 0.0]]
+    names = ("th", "ff", "mf", "rf", "lf")
+    tr = Tracker(CYL, Ts[0])
+    for k, T in enumerate(Ts):
+        # one finger at a time is off the object, in turn
+        off = (k // 20) % 5
+        idx = [i for i in range(5) if i != off]
+        s = TactileSample(t=0.01 * k, fingers=tuple(names[i] for i in idx),
+                          ps_palm=transform_points(T, P[idx]))
+        u = tr.update(s)
+        assert u.ok
+        if k and k % 20 == 0:
+            assert names[off] in u.lifted_off or names[(off - 1) % 5] in u.touched_down
+        # a finger that touches down is anchored at the pose fixed by the other fingers in
+        # this very update, so gaiting adds no lag error
+        assert_poses_close(u.T_palm_object, T, atol_m=1e-9, atol_rad=1e-9)
+
+
+def test_robust_tracker_drops_and_reanchors_a_slipping_finger():
+    steps = 60
+    Ts = [turn_about_axis(k, steps) for k in range(steps + 1)]
+    ang = np.radians([0, 70, 140, 210, 290])
+    P = np.c_[0.03 * np.cos(ang), 0.03 * np.sin(ang), [0.02, -0.01, 0.03, -0.02, 0.0]]
+    names = ("th", "ff", "mf", "rf", "lf")
+    tr = Tracker(CYL, Ts[0], estimator="robust")
+    rigid = Tracker(CYL, Ts[0], estimator="rigid")
+    dropped = []
+    for k, T in enumerate(Ts):
+        Pk = P.copy()
+        if k == 30:  # the lf contact jumps 8 mm along the surface (a slip)
+            P[4, 2] += 0.008
+            Pk = P
+        s = TactileSample(t=0.01 * k, fingers=names, ps_palm=transform_points(T, Pk))
+        u = tr.update(s)
+        rigid.update(s)
+        dropped.extend(u.dropped_fingers)
+    assert dropped == ["lf"]
+    assert rotation_error_deg(u.T_palm_object[:3, :3], Ts[-1][:3, :3]) < 0.05
+    # after re-anchoring, the robust tracker is back on the truth; the plain rigid one is not
+    e_rigid = np.linalg.norm(rigid.T_palm_object[:3, 3] - Ts[-1][:3, 3])
+    e_robust = np.linalg.norm(u.T_palm_object[:3, 3] - Ts[-1][:3, 3])
+    assert e_robust < 1e-4 < e_rigid
+
+
+def test_rolling_moves_anchors_with_the_sensor_contact():
+    """A fingertip rolls over a still box: the contact moves on the tip and on the face."""
+    box = Box(extents=(0.06, 0.06, 0.06))
+    T = make_T(rot_x(0.1), [0, 0, 0.1])
+    base = np.array([[0.03, 0.0, 0.0], [-0.03, 0.01, 0.0], [0.0, 0.03, 0.01], [0.0, -0.03, -0.01]])
+    # each finger's sensor frame: contact at s = (0, 0, r) initially, rolling moves it along x
+    R_palm_sensor = [T[:3, :3] @ rot_z(0.3 * i) for i in range(4)]
+    on_face = np.array([[0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 0, 1.0]])
+    with_roll = Tracker(box, T)
+    without = Tracker(box, T)
+    for k in range(21):
+        step = 0.0005 * k
+        ps_object = base + on_face * step
+        ps_sensor = []
+        for i in range(4):
+            d_palm = T[:3, :3] @ (on_face[i] * step)
+            ps_sensor.append(np.array([0, 0, 0.008]) + R_palm_sensor[i].T @ d_palm)
+        s = TactileSample(
+            t=0.01 * k, fingers=FINGERS, ps_palm=transform_points(T, ps_object),
+            ps_sensor=np.array(ps_sensor), Rs_palm_sensor=np.array(R_palm_sensor),
+        )
+        u = with_roll.update(s)
+        v = without.update(TactileSample(t=s.t, fingers=s.fingers, ps_palm=s.ps_palm))
+    assert_poses_close(u.T_palm_object, T, atol_m=1e-9, atol_rad=1e-9)
+    assert np.linalg.norm(v.T_palm_object[:3, 3] - T[:3, 3]) > 1e-3
+
+
+def test_mesh_surface_tracks_like_the_analytic_primitive():
+    sphere = Sphere(radius=0.04)
+    mesh = MeshSurface(sphere.to_trimesh())
+    Ts = [make_T(rot_z(0.01 * k) @ rot_x(0.005 * k), [0, 0, 0.1]) for k in range(40)]
+    c = 0.04 / np.sqrt(2.0)
+    P = np.array([[0.04, 0, 0], [0, 0.04, 0], [0, 0, 0.04], [-c, -c, 0]])
+    a = run(Tracker(sphere, Ts[0]), Ts, P)[-1]
+    b = run(Tracker(mesh, Ts[0], mode="anchored"), Ts, P)[-1]
+    assert_poses_close(a.T_palm_object, Ts[-1], atol_m=1e-9, atol_rad=1e-9)
+    assert_poses_close(b.T_palm_object, Ts[-1], atol_m=1e-3, atol_rad=np.radians(0.5))
+
+
+def test_time_must_increase_and_inputs_are_checked():
+    T = make_T(np.eye(3), [0, 0, 0.1])
+    tr = Tracker(CYL, T)
+    P = transform_points(T, cylinder_contacts())
+    tr.update(TactileSample(t=1.0, fingers=FINGERS, ps_palm=P))
+    with pytest.raises(ValueError, match="increase"):
+        tr.update(TactileSample(t=1.0, fingers=FINGERS, ps_palm=P))
+    with pytest.raises(ValueError, match="estimator"):
+        Tracker(CYL, T, estimator="kalman")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="T_palm_object_initial"):
+        Tracker(CYL, np.eye(3))
+    bad = P.copy()
+    bad[0, 0] = np.nan
+    from workbench import DegenerateContacts
+
+    with pytest.raises(DegenerateContacts, match="finite"):
+        tr.update(TactileSample(t=2.0, fingers=FINGERS, ps_palm=bad))
+
+
+def test_mapping_input():
+    T = make_T(np.eye(3), [0, 0, 0.1])
+    tr = Tracker(CYL, T)
+    P = transform_points(T, cylinder_contacts())
+    u = tr.update(dict(zip(FINGERS, P, strict=True)), t=0.0)
+    assert u.ok and u.fingers == FINGERS
+    assert_poses_close(u.T_palm_object, T)
+    np.testing.assert_allclose(transform_points(inv_T(T), P), u.ps_object, atol=1e-12)
