@@ -1,0 +1,192 @@
+"""Speed figures of the tactile core, each beside a baseline measured in the same run.
+
+Every figure is a median over repeated calls on this machine. Baselines: a bare numpy Kabsch
+(the textbook five lines, no input checks), the paper's reported 13.2 ms per update (C++, ~80
+iterations, their machine), and numpy's batched SVD Kabsch for the vectorized fit.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+Row = dict[str, Any]
+
+PAPER_UPDATE_S = 13.2e-3
+
+
+def _median_time(f: Callable[[], object], *, repeat: int = 7, number: int = 200) -> float:
+    """Median over ``repeat`` runs of the mean time of ``number`` calls [s]."""
+    f()
+    runs = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            f()
+        runs.append((time.perf_counter() - t0) / number)
+    return float(np.median(runs))
+
+
+def bare_kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The textbook numpy Kabsch with no input checks (the baseline)."""
+    cp = P.mean(axis=0)
+    cq = Q.mean(axis=0)
+    H = (P - cp).T @ (Q - cq)
+    U, _S, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, cq - R @ cp
+
+
+def bare_kabsch_batch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """numpy's batched-SVD Kabsch over (B, N, 3), no checks (the batch baseline)."""
+    Pc = P - P.mean(axis=1, keepdims=True)
+    Qc = Q - Q.mean(axis=1, keepdims=True)
+    H = np.matmul(Pc.transpose(0, 2, 1), Qc)
+    U, _S, Vt = np.linalg.svd(H)
+    V = Vt.transpose(0, 2, 1)
+    Ut = U.transpose(0, 2, 1)
+    D = np.ones((len(P), 3))
+    D[:, 2] = np.sign(np.linalg.det(np.matmul(V, Ut)))
+    return np.matmul(V * D[:, None, :], Ut)
+
+
+def bench_tactile(*, quick: bool = False) -> list[Row]:
+    """Measure the estimators, the tracker and the batched fit; return table rows."""
+    import trimesh
+
+    from ..episode import TactileSample
+    from ..geometry import make_T, rot_z, transform_points
+    from .paper import solve_paper
+    from .rigid import solve_rigid, solve_rigid_batch
+    from .robust import solve_robust
+    from .surfaces import Cylinder, MeshSurface
+    from .tracker import Tracker
+
+    rng = np.random.default_rng(0)
+    number = 50 if quick else 300
+    ang = np.radians([0.0, 100.0, 180.0, 260.0])
+    P = np.c_[0.03 * np.cos(ang), 0.03 * np.sin(ang), [0.02, -0.015, 0.03, -0.01]]
+    T = make_T(rot_z(0.3), [0.01, 0.0, 0.1])
+    Q = transform_points(T, P) + rng.normal(scale=1e-3, size=P.shape)
+
+    rows: list[Row] = []
+    t_bare = _median_time(lambda: bare_kabsch(P, Q), number=number)
+    for name, f in (
+        ("solve_paper (4 contacts, Eq 5-13, <=80 it.)", lambda: solve_paper(P, Q)),
+        ("solve_rigid (4 contacts, with input checks)", lambda: solve_rigid(P, Q)),
+        ("solve_robust (4 contacts, no outlier)", lambda: solve_robust(P, Q)),
+    ):
+        t = _median_time(f, number=number)
+        rows.append(
+            {
+                "section": "tactile",
+                "name": name,
+                "value": t * 1e6,
+                "unit": "us",
+                "baseline_name": "bare numpy Kabsch",
+                "baseline_value": t_bare * 1e6,
+                "target": "rigid <= 1.0x baseline" if "rigid" in name else "",
+                "note": f"paper reports {PAPER_UPDATE_S * 1e3:.1f} ms/update "
+                f"({PAPER_UPDATE_S / t:.0f}x this)",
+            }
+        )
+
+    steps = 400 if quick else 3000
+    Ts = [make_T(rot_z(np.radians(25.0) * k / steps), [0.0, 0.0, 0.1]) for k in range(steps + 1)]
+    samples = [
+        TactileSample(t=1e-3 * k, fingers=("th", "ff", "mf", "rf"), ps_palm=transform_points(Tk, P))
+        for k, Tk in enumerate(Ts)
+    ]
+    cyl = Cylinder(radius=0.03, height=0.12)
+    # the same cylinder as a 10k-face mesh (4 faces per section: two on the side, one per cap)
+    mesh_tm = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=2500)
+    mesh = MeshSurface(mesh_tm)
+    Pm = mesh.closest_points(P * 1.0)[0]
+    samples_mesh = [
+        TactileSample(
+            t=1e-3 * k, fingers=("th", "ff", "mf", "rf"), ps_palm=transform_points(Tk, Pm)
+        )
+        for k, Tk in enumerate(Ts)
+    ]
+
+    def tracker_latency(surface: Any, mode: str, ss: list[TactileSample]) -> float:
+        tr = Tracker(surface, Ts[0], mode=mode)  # type: ignore[arg-type]
+        lat = []
+        for s in ss:
+            t0 = time.perf_counter()
+            tr.update(s)
+            lat.append(time.perf_counter() - t0)
+        return float(np.median(lat[1:]))
+
+    t_solve = _median_time(lambda: solve_rigid(P, Q), number=number)
+    for label, surface, mode, ss, target in (
+        ("tracker update, cylinder, anchored", cyl, "anchored", samples, "<= 20 us"),
+        ("tracker update, cylinder, reproject", cyl, "reproject", samples, "<= 20 us"),
+        (
+            f"tracker update, {len(mesh_tm.faces)}-face mesh, reproject",
+            mesh,
+            "reproject",
+            samples_mesh,
+            "<= 200 us (10k faces)",
+        ),
+    ):
+        t = tracker_latency(surface, mode, ss)
+        rows.append(
+            {
+                "section": "tactile",
+                "name": label,
+                "value": t * 1e6,
+                "unit": "us",
+                "baseline_name": "solve_rigid alone",
+                "baseline_value": t_solve * 1e6,
+                "target": target,
+                "note": "",
+            }
+        )
+
+    B = 50_000 if quick else 200_000
+    Pb = rng.normal(scale=0.03, size=(B, 4, 3))
+    from scipy.spatial.transform import Rotation
+
+    Rb = Rotation.random(B, random_state=1).as_matrix()
+    Qb = np.einsum("bij,bnj->bni", Rb, Pb) + rng.normal(scale=1e-3, size=(B, 4, 3))
+    t_batch = _median_time(lambda: solve_rigid_batch(Pb, Qb), repeat=5, number=1)
+    t_svd = _median_time(lambda: bare_kabsch_batch(Pb, Qb), repeat=5, number=1)
+    rows.append(
+        {
+            "section": "tactile",
+            "name": f"solve_rigid_batch throughput (B={B}, N=4)",
+            "value": B / t_batch / 1e6,
+            "unit": "M poses/s",
+            "baseline_name": "numpy batched-SVD Kabsch",
+            "baseline_value": B / t_svd / 1e6,
+            "target": ">= 2 M poses/s",
+            "note": "",
+        }
+    )
+    try:
+        from .sensing import SphereTip, sense_contact, synthesize_wrench
+    except ImportError:  # pragma: no cover - sensing is part of the package
+        return rows
+    tip = SphereTip(radius=0.01)
+    p_c = np.array([0.0, 0.006, 0.008])
+    F = -p_c / np.linalg.norm(p_c) * 1.5 + np.array([0.2, 0.0, 0.0])
+    Fm, Mm = synthesize_wrench(tip, p_c, F, 0.0)
+    t_sense = _median_time(lambda: sense_contact(tip, Fm, Mm), number=number)
+    rows.append(
+        {
+            "section": "tactile",
+            "name": "Eq 18 contact sensing, sphere tip",
+            "value": 1.0 / t_sense,
+            "unit": "Hz",
+            "baseline_name": "paper (Liu et al.): > 800 Hz",
+            "baseline_value": 800.0,
+            "target": "",
+            "note": "",
+        }
+    )
+    return rows
