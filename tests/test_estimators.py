@@ -205,7 +205,7 @@ def test_weights_need_three_positive():
 
 def test_robust_drops_the_slipped_contact(rng):
     hits = 0
-    for trial in range(50):
+    for _ in range(50):
         n = int(rng.integers(4, 7))
         P = rng.normal(scale=0.03, size=(n, 3))
         T = random_pose(rng)

@@ -53,13 +53,15 @@ def test_reproject_mode_is_blind_to_the_turn():
 def sliding_fingers(steps: int = 50):
     """Box held still while the fingertips slide 1 cm along its faces."""
     box = Box(extents=(0.05, 0.05, 0.08))
-    base = np.array([[0.025, 0.0, 0.0], [-0.025, 0.005, 0.01], [0.0, 0.025, -0.02],
-                     [0.0, -0.025, 0.02]])
+    base = np.array(
+        [[0.025, 0.0, 0.0], [-0.025, 0.005, 0.01], [0.0, 0.025, -0.02], [0.0, -0.025, 0.02]]
+    )
     slide = np.array([[0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 0, -1.0]]) * 0.01
     T = make_T(rot_x(0.2), [0.0, 0.0, 0.1])
     samples = [
-        TactileSample(t=0.01 * k, fingers=FINGERS,
-                      ps_palm=transform_points(T, base + slide * k / steps))
+        TactileSample(
+            t=0.01 * k, fingers=FINGERS, ps_palm=transform_points(T, base + slide * k / steps)
+        )
         for k in range(steps + 1)
     ]
     return box, T, samples
@@ -89,7 +91,9 @@ def test_fewer_than_three_contacts_keep_the_prior():
     P = cylinder_contacts()
     run(tr, Ts[:5], P)
     prior = tr.T_palm_object
-    u = tr.update(TactileSample(t=1.0, fingers=("th", "ff"), ps_palm=transform_points(Ts[8], P[:2])))
+    u = tr.update(
+        TactileSample(t=1.0, fingers=("th", "ff"), ps_palm=transform_points(Ts[8], P[:2]))
+    )
     assert u.status == "underdetermined" and u.estimate is None
     assert "3" in u.message
     np.testing.assert_array_equal(u.T_palm_object, prior)
@@ -118,8 +122,9 @@ def test_finger_gaiting_keeps_tracking():
         # one finger at a time is off the object, in turn
         off = (k // 20) % 5
         idx = [i for i in range(5) if i != off]
-        s = TactileSample(t=0.01 * k, fingers=tuple(names[i] for i in idx),
-                          ps_palm=transform_points(T, P[idx]))
+        s = TactileSample(
+            t=0.01 * k, fingers=tuple(names[i] for i in idx), ps_palm=transform_points(T, P[idx])
+        )
         u = tr.update(s)
         assert u.ok
         if k and k % 20 == 0:
@@ -173,8 +178,11 @@ def test_rolling_moves_anchors_with_the_sensor_contact():
             d_palm = T[:3, :3] @ (on_face[i] * step)
             ps_sensor.append(np.array([0, 0, 0.008]) + R_palm_sensor[i].T @ d_palm)
         s = TactileSample(
-            t=0.01 * k, fingers=FINGERS, ps_palm=transform_points(T, ps_object),
-            ps_sensor=np.array(ps_sensor), Rs_palm_sensor=np.array(R_palm_sensor),
+            t=0.01 * k,
+            fingers=FINGERS,
+            ps_palm=transform_points(T, ps_object),
+            ps_sensor=np.array(ps_sensor),
+            Rs_palm_sensor=np.array(R_palm_sensor),
         )
         u = with_roll.update(s)
         v = without.update(TactileSample(t=s.t, fingers=s.fingers, ps_palm=s.ps_palm))

@@ -1,4 +1,4 @@
-"""The in-memory form of one experiment, shared by simulation, sessions, the pipeline and the viewer.
+"""One experiment in memory, shared by simulation, sessions, the pipeline and the viewer.
 
 An :class:`Episode` is what the workbench knows about one run of an object held in a hand:
 the object model, the initial pose (A5), time-stamped tactile samples (palm-frame contacts per
@@ -133,7 +133,9 @@ class TactileSample:
             if v is not None:
                 v = np.asarray(v, dtype=float)
                 if v.shape != (n, 3):
-                    raise ValueError(f"{name} must have shape ({n}, 3) at t={self.t}, got {v.shape}")
+                    raise ValueError(
+                        f"{name} must have shape ({n}, 3) at t={self.t}, got {v.shape}"
+                    )
                 object.__setattr__(self, name, v)
         if self.Rs_palm_sensor is not None:
             Rs = np.asarray(self.Rs_palm_sensor, dtype=float)

@@ -26,8 +26,12 @@ def check_small(Pl: list[Vec], Ql: list[Vec], dup_tol: float, collinear_ratio: f
     for i in range(n):
         p, q = Pl[i], Ql[i]
         if not (
-            math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
-            and math.isfinite(q[0]) and math.isfinite(q[1]) and math.isfinite(q[2])
+            math.isfinite(p[0])
+            and math.isfinite(p[1])
+            and math.isfinite(p[2])
+            and math.isfinite(q[0])
+            and math.isfinite(q[1])
+            and math.isfinite(q[2])
         ):
             return f"contacts must be finite, got NaN/inf in row {i}"
     tol2 = dup_tol * dup_tol
@@ -185,8 +189,15 @@ def rigid_fit_small(
     k23 = Syz + Szy
     k33 = -Sxx - Syy + Szz
     c2 = -2.0 * (
-        Sxx * Sxx + Sxy * Sxy + Sxz * Sxz + Syx * Syx + Syy * Syy + Syz * Syz
-        + Szx * Szx + Szy * Szy + Szz * Szz
+        Sxx * Sxx
+        + Sxy * Sxy
+        + Sxz * Sxz
+        + Syx * Syx
+        + Syy * Syy
+        + Syz * Syz
+        + Szx * Szx
+        + Szy * Szy
+        + Szz * Szz
     )
     c1 = -8.0 * _det3(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz)
     m01 = k00 * k11 - k01 * k01

@@ -102,7 +102,7 @@ def _pick_three(P: Array) -> tuple[int, ...]:
     best, best_area = (0, 1, 2), -1.0
     for idx in combinations(range(len(P)), 3):
         X = P[list(idx)]
-        area = np.linalg.norm(np.cross(X[1] - X[0], X[2] - X[0]))
+        area = float(np.linalg.norm(np.cross(X[1] - X[0], X[2] - X[0])))
         if area > best_area * (1 + 1e-12):
             best, best_area = idx, area
     return best
@@ -159,7 +159,7 @@ def solve_paper(
     W = Q4
     # Eq 8
     M = np.linalg.solve(B, W)
-    A = M[:3]  # = R^T in the paper's row convention (Eq 7)
+    A: Array = M[:3]  # = R^T in the paper's row convention (Eq 7)
     B1, B2 = B[:, :3], B[:, 3:]
     B2_pinv = np.linalg.pinv(B2)  # = 1/4 [1 1 1 1]
     # Eq 9 (in the paper's row convention, R_p = R^T)

@@ -225,9 +225,7 @@ class _BadMembers(Exception):
         self.members, self.what = members, what
 
 
-def _solve_chunk(
-    P: Array, Q: Array, weights: Array | None, newton_iterations: int
-) -> Array:
+def _solve_chunk(P: Array, Q: Array, weights: Array | None, newton_iterations: int) -> Array:
     """One cache-sized pass of :func:`solve_rigid_batch` (inputs already shape-checked)."""
     nb, n, _ = P.shape
     if not (np.isfinite(P).all() and np.isfinite(Q).all()):
@@ -251,9 +249,12 @@ def _solve_chunk(
         C = np.einsum("inb,jnb->ijb", Xc, Xc)
         tr = C[0, 0] + C[1, 1] + C[2, 2]
         i2 = (
-            C[0, 0] * C[1, 1] - C[0, 1] ** 2
-            + C[0, 0] * C[2, 2] - C[0, 2] ** 2
-            + C[1, 1] * C[2, 2] - C[1, 2] ** 2
+            C[0, 0] * C[1, 1]
+            - C[0, 1] ** 2
+            + C[0, 0] * C[2, 2]
+            - C[0, 2] ** 2
+            + C[1, 1] * C[2, 2]
+            - C[1, 2] ** 2
         )
         line = np.sqrt(np.maximum(i2, 0.0)) <= COLLINEAR_RATIO * tr
         if line.any():

@@ -182,14 +182,17 @@ class Tracker:
         if not isinstance(sample, TactileSample):
             if t is None:
                 raise ValueError("t is required when the sample is a mapping")
-            fingers = tuple(sample.keys())
-            ps = np.array([np.asarray(sample[f], dtype=float) for f in fingers]).reshape(-1, 3)
-            sample = TactileSample(t=float(t), fingers=fingers, ps_palm=ps)
+            names = tuple(sample.keys())
+            ps = np.array([np.asarray(sample[f], dtype=float) for f in names]).reshape(-1, 3)
+            sample = TactileSample(t=float(t), fingers=names, ps_palm=ps)
         if self._t is not None and not sample.t > self._t:
             raise ValueError(f"sample time must increase: got t={sample.t} after t={self._t}")
         if not math.isfinite(float(sample.ps_palm.sum())):
-            bad = [f for f, p in zip(sample.fingers, sample.ps_palm, strict=True)
-                   if not np.isfinite(p).all()]
+            bad = [
+                f
+                for f, p in zip(sample.fingers, sample.ps_palm, strict=True)
+                if not np.isfinite(p).all()
+            ]
             raise DegenerateContacts(f"palm contacts must be finite at t={sample.t}: {bad}")
         self._t = sample.t
         fingers = list(sample.fingers)
@@ -228,7 +231,13 @@ class Tracker:
             )
         if len(fingers) < 3:
             return self._underdetermined(
-                sample.t, fingers, P, Q, start, touched, lifted,
+                sample.t,
+                fingers,
+                P,
+                Q,
+                start,
+                touched,
+                lifted,
                 f"{len(fingers)} finger(s) in contact; a pose needs 3",
             )
         try:
