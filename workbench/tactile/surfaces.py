@@ -5,9 +5,12 @@ its palm-frame contact onto the object surface placed at the prior pose: the clo
 point on the surface. This module answers that query in the object frame.
 
 - :class:`Cylinder`, :class:`Box`, :class:`Sphere`: closed-form, vectorized over points.
-- :class:`MeshSurface`: any triangle mesh, exact, through a KD-tree over face centroids
-  with a radius bound that guarantees the true closest face is among the candidates
-  (same answer as ``trimesh.proximity.closest_point``, much faster for a few points).
+- :class:`MeshSurface`: any triangle mesh, exact (the answer of a brute force over all
+  faces), through a KD-tree over face centroids with a radius bound that guarantees the
+  closest face is among the candidates; much faster than
+  ``trimesh.proximity.closest_point`` for a few points. (trimesh breaks near-ties between
+  faces with an absolute tolerance of 1e-8 on *squared* distances, so at millimetre
+  distances it can return a point that is not the closest.)
 
 Every query takes ``ps_object`` (N, 3) [m] and returns ``(ps, normals)``: the closest
 points on the *boundary* (N, 3) [m] and unit outward normals (N, 3). Points inside the
@@ -49,7 +52,10 @@ MESH_SUFFIXES = (".stl", ".obj", ".ply")
 class Surface(Protocol):
     """An object's surface in its own frame (what the tracker projects contacts onto)."""
 
-    kind: str  # "cylinder" | "box" | "sphere" | "mesh"
+    @property
+    def kind(self) -> str:
+        """ "cylinder" | "box" | "sphere" | "mesh"."""
+        ...
 
     def closest_points(self, ps_object: ArrayLike) -> tuple[Array, Array]:
         """Closest boundary points (N, 3) [m] and unit outward normals (N, 3)."""
@@ -137,17 +143,30 @@ class Cylinder:
     def closest_points(self, ps_object: ArrayLike) -> tuple[Array, Array]:
         """Closest points on the cylinder's boundary (N, 3) [m] and outward normals (N, 3)."""
         P = _check_points(ps_object)
-        rho = np.hypot(P[:, 0], P[:, 1])
-        on_axis = rho == 0.0
-        safe = np.where(on_axis, 1.0, rho)
-        ux = np.where(on_axis, 1.0, P[:, 0] / safe)
-        uy = np.where(on_axis, 0.0, P[:, 1] / safe)
-        q2, n2 = _closest_in_box(
-            np.stack([rho, P[:, 2]], axis=1), np.array([self.radius, 0.5 * self.height])
-        )
-        ps = np.stack([q2[:, 0] * ux, q2[:, 0] * uy, q2[:, 1]], axis=1)
-        ns = np.stack([n2[:, 0] * ux, n2[:, 0] * uy, n2[:, 1]], axis=1)
-        return ps, ns
+        r, h = self.radius, 0.5 * self.height
+        x, y, z = P.T.copy()  # contiguous rows: small strided arrays are slow
+        rho = np.hypot(x, y)
+        axis = rho == 0.0
+        inv = 1.0 / np.where(axis, 1.0, rho)
+        ux = np.where(axis, 1.0, x * inv)
+        uy = y * inv
+        dr = rho - r  # > 0 outside the side
+        dz = np.abs(z) - h  # > 0 beyond a cap
+        sz = np.where(z >= 0.0, 1.0, -1.0)
+        drp = np.maximum(dr, 0.0)
+        dzp = np.maximum(dz, 0.0)
+        out = (drp > 0.0) | (dzp > 0.0)
+        side = dr >= dz  # inside: the side is at least as near as the cap
+        cap_in = ~(side | out)
+        nr = np.where(out, drp, side)  # outside: along (p - q) in the (rho, z) plane
+        nz = np.where(out, dzp, cap_in)
+        norm = np.hypot(nr, nz)
+        nr /= norm
+        nz *= sz / norm
+        rq = np.where(side & ~out, r, np.minimum(rho, r))
+        zq = np.where(cap_in, sz * h, np.clip(z, -h, h))
+        ps = np.stack([rq * ux, rq * uy, zq], axis=1)
+        return ps, np.stack([nr * ux, nr * uy, nz], axis=1)
 
     def to_trimesh(self, *, sections: int = 64) -> trimesh.Trimesh:
         import trimesh
@@ -225,47 +244,62 @@ class Sphere:
 
 
 # ----------------------------------------------------------------------------- mesh
-def _bisect_to_size(
+
+
+def _split_to_size(
     tri: Array, max_edge: float, *, max_pieces: int
 ) -> tuple[Array, NDArray[np.intp]]:
-    """Split triangles (F, 3, 3) at the midpoint of their longest edge until no edge is
-    longer than ``max_edge`` (or ``max_pieces`` would be exceeded). Returns the pieces
-    (P, 3, 3) and each piece's original face index (P,). The pieces tile the faces."""
+    """Cut triangles (F, 3, 3) into pieces with no edge longer than ``max_edge``.
+
+    A triangle whose longest edge is ``l > max_edge`` is cut into ``2n - 1`` pieces
+    (``n = ceil(l / max_edge)``) by ``n - 1`` lines parallel to its shortest edge; long
+    slivers (CAD exports, cylinder sides) thus cost pieces linear in their length, and
+    pieces still too wide are cut again. Stops early rather than exceed ``max_pieces``.
+    Returns the pieces (P, 3, 3) and their original face indices (P,): the pieces tile
+    the faces (up to rounding), so closest points over them are closest points over the
+    faces.
+    """
     parent = np.arange(len(tri))
-    while True:
+    for _ in range(64):
         e = np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=2)  # edge i: v_i -> v_i+1
-        split = e.max(axis=1) > max_edge
-        n_split = int(split.sum())
-        if n_split == 0 or len(tri) + n_split > max_pieces:
-            return tri, parent
+        longest = e.max(axis=1)
+        split = longest > max_edge
+        if not split.any():
+            break
+        n = np.ceil(longest[split] / max_edge).astype(np.intp)
+        counts = 2 * n - 1
+        if len(tri) - int(split.sum()) + int(counts.sum()) > max_pieces:
+            break
         s = tri[split]
-        j = e[split].argmax(axis=1)
-        order = (j[:, None] + np.arange(3)) % 3
-        s = np.take_along_axis(s, order[:, :, None], axis=1)  # longest edge is v0 -> v1
-        mid = 0.5 * (s[:, 0] + s[:, 1])
-        t1 = np.stack([s[:, 0], mid, s[:, 2]], axis=1)
-        t2 = np.stack([mid, s[:, 1], s[:, 2]], axis=1)
-        tri = np.concatenate([tri[~split], t1, t2])
-        parent = np.concatenate([parent[~split], parent[split], parent[split]])
+        rows = np.arange(len(s))
+        j = e[split].argmin(axis=1)  # shortest edge A -> B, apex C opposite
+        A, B, C = s[rows, j], s[rows, (j + 1) % 3], s[rows, (j + 2) % 3]
+        owner = np.repeat(rows, counts)
+        k = np.arange(int(counts.sum())) - (np.cumsum(counts) - counts)[owner]
+        i = np.where(k == 0, 0, (k - 1) // 2 + 1)  # strip index from the apex
+        upper = (k > 0) & ((k - 1) % 2 == 1)
+        nn = n[owner].astype(np.float64)
+        Co, CA, CB = C[owner], (A - C)[owner], (B - C)[owner]
+        f0 = (i / nn)[:, None]
+        f1 = ((i + 1) / nn)[:, None]
+        P0, P1 = Co + f0 * CA, Co + f1 * CA  # on C -> A
+        Q0, Q1 = Co + f0 * CB, Co + f1 * CB  # on C -> B
+        up = upper[:, None]
+        new = np.stack([P0, np.where(up, Q1, P1), np.where(up, Q0, Q1)], axis=1)
+        tri = np.concatenate([tri[~split], new])
+        parent = np.concatenate([parent[~split], parent[split][owner]])
+    return tri, parent
 
 
-# Packed per-piece constants (row of 31): origin a (3), in-plane frame e1, e2 and normal
-# (9), and for the three edges of the piece in (e1, e2) coordinates: start (6), direction
-# (6), outward edge normal (6), 1 / |direction|^2 (3, 0 for a zero-length edge), and a
-# 1/0 flag for whether the piece has an interior (zero-area pieces have only edges).
-_KA, _KR, _KO, _KD, _KN, _KI, _KF = (
-    slice(0, 3),
-    slice(3, 12),
-    slice(12, 18),
-    slice(18, 24),
-    slice(24, 30),
-    slice(30, 33),
-    33,
-)
+def _planar_constants(tri: Array) -> dict[str, Array]:
+    """Per-triangle constants for :func:`_pair_distances`, as contiguous arrays.
 
-
-def _planar_constants(tri: Array) -> Array:
-    """Per-triangle constants for :func:`_pair_distances` (see the packing above)."""
+    a (F, 3): origin vertex; e1, e2, n (F, 3): an in-plane orthonormal frame and the
+    plane normal; for the three edges in (e1, e2) coordinates (F, 3) each: start ox, oy,
+    direction dx, dy (outward normal (dy, -dx), the 2D triangle being counter-clockwise)
+    and il = 1 / |direction|^2 (0 for a zero-length edge); solid (F,): whether the
+    triangle has an interior (zero-area triangles have only edges).
+    """
     a = tri[:, 0]
     ab, ac = tri[:, 1] - a, tri[:, 2] - a
     cr = np.cross(ab, ac)
@@ -273,10 +307,9 @@ def _planar_constants(tri: Array) -> Array:
     lab = np.linalg.norm(ab, axis=1)
     lac = np.linalg.norm(ac, axis=1)
     scale = np.maximum(np.maximum(lab, lac), np.linalg.norm(ac - ab, axis=1))
-    flat = twice_area <= 1e-14 * np.maximum(scale, 1e-300) ** 2
-    # e1 along ab (or the longest edge / any direction for degenerate pieces)
-    longest = np.where((lab >= lac)[:, None], ab, ac)
-    e1 = np.where((lab > 0)[:, None] & ~flat[:, None], ab, longest)
+    flat = twice_area <= 1e-14 * scale**2
+    # e1 along ab (for a zero-area triangle: along its longer edge from a, or any axis)
+    e1 = np.where((flat & (lac > lab))[:, None], ac, ab)
     l1 = np.linalg.norm(e1, axis=1)
     e1 = np.where((l1 > 0)[:, None], e1 / np.where(l1 > 0, l1, 1.0)[:, None], [1.0, 0.0, 0.0])
     nrm = cr / np.where(flat, 1.0, twice_area)[:, None]
@@ -286,58 +319,124 @@ def _planar_constants(tri: Array) -> Array:
         h = np.cross(e, helper)
         nrm[flat] = h / np.linalg.norm(h, axis=1, keepdims=True)
     e2 = np.cross(nrm, e1)
-    R = np.stack([e1, e2, nrm], axis=1)  # rows: e1, e2, n
-    v = np.einsum("fij,fkj->fki", R[:, :2], tri - a[:, None, :])  # (F, 3, 2) 2D vertices
-    starts = v
-    dirs = np.roll(v, -1, axis=1) - v  # edge i: v_i -> v_{i+1}
-    outward = np.stack([dirs[..., 1], -dirs[..., 0]], axis=-1)  # CCW polygon: (dy, -dx)
-    len2 = np.einsum("fij,fij->fi", dirs, dirs)
-    inv_len2 = np.where(len2 > 0, 1.0 / np.where(len2 > 0, len2, 1.0), 0.0)
-    F = len(tri)
-    return np.ascontiguousarray(
-        np.column_stack(
-            [
-                a,
-                R.reshape(F, 9),
-                starts.reshape(F, 6),
-                dirs.reshape(F, 6),
-                outward.reshape(F, 6),
-                inv_len2,
-                (~flat).astype(np.float64),
-            ]
-        )
-    )
+    rel = tri - a[:, None, :]
+    vx = np.einsum("fj,fkj->fk", e1, rel)  # (F, 3) 2D vertices
+    vy = np.einsum("fj,fkj->fk", e2, rel)
+    dx = np.roll(vx, -1, axis=1) - vx  # edge i: v_i -> v_{i+1}
+    dy = np.roll(vy, -1, axis=1) - vy
+    len2 = dx * dx + dy * dy
+    il = np.where(len2 > 0, 1.0 / np.where(len2 > 0, len2, 1.0), 0.0)
+    out = {"a": a, "e1": e1, "e2": e2, "n": nrm, "ox": vx, "oy": vy, "dx": dx, "dy": dy}
+    out = {k: np.ascontiguousarray(v, dtype=np.float64) for k, v in out.items()}
+    out["il"] = np.ascontiguousarray(il)
+    out["solid"] = ~flat
+    return out
 
 
-def _pair_distances(K: Array, P: Array, pi: NDArray[np.intp], fi: NDArray[np.intp]) -> tuple:
-    """Exact squared distances (M,) from points P[pi] to pieces fi, and the closest
-    points' in-plane coordinates (M, 2). Height above the piece's plane plus the 2D
-    distance to the triangle (0 inside, else the nearest of its three edge segments)."""
-    G = K[fi]
-    m = len(fi)
-    R = G[:, _KR].reshape(m, 3, 3)
-    local = np.einsum("mij,mj->mi", R, P[pi] - G[:, _KA])  # (x, y, h)
-    xy = local[:, :2]
-    X = xy[:, None, :] - G[:, _KO].reshape(m, 3, 2)
-    D = G[:, _KD].reshape(m, 3, 2)
-    t = np.einsum("mej,mej->me", X, D) * G[:, _KI]
+def _pair_distances(
+    K: dict[str, Array], P: Array, pi: NDArray[np.intp], fi: NDArray[np.intp]
+) -> tuple[Array, Array]:
+    """Exact squared distances (M,) from points P[pi] to triangles fi, and the closest
+    points' in-plane coordinates (M, 2): the height above the triangle's plane plus the
+    2D distance to the triangle (0 inside, else to the nearest of its edge segments).
+    Every operand is a contiguous gather (small strided arrays are slow in numpy)."""
+    v = P[pi] - K["a"][fi]
+    x = np.einsum("ij,ij->i", K["e1"][fi], v)
+    y = np.einsum("ij,ij->i", K["e2"][fi], v)
+    h = np.einsum("ij,ij->i", K["n"][fi], v)
+    dx = K["dx"][fi]
+    dy = K["dy"][fi]
+    Xx = x[:, None] - K["ox"][fi]
+    Xy = y[:, None] - K["oy"][fi]
+    t = (Xx * dx + Xy * dy) * K["il"][fi]
     np.clip(t, 0.0, 1.0, out=t)
-    Y = X - t[..., None] * D
-    e2 = np.einsum("mej,mej->me", Y, Y)
+    Yx = Xx - t * dx  # from the edge's closest point to (x, y)
+    Yy = Xy - t * dy
+    e2 = Yx * Yx + Yy * Yy
+    inside = ((Xx * dy - Xy * dx).max(axis=1) <= 0.0) & K["solid"][fi]
     je = np.argmin(e2, axis=1)
-    rows = np.arange(m)
-    inside = (np.einsum("mej,mej->me", X, G[:, _KN].reshape(m, 3, 2)) <= 0.0).all(axis=1)
-    inside &= G[:, _KF] > 0.0
-    d2 = local[:, 2] ** 2 + np.where(inside, 0.0, e2[rows, je])
-    qxy = np.where(inside[:, None], xy, (xy - Y[rows, je]))
-    return d2, qxy
+    rows = np.arange(len(fi))
+    d2 = h * h + np.where(inside, 0.0, e2[rows, je])
+    qx = np.where(inside, x, x - Yx[rows, je])
+    qy = np.where(inside, y, y - Yy[rows, je])
+    return d2, np.stack([qx, qy], axis=1)
 
 
-def _pair_points(K: Array, fi: NDArray[np.intp], qxy: Array) -> Array:
-    """Object-frame points (M, 3) from in-plane coordinates (M, 2) on pieces fi."""
-    G = K[fi]
-    R = G[:, _KR].reshape(len(fi), 3, 3)
-    return G[:, _KA] + np.einsum("mi,mij->mj", qxy, R[:, :2])
+def _pair_points(K: dict[str, Array], fi: NDArray[np.intp], qxy: Array) -> Array:
+    """Object-frame points (M, 3) from in-plane coordinates (M, 2) on triangles fi."""
+    return K["a"][fi] + qxy[:, :1] * K["e1"][fi] + qxy[:, 1:] * K["e2"][fi]
+
+
+def _build_bvh(pieces: Array) -> tuple[list[Array], list[Array], NDArray[np.intp]]:
+    """A balanced binary tree of axis-aligned boxes over triangles (P, 3, 3).
+
+    Built top-down: at level L the triangles (sorted) form 2^L contiguous segments
+    ``[floor(j P / 2^L), floor((j + 1) P / 2^L))``; each is sorted along the longest
+    axis of its centroids and halved. Returns per level the boxes' lower and upper
+    corners (2^L, 3) (empty leaves hold +inf / -inf) and the triangle of each leaf at
+    the last level (-1 when empty).
+    """
+    n = len(pieces)
+    depth = max(0, int(np.ceil(np.log2(n)))) if n > 1 else 0
+    cent = pieces.mean(axis=1)
+    order = np.arange(n)
+    for level in range(depth):
+        nseg = 1 << level
+        bounds = (np.arange(nseg + 1) * n) // nseg
+        seg = np.repeat(np.arange(nseg), np.diff(bounds))
+        c = cent[order]
+        extent = np.maximum.reduceat(c, bounds[:-1]) - np.minimum.reduceat(c, bounds[:-1])
+        key = c[np.arange(n), np.argmax(extent, axis=1)[seg]]
+        order = order[np.lexsort((key, seg))]
+    nleaf = 1 << depth
+    bounds = (np.arange(nleaf + 1) * n) // nleaf
+    filled = np.diff(bounds) == 1
+    leaf = np.full(nleaf, -1, dtype=np.intp)
+    leaf[filled] = order[bounds[:-1][filled]]
+    lo = np.full((nleaf, 3), np.inf)
+    hi = np.full((nleaf, 3), -np.inf)
+    lo[filled] = pieces[leaf[filled]].min(axis=1)
+    hi[filled] = pieces[leaf[filled]].max(axis=1)
+    los, his = [lo], [hi]
+    for _ in range(depth):
+        lo = np.minimum(lo[0::2], lo[1::2])
+        hi = np.maximum(hi[0::2], hi[1::2])
+        los.append(lo)
+        his.append(hi)
+    return los[::-1], his[::-1], leaf
+
+
+def _bvh_candidates(
+    bvh: tuple[list[Array], list[Array], NDArray[np.intp]],
+    P: Array,
+    pts: NDArray[np.intp],
+    ub2: Array,
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """(point, triangle) pairs whose box lies within the squared bound ``ub2[point]``.
+
+    Level-synchronous descent three levels at a time over points ``pts``; ``ub2`` (N,)
+    holds a squared distance already reached, so the closest triangle is never pruned.
+    """
+    los, his, leaf = bvh
+    depth = len(los) - 1
+    level = min(depth, 3)
+    width = 1 << level
+    pt = np.repeat(pts, width)
+    node = np.tile(np.arange(width), len(pts))
+    slack = ub2 * (1.0 + 1e-9) + 1e-300
+    while True:
+        p = P[pt]
+        gap = np.maximum(los[level][node] - p, 0.0) + np.maximum(p - his[level][node], 0.0)
+        keep = np.einsum("ij,ij->i", gap, gap) <= slack[pt]
+        pt, node = pt[keep], node[keep]
+        if level == depth or len(pt) == 0:
+            break
+        step = min(3, depth - level)
+        f = 1 << step
+        pt = np.repeat(pt, f)
+        node = (node[:, None] * f + np.arange(f)).ravel()
+        level += step
+    return pt, leaf[node]
 
 
 @dataclass(frozen=True, eq=False)
@@ -350,15 +449,17 @@ class MeshSurface:
 
     Normals are the face normals of the closest face as the mesh's winding defines them
     (outward for a consistently wound closed mesh). On an edge or vertex shared by
-    several faces the face with the lowest index wins.
+    several faces one of them is taken, always the same one for the same point.
 
-    Query (exact, same answer as a brute force over all faces): faces with an edge longer
-    than about twice the mean edge are bisected, for the index only, into pieces that
-    tile them; a KD-tree holds the piece centroids. For each point the ``k`` pieces with
-    the nearest centroids give a distance ``d``; a piece that could be closer has its
-    centroid within ``d + r_max`` (``r_max``: the largest centroid-to-vertex distance of
-    any piece), so when the k-th centroid lies beyond that the answer is final, otherwise
-    every piece in that ball is checked.
+    Query (exact, the same answer as a brute force over all faces): faces with an edge
+    longer than twice that of a uniform tiling of the mesh's area by as many triangles
+    are cut, for the index only, into pieces that tile them (slivers from CAD exports
+    cost pieces linear in their length); a KD-tree holds the piece centroids. For each
+    point the 24 pieces with the nearest centroids give a distance ``d``; a piece that
+    could be closer has its centroid within ``d + r_max`` (``r_max``: the largest
+    centroid-to-vertex distance of any piece), so when the 24th centroid lies beyond
+    that the answer is final; otherwise the 192 nearest are checked the same way, and
+    then every piece in that ball.
     """
 
     mesh: trimesh.Trimesh
@@ -386,11 +487,12 @@ class MeshSurface:
         tri = np.asarray(mesh.triangles, dtype=np.float64)  # (F, 3, 3)
         n_faces = len(tri)
         area = float(np.asarray(mesh.area_faces).sum())
-        # Index pieces: long or large faces are bisected (for the search only) so that
+        # Index pieces: long or large faces are cut (for the search only) so that
         # every piece is small; the pieces tile their face exactly, so the closest point
         # over the pieces is the closest point over the faces.
+        # Target: no piece edge beyond twice the edge of a uniform tiling by F triangles.
         max_edge = 2.0 * np.sqrt(area / n_faces) if area > 0 else np.inf
-        pieces, parent = _bisect_to_size(tri, max_edge, max_pieces=max(4 * n_faces, 200_000))
+        pieces, parent = _split_to_size(tri, max_edge, max_pieces=max(4 * n_faces, 200_000))
         centroids = pieces.mean(axis=1)
         radii = np.linalg.norm(pieces - centroids[:, None, :], axis=2).max(axis=1)
         cache = {
@@ -399,8 +501,19 @@ class MeshSurface:
             "parent": parent,
             "tree": cKDTree(centroids),
             "r_max": float(radii.max()),
-            "k": int(min(24, len(pieces))),
+            "k": min(24, len(pieces)),
+            "bvh": _build_bvh(pieces),
         }
+        # Does the centroid bound usually settle a query on the surface? Not for meshes
+        # of long slivers (r_max large against the centroid spacing): those go to the box
+        # tree at once, with a bound from the 4 nearest centroids' pieces.
+        k = cache["k"]
+        if k < len(pieces):
+            probe = centroids[:: max(1, len(pieces) // 256)]
+            dk, _ = cache["tree"].query(probe, k=k)
+            if np.mean(dk.reshape(len(probe), k)[:, -1] >= cache["r_max"]) < 0.5:
+                cache["k"] = min(4, len(pieces))
+                cache["bvh_only"] = True
         object.__setattr__(self, "_cache", cache)
 
     @classmethod
@@ -434,11 +547,10 @@ class MeshSurface:
         n = P.shape[0]
         if n == 0:
             return np.zeros((0, 3)), np.zeros((0, 3))
-        tree, r_max, k = c["tree"], c["r_max"], c["k"]
-        n_pieces = len(c["parent"])
+        tree, r_max, K, k = c["tree"], c["r_max"], c["K"], c["k"]
+        # 1. The k pieces with the nearest centroids: exact distances, an upper bound.
         dk, ik = tree.query(P, k=k)
         dk, ik = dk.reshape(n, k), ik.reshape(n, k)
-        K = c["K"]
         d2, qxy = _pair_distances(K, P, np.repeat(np.arange(n), k), ik.ravel())
         d2 = d2.reshape(n, k)
         j = np.argmin(d2, axis=1)  # lowest index among equals: deterministic
@@ -447,28 +559,28 @@ class MeshSurface:
         best_q = _pair_points(K, ik.ravel()[win], qxy[win])
         best_d2 = d2[rows, j]
         best_p = ik[rows, j]
-        if k < n_pieces:
-            # Pieces beyond the k nearest centroids are at least dk[-1] - r_max away;
-            # where that does not rule them out, check every piece whose centroid lies
-            # within best + r_max (the ball that must hold any closer piece).
-            bound = np.sqrt(best_d2) + r_max
-            unsure = np.flatnonzero(dk[:, -1] < bound)
-            if len(unsure):
-                lists = tree.query_ball_point(P[unsure], bound[unsure])
-                counts = np.fromiter((len(x) for x in lists), dtype=np.intp, count=len(lists))
-                cand = np.fromiter(
-                    (i for x in lists for i in x), dtype=np.intp, count=int(counts.sum())
-                )
-                owner = np.repeat(unsure, counts)
-                dc, qxy_c = _pair_distances(K, P, owner, cand)
-                # per point: smallest distance, then smallest piece index
-                order = np.lexsort((cand, dc, owner))
-                first = order[np.r_[0, np.flatnonzero(np.diff(owner[order])) + 1]]
-                pts = owner[first]
-                better = dc[first] < best_d2[pts]
-                sel, pts = first[better], pts[better]
-                best_q[pts] = _pair_points(K, cand[sel], qxy_c[sel])
-                best_d2[pts], best_p[pts] = dc[sel], cand[sel]
+        if k == len(c["parent"]):
+            return best_q, c["piece_normals"][best_p]
+        # 2. Pieces beyond the k-th centroid are at least dk[-1] - r_max away; where that
+        # does not rule them out, descend the box tree with the distance reached so far.
+        if c.get("bvh_only"):
+            unsure = rows
+        else:
+            unsure = np.flatnonzero(dk[:, -1] < np.sqrt(best_d2) + r_max)
+        if len(unsure) == 0:
+            return best_q, c["piece_normals"][best_p]
+        owner, cand = _bvh_candidates(c["bvh"], P, unsure, best_d2)
+        if len(owner) == 0:
+            return best_q, c["piece_normals"][best_p]
+        dc, qxy_c = _pair_distances(K, P, owner, cand)
+        # per point: smallest distance, then smallest piece index
+        order = np.lexsort((cand, dc, owner))
+        first = order[np.r_[0, np.flatnonzero(np.diff(owner[order])) + 1]]
+        pts = owner[first]
+        better = dc[first] < best_d2[pts]
+        sel, pts = first[better], pts[better]
+        best_q[pts] = _pair_points(K, cand[sel], qxy_c[sel])
+        best_d2[pts], best_p[pts] = dc[sel], cand[sel]
         return best_q, c["piece_normals"][best_p]
 
     def to_trimesh(self) -> trimesh.Trimesh:

@@ -1,0 +1,210 @@
+"""Offscreen rendering: camera conventions, marker texture, occlusion measure.
+
+References: the pinhole projection through K (corners found by OpenCV's detector in the
+rendered image must sit where K puts them), an occluder whose covered share is known by
+construction, and the two occlusion methods (depth buffer, segmentation passes) against each
+other.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from workbench.episode import CameraSpec, MarkerSpec
+from workbench.errors import RenderError
+from workbench.geometry import make_T, rot_x, rot_y, rot_z
+
+pytestmark = pytest.mark.render
+
+# Camera 0.4 m in front of the object (object -y side), looking along +y, image up = object +z.
+R_PALM_CAMERA = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+
+
+def _camera(distance=0.4, **kw):
+    return CameraSpec.kinect_like(make_T(R_PALM_CAMERA, [0.0, -distance, 0.0]), **kw)
+
+
+def _box_and_marker(size=0.03):
+    from workbench.markers import placement_T_object_marker
+    from workbench.tactile.surfaces import Box
+
+    box = Box([0.05, 0.05, 0.08])
+    T = placement_T_object_marker({"face": "-y"}, box)
+    return box, MarkerSpec("DICT_4X4_50", 7, size, T)
+
+
+def _detect(rgb, marker):
+    from workbench.vision import make_detector
+
+    c, ids, _ = make_detector(marker.dictionary).detectMarkers(rgb)
+    if ids is None or len(c) == 0:
+        return None
+    hit = [k for k, i in enumerate(ids.ravel()) if i == marker.id]
+    return c[hit[0]].reshape(4, 2) if hit else None
+
+
+def test_import_does_not_load_pyrender():
+    code = "import sys, workbench.render, workbench.pipeline; print('pyrender' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize(
+    "R, p",
+    [
+        (np.eye(3), [0.0, 0.0, 0.0]),
+        (rot_z(np.radians(35)) @ rot_x(0.2), [0.012, 0.01, -0.008]),
+        (rot_z(np.radians(-50)) @ rot_y(0.3), [-0.01, 0.02, 0.01]),
+    ],
+)
+def test_rendered_corners_match_pinhole_projection(R, p):
+    from workbench.render import SceneRenderer, project_points
+
+    cam = _camera()
+    box, marker = _box_and_marker()
+    with SceneRenderer(cam, box, marker) as r:
+        T = make_T(R, p)
+        f = r.render(T)
+    # independent projection of the square's corners through K
+    from workbench.geometry import inv_T
+    from workbench.markers import marker_corners_marker
+
+    T_cm = inv_T(cam.T_palm_camera) @ T @ marker.T_object_marker
+    ps = marker_corners_marker(marker.size) @ T_cm[:3, :3].T + T_cm[:3, 3]
+    expected = project_points(cam.K, ps)
+    np.testing.assert_allclose(f.corners_px, expected, atol=1e-9)
+    found = _detect(f.rgb, marker)
+    assert found is not None, "the rendered marker (right id, not mirrored) must be detected"
+    # ArUco order (top-left first) and sub-pixel agreement: the camera conventions are right
+    assert np.abs(found - expected).max() < 0.8
+    assert f.visible_fraction == 1.0
+    assert f.marker_pixels == pytest.approx(_polygon_area(expected), rel=0.08)
+
+
+def _polygon_area(c):
+    x, y = c[:, 0], c[:, 1]
+    return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def _plate(width, height):
+    import trimesh
+
+    return trimesh.creation.box(extents=[width, 0.002, height])
+
+
+@pytest.mark.parametrize("mode", ["depth", "segmentation"])
+def test_visible_fraction_of_a_half_covering_plate(mode):
+    """A plate in front of the marker covering exactly its left half (x < 0): fraction ~0.5,
+    and 1.0 with the plate moved aside; both occlusion methods."""
+    from workbench.render import SceneRenderer
+
+    cam = _camera()
+    box, marker = _box_and_marker(size=0.04)
+    y_plate = -0.025 - 0.01  # 1 cm in front of the face, between camera and marker
+    # Plate seen from the camera: covers x in [-0.05, 0] (image left half of the marker).
+    # Parallax: the plate's edge at x=0 projects onto the marker centre line (the camera sits
+    # on x=0), so exactly half of the square is hidden.
+    with SceneRenderer(
+        cam, box, marker, hand_links=[("plate", _plate(0.05, 0.1))], occlusion=mode
+    ) as r:
+        f = r.render(np.eye(4), link_poses={"plate": make_T(np.eye(3), [-0.025, y_plate, 0.0])})
+        assert f.visible_fraction == pytest.approx(0.5, abs=0.03)
+        g = r.render(np.eye(4), link_poses={"plate": make_T(np.eye(3), [0.2, y_plate, 0.0])})
+        assert g.visible_fraction == pytest.approx(1.0, abs=1e-9)
+        h = r.render(np.eye(4), link_poses={"plate": make_T(np.eye(3), [0.0, y_plate, 0.0])})
+        assert h.visible_fraction == pytest.approx(0.0, abs=1e-9)
+        assert _detect(h.rgb, marker) is None
+
+
+def test_depth_and_segmentation_occlusion_agree_with_fingers():
+    """Finger-like capsules over the marker at assorted poses: the cheap depth-buffer measure
+    agrees with two segmentation passes."""
+    import trimesh
+
+    from workbench.render import SceneRenderer
+
+    cam = _camera()
+    box, marker = _box_and_marker(size=0.04)
+    links = [(f"finger{k}", trimesh.creation.capsule(height=0.05, radius=0.008)) for k in range(2)]
+    rng = np.random.default_rng(3)
+    poses = []
+    for _ in range(6):
+        x = rng.uniform(-0.03, 0.03, size=2)
+        a = rng.uniform(-0.6, 0.6, size=2)
+        poses.append(
+            {
+                f"finger{k}": make_T(
+                    rot_y(a[k]), [x[k], -0.04 - 0.01 * k, rng.uniform(-0.02, 0.02)]
+                )
+                for k in range(2)
+            }
+        )
+    fractions = {}
+    for mode in ("depth", "segmentation"):
+        with SceneRenderer(cam, box, marker, hand_links=links, occlusion=mode) as r:
+            fractions[mode] = np.array(
+                [r.render(np.eye(4), link_poses=p).visible_fraction for p in poses]
+            )
+    assert np.ptp(fractions["depth"]) > 0.2  # the poses cover a range of occlusions
+    np.testing.assert_allclose(fractions["depth"], fractions["segmentation"], atol=0.03)
+
+
+def test_marker_facing_away_is_not_visible():
+    from workbench.render import SceneRenderer
+
+    box, marker = _box_and_marker()
+    with SceneRenderer(_camera(), box, marker) as r:
+        f = r.render(make_T(rot_z(np.pi), [0, 0, 0]))
+    assert f.visible_fraction == 0.0 and f.marker_pixels == 0
+
+
+def test_noise_is_repeatable_per_frame_and_blur_smooths():
+    from workbench.render import SceneRenderer
+
+    box, marker = _box_and_marker()
+    with SceneRenderer(_camera(), box, marker, noise_std=4.0, blur_sigma=0.8) as r:
+        a = r.render(np.eye(4), noise_seed=(1, 5)).rgb
+        b = r.render(np.eye(4), noise_seed=(1, 5)).rgb
+        c = r.render(np.eye(4), noise_seed=(1, 6)).rgb
+    with SceneRenderer(_camera(), box, marker) as r:
+        clean = r.render(np.eye(4)).rgb
+    np.testing.assert_array_equal(a, b)
+    assert np.any(a != c)
+    resid = a.astype(float) - clean
+    assert 1.0 < resid[:50, :50].std() < 8.0  # background: noise only
+
+
+def test_distortion_is_refused():
+    from workbench.render import SceneRenderer
+
+    cam = CameraSpec(
+        width=640,
+        height=480,
+        K=_camera().K,
+        T_palm_camera=_camera().T_palm_camera,
+        dist=np.array([0.1, 0, 0, 0, 0]),
+    )
+    box, marker = _box_and_marker()
+    with pytest.raises(RenderError, match="dist"):
+        SceneRenderer(cam, box, marker)
+
+
+def test_no_gl_gives_render_error():
+    """Without a display, EGL or OSMesa the package says what to install (run in a child)."""
+    code = (
+        "import workbench.render._gl as g\n"
+        "g._probe_egl = lambda: 'no EGL (test)'\n"
+        "g._probe_osmesa = lambda: 'no OSMesa (test)'\n"
+        "import os\n"
+        "os.environ.pop('PYOPENGL_PLATFORM', None); os.environ.pop('DISPLAY', None)\n"
+        "os.environ.pop('WAYLAND_DISPLAY', None)\n"
+        "from workbench.errors import RenderError\n"
+        "try:\n    g.ensure_gl()\nexcept RenderError as e:\n    print('RenderError:', e)\n"
+    )
+    env = {k: v for k, v in __import__("os").environ.items() if k not in ("PYOPENGL_PLATFORM",)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert "RenderError:" in out.stdout and "apt-get install" in out.stdout, out.stderr

@@ -1,0 +1,505 @@
+"""The viewer without a browser: playback layout, scene contents, controls, export, live input.
+
+Scenes come from :func:`workbench.viewer.synthetic.synthetic_result` (a cylinder turning
++-25 deg, vision lost beyond 15 deg); expectations are computed from that construction
+(the ground truth, the lost mask, the joint angles), not from the viewer's own output.
+Servers bind 127.0.0.1 on a free port and are stopped by the fixtures.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from workbench.geometry import R_to_quat_wxyz
+from workbench.viewer.playback import build_playback, hold_index
+from workbench.viewer.synthetic import synthetic_result
+
+DURATION = 2.0
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    return synthetic_result(duration=DURATION, urdf_dir=tmp_path_factory.mktemp("urdf"))
+
+
+@pytest.fixture(scope="module")
+def playback(result):
+    return build_playback(result)
+
+
+@pytest.fixture
+def viewer(playback):
+    from workbench.viewer.app import ReplayViewer, make_server
+
+    server = make_server(port=0)
+    v = ReplayViewer(server, playback, start_thread=False)
+    yield v
+    v.close()
+    server.stop()
+
+
+def _lost_truth(t: np.ndarray) -> np.ndarray:
+    """The synthetic scene's construction: vision lost while |turn| > 15 deg."""
+    turn = 25.0 * np.sin(2 * np.pi * t / DURATION)
+    return np.abs(turn) > 15.0
+
+
+# ----------------------------------------------------------------------------- playback
+
+
+def test_hold_index_is_latest_sample_at_or_before(rng):
+    ts = np.sort(rng.uniform(0, 10, 50))
+    q = rng.uniform(-1, 11, 200)
+    got = hold_index(ts, q)
+    expected = np.array([np.max(np.flatnonzero(ts <= x)) if np.any(ts <= x) else -1 for x in q])
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_playback_errors_match_scipy_reference(result, playback):
+    gt = result.tracks["ground_truth"]
+    for name in ("tactile_paper", "tactile_rigid"):
+        tr = result.tracks[name]
+        view = playback.tracks[name]
+        # Same time base (the tactile samples): error k compares sample k with truth k.
+        R_err = Rotation.from_matrix(gt.Ts_palm_object[:, :3, :3]).inv() * Rotation.from_matrix(
+            tr.Ts_palm_object[:, :3, :3]
+        )
+        np.testing.assert_allclose(view.rot_err_deg, np.degrees(R_err.magnitude()), atol=1e-7)
+        d = np.linalg.norm(tr.Ts_palm_object[:, :3, 3] - gt.Ts_palm_object[:, :3, 3], axis=1)
+        np.testing.assert_allclose(view.trans_err_mm, 1e3 * d, atol=1e-9)
+
+
+def test_vision_is_lost_exactly_where_the_scene_hides_it(result, playback):
+    vision = result.tracks["vision"]
+    k = hold_index(vision.t, playback.t)
+    expected_lost = _lost_truth(vision.t[k])
+    got_lost = np.array([playback.moment(i).poses["vision"] is None for i in range(playback.n_steps)])
+    np.testing.assert_array_equal(got_lost, expected_lost)
+    assert expected_lost.any() and not expected_lost.all()
+
+
+def test_projected_contacts_are_the_palm_contacts_for_exact_estimates(result, playback):
+    # The synthetic contacts_object are the palm contacts mapped by the estimate's inverse:
+    # placed with that estimate they must land back on the palm contacts.
+    m = playback.moment(17, estimator="tactile_rigid")
+    np.testing.assert_allclose(m.ps_projected_palm, m.ps_palm, atol=1e-12)
+    np.testing.assert_allclose(m.ps_palm, result.episode.tactile[17].ps_palm)
+
+
+def test_moment_rejects_out_of_range_step(playback):
+    with pytest.raises(IndexError, match=r"step must be in \[0, 100\)"):
+        playback.moment(playback.n_steps)
+
+
+# ----------------------------------------------------------------------------- viewer
+
+
+def test_tick_advances_with_speed_and_loops(viewer):
+    viewer.play()
+    viewer.tick(0.5)
+    assert viewer.snapshot()["t"] == pytest.approx(0.5)
+    viewer.set_speed(2.0)
+    viewer.tick(0.25)
+    assert viewer.t == pytest.approx(1.0)
+    assert viewer.shown_step == viewer.playback.step_at(1.0)
+    span = viewer.t1 - viewer.t0
+    viewer.tick(0.5 * (span - 1.0) + 0.1)  # 0.2 s of run time past the end
+    assert viewer.playing
+    assert viewer.t == pytest.approx(viewer.t0 + 0.2, abs=1e-9)
+
+
+def test_without_loop_playback_stops_at_the_end(viewer):
+    viewer.loop = False
+    viewer.play()
+    viewer.tick(10.0)
+    assert not viewer.playing
+    assert viewer.t == viewer.t1
+    assert viewer.shown_step == viewer.playback.n_steps - 1
+
+
+def test_step_and_seek(viewer):
+    viewer.play()
+    viewer.seek(1.0)
+    k = viewer.shown_step
+    viewer.step(+1)
+    assert not viewer.playing and viewer.shown_step == k + 1
+    viewer.step(-3)
+    assert viewer.shown_step == k - 2
+    viewer.seek(-5.0)
+    assert viewer.t == viewer.t0 and viewer.shown_step == 0
+    viewer.seek(1e6)
+    assert viewer.t == viewer.t1
+
+
+def test_scene_places_each_object_at_its_source(viewer, result):
+    for k in (0, 23, 61):
+        viewer.render_step(k)
+        t = viewer.playback.t[k]
+        for key, source in (("ground_truth", "ground_truth"), ("tactile", "tactile_paper")):
+            tr = result.tracks[source]
+            T = tr.Ts_palm_object[hold_index(tr.t, np.array([t]))[0]]
+            node = viewer.layers.objects[key]
+            np.testing.assert_allclose(node.position, T[:3, 3], atol=1e-12)
+            q = R_to_quat_wxyz(T[:3, :3])
+            assert abs(abs(np.dot(node.wxyz, q)) - 1.0) < 1e-9
+        lost = bool(_lost_truth(result.tracks["vision"].t[hold_index(result.tracks["vision"].t, np.array([t]))])[0])
+        assert viewer.layers.objects["vision"].visible == (not lost)
+        assert viewer.layers.objects["vision_lost"].visible == lost
+        assert viewer.layers.badge.visible == lost
+        assert ("vision lost" in viewer.status.content) == lost
+
+
+def test_estimator_choice_moves_the_tactile_object(viewer, result):
+    viewer.set_estimator("tactile_rigid")
+    viewer.render_step(40)
+    T = result.tracks["tactile_rigid"].Ts_palm_object[40]
+    np.testing.assert_allclose(viewer.layers.objects["tactile"].position, T[:3, 3], atol=1e-12)
+    with pytest.raises(ValueError, match="estimator must be one of"):
+        viewer.set_estimator("tactile_magic")
+
+
+def test_layer_toggles_hide_and_show(viewer):
+    viewer.render_step(5)
+    node = viewer.layers.objects["tactile"]
+    viewer.set_layer("tactile", False)
+    assert not node.visible
+    viewer.render_step(6)
+    assert not node.visible  # stays hidden while playing
+    viewer.set_layer("tactile", True)
+    assert node.visible
+    with pytest.raises(ValueError, match="unknown layer"):
+        viewer.set_layer("sparkles", True)
+
+
+def test_hand_joints_follow_the_trajectory(viewer, result):
+    urdf = viewer.layers.urdf
+    frames = {j.name: f for j, f in zip(urdf._joint_map_values, urdf._joint_frames, strict=False)}
+    names = result.episode.joints.names
+    for k in (3, 50):
+        viewer.render_step(k)
+        q = result.episode.joints.q[k, names.index("ff_j1")]
+        # ff_j1: origin without rotation, axis x: the joint frame is a pure rotation about x.
+        expected = R_to_quat_wxyz(Rotation.from_rotvec([q, 0, 0]).as_matrix())
+        assert abs(abs(np.dot(frames["ff_j1"].wxyz, expected)) - 1.0) < 1e-9
+
+
+def test_contacts_forces_and_normals_drawn(viewer, result):
+    viewer.render_step(10)
+    s = result.episode.tactile[10]
+    np.testing.assert_allclose(viewer.layers.palm_points.points, s.ps_palm, atol=1e-6)
+    arrows = viewer.layers.forces.points
+    np.testing.assert_allclose(arrows[:, 0], s.ps_palm, atol=1e-6)
+    np.testing.assert_allclose(arrows[:, 1] - arrows[:, 0], 0.01 * s.forces_palm, atol=1e-6)
+
+
+def test_plot_playhead_is_a_vertical_line_at_the_time(viewer):
+    viewer.seek(1.234)
+    for plot in viewer.plots:
+        cols = plot.handle.data
+        head = cols[-1]
+        finite = np.flatnonzero(np.isfinite(head))
+        assert len(finite) == 2 and finite[1] == finite[0] + 1
+        shown_t = viewer.playback.t[viewer.shown_step]  # the step on screen, at or before t
+        assert shown_t <= viewer.t < shown_t + 0.021
+        assert cols[0][finite[0]] == cols[0][finite[1]] == shown_t
+        assert np.all(np.diff(cols[0]) >= 0)  # x stays sorted for uPlot
+        lo, hi = head[finite]
+        assert lo < hi
+
+
+def test_status_shows_numbers_of_every_source(viewer, result):
+    viewer.render_step(30)
+    html = viewer.status.content
+    for name in ("tactile_paper", "tactile_rigid", "fused", "vision"):
+        assert name in html
+    err = viewer.playback.tracks["tactile_paper"].rot_err_deg[30]
+    assert f"{err:.1f}" in html
+
+
+def test_autoplay_starts_on_first_client(playback):
+    from workbench.viewer.app import ReplayViewer, make_server
+
+    server = make_server(port=0)
+    v = ReplayViewer(server, playback, autoplay=True, start_thread=False)
+    try:
+        assert not v.playing
+        v._on_connect(None)  # what viser calls when a browser connects
+        assert v.playing and v.t == v.t0
+        v.pause()
+        v._on_connect(None)  # a second tab does not restart playback
+        assert not v.playing
+    finally:
+        v.close()
+        server.stop()
+
+
+# ----------------------------------------------------------------------------- frames
+
+
+def test_frame_cache_shrinks_and_prefetches(result):
+    from workbench.viewer.frames import FrameCache
+
+    cache = FrameCache(result.episode.frames, max_width=160)
+    try:
+        f = cache.get(3)
+        assert f is not None and f.image.shape == (120, 160, 3)
+        deadline = time.time() + 5
+        while cache.peek(5) is None and time.time() < deadline:  # prefetched after 3
+            time.sleep(0.01)
+        assert cache.peek(5) is not None
+    finally:
+        cache.close()
+
+
+def test_recording_frames_keep_a_copy(result):
+    from workbench.viewer.frames import RecordingFrames, shrink
+
+    src = result.episode.frames
+    rec = RecordingFrames(src, max_width=160)
+    full = rec.get(2)
+    assert full.shape == (240, 320, 3) and rec.kept == 1
+    again = rec.get(2)
+    assert again.shape == (120, 160, 3)
+    diff = np.abs(again.astype(int) - shrink(src.get(2), 160).astype(int))
+    assert diff.mean() < 3.0  # JPEG-kept copy of the same frame
+
+
+def test_draw_detection_outlines_the_corners():
+    from workbench.viewer.frames import CORNER_COLOUR, LOST_COLOUR, draw_detection
+
+    img = np.full((100, 120, 3), 128, np.uint8)
+    corners = np.array([[30.0, 30], [80, 30], [80, 70], [30, 70]])
+    def near(px, colour):  # anti-aliased lines: the centre pixel is close to the colour
+        return np.abs(px.astype(int) - np.array(colour)).max() < 60
+
+    out = draw_detection(img, corners)
+    assert near(out[50, 30], CORNER_COLOUR) and near(out[30, 55], CORNER_COLOUR)
+    assert tuple(out[50, 55]) == (128, 128, 128)  # inside untouched
+    out = draw_detection(img, corners, rejected=True, lost=True, reason="edges")
+    assert near(out[50, 80], LOST_COLOUR) and not near(out[50, 80], CORNER_COLOUR)
+    assert np.array_equal(img, np.full((100, 120, 3), 128, np.uint8))  # input not modified
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def _read_embedded(path: Path) -> dict:
+    import msgspec
+    import zstandard
+
+    text = path.read_text()
+    b64 = re.search(r'window.__VISER_EMBED_DATA__="([^"]+)"', text).group(1)
+    raw = base64.b64decode(b64)
+    inner = zstandard.ZstdDecompressor().decompress(raw[8:], max_output_size=1 << 30)
+    n = int.from_bytes(inner[:8], "little")
+    return msgspec.msgpack.decode(inner[8 : 8 + n])
+
+
+def test_export_records_the_run(playback, result, tmp_path):
+    from workbench.viewer.export import export_html
+
+    out = tmp_path / "replay.html"
+    stats = export_html(playback, out, fps=20.0, frame_rate=5.0)
+    rec = _read_embedded(out)
+    assert rec["durationSeconds"] == pytest.approx(stats.duration_s + 1 / 20.0)
+    assert stats.frames == pytest.approx(5.0 * DURATION, abs=2)
+    moves = [
+        (t, m["position"])
+        for t, m in rec["messages"]
+        if m.get("type") == "SetPositionMessage" and m.get("name") == "/objects/tactile"
+    ]
+    assert len(moves) > 20
+    tr = result.tracks["tactile_paper"]
+    for t_rec, pos in moves[5::7]:
+        # Recorded at time t_rec, the object sits where the estimate was at run time t_rec.
+        T = tr.Ts_palm_object[hold_index(tr.t, np.array([t_rec]))[0]]
+        np.testing.assert_allclose(pos, T[:3, 3], atol=1e-9)
+    hud = [m for _, m in rec["messages"] if m.get("name") == "/hud" and "updates" in m]
+    assert any("VISION LOST" in m["updates"]["text"] for m in hud)
+
+
+def test_export_rejects_bad_arguments(playback, tmp_path):
+    from workbench.viewer.export import export_html
+
+    with pytest.raises(ValueError, match="must be an .html file"):
+        export_html(playback, tmp_path / "x.txt")
+    with pytest.raises(ValueError, match="fps must be > 0"):
+        export_html(playback, tmp_path / "x.html", fps=0)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def test_cli_export_of_a_session(tmp_path, result):
+    from workbench.cli import main
+    from workbench.session import write_session
+
+    session = write_session(result.episode, tmp_path / "session")
+    out = tmp_path / "out" / "replay.html"
+    assert main(["export", str(session), "--html", str(out), "--quiet", "--fps", "10"]) == 0
+    rec = _read_embedded(out)
+    names = {m.get("name") for _, m in rec["messages"]}
+    assert {"/objects/tactile", "/objects/ground_truth", "/camera", "/hand"} <= names
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    from workbench.cli import main
+
+    assert main(["view", str(tmp_path / "nope.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "nope.toml" in err and err.count("\n") == 1
+    assert main(["view", str(tmp_path), "--camera", "0"]) == 2
+    assert "--live" in capsys.readouterr().err
+    assert main(["export", str(tmp_path), "--html", str(tmp_path / "a.png")]) == 2
+    assert ".html" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- live
+
+
+def test_parse_message_round_trip(result):
+    from workbench.live import format_contacts, parse_message
+
+    s = result.episode.tactile[7]
+    back = parse_message(format_contacts(s))
+    assert back.fingers == s.fingers and back.t == s.t
+    np.testing.assert_array_equal(back.ps_palm, s.ps_palm)
+    np.testing.assert_array_equal(back.forces_palm, s.forces_palm)
+    np.testing.assert_array_equal(back.normals_palm, s.normals_palm)
+
+
+@pytest.mark.parametrize(
+    ("line", "match"),
+    [
+        ("not json", "not JSON"),
+        ("[1, 2]", "JSON object"),
+        ('{"type": "contacts", "contacts": []}', "finite number 't'"),
+        ('{"type": "wrench", "t": 1}', "'contacts' or 'joints'"),
+        ('{"type": "contacts", "t": 1, "contacts": [{"finger": "ff", "p": [0, 0]}]}',
+         r"contacts\[0\].p at t=1 must be a list of 3"),
+        ('{"type": "contacts", "t": 1, "contacts": [{"finger": "ff", "p": [0, 0, 0], "x": 1}]}',
+         "unknown keys"),
+        ('{"type": "contacts", "t": 1, "contacts": [{"finger": "ff", "p": [0, 0, 0], "n": [1, 0, 0]},'
+         ' {"finger": "mf", "p": [1, 0, 0]}]}', "every contact or none"),
+        ('{"type": "contacts", "t": 1, "contacts": [{"finger": "ff", "p": [0, 0, 0]},'
+         ' {"finger": "ff", "p": [1, 0, 0]}]}', "unique"),
+        ('{"type": "joints", "t": 1, "q": {"a": "x"}}', "name: angle"),
+        ('{"type": "contacts", "t": 1, "contacts": [{"finger": "ff", "p": [NaN, 0, 0]}]}',
+         "3 finite numbers"),
+    ],
+)  # fmt: skip
+def test_parse_message_rejects_bad_lines(line, match):
+    from workbench.live import StreamError, parse_message
+
+    with pytest.raises(StreamError, match=match):
+        parse_message(line)
+
+
+def _wait(pred, timeout=5.0):
+    deadline = time.time() + timeout
+    while not pred() and time.time() < deadline:
+        time.sleep(0.01)
+    return pred()
+
+
+@pytest.mark.parametrize("scheme", ["udp", "tcp"])
+def test_live_session_tracks_streamed_contacts(result, scheme):
+    from workbench.live import LiveSession, StreamSender, format_joints
+
+    ep = result.episode
+    session = LiveSession(
+        ep.surface, ep.T_palm_object_initial, estimators=("rigid",),
+        contacts=f"{scheme}://127.0.0.1:0",
+    )  # fmt: skip
+    n = 60
+    try:
+        with StreamSender(session.contacts_address) as tx:
+            for k in range(n):
+                tx.send(ep.tactile[k])
+                if scheme == "udp":
+                    time.sleep(0.002)  # no flow control on UDP: don't outrun the receiver
+            tx.send_line(format_joints(1.0, {"ff_j1": 0.3}))
+            tx.send_line('{"type": "contacts", "t": 0.0, "contacts": []}\n')  # time goes back
+            assert _wait(lambda: session.state()["messages"] + session.state()["rejected"] >= n + 2)
+        st = session.state()
+        assert st["rejected"] == 1 and "time must increase" in st["last_error"]
+        assert st["joints"] == {"ff_j1": 0.3}
+        src = st["sources"]["tactile_rigid"]
+        assert src.status == "ok" and src.updates == n
+        # Noise-free anchored contacts on a rigid object: the pose is the ground truth.
+        np.testing.assert_allclose(src.T_palm_object, ep.Ts_palm_object_gt[n - 1], atol=1e-9)
+    finally:
+        session.close()
+
+
+def test_live_viewer_shows_the_session(result):
+    from workbench.live import LiveSession
+    from workbench.viewer.app import make_server
+    from workbench.viewer.live_app import LiveViewer
+
+    ep = result.episode
+    frames = [(float(ep.frames.times[i]), ep.frames.get(i)) for i in range(3)]
+    session = LiveSession(
+        ep.surface, ep.T_palm_object_initial, estimators=("paper", "rigid"),
+        camera=ep.camera, marker=ep.marker, frame_source=iter(frames),
+    )  # fmt: skip
+    server = make_server(port=0)
+    viewer = LiveViewer(server, session, urdf=ep.hand_urdf, start_thread=False)
+    try:
+        for k in range(20):
+            session.apply_sample(ep.tactile[k])
+        assert _wait(lambda: session.state()["frame_count"] == 3)
+        for _ in range(20):
+            viewer.tick()
+        T = ep.Ts_palm_object_gt[19]
+        np.testing.assert_allclose(viewer.layers.objects["tactile"].position, T[:3, 3], atol=1e-9)
+        # The synthetic frames hold no real ArUco marker: vision reports lost, with the badge.
+        assert viewer.layers.badge.visible
+        assert "vision lost" in viewer.status.content
+        assert "messages 20" in viewer.status.content
+        assert viewer.plots and viewer.plots[0].handle.data[0][-1] > 0
+    finally:
+        viewer.close()
+        session.close()
+        server.stop()
+
+
+def test_stream_address_parsing():
+    from workbench.live import StreamAddress, StreamError
+
+    a = StreamAddress.parse("udp://127.0.0.1:9870")
+    assert (a.scheme, a.host, a.port) == ("udp", "127.0.0.1", 9870)
+    with pytest.raises(StreamError, match="udp://127.0.0.1:9870"):
+        StreamAddress.parse("127.0.0.1:9870")
+
+
+def test_docs_example_messages_parse():
+    from workbench.live import JointsMessage, parse_message
+
+    doc = (Path(__file__).parents[1] / "docs" / "live-stream.md").read_text()
+    blocks = re.findall(r"```json\n(.*?)```", doc, flags=re.S)
+    assert len(blocks) == 2
+    kinds = [type(parse_message(json.dumps(json.loads(b)))) for b in blocks]
+    assert kinds[1] is JointsMessage
+
+
+# ----------------------------------------------------------------------------- bench
+
+
+def test_bench_viewer_reports_rates():
+    from workbench.viewer.bench import TARGET_UPDATES_PER_S, bench_viewer
+
+    rows = bench_viewer(steps=10)
+    assert {tuple(sorted(r)) for r in rows} == {
+        ("baseline_name", "baseline_value", "name", "unit", "value")
+    }
+    assert rows[0]["baseline_value"] == TARGET_UPDATES_PER_S
+    assert all(r["value"] > 0 and r["unit"] == "updates/s" for r in rows)

@@ -1,0 +1,361 @@
+"""The ArUco vision estimator against ground truth.
+
+Frames come from two independent generators: pyrender (the workbench's renderer, marked
+``render``) and, for the tests of the pose logic, OpenCV's ``warpPerspective`` of the marker
+image through the true pose's homography (no rendering involved).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from workbench.episode import CameraSpec, MarkerSpec
+from workbench.errors import VisionError
+from workbench.geometry import inv_T, make_T, rot_x, rot_y, rot_z, rotation_error_deg
+from workbench.markers import marker_corners_marker, marker_image
+from workbench.vision import ArucoEstimator
+
+R_PALM_CAMERA = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+
+
+def _camera(distance=0.4):
+    return CameraSpec.kinect_like(make_T(R_PALM_CAMERA, [0.0, -distance, 0.0]))
+
+
+def _marker(size=0.03, marker_id=7, dictionary="DICT_4X4_50"):
+    # marker on the -y face of a 5 cm box: z out along -y, y up along +z
+    R = np.column_stack([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    return MarkerSpec(dictionary, marker_id, size, make_T(R, [0.0, -0.0253, 0.0]))
+
+
+def synthetic_view(camera, marker, T_palm_object, *, noise=0.0, seed=0, bg=110):
+    """RGB image of the marker (with a one-module quiet zone) at the true pose, by a
+    homography warp: an image generator independent of the renderer."""
+    import cv2
+
+    img = marker_image(marker.dictionary, marker.id, module_px=40, margin_modules=1.0)
+    n = img.shape[0]
+    bits = n // 40 - 4
+    half = 0.5 * marker.size * (bits + 4) / (bits + 2)
+    corners_m = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]])
+    T_cm = inv_T(camera.T_palm_camera) @ T_palm_object @ marker.T_object_marker
+    ps = corners_m @ T_cm[:3, :3].T + T_cm[:3, 3]
+    uv = ps @ camera.K.T
+    uv = (uv[:, :2] / uv[:, 2:3]).astype(np.float32)
+    # pixel centres: image pixel (i, j) covers [i - 0.5, i + 0.5]
+    src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], np.float32)
+    H = cv2.getPerspectiveTransform(src, uv)
+    out = cv2.warpPerspective(
+        img, H, (camera.width, camera.height), flags=cv2.INTER_AREA, borderValue=bg
+    ).astype(np.float64)
+    mask = cv2.warpPerspective(np.ones_like(img), H, (camera.width, camera.height)) > 0
+    out[~mask] = bg
+    if noise:
+        out += np.random.default_rng(seed).normal(0, noise, out.shape)
+    g = np.clip(out, 0, 255).astype(np.uint8)
+    return np.dstack([g, g, g])
+
+
+def _true_corners(camera, marker, T):
+    T_cm = inv_T(camera.T_palm_camera) @ T @ marker.T_object_marker
+    ps = marker_corners_marker(marker.size) @ T_cm[:3, :3].T + T_cm[:3, 3]
+    uv = ps @ camera.K.T
+    return uv[:, :2] / uv[:, 2:3]
+
+
+# --------------------------------------------------------------------------- pose logic
+
+
+def test_full_view_synthetic_pose_matches_truth():
+    cam, mk = _camera(), _marker()
+    rng = np.random.default_rng(1)
+    rot, trans = [], []
+    for k in range(20):
+        T = make_T(
+            rot_z(np.radians(rng.uniform(-45, 45))) @ rot_x(np.radians(rng.uniform(-20, 20))),
+            rng.uniform(-0.02, 0.02, 3),
+        )
+        prior = T @ make_T(rot_z(np.radians(2.0)), [0, 0, 0])  # e.g. the last frame's pose
+        est = ArucoEstimator(cam, mk, prior=prior)
+        e = est.estimate(synthetic_view(cam, mk, T, noise=2.0, seed=k), t=0.0)
+        assert e.status == "ok", e.reason
+        rot.append(rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]))
+        trans.append(np.linalg.norm(e.T_palm_object[:3, 3] - T[:3, 3]))
+        assert e.reprojection_error_px < 0.6
+    # A 30 mm marker 0.4 m away spans ~40 px: a few degrees and millimetres. Nearly head-on, a
+    # 0.3 px corner bias alone tilts the pose by ~7 deg (error ~ distance^2 / (f side^2)).
+    assert np.median(rot) < 2.0 and np.mean(rot) < 2.5 and max(rot) < 8.0, rot
+    assert np.median(trans) < 0.004 and max(trans) < 0.010, trans  # object centre 25 mm behind
+
+
+def test_ambiguity_resolved_by_the_previous_pose():
+    """Nearly head-on, far and small: the two IPPE solutions have close errors and the lowest
+    error one is often the mirrored tilt. With a prior near the truth the estimator takes the
+    solution nearer the truth (both solutions recomputed here with OpenCV from the corners)."""
+    import cv2
+
+    cam, mk = _camera(distance=0.6), _marker(size=0.025)
+    rng = np.random.default_rng(7)
+    picked_true = picked_true_lowest = n_amb = 0
+    err_prior, err_lowest = [], []
+    for k in range(40):
+        tilt = np.radians(rng.uniform(6, 14)) * rng.choice([-1, 1])
+        T = make_T(rot_z(tilt) @ rot_x(np.radians(rng.uniform(-3, 3))), [0, 0, 0])
+        img = synthetic_view(cam, mk, T, noise=2.0, seed=100 + k)
+        prior = T @ make_T(rot_z(np.radians(rng.uniform(-2, 2))), [0, 0, 0])
+        with_prior = ArucoEstimator(cam, mk, prior=prior).estimate(img, t=0.0)
+        lowest = ArucoEstimator(cam, mk, ambiguity_ratio=0.0).estimate(img, t=0.0)
+        if with_prior.status != "ok" or lowest.status != "ok" or not with_prior.ambiguous:
+            continue
+        n_amb += 1
+        _, rvecs, _, _ = cv2.solvePnPGeneric(
+            marker_corners_marker(mk.size),
+            with_prior.corners_px,
+            cam.K,
+            cam.dist,
+            flags=cv2.SOLVEPNP_IPPE_SQUARE,
+        )
+        R_true = (inv_T(cam.T_palm_camera) @ T @ mk.T_object_marker)[:3, :3]
+        Rs = [cv2.Rodrigues(r)[0] for r in rvecs]
+        best = int(np.argmin([rotation_error_deg(R, R_true) for R in Rs]))
+        picked_true += np.allclose(with_prior.T_camera_marker[:3, :3], Rs[best], atol=1e-9)
+        picked_true_lowest += np.allclose(lowest.T_camera_marker[:3, :3], Rs[best], atol=1e-9)
+        err_prior.append(rotation_error_deg(with_prior.T_palm_object[:3, :3], T[:3, :3]))
+        err_lowest.append(rotation_error_deg(lowest.T_palm_object[:3, :3], T[:3, :3]))
+    assert n_amb >= 15, "the scenario must be ambiguous (IPPE error ratio < 3)"
+    assert picked_true >= 0.9 * n_amb
+    assert picked_true_lowest <= 0.8 * n_amb, "the lowest-error choice must flip sometimes"
+    assert np.mean(err_prior) < np.mean(err_lowest)
+
+
+def test_jump_from_last_pose_is_rejected():
+    cam, mk = _camera(), _marker()
+    est = ArucoEstimator(cam, mk, max_jump_deg=8.0, max_speed_deg_s=90.0)
+    T0 = make_T(rot_z(np.radians(30)), [0, 0, 0])
+    T1 = make_T(rot_z(np.radians(-10)), [0, 0, 0])
+    assert est.estimate(synthetic_view(cam, mk, T0), t=0.0).status == "ok"
+    e = est.estimate(synthetic_view(cam, mk, T1), t=0.033)
+    assert (e.status, e.reason, e.T_palm_object) == ("lost", "jump", None)
+    # long after the last trusted pose the jump check no longer applies
+    assert est.estimate(synthetic_view(cam, mk, T1), t=2.0).status == "ok"
+
+
+def test_not_found_cases_give_no_pose():
+    cam, mk = _camera(), _marker()
+    blank = np.full((480, 640, 3), 120, np.uint8)
+    e = ArucoEstimator(cam, mk).estimate(blank, t=0.0)
+    assert (e.status, e.reason, e.T_palm_object) == ("lost", "not_found", None)
+    T = make_T(rot_z(0.2), [0, 0, 0])
+    other_id = synthetic_view(cam, _marker(marker_id=3), T)
+    assert ArucoEstimator(cam, mk).estimate(other_id).reason == "not_found"
+    # the dictionary is the scene's, not a constant: a 6x6 spec does not see the 4x4 marker
+    six = _marker(dictionary="DICT_6X6_250")
+    assert ArucoEstimator(cam, six).estimate(synthetic_view(cam, mk, T)).reason == "not_found"
+    # but it sees a 6x6 marker
+    assert ArucoEstimator(cam, six).estimate(synthetic_view(cam, six, T)).status == "ok"
+
+
+def test_opencv5_ids_without_corners_is_not_found():
+    cam, mk = _camera(), _marker()
+    est = ArucoEstimator(cam, mk)
+
+    class Fake:
+        def detectMarkers(self, image):  # noqa: N802 - OpenCV's name
+            return (), np.array([[7]], dtype=np.int32), ()
+
+    est.detector = Fake()
+    e = est.estimate(np.zeros((480, 640, 3), np.uint8))
+    assert (e.status, e.reason) == ("lost", "not_found")
+
+
+def test_bad_input_raises():
+    est = ArucoEstimator(_camera(), _marker())
+    with pytest.raises(VisionError, match="uint8"):
+        est.estimate(np.zeros((480, 640), np.float32))
+    with pytest.raises(VisionError):
+        ArucoEstimator(_camera(), "DICT_4X4_50")  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- rendered frames
+
+
+def _scene_renderer(links=(), **kw):
+    from workbench.render import SceneRenderer
+    from workbench.tactile.surfaces import Box
+
+    return SceneRenderer(_camera(), Box([0.05, 0.05, 0.08]), _marker(), hand_links=links, **kw)
+
+
+@pytest.mark.render
+def test_rendered_full_view_pose_within_a_few_degrees_and_mm():
+    rng = np.random.default_rng(2)
+    rot, trans = [], []
+    with _scene_renderer(noise_std=2.0) as r:
+        for k in range(15):
+            T = make_T(
+                rot_z(np.radians(rng.uniform(-40, 40))) @ rot_x(np.radians(rng.uniform(-15, 15))),
+                rng.uniform(-0.02, 0.02, 3),
+            )
+            f = r.render(T, noise_seed=k)
+            assert f.visible_fraction == 1.0
+            e = ArucoEstimator(r.camera, r.marker, prior=T).estimate(f.rgb, t=0.0)
+            assert e.status == "ok", e.reason
+            rot.append(rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]))
+            trans.append(1000 * np.linalg.norm(e.T_palm_object[:3, 3] - T[:3, 3]))
+    assert max(rot) < 4.0 and np.mean(rot) < 2.5, rot
+    assert max(trans) < 6.0, trans
+
+
+def _finger_links(n=3):
+    import trimesh
+
+    return [(f"finger{k}", trimesh.creation.capsule(height=0.05, radius=0.009)) for k in range(n)]
+
+
+@pytest.mark.render
+def test_fingers_covering_the_marker_give_lost_never_a_pose():
+    rng = np.random.default_rng(4)
+    fractions = []
+    with _scene_renderer(_finger_links(), noise_std=2.0) as r:
+        for k in range(30):
+            # three fingers across the marker face, 1-2 cm in front of it, roughly vertical
+            poses = {
+                f"finger{j}": make_T(
+                    rot_y(rng.uniform(-0.4, 0.4)) @ rot_x(rng.uniform(-0.2, 0.2)),
+                    [rng.uniform(-0.025, 0.025), -0.04 - 0.005 * j, rng.uniform(-0.03, 0.0)],
+                )
+                for j in range(3)
+            }
+            f = r.render(
+                make_T(rot_z(np.radians(rng.uniform(-20, 20))), [0, 0, 0]),
+                link_poses=poses,
+                noise_seed=k,
+            )
+            e = ArucoEstimator(r.camera, r.marker, prior=np.eye(4)).estimate(f.rgb, t=0.0)
+            fractions.append(f.visible_fraction)
+            if f.visible_fraction < 0.7:
+                assert e.status == "lost" and e.T_palm_object is None, (f.visible_fraction, e)
+    fractions = np.array(fractions)
+    assert np.sum(fractions < 0.5) >= 10  # mostly hidden frames were tested
+
+
+@pytest.mark.render
+def test_partly_covered_marker_with_a_pulled_corner_is_caught():
+    """A fingertip at a corner: the detector often still finds the marker, with that corner
+    pulled onto the finger's outline by pixels; the estimator must not report that pose."""
+    import trimesh
+
+    rng = np.random.default_rng(0)
+    links = [("tip", trimesh.creation.capsule(height=0.06, radius=0.008))]
+    pulled = []
+    clean_ok = 0
+    with _scene_renderer(links, noise_std=2.0) as r:
+        for k in range(110):
+            corner = np.array([rng.choice([-1, 1]) * 0.015, rng.choice([-1, 1]) * 0.015])
+            cx, cz = corner + rng.uniform(-0.011, 0.011, 2)
+            Rl = rot_y(rng.uniform(-np.pi, np.pi))
+            p = np.array([cx, -0.035, cz]) - Rl @ np.array([0, 0, 0.038])
+            T = make_T(rot_z(rng.uniform(-0.4, 0.4)) @ rot_x(rng.uniform(-0.2, 0.2)), [0, 0, 0])
+            f = r.render(T, link_poses={"tip": make_T(Rl, p)}, noise_seed=k)
+            e = ArucoEstimator(r.camera, r.marker, prior=T).estimate(f.rgb, t=0.0)
+            if e.corners_px is None:
+                continue
+            err = np.abs(e.corners_px - f.corners_px).max()
+            if err > 2.0:
+                pulled.append((err, e.status, e.reason))
+                assert e.status == "lost" and e.T_palm_object is None, (err, e.reason)
+        # the same poses without the finger: trusted
+        for k in range(20):
+            T = make_T(rot_z(rng.uniform(-0.4, 0.4)) @ rot_x(rng.uniform(-0.2, 0.2)), [0, 0, 0])
+            f = r.render(
+                T, link_poses={"tip": make_T(np.eye(3), [0.5, 0.0, 0.0])}, noise_seed=1000 + k
+            )
+            clean_ok += (
+                ArucoEstimator(r.camera, r.marker, prior=T).estimate(f.rgb, t=0.0).status == "ok"
+            )
+    assert len(pulled) >= 5, "the sweep must produce found-but-pulled detections"
+    assert clean_ok == 20
+
+
+# --------------------------------------------------------------------------- streams
+
+
+def _frames(cam, mk, n=6):
+    Ts = [make_T(rot_z(np.radians(-20 + 8 * k)), [0.0, 0.0, 0.002 * k]) for k in range(n)]
+    return Ts, [synthetic_view(cam, mk, T, noise=1.0, seed=k) for k, T in enumerate(Ts)]
+
+
+def test_image_folder_and_video_streams(tmp_path):
+    import cv2
+
+    from workbench.vision import ImageFolderSource, VideoFileSource, track_stream
+
+    cam, mk = _camera(), _marker()
+    Ts, imgs = _frames(cam, mk)
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    with open(folder / "frames.csv", "w") as f:
+        f.write("t,file\n")
+        for k, img in enumerate(imgs):
+            cv2.imwrite(str(folder / f"f{k:03d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            f.write(f"{0.1 * k:.3f},f{k:03d}.png\n")
+    src = ImageFolderSource(folder)
+    np.testing.assert_allclose(src.times, 0.1 * np.arange(len(imgs)))
+    got = list(track_stream(src, ArucoEstimator(cam, mk, prior=Ts[0])))
+    direct = ArucoEstimator(cam, mk, prior=Ts[0])
+    for k, (e, T) in enumerate(zip(got, Ts, strict=True)):
+        assert e.status == "ok" and e.t == pytest.approx(0.1 * k)
+        # PNG is lossless: the stream gives what the in-memory image gives
+        np.testing.assert_allclose(e.T_palm_object, direct.estimate(imgs[k], 0.1 * k).T_palm_object)
+        assert rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]) < 8.0
+    (folder / "frames.csv").unlink()
+    with pytest.raises(VisionError, match="fps"):
+        ImageFolderSource(folder)
+    assert len(ImageFolderSource(folder, fps=30.0)) == len(imgs)
+
+    video = tmp_path / "v.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (640, 480))
+    for img in imgs:
+        w.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    w.release()
+    vs = VideoFileSource(video)
+    assert len(vs) == len(imgs)
+    got = list(track_stream(vs, ArucoEstimator(cam, mk, prior=Ts[0])))
+    vs.close()
+    assert sum(e.status == "ok" for e in got) >= len(imgs) - 1
+    for e, T in zip(got, Ts, strict=True):
+        if e.status == "ok":
+            assert rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]) < 8.0
+
+
+def test_load_camera_toml_and_opencv(tmp_path):
+    import cv2
+
+    from workbench.vision import LiveCamera, load_camera
+
+    K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+    p = tmp_path / "cam.toml"
+    p.write_text(
+        "[camera]\nwidth = 640\nheight = 480\n"
+        f"K = {K.tolist()}\ndist = [0.01, 0.0, 0.0, 0.0, 0.0]\nfps = 15\n"
+    )
+    c = load_camera(p)
+    np.testing.assert_allclose(c.K, K)
+    assert c.fps == 15 and c.dist[0] == 0.01
+    y = tmp_path / "calib.yaml"
+    fs = cv2.FileStorage(str(y), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 800)
+    fs.write("image_height", 600)
+    fs.write("camera_matrix", K)
+    fs.write("distortion_coefficients", np.array([[0.1, -0.05, 0, 0, 0]]))
+    fs.release()
+    c = load_camera(y)
+    assert (c.width, c.height) == (800, 600)
+    np.testing.assert_allclose(c.dist, [0.1, -0.05, 0, 0, 0])
+    with pytest.raises(VisionError, match="missing keys"):
+        bad = tmp_path / "bad.toml"
+        bad.write_text("[camera]\nwidth = 640\n")
+        load_camera(bad)
+    with pytest.raises(VisionError, match="cannot open camera"):
+        LiveCamera(str(tmp_path / "no-such-device"))

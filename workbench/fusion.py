@@ -1,0 +1,200 @@
+"""Touch and vision together: the ``fused`` estimate (pure numpy; no cv2, no rendering).
+
+Touch (the tracker, Eq 5-14) is available at every tactile sample and is unaffected by
+occlusion, but it integrates: each update starts from the previous pose (Fig. 2), so slip and
+contact noise accumulate into a drift that touch alone cannot see. Vision (ArUco) is absolute,
+but noisy (the paper: 4-5 deg mean error) and lost whenever fingers hide the marker. Bimbo et al.
+(2013) corrected vision with touch; here touch carries the pose and vision, whenever it is
+trusted, slowly pulls out the drift.
+
+The model: the fused pose is touch's pose with a correction in the object frame,
+
+    T_fused(t) = T_touch(t) @ C(t),    C = make_T(R_c, d_c)
+
+(a right correction rotates about the object's own origin, so correcting orientation does not
+move the object in the palm). The correction's error is tracked as two scalar variances, one
+for rotation ``P_r`` [rad^2] and one for translation ``P_t`` [m^2] (isotropic per axis):
+
+- prediction: the touch error is a random walk, so between events ``P += q * dt`` with
+  ``q_r = touch_drift_deg^2 / s`` and ``q_t = touch_drift_m^2 / s`` (how fast touch is expected to
+  drift; more when the tracker is underdetermined, when it cannot follow the object at all);
+- update with a trusted vision pose ``T_v``: the innovation ``D = inv(T_touch C) T_v`` as a
+  rotation vector ``w`` and a translation ``e`` (object frame); the weight of vision is the
+  scalar Kalman gain ``K = P / (P + R)`` with ``R`` the vision variance (``vision_sigma_deg``,
+  ``vision_sigma_m``, inflated by ``(ambiguity_ref / ratio)^2`` when the two IPPE solutions were
+  close, i.e. the out-of-plane rotation is poorly determined); then
+  ``C <- C @ make_T(exp(K_r w), K_t e)`` and ``P <- (1 - K) P``. An innovation beyond
+  ``gate_sigma`` standard deviations (``sqrt(P + R)``) is rejected as a vision outlier.
+
+So right after a long occlusion (P large) vision corrects touch quickly, and while the marker
+is in view the fused estimate averages vision over a time constant of roughly
+``sqrt(R / q)`` seconds, never following its frame-to-frame noise. The initial pose is known
+(A5), so ``P`` starts at ``initial_sigma^2``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .geometry import check_transform, inv_T, make_T
+
+Array = NDArray[np.float64]
+
+__all__ = ["FusedEstimator", "FusionParams", "FusionUpdate"]
+
+
+def _log_R(R: Array) -> Array:
+    """Rotation vector (3,) [rad] of a rotation matrix (robust near 0; fine up to ~pi)."""
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = 0.5 * np.linalg.norm(w)
+    c = 0.5 * (np.trace(R) - 1.0)
+    angle = math.atan2(s, c)
+    if s < 1e-12:
+        return 0.5 * w
+    return w * (angle / (2.0 * s))
+
+
+def _exp_R(w: Array) -> Array:
+    a = float(np.linalg.norm(w))
+    if a < 1e-12:
+        return np.eye(3)
+    k = w / a
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * (K @ K)
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Noise model of the fusion (see the module docstring).
+
+    touch_drift_deg, touch_drift_m: random-walk growth of the touch error per sqrt(second)
+    [deg/sqrt(s), m/sqrt(s)] while the tracker is ok; ``underdetermined_factor`` multiplies the
+    growth rate (the variance rate) while it is not. vision_sigma_deg, vision_sigma_m: one
+    vision pose's standard error [deg, m]. ambiguity_ref: IPPE error ratio below which the
+    vision rotation variance is inflated by ``(ambiguity_ref / ratio)^2``. gate_sigma: innovation
+    gate [standard deviations]. initial_sigma_deg, initial_sigma_m: uncertainty of the known
+    initial pose.
+    """
+
+    touch_drift_deg: float = 0.5
+    touch_drift_m: float = 0.0005
+    underdetermined_factor: float = 25.0
+    vision_sigma_deg: float = 4.0
+    vision_sigma_m: float = 0.005
+    ambiguity_ref: float = 3.0
+    gate_sigma: float = 3.0
+    initial_sigma_deg: float = 0.5
+    initial_sigma_m: float = 0.0005
+
+    def __post_init__(self) -> None:
+        for name in (
+            "touch_drift_deg",
+            "touch_drift_m",
+            "vision_sigma_deg",
+            "vision_sigma_m",
+            "gate_sigma",
+            "underdetermined_factor",
+        ):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"FusionParams.{name} must be a positive number, got {v!r}")
+        for name in ("initial_sigma_deg", "initial_sigma_m", "ambiguity_ref"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"FusionParams.{name} must be >= 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class FusionUpdate:
+    """Result of folding one vision pose in: whether it was used, the gains and innovation."""
+
+    t: float
+    accepted: bool
+    gain_rotation: float
+    gain_translation: float
+    innovation_deg: float
+    innovation_m: float
+
+
+class FusedEstimator:
+    """Touch pose corrected by trusted vision poses (the ``fused`` source).
+
+    Feed events in time order: :meth:`touch` at every tactile update (its pose and whether the
+    tracker was ok), :meth:`vision` for every trusted vision pose. :attr:`T_palm_object` is the
+    fused pose (4, 4) after the latest event.
+    """
+
+    def __init__(self, T_palm_object_initial: ArrayLike, *, params: FusionParams | None = None):
+        self.params = params or FusionParams()
+        p = self.params
+        self._T_touch = check_transform(T_palm_object_initial, name="T_palm_object_initial")
+        self._C = np.eye(4)
+        self._P_r = math.radians(p.initial_sigma_deg) ** 2
+        self._P_t = p.initial_sigma_m**2
+        self._q_r = math.radians(p.touch_drift_deg) ** 2
+        self._q_t = p.touch_drift_m**2
+        self._R_r = math.radians(p.vision_sigma_deg) ** 2
+        self._R_t = p.vision_sigma_m**2
+        self._t: float | None = None
+        self._touch_ok = True
+        self.rejected = 0
+        self.accepted = 0
+
+    @property
+    def T_palm_object(self) -> Array:
+        """The fused pose (4, 4): touch's pose with the vision correction applied."""
+        return self._T_touch @ self._C
+
+    @property
+    def sigma_deg(self) -> float:
+        """Current rotation standard deviation of the correction [deg]."""
+        return math.degrees(math.sqrt(self._P_r))
+
+    def _predict(self, t: float) -> None:
+        if self._t is not None and t > self._t:
+            dt = t - self._t
+            f = 1.0 if self._touch_ok else self.params.underdetermined_factor
+            self._P_r += f * self._q_r * dt
+            self._P_t += f * self._q_t * dt
+        if self._t is None or t > self._t:
+            self._t = t
+
+    def touch(self, t: float, T_palm_object_touch: ArrayLike, *, ok: bool = True) -> Array:
+        """Take touch's pose at ``t`` [s] (``ok``: the tracker was determined); return fused."""
+        self._predict(t)
+        self._T_touch = np.asarray(T_palm_object_touch, dtype=float)
+        self._touch_ok = bool(ok)
+        return self.T_palm_object
+
+    def vision(
+        self, t: float, T_palm_object_vision: ArrayLike, *, ambiguity_ratio: float = math.inf
+    ) -> FusionUpdate:
+        """Fold a trusted vision pose taken at ``t`` [s] into the correction."""
+        self._predict(t)
+        p = self.params
+        T_v = np.asarray(T_palm_object_vision, dtype=float)
+        D = inv_T(self._T_touch @ self._C) @ T_v
+        w = _log_R(D[:3, :3])
+        e = D[:3, 3]
+        R_r = self._R_r
+        if math.isfinite(ambiguity_ratio) and ambiguity_ratio > 0 and p.ambiguity_ref > 0:
+            R_r *= max(1.0, (p.ambiguity_ref / ambiguity_ratio) ** 2)
+        # Per-axis variances: the gate compares the innovation norm (3 axes) with sqrt(3) sigma.
+        ang = float(np.linalg.norm(w))
+        dist = float(np.linalg.norm(e))
+        gate_r = p.gate_sigma * math.sqrt(3.0 * (self._P_r + R_r))
+        gate_t = p.gate_sigma * math.sqrt(3.0 * (self._P_t + self._R_t))
+        if ang > gate_r or dist > gate_t:
+            self.rejected += 1
+            return FusionUpdate(t, False, 0.0, 0.0, math.degrees(ang), dist)
+        K_r = self._P_r / (self._P_r + R_r)
+        K_t = self._P_t / (self._P_t + self._R_t)
+        self._C = self._C @ make_T(_exp_R(K_r * w), K_t * e)
+        self._P_r *= 1.0 - K_r
+        self._P_t *= 1.0 - K_t
+        self.accepted += 1
+        return FusionUpdate(t, True, K_r, K_t, math.degrees(ang), dist)

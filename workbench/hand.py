@@ -1,0 +1,703 @@
+"""A kinematic hand from a URDF: forward kinematics per finger (Eq 17), inverse kinematics that puts
+each fingertip surface on its contact, and link geometry for the renderer and the viewer.
+
+Frames: the URDF's root link is the palm frame. ``T_palm_fingertip`` is the pose of a finger's tip
+link, whose origin is the centre of the tip surface (a sphere or an ellipsoid, :class:`TipSurface`).
+A contact measured on the tip in that frame, ``p_sensor`` (what the Eq 18 contact sensing returns),
+maps to the palm frame by Eq 17: ``p_palm = T_palm_fingertip @ p_sensor``.
+
+The URDF is parsed once with ``yourdfpy``; forward kinematics and Jacobians are then computed here
+with small numpy products (yourdfpy's scene graph is too slow to call in the simulation loop), and a
+test checks them against ``yourdfpy``'s own ``get_transform``.
+
+Inverse kinematics (:meth:`Hand.ik_finger`) solves, for one finger, the tip-centre position that makes
+the tip surface touch a target point ``p`` with the tip's outward normal opposite to the object's
+outward normal ``n`` at ``p``. For a sphere tip of radius r that centre is ``p + r n``; for an
+ellipsoid it depends on the tip orientation and is re-evaluated at every iteration. It minimizes
+``||c(q) - c*||^2`` by damped least squares (Levenberg-Marquardt steps
+``dq = J^T (J J^T + lambda^2 I)^-1 e``) over the finger's free joints with an active set for the joint
+limits, optional joint couplings (``follower = ratio * leader``, e.g. the coupled distal joints J0 = J1
+of the real hand) and a small null-space pull towards a preferred posture for redundant fingers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import KinematicsError
+
+if TYPE_CHECKING:
+    import trimesh
+
+Array = NDArray[np.float64]
+
+__all__ = ["FingerIK", "Hand", "TipSurface"]
+
+
+@dataclass(frozen=True)
+class TipSurface:
+    """A convex fingertip surface centred at the tip-link origin, in the tip-link frame.
+
+    ``shape`` is ``"sphere"`` (``radii`` all equal) or ``"ellipsoid"`` (semi-axes ``radii`` (3,) [m]
+    along the tip frame's x, y, z).
+    """
+
+    shape: Literal["sphere", "ellipsoid"]
+    radii: Array
+
+    def __post_init__(self) -> None:
+        r = np.asarray(self.radii, dtype=float).ravel()
+        if r.size == 1:
+            r = np.repeat(r, 3)
+        if r.shape != (3,) or not np.all(np.isfinite(r)) or np.any(r <= 0):
+            raise ValueError(f"tip radii must be 1 or 3 positive lengths [m], got {self.radii!r}")
+        if self.shape not in ("sphere", "ellipsoid"):
+            raise ValueError(f"tip shape must be 'sphere' or 'ellipsoid', got {self.shape!r}")
+        if self.shape == "sphere" and not np.allclose(r, r[0]):
+            raise ValueError(f"a sphere tip has one radius, got {r.tolist()}")
+        object.__setattr__(self, "radii", r)
+
+    @classmethod
+    def sphere(cls, radius: float) -> TipSurface:
+        return cls("sphere", np.array([radius, radius, radius], dtype=float))
+
+    @property
+    def radius(self) -> float:
+        """The sphere radius, or the largest semi-axis of an ellipsoid [m]."""
+        return float(np.max(self.radii))
+
+    def point_with_normal(self, ms_tip: ArrayLike) -> Array:
+        """Points (N, 3) on the tip surface whose outward unit normals are ``ms_tip`` (N, 3).
+
+        For the ellipsoid ``sum (x_i / a_i)^2 = 1`` the point with outward normal m is
+        ``A^2 m / sqrt(m^T A^2 m)``, ``A = diag(a)`` (a sphere: ``r m``).
+        """
+        m = np.asarray(ms_tip, dtype=float)
+        a2 = self.radii**2
+        return m * a2 / np.sqrt(np.sum(m * m * a2, axis=-1, keepdims=True))
+
+    def normals_at(self, ps_tip: ArrayLike) -> Array:
+        """Outward unit normals (N, 3) at points ``ps_tip`` (N, 3) on the tip surface."""
+        p = np.asarray(ps_tip, dtype=float)
+        g = p / self.radii**2
+        return g / np.linalg.norm(g, axis=-1, keepdims=True)
+
+    def to_trimesh(self, *, subdivisions: int = 3) -> trimesh.Trimesh:
+        import trimesh
+
+        m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+        m.apply_scale(self.radii)
+        return m
+
+
+@dataclass(frozen=True)
+class FingerIK:
+    """The result of :meth:`Hand.ik_finger`.
+
+    ``q`` (J,) is the whole hand's joint vector with this finger's joints solved; ``residual`` [m] the
+    final distance between the tip-surface centre and where it must be (equivalently between the
+    tip surface and the contact); ``p_sensor`` (3,) the contact on the tip in the tip frame;
+    ``T_palm_fingertip`` (4, 4) the tip pose.
+    """
+
+    finger: str
+    q: Array
+    residual: float
+    iterations: int
+    p_sensor: Array
+    T_palm_fingertip: Array
+
+
+@dataclass(frozen=True)
+class _Joint:
+    name: str
+    kind: str  # "revolute" | "continuous" | "prismatic" | "fixed"
+    parent: str
+    child: str
+    origin: Array  # (4, 4) T_parent_jointframe
+    axis: Array  # (3,)
+    lower: float
+    upper: float
+    mimic: tuple[str, float, float] | None  # (joint, multiplier, offset)
+
+
+@dataclass(frozen=True)
+class _Visual:
+    kind: str  # "box" | "cylinder" | "sphere" | "mesh"
+    T_link_visual: Array
+    params: dict[str, Any]
+    rgba: tuple[float, float, float, float] | None
+
+
+def _axis_R(axis: Array, angle: float) -> Array:
+    """Rodrigues rotation for a unit axis (fast scalar form)."""
+    x, y, z = axis
+    c, s = math.cos(angle), math.sin(angle)
+    C = 1.0 - c
+    return np.array(
+        [
+            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+        ]
+    )
+
+
+@dataclass
+class _Chain:
+    """Joints from the palm to one fingertip, precomputed for fast FK and Jacobians."""
+
+    finger: str
+    tip_link: str
+    joints: list[_Joint]  # in order palm -> tip
+    # for each joint in the chain: index in the hand's joint vector (None for fixed joints)
+    q_index: list[int | None]
+    free: list[int] = field(default_factory=list)  # IK variables (indices into the joint vector)
+
+
+class Hand:
+    """A kinematic hand from a URDF, with named fingers ending in tip links.
+
+    ``fingertips`` maps a finger name to its tip link; ``tips`` maps a finger to its
+    :class:`TipSurface`; ``couplings`` maps a follower joint to ``(leader, ratio)`` so that
+    ``q[follower] = ratio * q[leader]`` (used by :meth:`ik_finger` and enforced by
+    :meth:`full_q`); ``preferred`` is a joint posture (name -> rad) that redundant fingers are pulled
+    towards in IK's null space (default: the middle of each joint's range).
+
+    Build it with :meth:`from_urdf`.
+    """
+
+    def __init__(
+        self,
+        *,
+        name: str,
+        root: str,
+        joints: Sequence[_Joint],
+        visuals: Mapping[str, Sequence[_Visual]],
+        fingertips: Mapping[str, str],
+        tips: Mapping[str, TipSurface],
+        couplings: Mapping[str, tuple[str, float]] | None = None,
+        preferred: Mapping[str, float] | None = None,
+        source: Path | None = None,
+    ) -> None:
+        self.name = name
+        self.root = root
+        self.source = source
+        self._joints = list(joints)
+        self._visuals = {k: list(v) for k, v in visuals.items()}
+        self.joint_names: tuple[str, ...] = tuple(
+            j.name for j in self._joints if j.kind != "fixed" and j.mimic is None
+        )
+        self._jidx = {n: i for i, n in enumerate(self.joint_names)}
+        self.lower = np.array(
+            [j.lower for j in self._joints if j.kind != "fixed" and j.mimic is None], dtype=float
+        )
+        self.upper = np.array(
+            [j.upper for j in self._joints if j.kind != "fixed" and j.mimic is None], dtype=float
+        )
+        self.link_names: tuple[str, ...] = tuple([root] + [j.child for j in self._joints])
+        self._by_child = {j.child: j for j in self._joints}
+        self.fingers: tuple[str, ...] = tuple(fingertips)
+        self.fingertips = dict(fingertips)
+        for f, link in self.fingertips.items():
+            if link not in self.link_names:
+                raise KinematicsError(
+                    f"fingertip link {link!r} of finger {f!r} is not a link of hand {name!r} "
+                    f"(links: {', '.join(self.link_names)})"
+                )
+        missing = [f for f in self.fingers if f not in tips]
+        if missing:
+            raise KinematicsError(f"no tip surface for finger(s) {missing} of hand {name!r}")
+        self.tips = {f: tips[f] for f in self.fingers}
+        self.couplings: dict[str, tuple[str, float]] = {}
+        for follower, (leader, ratio) in (couplings or {}).items():
+            for jn in (follower, leader):
+                if jn not in self._jidx:
+                    raise KinematicsError(
+                        f"coupling {follower} = {ratio} * {leader}: {jn!r} is not an actuated "
+                        f"joint of hand {name!r}"
+                    )
+            if leader in (couplings or {}):
+                raise KinematicsError(f"coupling leader {leader!r} is itself a follower")
+            self.couplings[follower] = (leader, float(ratio))
+        self.preferred = 0.5 * (self.lower + self.upper)
+        for jn, v in (preferred or {}).items():
+            if jn not in self._jidx:
+                raise KinematicsError(f"preferred posture names unknown joint {jn!r}")
+            self.preferred[self._jidx[jn]] = float(v)
+        self._chains = {f: self._make_chain(f, link) for f, link in self.fingertips.items()}
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_urdf(
+        cls,
+        path: str | Path,
+        *,
+        fingertips: Mapping[str, str] | None = None,
+        tips: Mapping[str, TipSurface] | None = None,
+        couplings: Mapping[str, tuple[str, float]] | None = None,
+        preferred: Mapping[str, float] | None = None,
+    ) -> Hand:
+        """Load a hand from a URDF file.
+
+        ``fingertips`` default: every leaf link whose name ends in ``tip`` (finger = the name
+        without ``tip``). ``tips`` default: for each fingertip link, a sphere of the radius of a
+        sphere geometry at its origin (raises :class:`KinematicsError` when there is none).
+        Raises FileNotFoundError for a missing file, KinematicsError for a URDF that cannot be used.
+        """
+        import yourdfpy
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"hand URDF not found: {path}")
+        try:
+            urdf = yourdfpy.URDF.load(
+                str(path), build_scene_graph=False, load_meshes=False, load_collision_meshes=False
+            )
+        except Exception as e:  # yourdfpy raises many kinds on malformed XML
+            raise KinematicsError(f"cannot parse hand URDF {path}: {e}") from e
+        robot = urdf.robot
+        materials = {
+            m.name: tuple(m.color.rgba) for m in robot.materials if m.color is not None and m.name
+        }
+        joints: list[_Joint] = []
+        for j in robot.joints:
+            kind = j.type
+            if kind not in ("revolute", "continuous", "prismatic", "fixed"):
+                raise KinematicsError(f"{path}: joint {j.name!r} has unsupported type {kind!r}")
+            axis = np.array([1.0, 0, 0]) if j.axis is None else np.asarray(j.axis, dtype=float)
+            if kind != "fixed":
+                na = np.linalg.norm(axis)
+                if not na > 0:
+                    raise KinematicsError(f"{path}: joint {j.name!r} has a zero axis")
+                axis = axis / na
+            lo, hi = -math.pi, math.pi
+            if kind in ("revolute", "prismatic"):
+                if j.limit is None or j.limit.lower is None or j.limit.upper is None:
+                    raise KinematicsError(f"{path}: joint {j.name!r} has no <limit lower upper>")
+                lo, hi = float(j.limit.lower), float(j.limit.upper)
+                if not lo <= hi:
+                    raise KinematicsError(f"{path}: joint {j.name!r} has lower {lo} > upper {hi}")
+            mimic = None
+            if j.mimic is not None:
+                mimic = (
+                    j.mimic.joint,
+                    float(1.0 if j.mimic.multiplier is None else j.mimic.multiplier),
+                    float(0.0 if j.mimic.offset is None else j.mimic.offset),
+                )
+            origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float)
+            joints.append(
+                _Joint(j.name, kind, j.parent, j.child, origin, axis, lo, hi, mimic)
+            )
+        roots = [lk.name for lk in robot.links if lk.name not in {j.child for j in joints}]
+        if len(roots) != 1:
+            raise KinematicsError(f"{path}: expected one root link, found {roots}")
+        root = roots[0]
+        # Order joints parent-before-child (URDF files may list them in any order).
+        ordered: list[_Joint] = []
+        known = {root}
+        pending = list(joints)
+        while pending:
+            progressed = False
+            for j in list(pending):
+                if j.parent in known:
+                    ordered.append(j)
+                    known.add(j.child)
+                    pending.remove(j)
+                    progressed = True
+            if not progressed:
+                raise KinematicsError(f"{path}: joints {[j.name for j in pending]} are not a tree")
+        visuals: dict[str, list[_Visual]] = {}
+        for link in robot.links:
+            vs: list[_Visual] = []
+            for v in link.visuals:
+                g = v.geometry
+                T = np.eye(4) if v.origin is None else np.asarray(v.origin, dtype=float)
+                rgba = None
+                if v.material is not None:
+                    if v.material.color is not None:
+                        rgba = tuple(float(c) for c in v.material.color.rgba)
+                    elif v.material.name in materials:
+                        rgba = tuple(float(c) for c in materials[v.material.name])
+                if g.box is not None:
+                    vs.append(_Visual("box", T, {"extents": np.asarray(g.box.size, float)}, rgba))
+                elif g.cylinder is not None:
+                    vs.append(
+                        _Visual(
+                            "cylinder",
+                            T,
+                            {"radius": float(g.cylinder.radius), "height": float(g.cylinder.length)},
+                            rgba,
+                        )
+                    )
+                elif g.sphere is not None:
+                    vs.append(_Visual("sphere", T, {"radius": float(g.sphere.radius)}, rgba))
+                elif g.mesh is not None:
+                    fn = str(g.mesh.filename)
+                    if fn.startswith("package://"):
+                        fn = fn[len("package://") :]
+                    mesh_path = (path.parent / fn).resolve()
+                    scale = 1.0 if g.mesh.scale is None else g.mesh.scale
+                    vs.append(_Visual("mesh", T, {"path": mesh_path, "scale": scale}, rgba))
+            visuals[link.name] = vs
+        children = {j.parent for j in ordered}
+        if fingertips is None:
+            fingertips = {
+                j.child[: -len("tip")]: j.child
+                for j in ordered
+                if j.child.endswith("tip") and j.child not in children and len(j.child) > 3
+            }
+            if not fingertips:
+                raise KinematicsError(
+                    f"{path}: no leaf link named '<finger>tip'; pass fingertips={{finger: link}}"
+                )
+        if tips is None:
+            tips = {}
+            for f, link in fingertips.items():
+                spheres = [
+                    v
+                    for v in visuals.get(link, [])
+                    if v.kind == "sphere" and np.allclose(v.T_link_visual[:3, 3], 0)
+                ]
+                if not spheres:
+                    raise KinematicsError(
+                        f"{path}: fingertip link {link!r} of finger {f!r} has no sphere at its "
+                        f"origin; pass tips={{finger: TipSurface}}"
+                    )
+                tips[f] = TipSurface.sphere(spheres[0].params["radius"])
+        return cls(
+            name=robot.name,
+            root=root,
+            joints=ordered,
+            visuals=visuals,
+            fingertips=fingertips,
+            tips=tips,
+            couplings=couplings,
+            preferred=preferred,
+            source=path,
+        )
+
+    def _make_chain(self, finger: str, tip_link: str) -> _Chain:
+        path: list[_Joint] = []
+        link = tip_link
+        while link != self.root:
+            j = self._by_child[link]
+            path.append(j)
+            link = j.parent
+        path.reverse()
+        q_index: list[int | None] = []
+        for j in path:
+            if j.kind == "fixed":
+                q_index.append(None)
+            elif j.mimic is not None:
+                raise KinematicsError(
+                    f"finger {finger!r}: mimic joint {j.name!r} in a finger chain is not supported; "
+                    "use couplings= instead"
+                )
+            else:
+                q_index.append(self._jidx[j.name])
+        free: list[int] = []
+        for i in q_index:
+            if i is None:
+                continue
+            name = self.joint_names[i]
+            if name in self.couplings:
+                leader = self._jidx[self.couplings[name][0]]
+                if leader not in [k for k in q_index if k is not None]:
+                    raise KinematicsError(
+                        f"finger {finger!r}: joint {name!r} is coupled to "
+                        f"{self.couplings[name][0]!r}, which is not in the same finger"
+                    )
+                continue
+            free.append(i)
+        return _Chain(finger, tip_link, path, q_index, free)
+
+    # ------------------------------------------------------------------ joints
+    def q_vector(self, q: Mapping[str, float] | ArrayLike | None = None) -> Array:
+        """Joint vector (J,) in ``joint_names`` order from a mapping (missing joints: 0) or array."""
+        if q is None:
+            return np.zeros(len(self.joint_names))
+        if isinstance(q, Mapping):
+            out = np.zeros(len(self.joint_names))
+            for k, v in q.items():
+                if k not in self._jidx:
+                    raise KinematicsError(f"unknown joint {k!r} of hand {self.name!r}")
+                out[self._jidx[k]] = float(v)
+            return out
+        arr = np.asarray(q, dtype=float).ravel()
+        if arr.shape != (len(self.joint_names),):
+            raise KinematicsError(
+                f"joint vector must have {len(self.joint_names)} entries, got {arr.shape}"
+            )
+        return arr
+
+    def full_q(self, q: ArrayLike) -> Array:
+        """Apply the couplings to a joint vector (J,): followers take ``ratio * leader``."""
+        q = np.array(q, dtype=float)
+        for follower, (leader, ratio) in self.couplings.items():
+            q[self._jidx[follower]] = ratio * q[self._jidx[leader]]
+        return q
+
+    def finger_joints(self, finger: str) -> tuple[str, ...]:
+        """Names of the actuated joints in ``finger``'s chain, palm to tip."""
+        ch = self._chain(finger)
+        return tuple(self.joint_names[i] for i in ch.q_index if i is not None)
+
+    def _chain(self, finger: str) -> _Chain:
+        try:
+            return self._chains[finger]
+        except KeyError:
+            raise KinematicsError(
+                f"unknown finger {finger!r}; hand {self.name!r} has {', '.join(self.fingers)}"
+            ) from None
+
+    # ------------------------------------------------------------------ forward kinematics
+    def _joint_motion(self, j: _Joint, qv: float) -> Array:
+        M = np.eye(4)
+        if j.kind == "prismatic":
+            M[:3, 3] = j.axis * qv
+        else:
+            M[:3, :3] = _axis_R(j.axis, qv)
+        return j.origin @ M
+
+    def _q_of(self, j: _Joint, q: Array) -> float:
+        if j.mimic is not None:
+            name, mult, off = j.mimic
+            return mult * q[self._jidx[name]] + off
+        return float(q[self._jidx[j.name]])
+
+    def link_transforms(self, q: Mapping[str, float] | ArrayLike | None = None) -> dict[str, Array]:
+        """``{link: T_palm_link}`` (4, 4) for every link at joint angles ``q`` [rad or m]."""
+        qv = self.q_vector(q)
+        out = {self.root: np.eye(4)}
+        for j in self._joints:
+            T = j.origin if j.kind == "fixed" else self._joint_motion(j, self._q_of(j, qv))
+            out[j.child] = out[j.parent] @ T
+        return out
+
+    def fk_finger(self, finger: str, q: Mapping[str, float] | ArrayLike | None = None) -> Array:
+        """T_palm_fingertip (4, 4) of one finger (Eq 17's T_s^w) at joint angles ``q``."""
+        ch = self._chain(finger)
+        qv = self.q_vector(q)
+        T = np.eye(4)
+        for j, i in zip(ch.joints, ch.q_index, strict=True):
+            T = T @ (j.origin if i is None else self._joint_motion(j, qv[i]))
+        return T
+
+    def fk(self, q: Mapping[str, float] | ArrayLike | None = None) -> dict[str, Array]:
+        """``{finger: T_palm_fingertip}`` (4, 4) for every finger at joint angles ``q`` (Eq 17)."""
+        qv = self.q_vector(q)
+        return {f: self.fk_finger(f, qv) for f in self.fingers}
+
+    def _fk_jac(self, ch: _Chain, q: Array) -> tuple[Array, Array]:
+        """Tip pose (4, 4) and the position Jacobian (3, J) w.r.t. the full joint vector."""
+        T = np.eye(4)
+        frames: list[tuple[int, Array, Array, str]] = []
+        for j, i in zip(ch.joints, ch.q_index, strict=True):
+            if i is None:
+                T = T @ j.origin
+                continue
+            Tj = T @ j.origin
+            frames.append((i, Tj[:3, :3] @ j.axis, Tj[:3, 3].copy(), j.kind))
+            M = np.eye(4)
+            if j.kind == "prismatic":
+                M[:3, 3] = j.axis * q[i]
+            else:
+                M[:3, :3] = _axis_R(j.axis, q[i])
+            T = Tj @ M
+        p = T[:3, 3]
+        J = np.zeros((3, len(self.joint_names)))
+        for i, a, o, kind in frames:
+            J[:, i] = a if kind == "prismatic" else np.cross(a, p - o)
+        return T, J
+
+    # ------------------------------------------------------------------ inverse kinematics
+    def ik_finger(
+        self,
+        finger: str,
+        p_palm: ArrayLike,
+        n_palm: ArrayLike,
+        q_init: ArrayLike | None = None,
+        *,
+        t: float | None = None,
+        tol: float = 1e-8,
+        reach_tol: float = 1e-4,
+        max_iter: int = 200,
+        damping: float = 1e-3,
+        null_gain: float = 0.05,
+    ) -> FingerIK:
+        """Solve ``finger``'s joints so its tip surface touches ``p_palm`` (3,) [m], palm frame, with
+        the tip's outward normal at the contact equal to ``-n_palm`` (``n_palm``: the object's
+        outward unit normal at the contact).
+
+        Warm-starts from ``q_init`` (J,) (default: the preferred posture); other fingers' joints
+        are returned unchanged. Stops when the tip-centre error is below ``tol`` [m]. Raises
+        :class:`KinematicsError` naming the finger and ``t`` [s] when the residual stays above
+        ``reach_tol`` [m] (the contact is out of reach within the joint limits).
+        """
+        ch = self._chain(finger)
+        p = np.asarray(p_palm, dtype=float).reshape(3)
+        n = np.asarray(n_palm, dtype=float).reshape(3)
+        nn = np.linalg.norm(n)
+        if not (np.all(np.isfinite(p)) and np.isfinite(nn) and nn > 0):
+            raise KinematicsError(
+                f"finger {finger!r}: contact must be a finite point and a non-zero normal, "
+                f"got p={p.tolist()}, n={n.tolist()}"
+            )
+        n = n / nn
+        tip = self.tips[finger]
+        q = self.preferred.copy() if q_init is None else self.q_vector(q_init).copy()
+        free = np.array(ch.free, dtype=int)
+        # Coupled followers in this chain: their Jacobian columns add to their leader's.
+        follow = [
+            (self._jidx[fo], self._jidx[le], r)
+            for fo, (le, r) in self.couplings.items()
+            if self._jidx[fo] in ch.q_index
+        ]
+        lo, hi = self.lower[free], self.upper[free]
+        q[free] = np.clip(q[free], lo, hi)
+        for fo, le, r in follow:
+            q[fo] = r * q[le]
+        pref = self.preferred[free]
+        sphere = tip.shape == "sphere"
+        r_sphere = float(tip.radii[0])
+        err = np.inf
+        it = 0
+        T = np.eye(4)
+        lam2 = damping**2
+        for it in range(1, max_iter + 1):  # noqa: B007
+            T, Jfull = self._fk_jac(ch, q)
+            if sphere:
+                target = p + r_sphere * n
+            else:
+                R = T[:3, :3]
+                target = p - R @ tip.point_with_normal((R.T @ -n)[None])[0]
+            e = target - T[:3, 3]
+            err = float(np.linalg.norm(e))
+            if err < tol:
+                break
+            for fo, le, r in follow:
+                Jfull[:, le] += r * Jfull[:, fo]
+            J = Jfull[:, free]
+            active = np.ones(len(free), dtype=bool)
+            dq = np.zeros(len(free))
+            e_eff = e.copy()
+            # Levenberg-Marquardt damping scaled to the error: fast near the solution.
+            lam = lam2 * min(1.0, err / 1e-3)
+            for _ in range(len(free) + 1):
+                Ja = J[:, active]
+                A = Ja @ Ja.T + lam * np.eye(3)
+                step = Ja.T @ np.linalg.solve(A, e_eff)
+                # Null-space pull towards the preferred posture (redundant fingers only).
+                if null_gain > 0 and Ja.shape[1] > 3:
+                    Jp = Ja.T @ np.linalg.solve(A, Ja)
+                    step += (np.eye(Ja.shape[1]) - Jp) @ (null_gain * (pref[active] - q[free][active]))
+                dq[:] = 0.0
+                dq[active] = step
+                qn = q[free] + dq
+                viol = active & ((qn < lo - 1e-12) | (qn > hi + 1e-12))
+                if not viol.any():
+                    break
+                # Fix the violating joints at their limit and solve again for the rest.
+                clamp = np.clip(qn, lo, hi)
+                fixed_step = clamp - q[free]
+                e_eff = e_eff - J[:, viol] @ fixed_step[viol]
+                dq[viol] = fixed_step[viol]
+                active &= ~viol
+                if not active.any():
+                    break
+            q[free] = np.clip(q[free] + dq, lo, hi)
+            for fo, le, r in follow:
+                q[fo] = r * q[le]
+        if err > reach_tol:
+            when = "" if t is None else f" at t={t:.3f} s"
+            raise KinematicsError(
+                f"finger {finger!r} cannot reach its contact{when}: the tip surface stays "
+                f"{err * 1000:.2f} mm away within the joint limits (contact at "
+                f"{np.round(p, 4).tolist()} m in the palm frame)"
+            )
+        T = self.fk_finger(finger, q)
+        p_sensor = T[:3, :3].T @ (p - T[:3, 3])
+        return FingerIK(finger, q, err, it, p_sensor, T)
+
+    def contact_residual(self, finger: str, q: ArrayLike, p_palm: ArrayLike, n_palm: ArrayLike) -> float:
+        """Distance [m] between where ``finger``'s tip centre is at ``q`` and where it must be for
+        its surface to touch ``p_palm`` with normal ``-n_palm`` (what :meth:`ik_finger` reduces)."""
+        T = self.fk_finger(finger, q)
+        n = np.asarray(n_palm, dtype=float)
+        n = n / np.linalg.norm(n)
+        R = T[:3, :3]
+        p_tip = self.tips[finger].point_with_normal((R.T @ -n)[None])[0]
+        return float(np.linalg.norm(T[:3, 3] + R @ p_tip - np.asarray(p_palm, dtype=float)))
+
+    # ------------------------------------------------------------------ geometry
+    def link_meshes(
+        self, q: Mapping[str, float] | ArrayLike | None = None, *, tip_surfaces: bool = True
+    ) -> list[tuple[str, trimesh.Trimesh, Array]]:
+        """``[(link, mesh in the link frame, T_palm_link (4, 4)), ...]`` for every link with geometry.
+
+        Meshes are the URDF's visual geometry (primitives, or mesh files relative to the URDF),
+        coloured by their material (``mesh.visual.face_colors``). With ``tip_surfaces`` the tip links
+        show the :class:`TipSurface` the simulation uses instead of their URDF geometry.
+        Mesh objects are cached: treat them as read-only.
+        """
+        Ts = self.link_transforms(q)
+        out = []
+        for link in self.link_names:
+            m = self._link_mesh(link, tip_surfaces)
+            if m is not None:
+                out.append((link, m, Ts[link]))
+        return out
+
+    def _link_mesh(self, link: str, tip_surfaces: bool) -> trimesh.Trimesh | None:
+        cache = self.__dict__.setdefault("_mesh_cache", {})
+        key = (link, tip_surfaces)
+        if key in cache:
+            return cache[key]
+        import trimesh
+
+        parts = []
+        tip_of = {v: k for k, v in self.fingertips.items()}
+        if tip_surfaces and link in tip_of:
+            m = self.tips[tip_of[link]].to_trimesh()
+            rgba = next((v.rgba for v in self._visuals.get(link, []) if v.rgba), None)
+            m.visual.face_colors = _rgba255(rgba or (0.85, 0.55, 0.2, 1.0))
+            parts.append(m)
+        else:
+            for v in self._visuals.get(link, []):
+                if v.kind == "box":
+                    m = trimesh.creation.box(extents=v.params["extents"])
+                elif v.kind == "cylinder":
+                    m = trimesh.creation.cylinder(
+                        radius=v.params["radius"], height=v.params["height"], sections=24
+                    )
+                elif v.kind == "sphere":
+                    m = trimesh.creation.icosphere(subdivisions=2, radius=v.params["radius"])
+                else:
+                    m = trimesh.load(v.params["path"], force="mesh")
+                    m.apply_scale(v.params["scale"])
+                m.apply_transform(v.T_link_visual)
+                m.visual.face_colors = _rgba255(v.rgba or (0.6, 0.6, 0.6, 1.0))
+                parts.append(m)
+        mesh = None
+        if parts:
+            mesh = parts[0] if len(parts) == 1 else trimesh.util.concatenate(parts)
+        cache[key] = mesh
+        return mesh
+
+    def __repr__(self) -> str:
+        return (
+            f"Hand({self.name!r}, fingers={self.fingers}, joints={len(self.joint_names)}, "
+            f"source={str(self.source) if self.source else None!r})"
+        )
+
+
+def _rgba255(rgba: Sequence[float]) -> NDArray[np.uint8]:
+    return np.clip(np.round(np.asarray(rgba, dtype=float) * 255), 0, 255).astype(np.uint8)

@@ -1,0 +1,531 @@
+"""Live input during experiments: camera frames and a tactile contact stream on localhost.
+
+A lab's robot bridge sends fingertip contacts (and optionally joint angles) as JSON lines to
+a UDP or TCP port the workbench listens on; frames come from ``cv2.VideoCapture`` (a device
+index or a URL) through :class:`workbench.vision.LiveCamera`. :class:`LiveSession` runs one
+:class:`workbench.tactile.Tracker` per estimator on every contact message and the ArUco
+estimator on every frame, as the data arrives, and keeps the latest state and a short
+history for the viewer (``workbench view SCENE.toml --live ...``).
+
+The message format is documented in ``docs/live-stream.md``; in short, one JSON object per
+line (UTF-8; one or more lines per UDP datagram, a stream of lines over TCP)::
+
+    {"type": "contacts", "t": 12.34,
+     "contacts": [{"finger": "ff", "p": [0.01, -0.03, 0.12],
+                   "n": [0, 1, 0], "f": [0, -1.2, 0], "s": [0.0, 0.004, 0.01]}]}
+    {"type": "joints", "t": 12.34, "q": {"ffj3": 0.1, "ffj2": 0.8}}
+
+``p`` is the palm-frame contact [m] (Eq 17); ``n`` (unit normal), ``f`` (force [N], palm
+frame) and ``s`` (contact on the fingertip sensor, sensor frame [m]) are optional. A line that
+does not follow the format is rejected (counted, and the latest error kept with the line's
+text), never guessed at.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+from urllib.parse import urlparse
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .episode import CameraSpec, MarkerSpec, TactileSample
+from .errors import WorkbenchError
+
+Array = NDArray[np.float64]
+
+#: Largest UDP datagram accepted [bytes].
+MAX_DATAGRAM = 65507
+
+
+class StreamError(WorkbenchError):
+    """A live-stream message (or address) that does not follow docs/live-stream.md."""
+
+
+# --------------------------------------------------------------------------- addresses
+
+
+@dataclass(frozen=True)
+class StreamAddress:
+    """Where the contact stream is received: ``udp://HOST:PORT`` or ``tcp://HOST:PORT``."""
+
+    scheme: str
+    host: str
+    port: int
+
+    @classmethod
+    def parse(cls, text: str) -> StreamAddress:
+        u = urlparse(text)
+        if u.scheme not in ("udp", "tcp") or not u.hostname or u.port is None:
+            raise StreamError(
+                f"contact stream address must look like udp://127.0.0.1:9870 or "
+                f"tcp://127.0.0.1:9870, got {text!r}"
+            )
+        return cls(u.scheme, u.hostname, int(u.port))
+
+    def __str__(self) -> str:
+        return f"{self.scheme}://{self.host}:{self.port}"
+
+
+# --------------------------------------------------------------------------- messages
+
+
+def _vec3(v: Any, where: str) -> Array:
+    a = np.asarray(v, dtype=float) if isinstance(v, list | tuple) else None
+    if a is None or a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise StreamError(f"{where} must be a list of 3 finite numbers, got {v!r}")
+    return a
+
+
+@dataclass(frozen=True)
+class JointsMessage:
+    """Joint angles [rad] at time ``t`` [s] (sender's clock)."""
+
+    t: float
+    q: dict[str, float]
+
+
+def parse_message(line: str | bytes) -> TactileSample | JointsMessage:
+    """One line of the stream -> a :class:`TactileSample` or a :class:`JointsMessage`.
+
+    Raises StreamError saying what was expected and what arrived.
+    """
+    if isinstance(line, bytes):
+        try:
+            line = line.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise StreamError(f"message is not UTF-8: {e}") from None
+    try:
+        msg = json.loads(line)
+    except json.JSONDecodeError as e:
+        raise StreamError(f"message is not JSON ({e.msg} at column {e.colno}): {line[:80]!r}") from None
+    if not isinstance(msg, dict):
+        raise StreamError(f"message must be a JSON object, got {type(msg).__name__}")
+    kind = msg.get("type")
+    t = msg.get("t")
+    if not isinstance(t, int | float) or isinstance(t, bool) or not np.isfinite(t):
+        raise StreamError(f"message {kind!r} needs a finite number 't' [s], got {t!r}")
+    if kind == "joints":
+        q = msg.get("q")
+        if not isinstance(q, dict) or not all(
+            isinstance(k, str) and isinstance(v, int | float) and np.isfinite(v) for k, v in q.items()
+        ):
+            raise StreamError(f"joints message at t={t} needs 'q': {{name: angle [rad]}}, got {q!r}")
+        return JointsMessage(float(t), {k: float(v) for k, v in q.items()})
+    if kind != "contacts":
+        raise StreamError(f"message type must be 'contacts' or 'joints', got {kind!r}")
+    unknown = set(msg) - {"type", "t", "contacts"}
+    if unknown:
+        raise StreamError(f"contacts message at t={t} has unknown keys {sorted(unknown)}")
+    contacts = msg.get("contacts")
+    if not isinstance(contacts, list):
+        raise StreamError(f"contacts message at t={t} needs a list 'contacts', got {contacts!r}")
+    fingers, ps, ns, fs, ss = [], [], [], [], []
+    for i, c in enumerate(contacts):
+        where = f"contacts[{i}] at t={t}"
+        if not isinstance(c, dict) or not isinstance(c.get("finger"), str):
+            raise StreamError(f"{where} must be an object with a string 'finger', got {c!r}")
+        bad = set(c) - {"finger", "p", "n", "f", "s"}
+        if bad:
+            raise StreamError(f"{where} has unknown keys {sorted(bad)} (known: finger,p,n,f,s)")
+        fingers.append(c["finger"])
+        ps.append(_vec3(c.get("p"), f"contacts[{i}].p at t={t}"))
+        for key, out in (("n", ns), ("f", fs), ("s", ss)):
+            out.append(_vec3(c[key], f"contacts[{i}].{key} at t={t}") if key in c else None)
+
+    def column(vals: list[Array | None], key: str) -> Array | None:
+        given = [v is not None for v in vals]
+        if not any(given):
+            return None
+        if not all(given):
+            raise StreamError(f"contacts message at t={t}: give '{key}' for every contact or none")
+        return np.stack(vals)  # type: ignore[arg-type]
+
+    try:
+        return TactileSample(
+            t=float(t),
+            fingers=tuple(fingers),
+            ps_palm=np.stack(ps) if ps else np.zeros((0, 3)),
+            ps_sensor=column(ss, "s"),
+            normals_palm=column(ns, "n"),
+            forces_palm=column(fs, "f"),
+        )
+    except ValueError as e:
+        raise StreamError(f"contacts message at t={t}: {e}") from None
+
+
+def format_contacts(sample: TactileSample) -> str:
+    """The JSON line for a :class:`TactileSample` (what a bridge sends), with a newline."""
+    contacts = []
+    for i, finger in enumerate(sample.fingers):
+        c: dict[str, Any] = {"finger": finger, "p": sample.ps_palm[i].tolist()}
+        if sample.normals_palm is not None:
+            c["n"] = sample.normals_palm[i].tolist()
+        if sample.forces_palm is not None:
+            c["f"] = sample.forces_palm[i].tolist()
+        if sample.ps_sensor is not None:
+            c["s"] = sample.ps_sensor[i].tolist()
+        contacts.append(c)
+    return json.dumps({"type": "contacts", "t": sample.t, "contacts": contacts}) + "\n"
+
+
+def format_joints(t: float, q: dict[str, float]) -> str:
+    """The JSON line for joint angles [rad] at ``t`` [s], with a newline."""
+    return json.dumps({"type": "joints", "t": float(t), "q": {k: float(v) for k, v in q.items()}}) + "\n"
+
+
+class StreamSender:
+    """Sends JSON lines to a live viewer (for a bridge, a test or a replayed session)."""
+
+    def __init__(self, address: str | StreamAddress) -> None:
+        self.address = address if isinstance(address, StreamAddress) else StreamAddress.parse(address)
+        a = self.address
+        if a.scheme == "udp":
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        else:
+            self._sock = socket.create_connection((a.host, a.port), timeout=5.0)
+
+    def send_line(self, line: str) -> None:
+        data = line.encode("utf-8")
+        if self.address.scheme == "udp":
+            self._sock.sendto(data, (self.address.host, self.address.port))
+        else:
+            self._sock.sendall(data)
+
+    def send(self, sample: TactileSample) -> None:
+        self.send_line(format_contacts(sample))
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self) -> StreamSender:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- receiving
+
+
+class ContactReceiver:
+    """Listens on a UDP or TCP address and calls ``on_line(bytes)`` for every line received.
+
+    UDP: every datagram holds one or more lines. TCP: any number of clients, each a stream of
+    lines. One background thread (plus one per TCP client). ``port=0`` binds a free port
+    (see :attr:`address` for the one bound).
+    """
+
+    def __init__(self, address: str | StreamAddress, on_line: Callable[[bytes], None]) -> None:
+        a = address if isinstance(address, StreamAddress) else StreamAddress.parse(address)
+        self.on_line = on_line
+        self._stop = threading.Event()
+        kind = socket.SOCK_DGRAM if a.scheme == "udp" else socket.SOCK_STREAM
+        self._sock = socket.socket(socket.AF_INET, kind)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self._sock.bind((a.host, a.port))
+        except OSError as e:
+            self._sock.close()
+            raise StreamError(f"cannot listen on {a}: {e.strerror}") from None
+        self._sock.settimeout(0.2)
+        if a.scheme == "tcp":
+            self._sock.listen()
+        self.address = StreamAddress(a.scheme, a.host, self._sock.getsockname()[1])
+        target = self._udp if a.scheme == "udp" else self._tcp
+        self._thread = threading.Thread(target=target, name="contact-stream", daemon=True)
+        self._thread.start()
+
+    def _emit(self, data: bytes) -> None:
+        for line in data.splitlines():
+            if line.strip():
+                self.on_line(line)
+
+    def _udp(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self._sock.recv(MAX_DATAGRAM)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            self._emit(data)
+
+    def _tcp(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            threading.Thread(target=self._tcp_client, args=(conn,), daemon=True).start()
+
+    def _tcp_client(self, conn: socket.socket) -> None:
+        conn.settimeout(0.2)
+        buf = b""
+        with conn:
+            while not self._stop.is_set():
+                try:
+                    data = conn.recv(65536)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    return
+                if not data:
+                    break
+                buf += data
+                *lines, buf = buf.split(b"\n")
+                for line in lines:
+                    if line.strip():
+                        self.on_line(line)
+        if buf.strip():
+            self.on_line(buf)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._sock.close()
+        self._thread.join(timeout=2.0)
+
+
+# --------------------------------------------------------------------------- the session
+
+
+@dataclass
+class SourceState:
+    """Latest estimate of one source, and its recent history (arrival time, values)."""
+
+    T_palm_object: Array | None = None
+    status: str = "none"
+    fitting_error_m: float = float("nan")
+    correction: float = float("nan")
+    latency_s: float = float("nan")
+    ps_object: Array | None = None
+    fingers: tuple[str, ...] = ()
+    reason: str = ""
+    updates: int = 0
+    history: deque = field(default_factory=lambda: deque(maxlen=4000))
+
+
+class LiveSession:
+    """Runs the estimators on live data as it arrives; the viewer reads :meth:`state`.
+
+    Args:
+        surface: the object model; T_palm_object_initial: (4, 4) its pose at the start (A5).
+        estimators: tracker estimators run on every contact message (``tactile_<name>``).
+        mode: tracker mode (``anchored`` | ``reproject``).
+        camera, marker: for vision on the camera frames (both needed for vision).
+        contacts: the address to listen on (``udp://127.0.0.1:PORT``), or None.
+        camera_device: a ``cv2.VideoCapture`` device index or URL, or None.
+        frame_source: instead of a device, any iterable of ``(t, rgb)`` (tests, a video).
+        frame_width: width [px] frames are shrunk to for the viewer.
+    """
+
+    def __init__(
+        self,
+        surface: Any,
+        T_palm_object_initial: Array,
+        *,
+        estimators: Sequence[str] = ("paper", "rigid"),
+        mode: str = "anchored",
+        camera: CameraSpec | None = None,
+        marker: MarkerSpec | None = None,
+        contacts: str | StreamAddress | None = None,
+        camera_device: int | str | None = None,
+        frame_source: Iterable[tuple[float, NDArray[np.uint8]]] | None = None,
+        frame_width: int = 320,
+    ) -> None:
+        from .tactile import Tracker
+
+        self.surface = surface
+        self.T_palm_object_initial = np.asarray(T_palm_object_initial, dtype=float)
+        self.camera = camera
+        self.marker = marker
+        self.frame_width = frame_width
+        self.trackers = {
+            f"tactile_{e}": Tracker(surface, self.T_palm_object_initial, estimator=e, mode=mode)  # type: ignore[arg-type]
+            for e in estimators
+        }
+        self.sources: dict[str, SourceState] = {name: SourceState() for name in self.trackers}
+        self._lock = threading.Lock()
+        self._t_start = time.monotonic()
+        self.sample: TactileSample | None = None
+        self.joints: dict[str, float] = {}
+        self.frame: NDArray[np.uint8] | None = None
+        self.frame_count = 0
+        self.frame_corners: Array | None = None
+        self.messages = 0
+        self.rejected = 0
+        self.last_error = ""
+        self._last_t: float | None = None
+        self._stop = threading.Event()
+
+        self.vision = None
+        if camera is not None and marker is not None:
+            from .vision import ArucoEstimator
+
+            self.vision = ArucoEstimator(camera, marker, prior=self.T_palm_object_initial)
+            self.sources["vision"] = SourceState()
+
+        self.receiver: ContactReceiver | None = None
+        if contacts is not None:
+            self.receiver = ContactReceiver(contacts, self.handle_line)
+        self._camera = None
+        self._camera_thread: threading.Thread | None = None
+        if frame_source is None and camera_device is not None:
+            from .vision import LiveCamera
+
+            self._camera = LiveCamera(camera_device)
+            frame_source = iter(self._camera)
+        if frame_source is not None:
+            self._camera_thread = threading.Thread(
+                target=self._frames, args=(frame_source,), name="live-camera", daemon=True
+            )
+            self._camera_thread.start()
+
+    @property
+    def contacts_address(self) -> StreamAddress | None:
+        """The address actually listened on (port resolved when 0 was asked)."""
+        return self.receiver.address if self.receiver is not None else None
+
+    def now(self) -> float:
+        """Seconds since the session started (the viewer's time axis)."""
+        return time.monotonic() - self._t_start
+
+    # ----------------------------------------------------------------- input
+    def handle_line(self, line: bytes | str) -> None:
+        """Parse and apply one stream line (what the receiver calls)."""
+        try:
+            msg = parse_message(line)
+            if isinstance(msg, TactileSample) and self._last_t is not None and msg.t <= self._last_t:
+                raise StreamError(
+                    f"contacts message time must increase: t={msg.t} after t={self._last_t}"
+                )
+        except StreamError as e:
+            with self._lock:
+                self.rejected += 1
+                self.last_error = str(e)
+            return
+        if isinstance(msg, JointsMessage):
+            with self._lock:
+                self.joints.update(msg.q)
+                self.messages += 1
+            return
+        self.apply_sample(msg)
+
+    def apply_sample(self, sample: TactileSample) -> None:
+        """Run every tracker on one tactile sample."""
+        now = self.now()
+        results = {}
+        for name, tracker in self.trackers.items():
+            try:
+                results[name] = tracker.update(sample)
+            except WorkbenchError as e:  # bad contacts: keep the prior, say why
+                with self._lock:
+                    self.last_error = f"{name} at t={sample.t}: {e}"
+                results[name] = None
+        with self._lock:
+            self._last_t = sample.t
+            self.sample = sample
+            self.messages += 1
+            for name, u in results.items():
+                s = self.sources[name]
+                if u is None:
+                    s.status = "underdetermined"
+                    continue
+                s.status = u.status
+                s.T_palm_object = u.T_palm_object if u.status == "ok" else None
+                s.latency_s = u.latency_s
+                s.ps_object = np.asarray(u.ps_object, dtype=float)
+                s.fingers = tuple(u.fingers)
+                est = u.estimate
+                s.fitting_error_m = est.fitting_error if est is not None else float("nan")
+                s.correction = est.correction if est is not None else float("nan")
+                s.updates += 1
+                s.history.append((now, s.T_palm_object, s.fitting_error_m, s.correction))
+
+    def _frames(self, source: Iterable[tuple[float, NDArray[np.uint8]]]) -> None:
+        from .viewer.frames import shrink
+
+        try:
+            for t, rgb in source:
+                if self._stop.is_set():
+                    return
+                self.apply_frame(t, rgb, shrink=lambda im: shrink(im, self.frame_width))
+        except Exception as e:  # a camera that fails must not stop touch
+            with self._lock:
+                self.last_error = f"camera: {type(e).__name__}: {e}"
+
+    def apply_frame(
+        self,
+        t: float,
+        rgb: NDArray[np.uint8],
+        *,
+        shrink: Callable[[NDArray[np.uint8]], NDArray[np.uint8]] | None = None,
+    ) -> None:
+        """Run vision on one frame taken at ``t`` [s] and keep it for the viewer."""
+        now = self.now()
+        v = self.vision.estimate(rgb, t) if self.vision is not None else None
+        small = shrink(rgb) if shrink is not None else rgb
+        with self._lock:
+            self.frame = small
+            self.frame_count += 1
+            self.frame_scale = small.shape[1] / rgb.shape[1]
+            if v is not None:
+                s = self.sources["vision"]
+                s.status = v.status
+                s.reason = "" if v.reason == "ok" else v.reason
+                s.T_palm_object = v.T_palm_object if v.status == "ok" else None
+                s.latency_s = v.latency_s
+                s.updates += 1
+                s.history.append((now, s.T_palm_object, float("nan"), float("nan")))
+                self.frame_corners = v.corners_px
+
+    # ----------------------------------------------------------------- output
+    def state(self) -> dict[str, Any]:
+        """A consistent copy of the latest state (for the viewer)."""
+        with self._lock:
+            return {
+                "now": self.now(),
+                "sample": self.sample,
+                "joints": dict(self.joints),
+                "frame": self.frame,
+                "frame_count": self.frame_count,
+                "frame_scale": getattr(self, "frame_scale", 1.0),
+                "frame_corners": self.frame_corners,
+                "messages": self.messages,
+                "rejected": self.rejected,
+                "last_error": self.last_error,
+                "sources": {
+                    name: SourceState(
+                        T_palm_object=s.T_palm_object, status=s.status,
+                        fitting_error_m=s.fitting_error_m, correction=s.correction,
+                        latency_s=s.latency_s, ps_object=s.ps_object, fingers=s.fingers,
+                        reason=s.reason, updates=s.updates,
+                    )  # fmt: skip
+                    for name, s in self.sources.items()
+                },
+            }
+
+    def histories(self, *, since: float = -np.inf) -> dict[str, list[tuple]]:
+        """Per source, ``(arrival time [s], T_palm_object | None, fit [m], eps)`` after ``since``."""
+        with self._lock:
+            return {
+                name: [h for h in s.history if h[0] > since] for name, s in self.sources.items()
+            }
+
+    def close(self) -> None:
+        self._stop.set()
+        if self.receiver is not None:
+            self.receiver.close()
+        if self._camera is not None:
+            self._camera.close()
+        if self._camera_thread is not None:
+            self._camera_thread.join(timeout=2.0)

@@ -1,0 +1,479 @@
+"""Offscreen frames of the hand and the marked object from a shoulder camera (pyrender).
+
+:class:`SceneRenderer` keeps one pyrender scene and one offscreen renderer for a whole episode:
+every frame only moves the object, the marker label and the hand links (``set_pose``), renders
+colour and depth once, and measures how much of the marker the camera sees.
+
+Camera axes: :class:`workbench.episode.CameraSpec` gives ``T_palm_camera`` in OpenCV axes
+(x right, y down, z forward); pyrender's camera looks down its -z with y up, so its node pose is
+``T_palm_camera @ diag(1, -1, -1, 1)``. OpenCV puts pixel centres at integer coordinates and
+OpenGL at +0.5, so pyrender's principal point is ``(cx + 0.5, H - cy - 0.5)`` (the image is
+flipped vertically on read-back). With these, a point projects to the same pixel through
+``K`` and through the renderer (tests check the marker corners to a fraction of a pixel).
+Distortion is not rendered: a camera with non-zero ``dist`` raises RenderError.
+
+Occlusion (the marker's *visible fraction*): the share of the black square's pixels that the
+camera sees, against the same frame without the hand.
+
+- ``"depth"``: free of extra passes. The square's pixels without the hand are the pixels of its
+  projected outline (for a convex object nothing but the hand can hide a label stuck on its
+  outside: the object lies behind the label's plane); a pixel is visible when the rendered depth
+  equals the depth of the label's plane along that pixel's ray (within ``depth_tol``).
+- ``"segmentation"``: two segmentation passes (with and without the hand nodes), exact for
+  any geometry (a non-convex mesh can hide its own label); about 2 x 6 ms more per frame.
+- ``"auto"`` (default): segmentation for mesh objects, depth for primitives.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..episode import CameraSpec, Episode, MarkerSpec
+from ..errors import RenderError
+from ..geometry import inv_T
+from ..markers import dictionary_bits, marker_corners_marker, marker_image
+from ._gl import import_pyrender
+
+if TYPE_CHECKING:
+    import trimesh
+
+    from ..tactile.surfaces import Surface
+
+Array = NDArray[np.float64]
+
+__all__ = ["RenderedFrame", "RenderedFrameSource", "SceneRenderer", "project_points"]
+
+_GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+OcclusionMode = Literal["auto", "depth", "segmentation"]
+
+
+def project_points(K: Array, ps_camera: Array) -> Array:
+    """Pinhole projection of camera-frame points (N, 3) [m] (OpenCV axes) to pixels (N, 2)."""
+    ps = np.asarray(ps_camera, dtype=float)
+    uvw = ps @ np.asarray(K, dtype=float).T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    """One rendered camera frame.
+
+    ``rgb`` (H, W, 3) uint8 (noise and blur applied); ``depth`` (H, W) float32 [m] z-depth
+    (0 where nothing was drawn) when kept; ``corners_px`` (4, 2) the marker square's true corners
+    projected with K, ArUco order (NaN when behind the camera); ``marker_pixels`` the square's
+    pixel count without the hand, ``visible_pixels`` with it; ``visible_fraction`` their ratio
+    (0 when the marker faces away or is out of view, NaN without a marker);
+    ``T_camera_marker`` (4, 4) the true marker pose (OpenCV camera axes).
+    """
+
+    rgb: NDArray[np.uint8]
+    visible_fraction: float
+    marker_pixels: int
+    visible_pixels: int
+    corners_px: Array
+    T_camera_marker: Array | None
+    depth: NDArray[np.float32] | None = None
+
+
+# pyrender's EGL platform terminates the (process-wide) EGL display when a renderer is deleted,
+# which breaks every other live context. Renderers are therefore pooled per viewport size and
+# never deleted: a closed SceneRenderer hands its renderer back for the next one.
+_POOL: dict[tuple[int, int], list[Any]] = {}
+
+
+def _acquire_renderer(pyrender: Any, width: int, height: int) -> Any:
+    free = _POOL.setdefault((width, height), [])
+    if free:
+        return free.pop()
+    try:
+        return pyrender.OffscreenRenderer(width, height)
+    except Exception as e:
+        raise RenderError(
+            f"could not create a {width}x{height} offscreen GL context: {type(e).__name__}: {e}"
+        ) from e
+
+
+def _release_renderer(renderer: Any) -> None:
+    key = (int(renderer.viewport_width), int(renderer.viewport_height))
+    _POOL.setdefault(key, []).append(renderer)
+
+
+def _material(pyrender: Any, rgba: Sequence[float]) -> Any:
+    return pyrender.MetallicRoughnessMaterial(
+        baseColorFactor=list(rgba), metallicFactor=0.0, roughnessFactor=0.8
+    )
+
+
+class SceneRenderer:
+    """Renders the object (with its marker label) and, optionally, hand links.
+
+    ``camera``: intrinsics and T_palm_camera (OpenCV axes; no distortion).
+    ``surface``: the object (``to_trimesh()``); ``marker``: the marker and its ``T_object_marker``
+    (None: a plain object); ``hand_links``: ``[(link, mesh in the link frame), ...]`` for the hand
+    (e.g. from ``workbench.hand.Hand.link_meshes``), posed per frame by name.
+    ``noise_std`` [grey levels] Gaussian sensor noise per pixel and channel, ``blur_sigma`` [px]
+    Gaussian blur (optics/motion), both applied to the colour image; ``seed`` makes the noise
+    repeatable. ``margin_modules``: the label's white quiet zone in marker modules.
+    ``keep_depth``: return the depth image in each frame.
+    """
+
+    def __init__(
+        self,
+        camera: CameraSpec,
+        surface: Surface,
+        marker: MarkerSpec | None = None,
+        *,
+        hand_links: Sequence[tuple[str, trimesh.Trimesh]] = (),
+        noise_std: float = 0.0,
+        blur_sigma: float = 0.0,
+        seed: int | None = 0,
+        occlusion: OcclusionMode = "auto",
+        margin_modules: float = 1.0,
+        object_rgba: Sequence[float] = (0.82, 0.80, 0.74, 1.0),
+        background_rgb: Sequence[float] = (0.35, 0.37, 0.40),
+        depth_tol: float = 1.5e-3,
+        keep_depth: bool = False,
+        znear: float = 0.02,
+        zfar: float = 5.0,
+    ) -> None:
+        if np.any(np.abs(camera.dist) > 0):
+            raise RenderError(
+                "the renderer draws an ideal pinhole image: expected camera dist all zero, "
+                f"got {camera.dist.tolist()}"
+            )
+        if noise_std < 0 or blur_sigma < 0:
+            raise ValueError(
+                f"noise_std and blur_sigma must be >= 0, got {noise_std}, {blur_sigma}"
+            )
+        if occlusion not in ("auto", "depth", "segmentation"):
+            raise ValueError(f"occlusion must be auto, depth or segmentation, got {occlusion!r}")
+        if occlusion == "auto":
+            occlusion = "segmentation" if getattr(surface, "kind", "") == "mesh" else "depth"
+        self.occlusion: str = occlusion
+        self.camera = camera
+        self.marker = marker
+        self.noise_std = float(noise_std)
+        self.blur_sigma = float(blur_sigma)
+        self.depth_tol = float(depth_tol)
+        self.keep_depth = keep_depth
+        self._rng = np.random.default_rng(seed)
+        pyrender = import_pyrender()
+        self._pyrender = pyrender
+        W, H = camera.width, camera.height
+        K = camera.K
+        self._renderer = _acquire_renderer(pyrender, W, H)
+        self._scene = pyrender.Scene(
+            ambient_light=[0.45, 0.45, 0.45], bg_color=[*background_rgb, 1.0]
+        )
+        cam = pyrender.IntrinsicsCamera(
+            fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=H - K[1, 2] - 0.5, znear=znear, zfar=zfar
+        )
+        T_palm_camgl = camera.T_palm_camera @ _GL_FROM_CV
+        self._scene.add(cam, pose=T_palm_camgl)
+        # A key light at the camera and a fill light from above-left.
+        self._scene.add(pyrender.DirectionalLight(intensity=2.5), pose=T_palm_camgl)
+        # Object
+        obj_mesh = surface.to_trimesh()
+        self._object_node = self._scene.add(
+            pyrender.Mesh.from_trimesh(obj_mesh, material=_material(pyrender, object_rgba)),
+            pose=np.eye(4),
+        )
+        # Marker label: a textured quad with the white quiet zone around the black square.
+        self._marker_node = None
+        self._corners_marker = None
+        if marker is not None:
+            bits = dictionary_bits(marker.dictionary)
+            module = marker.size / (bits + 2)
+            half = 0.5 * marker.size + margin_modules * module
+            img = marker_image(
+                marker.dictionary, marker.id, module_px=16, margin_modules=margin_modules
+            )
+            tex = pyrender.Texture(
+                source=np.ascontiguousarray(np.dstack([img] * 3)),
+                source_channels="RGB",
+                sampler=pyrender.Sampler(
+                    magFilter=9728, minFilter=9987
+                ),  # NEAREST, LINEAR_MIPMAP_LINEAR
+            )
+            mat = pyrender.MetallicRoughnessMaterial(
+                baseColorTexture=tex, metallicFactor=0.0, roughnessFactor=1.0
+            )
+            quad = np.array(
+                [[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]]
+            )
+            prim = pyrender.Primitive(
+                positions=quad,
+                normals=np.tile([0.0, 0.0, 1.0], (4, 1)),
+                texcoord_0=np.array([[0.0, 1.0], [1.0, 1.0], [1.0, 0.0], [0.0, 0.0]]),
+                indices=np.array([[0, 3, 2], [0, 2, 1]]),
+                material=mat,
+            )
+            self._marker_node = self._scene.add(pyrender.Mesh([prim]), pose=marker.T_object_marker)
+            self._corners_marker = marker_corners_marker(marker.size)
+        # Hand links
+        self._link_nodes: dict[str, Any] = {}
+        for name, mesh in hand_links:
+            self._link_nodes[name] = self._scene.add(
+                pyrender.Mesh.from_trimesh(mesh, smooth=False), pose=np.eye(4), name=name
+            )
+        self._seg_with = None
+        self._seg_without = None
+        if self._marker_node is not None:
+            self._seg_with = {self._object_node: (0, 0, 255), self._marker_node: (255, 0, 0)}
+            self._seg_with.update({n: (0, 255, 0) for n in self._link_nodes.values()})
+            self._seg_without = {self._object_node: (0, 0, 255), self._marker_node: (255, 0, 0)}
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        r = getattr(self, "_renderer", None)
+        if r is not None:
+            self._renderer = None
+            _release_renderer(r)
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def __enter__(self) -> SceneRenderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ rendering
+    def render(
+        self,
+        T_palm_object: Array,
+        *,
+        link_poses: Mapping[str, Array] | None = None,
+        show_hand: bool = True,
+        noise_seed: int | Sequence[int] | None = None,
+    ) -> RenderedFrame:
+        """Render one frame with the object at ``T_palm_object`` (4, 4) and the hand links at
+        ``link_poses`` ({link: T_palm_link}); links not given keep their last pose.
+        ``show_hand=False`` draws the object alone. ``noise_seed`` draws this frame's sensor
+        noise from its own generator (repeatable frame by frame), else from the renderer's."""
+        if self._renderer is None:
+            raise RenderError("the renderer was closed")
+        pr = self._pyrender
+        scene = self._scene
+        T_po = np.asarray(T_palm_object, dtype=float)
+        scene.set_pose(self._object_node, T_po)
+        T_camera_marker = None
+        if self._marker_node is not None:
+            T_palm_marker = T_po @ self.marker.T_object_marker  # type: ignore[union-attr]
+            scene.set_pose(self._marker_node, T_palm_marker)
+            T_camera_marker = inv_T(self.camera.T_palm_camera) @ T_palm_marker
+        if link_poses:
+            for name, T in link_poses.items():
+                node = self._link_nodes.get(name)
+                if node is not None:
+                    scene.set_pose(node, T)
+        for node in self._link_nodes.values():
+            node.mesh.is_visible = show_hand
+        color, depth = self._renderer.render(scene, flags=pr.RenderFlags.NONE)
+        corners_px = np.full((4, 2), np.nan)
+        marker_px = visible_px = 0
+        fraction = float("nan")
+        if T_camera_marker is not None:
+            corners_px, marker_px, visible_px = self._marker_visibility(
+                T_camera_marker, depth, show_hand
+            )
+            fraction = visible_px / marker_px if marker_px > 0 else 0.0
+        rng = self._rng if noise_seed is None else np.random.default_rng(noise_seed)
+        rgb = self._sensor(color, rng)
+        return RenderedFrame(
+            rgb=rgb,
+            visible_fraction=float(fraction),
+            marker_pixels=int(marker_px),
+            visible_pixels=int(visible_px),
+            corners_px=corners_px,
+            T_camera_marker=T_camera_marker,
+            depth=depth if self.keep_depth else None,
+        )
+
+    def _sensor(self, color: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
+        if self.blur_sigma == 0 and self.noise_std == 0:
+            return np.array(color)  # pyrender returns a flipped read-only view
+        import cv2
+
+        img: Any = np.ascontiguousarray(color)
+        if self.blur_sigma > 0:
+            img = cv2.GaussianBlur(img, (0, 0), self.blur_sigma)
+        if self.noise_std > 0:
+            noise = rng.standard_normal(img.shape, dtype=np.float32)
+            noise *= self.noise_std
+            noise += img
+            img = np.clip(noise, 0, 255, out=noise).astype(np.uint8)
+        return img
+
+    def _marker_visibility(
+        self, T_camera_marker: Array, depth: NDArray[np.float32], show_hand: bool
+    ) -> tuple[Array, int, int]:
+        """Projected corners (4, 2), the square's pixels without the hand and visible ones."""
+        import cv2
+
+        K = self.camera.K
+        W, H = self.camera.width, self.camera.height
+        assert self._corners_marker is not None
+        ps = self._corners_marker @ T_camera_marker[:3, :3].T + T_camera_marker[:3, 3]
+        if np.any(ps[:, 2] <= 1e-6):
+            return np.full((4, 2), np.nan), 0, 0
+        corners = project_points(K, ps)
+        n = T_camera_marker[:3, 2]
+        c = T_camera_marker[:3, 3]
+        if n @ c >= 0:  # the label faces away from the camera
+            return corners, 0, 0
+        x0 = int(max(np.floor(corners[:, 0].min()), 0))
+        x1 = int(min(np.ceil(corners[:, 0].max()) + 1, W))
+        y0 = int(max(np.floor(corners[:, 1].min()), 0))
+        y1 = int(min(np.ceil(corners[:, 1].max()) + 1, H))
+        if x1 <= x0 or y1 <= y0:
+            return corners, 0, 0
+        mask = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
+        shift = 4
+        pts = np.round((corners - [x0, y0]) * (1 << shift)).astype(np.int32)
+        cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_8, shift=shift)
+        inside = mask.astype(bool)
+        if self.occlusion == "segmentation":
+            pr = self._pyrender
+            seg_with = self._seg_with if show_hand else self._seg_without
+            flags = pr.RenderFlags.SEG
+            seg_a, _ = self._renderer.render(self._scene, flags=flags, seg_node_map=seg_with)
+            seg_b, _ = self._renderer.render(
+                self._scene, flags=flags, seg_node_map=self._seg_without
+            )
+            red_a = seg_a[y0:y1, x0:x1, 0] == 255
+            red_b = seg_b[y0:y1, x0:x1, 0] == 255
+            total = int(np.count_nonzero(inside & red_b))
+            return corners, total, int(np.count_nonzero(inside & red_a & red_b))
+        total = int(np.count_nonzero(inside))
+        if total == 0:
+            return corners, 0, 0
+        # Depth of the label plane n.X = n.c along each pixel's ray r = K^-1 [u, v, 1].
+        us = (np.arange(x0, x1) - K[0, 2]) / K[0, 0]
+        vs = (np.arange(y0, y1) - K[1, 2]) / K[1, 1]
+        denom = n[0] * us[None, :] + n[1] * vs[:, None] + n[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z_plane = (n @ c) / denom
+        d = depth[y0:y1, x0:x1]
+        visible = inside & (np.abs(d - z_plane) < self.depth_tol) & (d > 0)
+        return corners, total, int(np.count_nonzero(visible))
+
+
+class RenderedFrameSource:
+    """A :class:`workbench.episode.FrameSource` that renders an episode's camera frames.
+
+    Frame ``i`` is taken at ``times[i]`` (``0, 1/fps, ...`` up to the episode's duration) with
+    the object at its ground-truth pose and the hand at its joint angles then. The
+    occlusion of every rendered frame is kept: ``visible_fraction[i]`` (NaN until rendered) and
+    ``corners_px[i]`` (4, 2). ``renderer_options`` go to :class:`SceneRenderer`; by default
+    the episode's ``meta["camera_noise_std"]`` / ``meta["camera_blur_sigma"]`` when present.
+    Frame ``i``'s noise is drawn from ``seed`` and ``i`` alone, so rendering it again (e.g. to
+    save it after a run) gives the same image.
+    Needs ``episode.camera``, ``episode.marker`` and ground truth; the hand is drawn when the
+    episode has ``hand_urdf`` and ``joints`` (or a ``hand`` is passed).
+    """
+
+    def __init__(
+        self,
+        episode: Episode,
+        *,
+        hand: Any = None,
+        times: Array | None = None,
+        **renderer_options: Any,
+    ) -> None:
+        if episode.camera is None:
+            raise RenderError(f"episode {episode.name!r} has no camera to render from")
+        if episode.gt_t is None:
+            raise RenderError(f"episode {episode.name!r} has no ground truth to render")
+        self.episode = episode
+        cam = episode.camera
+        if times is None:
+            meta_times = episode.meta.get("camera_times")
+            if meta_times is not None:
+                times = np.asarray(meta_times, dtype=float)
+            else:
+                n = int(np.floor(episode.duration * cam.fps + 1e-9)) + 1
+                times = np.arange(n) / cam.fps
+        self.times = np.asarray(times, dtype=float)
+        if hand is None and episode.hand_urdf is not None and episode.joints is not None:
+            hand = episode.meta.get("hand")
+            if hand is None:
+                from ..hand import Hand
+
+                hand = Hand.from_urdf(episode.hand_urdf)
+        self.hand = hand if episode.joints is not None else None
+        opts: dict[str, Any] = {
+            "noise_std": float(episode.meta.get("camera_noise_std", 0.0)),
+            "blur_sigma": float(episode.meta.get("camera_blur_sigma", 0.0)),
+        }
+        opts.update(renderer_options)
+        seed = opts.pop("seed", episode.meta.get("seed", 0))
+        self._seed = int(seed) if seed is not None else 0
+        self._options = opts
+        self._renderer: SceneRenderer | None = None
+        self.visible_fraction = np.full(len(self.times), np.nan)
+        self.marker_pixels = np.zeros(len(self.times), dtype=int)
+        self.corners_px = np.full((len(self.times), 4, 2), np.nan)
+        self._last: tuple[int, NDArray[np.uint8]] | None = None
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    def _ensure(self) -> SceneRenderer:
+        if self._renderer is None:
+            links: list[tuple[str, Any]] = []
+            if self.hand is not None:
+                links = [(name, mesh) for name, mesh, _ in self.hand.link_meshes()]
+            self._renderer = SceneRenderer(
+                self.episode.camera,  # type: ignore[arg-type]
+                self.episode.surface,
+                self.episode.marker,
+                hand_links=links,
+                **self._options,
+            )
+        return self._renderer
+
+    def render(self, i: int) -> RenderedFrame:
+        """Render frame ``i`` and record its occlusion."""
+        if not 0 <= i < len(self.times):
+            raise IndexError(f"frame {i} out of range 0..{len(self.times) - 1}")
+        r = self._ensure()
+        t = float(self.times[i])
+        T = self.episode.ground_truth_at(t)
+        if T is None:
+            raise RenderError(f"episode {self.episode.name!r} has no ground truth at t={t}")
+        link_poses = None
+        if self.hand is not None and self.episode.joints is not None:
+            link_poses = self.hand.link_transforms(self.episode.joints.at(t))
+        f = r.render(T, link_poses=link_poses, noise_seed=(self._seed, i))
+        self.visible_fraction[i] = f.visible_fraction
+        self.marker_pixels[i] = f.marker_pixels
+        self.corners_px[i] = f.corners_px
+        self._last = (i, f.rgb)
+        return f
+
+    def get(self, i: int) -> NDArray[np.uint8]:
+        """RGB uint8 (H, W, 3) of frame ``i`` (rendered on demand; the last one is cached)."""
+        if self._last is not None and self._last[0] == i:
+            return self._last[1]
+        return self.render(i).rgb
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> RenderedFrameSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,333 @@
+"""ArUco marker pose: the vision baseline the paper compares touch with (Garrido-Jurado 2014).
+
+:class:`ArucoEstimator` turns one camera image into ``T_palm_object`` or a "lost" state:
+
+1. detection: ``cv2.aruco.ArucoDetector`` (sub-pixel corner refinement) once, on the grayscale
+   image; only the scene's marker id counts (dictionary, id and size come from the
+   :class:`workbench.episode.MarkerSpec`, never from a constant);
+2. pose: ``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)`` returns both solutions of the
+   planar pose problem with their reprojection errors ``e1 <= e2``. When ``e2 / e1`` exceeds
+   ``ambiguity_ratio`` the first is taken; otherwise the marker is seen nearly head-on and the
+   two are ambiguous, and the one nearer (geodesic angle) the previous trusted pose is taken, or
+   the ``prior`` (the episode's known initial pose, the paper's A5) before there is one;
+3. ``T_palm_object = T_palm_camera T_camera_marker inv(T_object_marker)``;
+4. trust: a marker partly under a finger can still be "found" with a corner pulled onto the
+   finger's outline. Such a pose is rejected ("lost", no pose) when
+   - the RMS reprojection error of the chosen solution exceeds ``max_reprojection_rel`` times
+     the marker's mean side in pixels (1.5 %: a 40 px marker allows 0.6 px), clamped to
+     [``min_reprojection_px``, ``max_reprojection_px``] (four points give 8 equations for 6
+     unknowns: a quad that is no calibrated square leaves a residual, and the pose error a
+     residual implies grows as it over the side), or
+   - the corners are inconsistent with the marker's own border: along every edge the image must
+     go from the black border (half a module inside) to the white quiet zone (half a module
+     outside); an edge sample whose contrast is below ``min_edge_contrast`` of the median
+     contrast means something else lies on that edge, or
+   - a corner touches the image border, or
+   - the pose jumps from the last trusted one by more than ``max_jump_deg`` / ``max_jump_m``
+     plus ``max_speed_deg_s`` / ``max_speed_m_s`` times the elapsed time (checked while the last
+     trusted pose is at most ``jump_window_s`` old).
+
+The checks cost a few dozen pixel reads and one 4-point PnP: the whole estimate stays close to
+the bare ``detectMarkers`` (see ``workbench.vision.bench``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..episode import CameraSpec, MarkerSpec
+from ..errors import VisionError
+from ..geometry import check_transform, inv_T
+from ..markers import aruco_dictionary, marker_corners_marker
+
+Array = NDArray[np.float64]
+
+__all__ = ["ArucoEstimator", "VisionEstimate", "make_detector"]
+
+Reason = Literal["ok", "not_found", "reprojection", "edges", "border", "jump", "duplicate"]
+
+
+@dataclass(frozen=True)
+class VisionEstimate:
+    """One frame's vision result.
+
+    ``status`` "ok" (``T_palm_object`` (4, 4) given) or "lost" (``T_palm_object`` None;
+    ``reason`` says why: not_found, reprojection, edges, border, jump, duplicate).
+    ``corners_px`` (4, 2) the detected corners when the marker was found (also when rejected);
+    ``T_camera_marker`` (4, 4) the chosen PnP solution when there was one;
+    ``reprojection_error_px`` RMS [px] of the chosen solution; ``ambiguity_ratio`` e2/e1 of the
+    two IPPE solutions (inf when only one); ``ambiguous`` whether the prior decided;
+    ``edge_contrast`` the worst edge sample's contrast over the median; ``latency_s`` [s].
+    """
+
+    t: float
+    status: Literal["ok", "lost"]
+    reason: str
+    T_palm_object: Array | None = None
+    T_camera_marker: Array | None = None
+    corners_px: Array | None = None
+    reprojection_error_px: float = math.nan
+    ambiguity_ratio: float = math.nan
+    ambiguous: bool = False
+    edge_contrast: float = math.nan
+    latency_s: float = math.nan
+
+
+def make_detector(dictionary: str, *, refine: bool = True) -> Any:
+    """A ``cv2.aruco.ArucoDetector`` for ``dictionary``, with sub-pixel corner refinement."""
+    import cv2
+
+    params = cv2.aruco.DetectorParameters()
+    if refine:
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
+
+
+def _angle_between(Ra: Array, Rb: Array) -> float:
+    """Geodesic angle [rad] between two rotation matrices (3, 3)."""
+    c = 0.5 * (float(np.sum(Ra * Rb)) - 1.0)  # trace(Ra^T Rb) = sum of elementwise products
+    return math.acos(min(1.0, max(-1.0, c)))
+
+
+class ArucoEstimator:
+    """Per-frame ArUco pose of the object, with ambiguity resolution and trust checks.
+
+    ``camera``: intrinsics and ``T_palm_camera`` (OpenCV axes); ``marker``: dictionary, id, size
+    [m] and ``T_object_marker``. ``prior``: a T_palm_object (4, 4) used to pick between
+    ambiguous solutions before any pose was trusted (e.g. the known initial pose). Thresholds are
+    described in the module docstring; units px, deg, m, s.
+    """
+
+    def __init__(
+        self,
+        camera: CameraSpec,
+        marker: MarkerSpec,
+        *,
+        prior: Array | None = None,
+        refine: bool = True,
+        max_reprojection_px: float = 1.0,
+        max_reprojection_rel: float = 0.015,
+        min_reprojection_px: float = 0.3,
+        ambiguity_ratio: float = 3.0,
+        min_edge_contrast: float = 0.5,
+        min_contrast_levels: float = 20.0,
+        border_px: float = 2.0,
+        max_jump_deg: float = 8.0,
+        max_jump_m: float = 0.02,
+        max_speed_deg_s: float = 180.0,
+        max_speed_m_s: float = 0.5,
+        jump_window_s: float = 0.5,
+    ) -> None:
+        import cv2
+
+        if not isinstance(marker, MarkerSpec):
+            raise VisionError(f"marker must be a MarkerSpec, got {type(marker).__name__}")
+        self.camera = camera
+        self.marker = marker
+        self.detector = make_detector(marker.dictionary, refine=refine)
+        self._bits = int(aruco_dictionary(marker.dictionary).markerSize)
+        self._obj = marker_corners_marker(marker.size)
+        self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
+        self._dist = np.ascontiguousarray(camera.dist, dtype=np.float64)
+        self._T_palm_camera = camera.T_palm_camera
+        self._T_marker_object = inv_T(marker.T_object_marker)
+        self._R_camera_palm = camera.T_palm_camera[:3, :3].T.copy()
+        self._R_object_marker = marker.T_object_marker[:3, :3].copy()
+        self.max_reprojection_px = float(max_reprojection_px)
+        self.max_reprojection_rel = float(max_reprojection_rel)
+        self.min_reprojection_px = float(min_reprojection_px)
+        self.ambiguity_ratio = float(ambiguity_ratio)
+        self.min_edge_contrast = float(min_edge_contrast)
+        self.min_contrast_levels = float(min_contrast_levels)
+        self.border_px = float(border_px)
+        self.max_jump_rad = math.radians(max_jump_deg)
+        self.max_jump_m = float(max_jump_m)
+        self.max_speed_rad_s = math.radians(max_speed_deg_s)
+        self.max_speed_m_s = float(max_speed_m_s)
+        self.jump_window_s = float(jump_window_s)
+        self._prior = None if prior is None else check_transform(prior, name="prior")
+        self._last_T: Array | None = None
+        self._last_t = -math.inf
+        self._state = "lost"
+        self._cv2 = cv2
+        # Edge samples in marker-plane module units (square from (0, 0) to (n, n), y down as in
+        # the image, ArUco corner order): 7 per edge, inside (first half) then outside.
+        n = self._bits + 2
+        self._square = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32)
+        f = np.linspace(0.1, 0.9, 7) * n
+        z, o = np.zeros_like(f), np.full_like(f, float(n))
+        edges = [  # (points on the edge, outward direction)
+            (np.stack([f, z], 1), (0.0, -1.0)),
+            (np.stack([o, f], 1), (1.0, 0.0)),
+            (np.stack([f[::-1], o], 1), (0.0, 1.0)),
+            (np.stack([z, f[::-1]], 1), (-1.0, 0.0)),
+        ]
+        # and one pair on each corner's diagonal, where a finger touching the corner sits
+        corner_pts = self._square.astype(float)
+        diag = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * 0.5
+        inside = np.concatenate([pts - 0.5 * np.array(d) for pts, d in edges] + [corner_pts - diag])
+        outside = np.concatenate(
+            [pts + 0.5 * np.array(d) for pts, d in edges] + [corner_pts + diag]
+        )
+        both = np.concatenate([inside, outside])
+        self._edge_samples = np.column_stack([both, np.ones(len(both))])
+        self._gray_weights = np.array([0.299, 0.587, 0.114])  # RGB -> luma
+
+    @property
+    def state(self) -> str:
+        """ "ok" after a trusted pose, "lost" before any or after a rejected/missing frame."""
+        return self._state
+
+    def reset(self, prior: Array | None = None) -> None:
+        """Forget the last trusted pose (and set a new prior when given)."""
+        self._last_T = None
+        self._last_t = -math.inf
+        self._state = "lost"
+        if prior is not None:
+            self._prior = check_transform(prior, name="prior")
+
+    # ------------------------------------------------------------------ main entry
+    def estimate(self, image: NDArray[np.uint8], t: float = math.nan) -> VisionEstimate:
+        """Estimate from one image (RGB (H, W, 3) or grayscale (H, W) uint8) taken at ``t`` [s].
+
+        The image goes to the detector as it is (OpenCV converts a colour image to gray once,
+        inside); the edge checks read a few dozen pixels of it, no copy is made.
+        """
+        t0 = time.perf_counter()
+        if image.ndim not in (2, 3) or image.dtype != np.uint8:
+            raise VisionError(
+                f"image must be uint8 (H, W, 3) RGB or (H, W) gray, got {image.dtype} {image.shape}"
+            )
+        corners, ids, _ = self.detector.detectMarkers(image)
+        # OpenCV 5 may give ids that are not None while corners is empty: test both.
+        hit = -1
+        if ids is not None and len(corners) > 0:
+            flat = ids.ravel()
+            where = np.flatnonzero(flat == self.marker.id)
+            if len(where) > 1:
+                return self._lost(t, "duplicate", t0)
+            if len(where) == 1:
+                hit = int(where[0])
+        if hit < 0:
+            return self._lost(t, "not_found", t0)
+        c = corners[hit].reshape(4, 2).astype(np.float64)
+        return self._from_corners(image, c, t, t0)
+
+    def _lost(self, t: float, reason: str, t0: float, **kw: Any) -> VisionEstimate:
+        self._state = "lost"
+        return VisionEstimate(
+            t=t, status="lost", reason=reason, latency_s=time.perf_counter() - t0, **kw
+        )
+
+    def _from_corners(
+        self, image: NDArray[np.uint8], c: Array, t: float, t0: float
+    ) -> VisionEstimate:
+        cv2 = self._cv2
+        H, W = image.shape[:2]
+        b = self.border_px
+        lo = c.min(axis=0)
+        hi = c.max(axis=0)
+        if lo[0] < b or lo[1] < b or hi[0] > W - 1 - b or hi[1] > H - 1 - b:
+            return self._lost(t, "border", t0, corners_px=c)
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
+            self._obj, c, self._K, self._dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
+        )
+        if n < 1:
+            return self._lost(t, "reprojection", t0, corners_px=c)
+        errs = np.asarray(errs, dtype=float).ravel()
+        k = 0 if n == 1 or errs[0] <= errs[1] else 1
+        ratio = float(errs[1 - k] / max(errs[k], 1e-9)) if n > 1 else math.inf
+        ambiguous = n > 1 and ratio < self.ambiguity_ratio
+        Rs = [cv2.Rodrigues(rvecs[j])[0] for j in range(n)]
+        reference = self._last_T if self._last_T is not None else self._prior
+        if ambiguous and reference is not None:
+            # the reference marker orientation in the camera frame
+            R_ref = self._R_camera_palm @ reference[:3, :3] @ self._R_object_marker
+            d = [_angle_between(R_ref, R) for R in Rs]
+            k = 0 if d[0] <= d[1] else 1
+        T_cm = np.eye(4)
+        T_cm[:3, :3] = Rs[k]
+        T_cm[:3, 3] = tvecs[k].ravel()
+        rms = float(errs[k])
+        T_po = self._T_palm_camera @ T_cm @ self._T_marker_object
+        common: dict[str, Any] = {
+            "corners_px": c,
+            "T_camera_marker": T_cm,
+            "reprojection_error_px": rms,
+            "ambiguity_ratio": ratio,
+            "ambiguous": bool(ambiguous),
+        }
+        side = 0.25 * float(np.sum(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
+        limit = min(
+            self.max_reprojection_px,
+            max(self.min_reprojection_px, self.max_reprojection_rel * side),
+        )
+        if rms > limit:
+            return self._lost(t, "reprojection", t0, **common)
+        contrast = self._edge_contrast(image, c)
+        common["edge_contrast"] = contrast
+        if not contrast >= self.min_edge_contrast:
+            return self._lost(t, "edges", t0, **common)
+        if self._jumped(T_po, t):
+            return self._lost(t, "jump", t0, **common)
+        self._last_T = T_po
+        self._last_t = t if math.isfinite(t) else self._last_t
+        self._state = "ok"
+        return VisionEstimate(
+            t=t,
+            status="ok",
+            reason="ok",
+            T_palm_object=T_po,
+            latency_s=time.perf_counter() - t0,
+            **common,
+        )
+
+    # ------------------------------------------------------------------ checks
+    def _jumped(self, T_po: Array, t: float) -> bool:
+        if self._last_T is None or not (math.isfinite(t) and math.isfinite(self._last_t)):
+            return False
+        dt = t - self._last_t
+        if dt > self.jump_window_s:
+            return False
+        dt = max(dt, 0.0)
+        ang = _angle_between(self._last_T[:3, :3], T_po[:3, :3])
+        dist = float(np.linalg.norm(T_po[:3, 3] - self._last_T[:3, 3]))
+        return bool(
+            ang > self.max_jump_rad + self.max_speed_rad_s * dt
+            or dist > self.max_jump_m + self.max_speed_m_s * dt
+        )
+
+    def _edge_contrast(self, image: NDArray[np.uint8], c: Array) -> float:
+        """Worst edge-sample contrast (white outside minus black inside) over the median one.
+
+        The samples are placed in the marker's own plane, half a module inside and outside each
+        edge at 7 points along it and on each corner's diagonal, and mapped to the image by the
+        homography of the detected corners, so they stay in the black border and the quiet zone
+        under any perspective. A corner pulled onto a finger bends that homography and puts the
+        samples near it on the finger. Returns 0 when the median contrast is below
+        ``min_contrast_levels`` grey levels.
+        """
+        H, W = image.shape[:2]
+        Hm = self._cv2.getPerspectiveTransform(self._square, c.astype(np.float32))
+        p = self._edge_samples @ Hm.T  # (2 * 32, 3) homogeneous
+        w = p[:, 2]
+        if not np.all(w > 1e-9):
+            return 0.0
+        ij = np.rint(p[:, :2] / w[:, None]).astype(np.intp)
+        if ij.min() < 0 or ij[:, 0].max() >= W or ij[:, 1].max() >= H:
+            np.clip(ij[:, 0], 0, W - 1, out=ij[:, 0])
+            np.clip(ij[:, 1], 0, H - 1, out=ij[:, 1])
+        px = image[ij[:, 1], ij[:, 0]]
+        vals = px @ self._gray_weights if px.ndim == 2 else px.astype(np.float64)
+        m = len(vals) // 2
+        contrast = np.sort(vals[m:] - vals[:m])  # outside - inside
+        med = float(0.5 * (contrast[(m - 1) // 2] + contrast[m // 2]))
+        if med < self.min_contrast_levels:
+            return 0.0
+        return float(contrast[0] / med)

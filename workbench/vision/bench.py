@@ -1,0 +1,197 @@
+"""Speed of the vision side, each figure beside a baseline measured in the same run.
+
+- the whole vision estimate of a 640x480 frame (grayscale conversion, detection with sub-pixel
+  corners, IPPE pose, ambiguity resolution, reprojection/edge/jump checks) against OpenCV's bare
+  ``detectMarkers`` with the same detector on the same frames (target <= 1.2x); both are timed
+  alternately, frame by frame, so machine load hits them alike;
+- rendering the shipped 20 s scenario at 30 fps offscreen (colour + depth, occlusion from the
+  depth buffer), and the whole ``run_episode`` (render + vision + tactile + fusion), against the
+  scenario's own duration (real time; target < 1.0x);
+- the segmentation-pass occlusion (two extra passes) against the depth-buffer one.
+
+Frames come from ``scenes/cylinder_rotate.toml`` (hand in front of the marker, with occluded
+and visible frames) when the scene module is there, else from a synthetic rotating box.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+Row = dict[str, Any]
+
+_SCENE = Path(__file__).resolve().parents[2] / "scenes" / "cylinder_rotate.toml"
+
+
+def _episode(duration: float | None = None) -> Any:
+    """The shipped rotation scene's episode (or a synthetic one when it cannot be loaded)."""
+    try:
+        from ..scene import load_scene
+        from ..sim import simulate
+
+        ep = simulate(load_scene(_SCENE))
+        note = _SCENE.name
+    except (ImportError, FileNotFoundError) as e:  # scene module or file not there
+        ep = _synthetic_episode()
+        note = f"synthetic box ({type(e).__name__})"
+    if duration is not None and ep.duration > duration:
+        import dataclasses
+
+        keep = tuple(s for s in ep.tactile if s.t <= duration)
+        k = ep.gt_t <= duration
+        ep = dataclasses.replace(
+            ep, tactile=keep, gt_t=ep.gt_t[k], Ts_palm_object_gt=ep.Ts_palm_object_gt[k]
+        )
+    return ep, note
+
+
+def _synthetic_episode(duration: float = 20.0, rate: float = 100.0) -> Any:
+    from ..episode import CameraSpec, Episode, TactileSample
+    from ..geometry import make_T, rot_z, transform_points
+    from ..markers import load_markers, place_marker
+    from ..tactile.surfaces import Box
+
+    reg = load_markers(Path(__file__).resolve().parents[2] / "markers" / "markers.toml")
+    surf = Box((0.05, 0.05, 0.08))
+    mk = place_marker(reg["box_side"], surf)
+    T0 = make_T(np.eye(3), [0.0, -0.05, 0.15])
+    R = np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
+    cam = CameraSpec.kinect_like(make_T(R, [0.0, -0.6, 0.15]))
+    ts = np.arange(int(duration * rate) + 1) / rate
+    ang = np.radians(30) * np.sin(2 * np.pi * ts / 10.0)
+    Ts = np.array([T0 @ make_T(rot_z(a), [0, 0, 0]) for a in ang])
+    P = np.array([[0.025, 0, 0.02], [-0.025, 0, 0.02], [0, 0.025, -0.02], [0.0, 0.025, 0.03]])
+    samples = tuple(
+        TactileSample(t=float(t), fingers=("th", "ff", "mf", "rf"), ps_palm=transform_points(T, P))
+        for t, T in zip(ts, Ts, strict=True)
+    )
+    return Episode(
+        name="synthetic_box",
+        surface=surf,
+        T_palm_object_initial=T0,
+        tactile=samples,
+        gt_t=ts,
+        Ts_palm_object_gt=Ts,
+        camera=cam,
+        marker=mk,
+    )
+
+
+def bench_vision(*, quick: bool = False) -> list[Row]:
+    """Measure vision and rendering; return table rows (see the module docstring)."""
+    import cv2
+
+    from ..pipeline import run_episode
+    from ..render import RenderedFrameSource
+    from .aruco import ArucoEstimator
+
+    rows: list[Row] = []
+    ep, note = _episode(5.0 if quick else None)
+    # --- rendering the scenario (all frames) -----------------------------------------------
+    src = RenderedFrameSource(ep)
+    src.render(0)  # GL context, uploads
+    t0 = time.perf_counter()
+    frames = []
+    keep_every = max(1, len(src) // (40 if quick else 120))
+    for i in range(len(src)):
+        f = src.render(i)
+        if i % keep_every == 0:
+            frames.append(f.rgb)
+    t_render = time.perf_counter() - t0
+    src.close()
+    duration = float(src.times[-1] - src.times[0] + 1.0 / ep.camera.fps)
+    rows.append(
+        {
+            "name": f"render {len(src)} frames 640x480 "
+            f"({duration:.0f} s at {ep.camera.fps:.0f} fps)",
+            "value": t_render,
+            "unit": "s",
+            "baseline_name": "real time",
+            "baseline_value": duration,
+            "target": "< 1.0x",
+            "note": f"{1000 * t_render / len(src):.1f} ms/frame, colour+depth, "
+            f"occlusion from depth; {note}",
+        }
+    )
+    # --- whole pipeline ---------------------------------------------------------------------
+    t0 = time.perf_counter()
+    res = run_episode(ep)
+    t_run = time.perf_counter() - t0
+    rows.append(
+        {
+            "name": "run_episode (render + vision + paper/rigid tactile + fused)",
+            "value": t_run,
+            "unit": "s",
+            "baseline_name": "real time",
+            "baseline_value": duration,
+            "target": "< 1.0x",
+            "note": f"{res.metrics['run']['camera_frames']} frames, "
+            f"{res.metrics['run']['tactile_samples']} tactile samples",
+        }
+    )
+    # --- segmentation-pass occlusion ----------------------------------------------------------
+    seg = RenderedFrameSource(ep, occlusion="segmentation")
+    seg.render(0)
+    n_seg = min(len(seg), 30 if quick else 90)
+    t0 = time.perf_counter()
+    for i in range(n_seg):
+        seg.render(i)
+    t_seg = (time.perf_counter() - t0) / n_seg
+    seg.close()
+    rows.append(
+        {
+            "name": "render a frame, occlusion by 2 segmentation passes",
+            "value": t_seg * 1000,
+            "unit": "ms",
+            "baseline_name": "occlusion from the depth buffer",
+            "baseline_value": 1000 * t_render / len(src),
+            "target": "",
+            "note": "the exact method for non-convex meshes (auto-selected for them)",
+        }
+    )
+    # --- vision estimate vs bare detectMarkers on the same frames -----------------------------
+    est = ArucoEstimator(ep.camera, ep.marker, prior=ep.T_palm_object_initial)
+    bare = est.detector  # the same detector object and parameters
+    repeats = 4 if quick else 10
+    t_bare = t_full = 0.0
+    for img in frames:  # warm up
+        bare.detectMarkers(img)
+        est.estimate(img)
+    n_ok = 0
+    # ABBA order: whichever call comes second finds the frame in cache, so alternate.
+    for r in range(repeats):
+        for j, img in enumerate(frames):
+            if (r + j) % 2 == 0:
+                a = time.perf_counter()
+                bare.detectMarkers(img)
+                b = time.perf_counter()
+                e = est.estimate(img)
+                c = time.perf_counter()
+                t_bare += b - a
+                t_full += c - b
+            else:
+                a = time.perf_counter()
+                e = est.estimate(img)
+                b = time.perf_counter()
+                bare.detectMarkers(img)
+                c = time.perf_counter()
+                t_full += b - a
+                t_bare += c - b
+            n_ok += e.status == "ok"
+    n = repeats * len(frames)
+    rows.append(
+        {
+            "name": "vision estimate per 640x480 frame (detect + IPPE + ambiguity + checks)",
+            "value": 1000 * t_full / n,
+            "unit": "ms",
+            "baseline_name": "bare detectMarkers, same frames",
+            "baseline_value": 1000 * t_bare / n,
+            "target": "<= 1.2x",
+            "note": f"{len(frames)} frames x {repeats}, marker found and trusted in "
+            f"{100 * n_ok / n:.0f} %, cv2 threads {cv2.getNumThreads()}",
+        }
+    )
+    return rows
