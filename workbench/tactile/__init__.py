@@ -16,6 +16,13 @@ from .estimate import PoseEstimate, check_contacts
 from .paper import polar_rotation, solve_paper, synthesize_fourth
 from .rigid import solve_rigid, solve_rigid_batch
 from .robust import solve_robust
+from .sensing import (
+    ContactReading,
+    EllipsoidTip,
+    SphereTip,
+    sense_contact,
+    synthesize_wrench,
+)
 from .surfaces import Box, Cylinder, MeshSurface, Sphere, Surface, surface_from_spec
 from .tracker import ESTIMATORS, MODES, Tracker, TrackerUpdate
 
@@ -31,7 +38,12 @@ __all__ = [
     "Surface",
     "Tracker",
     "TrackerUpdate",
+    "ContactReading",
+    "EllipsoidTip",
+    "SphereTip",
     "check_contacts",
+    "sense_contact",
+    "synthesize_wrench",
     "polar_rotation",
     "solve_paper",
     "solve_rigid",

@@ -102,8 +102,11 @@ def bench_tactile(*, quick: bool = False) -> list[Row]:
         for k, Tk in enumerate(Ts)
     ]
     cyl = Cylinder(radius=0.03, height=0.12)
-    # the same cylinder as a 10k-face mesh (4 faces per section: two on the side, one per cap)
-    mesh_tm = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=2500)
+    # the same cylinder as a mesh of ~10k reasonably shaped faces (a 64-section cylinder
+    # subdivided to 15 mm edges), as a scanned or CAD object would be
+    coarse = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=64)
+    v, f = trimesh.remesh.subdivide_to_size(coarse.vertices, coarse.faces, max_edge=0.015)
+    mesh_tm = trimesh.Trimesh(v, f)
     mesh = MeshSurface(mesh_tm)
     Pm = mesh.closest_points(P * 1.0)[0]
     samples_mesh = [

@@ -58,6 +58,18 @@ NANO17_TORQUE_RESOLUTION = 1.0 / 64.0 * 1e-3  # [N m] (1/64 N mm)
 PAPER_ACCURACY_M = 266e-6  # [m] the accuracy the paper quotes for [28] (Sec. IV-B)
 
 
+def _cross(a: Array, b: Array) -> Array:
+    """Row-wise cross product (broadcasting (N, 3) / (3,)); np.cross is slow for few rows."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _norm(a: Array) -> Array:
+    """Row norms of (N, 3)."""
+    return np.sqrt(np.einsum("ij,ij->i", a, a))
+
+
 def _vec3(value: ArrayLike, name: str) -> Array:
     a = np.asarray(value, dtype=np.float64)
     if a.shape != (3,):
@@ -217,7 +229,7 @@ def _solve_batch(tip: Tip, Fs: Array, Ms: Array) -> tuple[Array, Array, Array, A
     r, c, R = tip._arrays
     det_L = float(np.prod(r))
     F_tip = Fs @ R  # R^T F as rows
-    M_c = Ms - np.cross(c, Fs)  # moment about the tip centre
+    M_c = Ms - _cross(c, Fs)  # moment about the tip centre
     Ft = F_tip / r  # L^-1 F
     Mt = (M_c @ R) * r / det_L  # L M_c / det L
     f = np.einsum("ij,ij->i", Ft, Ft)
@@ -232,16 +244,16 @@ def _solve_batch(tip: Tip, Fs: Array, Ms: Array) -> tuple[Array, Array, Array, A
     x = np.where(np.isfinite(x), np.maximum(x, 0.0), 0.0)
     beta = -np.sqrt(x)
     k = np.divide(g, beta, out=np.zeros_like(g), where=beta < 0)
-    w = (k[:, None] * Mt + np.cross(Ft, Mt) + beta[:, None] * Ft) / (k * k + f)[:, None]
-    w /= np.linalg.norm(w, axis=1, keepdims=True)  # |w| = 1 already unless g = 0 and a miss
+    w = (k[:, None] * Mt + _cross(Ft, Mt) + beta[:, None] * Ft) / (k * k + f)[:, None]
+    w /= _norm(w)[:, None]  # |w| = 1 already unless g = 0 and a miss
     u_tip = w * r
     grad = w / r  # D u = L^-1 w
-    grad_norm = np.linalg.norm(grad, axis=1)
+    grad_norm = _norm(grad)
     n_tip = grad / grad_norm[:, None]
     sigma = k * det_L * grad_norm  # m = K D u, K = k det L, sigma = K |D u|
     ps = u_tip @ R.T + c
     ns = n_tip @ R.T
-    res = np.linalg.norm(np.cross(ps, Fs) + sigma[:, None] * ns - Ms, axis=1)
+    res = _norm(_cross(ps, Fs) + sigma[:, None] * ns - Ms)
     return ps, ns, sigma, res
 
 
@@ -266,7 +278,7 @@ def sense_contact(
         raise ValueError(
             f"force_threshold: expected a finite value >= 0 [N], got {force_threshold}"
         )
-    if float(np.linalg.norm(F)) < force_threshold or not F.any():
+    if float(np.sqrt(F @ F)) < force_threshold or not F.any():
         return ContactReading(in_contact=False, force=F, moment=M)
     ps, ns, sigma, res = _solve_batch(tip, F[None], M[None])
     return ContactReading(

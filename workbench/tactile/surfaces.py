@@ -21,6 +21,7 @@ as each class documents.
 
 from __future__ import annotations
 
+import errno
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,7 +103,7 @@ def _closest_in_box(P: Array, half: Array) -> tuple[Array, Array]:
     """
     q = np.clip(P, -half, half)
     diff = P - q
-    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    dist = np.hypot.reduce(diff, axis=1)  # no under/overflow for tiny or huge values
     outside = dist > 0.0
     sign = np.where(P >= 0.0, 1.0, -1.0)
     k = np.argmin(half - np.abs(P), axis=1)
@@ -226,7 +227,7 @@ class Sphere:
     def closest_points(self, ps_object: ArrayLike) -> tuple[Array, Array]:
         """Closest points on the sphere (N, 3) [m] and outward normals (N, 3)."""
         P = _check_points(ps_object)
-        r = np.sqrt(np.einsum("ij,ij->i", P, P))
+        r = np.hypot.reduce(P, axis=1)  # no under/overflow for tiny or huge values
         centre = r == 0.0
         n = P / np.where(centre, 1.0, r)[:, None]
         if centre.any():
@@ -527,7 +528,7 @@ class MeshSurface:
 
         p = Path(path)
         if not p.is_file():
-            raise FileNotFoundError(f"mesh file not found: {p}")
+            raise FileNotFoundError(errno.ENOENT, "mesh file not found", str(p))
         if p.suffix.lower() not in MESH_SUFFIXES:
             raise ValueError(
                 f"mesh file {p}: expected one of {', '.join(MESH_SUFFIXES)}, got {p.suffix!r}"
