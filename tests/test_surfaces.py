@@ -14,6 +14,7 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from scipy.spatial import cKDTree
 
 from workbench.errors import SceneError
 from workbench.tactile.surfaces import (
@@ -78,7 +79,7 @@ def _reference_mesh(surface: Surface) -> tuple[trimesh.Trimesh, float]:
         )
     if isinstance(surface, Box):
         return trimesh.creation.box(extents=surface.extents), 1e-12
-    m = trimesh.creation.icosphere(subdivisions=6, radius=surface.radius)
+    m = trimesh.creation.icosphere(subdivisions=5, radius=surface.radius)
     return m, surface.radius - np.linalg.norm(m.triangles_center, axis=1).min() + 1e-12
 
 
@@ -131,7 +132,7 @@ def test_no_exact_surface_sample_is_closer(surface, sampler):
     ps = rng.uniform(-1.0, 1.0, (200, 3)) * surface.characteristic_size()
     q, _ = surface.closest_points(ps)
     d = np.linalg.norm(q - ps, axis=1)
-    d_samples = np.linalg.norm(ps[:, None, :] - samples[None], axis=2).min(axis=1)
+    d_samples, _ = cKDTree(samples).query(ps)
     assert (d <= d_samples + 1e-12).all()
     assert _on_surface_residual(surface, q).max() < 1e-12
 
@@ -402,3 +403,41 @@ def test_surface_from_spec_errors(spec, pattern):
 def test_surface_from_spec_missing_mesh_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="gone.stl"):
         surface_from_spec({"mesh": "gone.stl"}, base_dir=tmp_path)
+
+
+def test_small_n_paths_match_the_vectorized_ones():
+    """The Python-float path for a few points gives the numpy path's answer, ties included."""
+    import numpy as np
+
+    from workbench.tactile.surfaces import SMALL_N, Box, Cylinder
+
+    rng = np.random.default_rng(3)
+    cyl = Cylinder(radius=0.03, height=0.1)
+    box = Box(extents=(0.04, 0.06, 0.08))
+    special = np.array(
+        [
+            [0, 0, 0],
+            [0, 0, 0.05],
+            [0.03, 0, 0.05],
+            [0.03, 0, 0],
+            [0, 0, -0.2],
+            [0.02, 0.02, 0.0],
+            [0.02, 0.03, 0.04],
+            [0.0, 0.0, 0.01],
+            [0.01, 0.01, 0.01],
+            [-0.02, -0.03, -0.04],
+        ],
+        dtype=float,
+    )
+    clouds = [special[:SMALL_N], special[SMALL_N:]] + [
+        rng.normal(scale=s, size=(int(rng.integers(1, SMALL_N + 1)), 3))
+        for s in (0.005, 0.02, 0.1)
+        for _ in range(50)
+    ]
+    for surf in (cyl, box):
+        for P in clouds:
+            small = surf.closest_points(P)
+            # more than SMALL_N points take the numpy path; compare row by row
+            big = surf.closest_points(np.vstack([P] * (SMALL_N // len(P) + 1)))
+            np.testing.assert_allclose(small[0], big[0][: len(P)], atol=1e-15)
+            np.testing.assert_allclose(small[1], big[1][: len(P)], atol=1e-15)

@@ -22,6 +22,7 @@ as each class documents.
 from __future__ import annotations
 
 import errno
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,6 +121,74 @@ def _closest_in_box(P: Array, half: Array) -> tuple[Array, Array]:
     return q, n
 
 
+#: Up to this many points, primitives answer on Python floats: for the handful of contacts
+#: of one tracker update, numpy's per-call overhead costs more than the arithmetic.
+SMALL_N = 8
+
+
+def _small_points(ps: ArrayLike, name: str = "ps_object") -> list[list[float]] | None:
+    """The points as Python lists when there are few and they are finite, else None."""
+    if isinstance(ps, np.ndarray) and ps.ndim == 2 and ps.shape[1] == 3 and 0 < len(ps) <= SMALL_N:
+        Pl = ps.astype(np.float64, copy=False).tolist()
+        if math.isfinite(sum(map(sum, Pl))):
+            return Pl
+    return None
+
+
+def _cylinder_small(Pl: list[list[float]], r: float, h: float) -> tuple[Array, Array]:
+    """:meth:`Cylinder.closest_points` on Python floats, with the same tie rules."""
+    qs, ns = [], []
+    for x, y, z in Pl:
+        rho = math.hypot(x, y)
+        if rho == 0.0:
+            ux, uy = 1.0, 0.0
+        else:
+            ux, uy = x / rho, y / rho
+        dr = rho - r
+        dz = abs(z) - h
+        sz = 1.0 if z >= 0.0 else -1.0
+        drp = dr if dr > 0.0 else 0.0
+        dzp = dz if dz > 0.0 else 0.0
+        out = drp > 0.0 or dzp > 0.0
+        side = dr >= dz
+        cap_in = not (side or out)
+        if out:
+            nr, nz = drp, dzp
+        else:
+            nr, nz = float(side), float(cap_in)
+        norm = math.hypot(nr, nz)
+        nr /= norm
+        nz = nz * sz / norm
+        rq = r if (side and not out) else min(rho, r)
+        zq = sz * h if cap_in else min(max(z, -h), h)
+        qs.append((rq * ux, rq * uy, zq))
+        ns.append((nr * ux, nr * uy, nz))
+    return np.array(qs), np.array(ns)
+
+
+def _box_small(Pl: list[list[float]], half: tuple[float, float, float]) -> tuple[Array, Array]:
+    """:func:`_closest_in_box` in 3-D on Python floats, with the same tie rules."""
+    qs, ns = [], []
+    for p in Pl:
+        q = [min(max(p[i], -half[i]), half[i]) for i in range(3)]
+        d = [p[i] - q[i] for i in range(3)]
+        dist = math.hypot(d[0], d[1], d[2])
+        if dist > 0.0:
+            qs.append(q)
+            ns.append([d[0] / dist, d[1] / dist, d[2] / dist])
+            continue
+        gaps = [half[i] - abs(p[i]) for i in range(3)]
+        k = 0 if gaps[0] <= gaps[1] and gaps[0] <= gaps[2] else (1 if gaps[1] <= gaps[2] else 2)
+        sign = 1.0 if p[k] >= 0.0 else -1.0
+        q = list(p)
+        q[k] = sign * half[k]
+        n = [0.0, 0.0, 0.0]
+        n[k] = sign
+        qs.append(q)
+        ns.append(n)
+    return np.array(qs), np.array(ns)
+
+
 # ------------------------------------------------------------------------ primitives
 
 
@@ -143,6 +212,9 @@ class Cylinder:
 
     def closest_points(self, ps_object: ArrayLike) -> tuple[Array, Array]:
         """Closest points on the cylinder's boundary (N, 3) [m] and outward normals (N, 3)."""
+        Pl = _small_points(ps_object)
+        if Pl is not None:
+            return _cylinder_small(Pl, self.radius, 0.5 * self.height)
         P = _check_points(ps_object)
         r, h = self.radius, 0.5 * self.height
         x, y, z = P.T.copy()  # contiguous rows: small strided arrays are slow
@@ -201,6 +273,10 @@ class Box:
 
     def closest_points(self, ps_object: ArrayLike) -> tuple[Array, Array]:
         """Closest points on the box's boundary (N, 3) [m] and outward normals (N, 3)."""
+        Pl = _small_points(ps_object)
+        if Pl is not None:
+            e = self.extents
+            return _box_small(Pl, (0.5 * e[0], 0.5 * e[1], 0.5 * e[2]))
         P = _check_points(ps_object)
         return _closest_in_box(P, 0.5 * np.asarray(self.extents))
 
