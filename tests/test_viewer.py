@@ -81,7 +81,9 @@ def test_vision_is_lost_exactly_where_the_scene_hides_it(result, playback):
     vision = result.tracks["vision"]
     k = hold_index(vision.t, playback.t)
     expected_lost = _lost_truth(vision.t[k])
-    got_lost = np.array([playback.moment(i).poses["vision"] is None for i in range(playback.n_steps)])
+    got_lost = np.array(
+        [playback.moment(i).poses["vision"] is None for i in range(playback.n_steps)]
+    )
     np.testing.assert_array_equal(got_lost, expected_lost)
     assert expected_lost.any() and not expected_lost.all()
 
@@ -150,7 +152,11 @@ def test_scene_places_each_object_at_its_source(viewer, result):
             np.testing.assert_allclose(node.position, T[:3, 3], atol=1e-12)
             q = R_to_quat_wxyz(T[:3, :3])
             assert abs(abs(np.dot(node.wxyz, q)) - 1.0) < 1e-9
-        lost = bool(_lost_truth(result.tracks["vision"].t[hold_index(result.tracks["vision"].t, np.array([t]))])[0])
+        lost = bool(
+            _lost_truth(
+                result.tracks["vision"].t[hold_index(result.tracks["vision"].t, np.array([t]))]
+            )[0]
+        )
         assert viewer.layers.objects["vision"].visible == (not lost)
         assert viewer.layers.objects["vision_lost"].visible == lost
         assert viewer.layers.badge.visible == lost
@@ -277,6 +283,7 @@ def test_draw_detection_outlines_the_corners():
 
     img = np.full((100, 120, 3), 128, np.uint8)
     corners = np.array([[30.0, 30], [80, 30], [80, 70], [30, 70]])
+
     def near(px, colour):  # anti-aliased lines: the centre pixel is close to the colour
         return np.abs(px.astype(int) - np.array(colour)).max() < 60
 
@@ -387,8 +394,8 @@ def test_parse_message_round_trip(result):
          r"contacts\[0\].p at t=1 must be a list of 3"),
         ('{"type": "contacts", "t": 1, "contacts": [{"finger": "ff", "p": [0, 0, 0], "x": 1}]}',
          "unknown keys"),
-        ('{"type": "contacts", "t": 1, "contacts": [{"finger": "ff", "p": [0, 0, 0], "n": [1, 0, 0]},'
-         ' {"finger": "mf", "p": [1, 0, 0]}]}', "every contact or none"),
+        ('{"type": "contacts", "t": 1, "contacts": [{"finger": "ff", "p": [0, 0, 0],'
+         ' "n": [1, 0, 0]}, {"finger": "mf", "p": [1, 0, 0]}]}', "every contact or none"),
         ('{"type": "contacts", "t": 1, "contacts": [{"finger": "ff", "p": [0, 0, 0]},'
          ' {"finger": "ff", "p": [1, 0, 0]}]}', "unique"),
         ('{"type": "joints", "t": 1, "q": {"a": "x"}}', "name: angle"),
@@ -503,3 +510,23 @@ def test_bench_viewer_reports_rates():
     }
     assert rows[0]["baseline_value"] == TARGET_UPDATES_PER_S
     assert all(r["value"] > 0 and r["unit"] == "updates/s" for r in rows)
+
+
+def test_serve_replay_prints_the_url_before_computing(result, capsys):
+    from workbench.viewer.serve import serve_replay
+
+    printed_before: list[str] = []
+
+    def compute():
+        printed_before.append(capsys.readouterr().out)  # what was printed before the run
+        return result
+
+    server, viewer = serve_replay(compute, port=0, block=False)
+    try:
+        url = f"http://127.0.0.1:{server.get_port()}"
+        assert url in printed_before[0]
+        assert "ready: synthetic" in capsys.readouterr().out
+        assert viewer.autoplay and viewer.loop and not viewer.playing
+    finally:
+        viewer.close()
+        server.stop()

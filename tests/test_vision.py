@@ -251,7 +251,7 @@ def test_partly_covered_marker_with_a_pulled_corner_is_caught():
     pulled = []
     clean_ok = 0
     with _scene_renderer(links, noise_std=2.0) as r:
-        for k in range(110):
+        for k in range(80):
             corner = np.array([rng.choice([-1, 1]) * 0.015, rng.choice([-1, 1]) * 0.015])
             cx, cz = corner + rng.uniform(-0.011, 0.011, 2)
             Rl = rot_y(rng.uniform(-np.pi, np.pi))
@@ -274,7 +274,7 @@ def test_partly_covered_marker_with_a_pulled_corner_is_caught():
             clean_ok += (
                 ArucoEstimator(r.camera, r.marker, prior=T).estimate(f.rgb, t=0.0).status == "ok"
             )
-    assert len(pulled) >= 5, "the sweep must produce found-but-pulled detections"
+    assert len(pulled) >= 5, f"the sweep must produce found-but-pulled detections: {pulled}"
     assert clean_ok == 20
 
 

@@ -105,7 +105,9 @@ def parse_message(line: str | bytes) -> TactileSample | JointsMessage:
     try:
         msg = json.loads(line)
     except json.JSONDecodeError as e:
-        raise StreamError(f"message is not JSON ({e.msg} at column {e.colno}): {line[:80]!r}") from None
+        raise StreamError(
+            f"message is not JSON ({e.msg} at column {e.colno}): {line[:80]!r}"
+        ) from None
     if not isinstance(msg, dict):
         raise StreamError(f"message must be a JSON object, got {type(msg).__name__}")
     kind = msg.get("type")
@@ -115,9 +117,12 @@ def parse_message(line: str | bytes) -> TactileSample | JointsMessage:
     if kind == "joints":
         q = msg.get("q")
         if not isinstance(q, dict) or not all(
-            isinstance(k, str) and isinstance(v, int | float) and np.isfinite(v) for k, v in q.items()
+            isinstance(k, str) and isinstance(v, int | float) and np.isfinite(v)
+            for k, v in q.items()
         ):
-            raise StreamError(f"joints message at t={t} needs 'q': {{name: angle [rad]}}, got {q!r}")
+            raise StreamError(
+                f"joints message at t={t} needs 'q': {{name: angle [rad]}}, got {q!r}"
+            )
         return JointsMessage(float(t), {k: float(v) for k, v in q.items()})
     if kind != "contacts":
         raise StreamError(f"message type must be 'contacts' or 'joints', got {kind!r}")
@@ -127,7 +132,11 @@ def parse_message(line: str | bytes) -> TactileSample | JointsMessage:
     contacts = msg.get("contacts")
     if not isinstance(contacts, list):
         raise StreamError(f"contacts message at t={t} needs a list 'contacts', got {contacts!r}")
-    fingers, ps, ns, fs, ss = [], [], [], [], []
+    fingers: list[str] = []
+    ps: list[Array] = []
+    ns: list[Array | None] = []
+    fs: list[Array | None] = []
+    ss: list[Array | None] = []
     for i, c in enumerate(contacts):
         where = f"contacts[{i}] at t={t}"
         if not isinstance(c, dict) or not isinstance(c.get("finger"), str):
@@ -178,14 +187,19 @@ def format_contacts(sample: TactileSample) -> str:
 
 def format_joints(t: float, q: dict[str, float]) -> str:
     """The JSON line for joint angles [rad] at ``t`` [s], with a newline."""
-    return json.dumps({"type": "joints", "t": float(t), "q": {k: float(v) for k, v in q.items()}}) + "\n"
+    return (
+        json.dumps({"type": "joints", "t": float(t), "q": {k: float(v) for k, v in q.items()}})
+        + "\n"
+    )
 
 
 class StreamSender:
     """Sends JSON lines to a live viewer (for a bridge, a test or a replayed session)."""
 
     def __init__(self, address: str | StreamAddress) -> None:
-        self.address = address if isinstance(address, StreamAddress) else StreamAddress.parse(address)
+        self.address = (
+            address if isinstance(address, StreamAddress) else StreamAddress.parse(address)
+        )
         a = self.address
         if a.scheme == "udp":
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -404,7 +418,11 @@ class LiveSession:
         """Parse and apply one stream line (what the receiver calls)."""
         try:
             msg = parse_message(line)
-            if isinstance(msg, TactileSample) and self._last_t is not None and msg.t <= self._last_t:
+            if (
+                isinstance(msg, TactileSample)
+                and self._last_t is not None
+                and msg.t <= self._last_t
+            ):
                 raise StreamError(
                     f"contacts message time must increase: t={msg.t} after t={self._last_t}"
                 )
@@ -423,7 +441,7 @@ class LiveSession:
     def apply_sample(self, sample: TactileSample) -> None:
         """Run every tracker on one tactile sample."""
         now = self.now()
-        results = {}
+        results: dict[str, Any] = {}
         for name, tracker in self.trackers.items():
             try:
                 results[name] = tracker.update(sample)
@@ -505,17 +523,22 @@ class LiveSession:
                 "last_error": self.last_error,
                 "sources": {
                     name: SourceState(
-                        T_palm_object=s.T_palm_object, status=s.status,
-                        fitting_error_m=s.fitting_error_m, correction=s.correction,
-                        latency_s=s.latency_s, ps_object=s.ps_object, fingers=s.fingers,
-                        reason=s.reason, updates=s.updates,
+                        T_palm_object=s.T_palm_object,
+                        status=s.status,
+                        fitting_error_m=s.fitting_error_m,
+                        correction=s.correction,
+                        latency_s=s.latency_s,
+                        ps_object=s.ps_object,
+                        fingers=s.fingers,
+                        reason=s.reason,
+                        updates=s.updates,
                     )  # fmt: skip
                     for name, s in self.sources.items()
                 },
             }
 
     def histories(self, *, since: float = -np.inf) -> dict[str, list[tuple]]:
-        """Per source, ``(arrival time [s], T_palm_object | None, fit [m], eps)`` after ``since``."""
+        """Per source, samples after ``since`` [s]: ``(arrival [s], T or None, fit [m], eps)``."""
         with self._lock:
             return {
                 name: [h for h in s.history if h[0] > since] for name, s in self.sources.items()

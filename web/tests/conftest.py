@@ -66,7 +66,7 @@ def browser():
 
 @pytest.fixture
 def page(browser):
-    context = browser.new_context(viewport={"width": 1100, "height": 760})
+    context = browser.new_context(viewport={"width": 1000, "height": 700})
     pg = context.new_page()
     yield pg
     context.close()

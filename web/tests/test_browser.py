@@ -59,7 +59,7 @@ def result(tmp_path_factory):
     return synthetic_result(duration=DURATION, urdf_dir=tmp_path_factory.mktemp("urdf"))
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def viewer(result):
     from workbench.viewer.app import ReplayViewer, make_server, server_url
     from workbench.viewer.playback import build_playback
@@ -78,6 +78,17 @@ def open_viewer(page, url: str) -> None:
     page.get_by_text("Connected").first.wait_for(timeout=30_000)
 
 
+@pytest.fixture(scope="module")
+def viewer_page(browser, viewer):
+    """One tab on the viewer, shared by the tests below (a page load costs seconds in
+    software WebGL); each test leaves the viewer paused."""
+    context = browser.new_context(viewport={"width": 1000, "height": 700})
+    page = context.new_page()
+    open_viewer(page, viewer.url)
+    yield page
+    context.close()
+
+
 def test_orange_detector_matches_the_tactile_colour():
     patch = np.zeros((4, 4, 3), np.uint8)
     patch[:2] = COLOURS["tactile"]
@@ -85,8 +96,8 @@ def test_orange_detector_matches_the_tactile_colour():
     assert orange_pixels(patch) == 8
 
 
-def test_play_advances_the_timeline_and_the_scene_is_drawn(viewer, page, artifacts):
-    open_viewer(page, viewer.url)
+def test_play_advances_the_timeline_and_the_scene_is_drawn(viewer, viewer_page, artifacts):
+    page = viewer_page
     assert wait_until(lambda: len(viewer.server.get_clients()) == 1)
     assert not viewer.snapshot()["playing"]
     t_before = viewer.snapshot()["t"]
@@ -109,10 +120,13 @@ def test_play_advances_the_timeline_and_the_scene_is_drawn(viewer, page, artifac
     render = client.get_render(360, 480, timeout=30.0)
     save_rgb(artifacts / "viewer_get_render.png", render)
     assert orange_pixels(render) > 100
+    page.get_by_role("button", name="Pause").click()
+    assert wait_until(lambda: not viewer.snapshot()["playing"])
 
 
-def test_step_buttons_and_timeline_scrub(viewer, page, artifacts):
-    open_viewer(page, viewer.url)
+def test_step_buttons_and_timeline_scrub(viewer, viewer_page, artifacts):
+    page = viewer_page
+    viewer.pause()
     viewer.seek(0.5)
     k = viewer.snapshot()["step"]
     page.get_by_role("button", name="forward ▶").click()
@@ -142,20 +156,24 @@ def test_step_buttons_and_timeline_scrub(viewer, page, artifacts):
     save_rgb(artifacts / "viewer_scrubbed.png", png_to_rgb(page.screenshot()))
 
 
-def test_several_tabs_and_closing_one_does_not_stop_the_run(viewer, browser, artifacts):
-    ctx = browser.new_context(viewport={"width": 1000, "height": 700})
+def test_several_tabs_and_closing_one_does_not_stop_the_run(
+    viewer, viewer_page, browser, artifacts
+):
+    ctx = browser.new_context(viewport={"width": 800, "height": 560})
     try:
         a, b = ctx.new_page(), ctx.new_page()
-        open_viewer(a, viewer.url)
-        open_viewer(b, viewer.url)
-        assert wait_until(lambda: len(viewer.server.get_clients()) == 2)
+        for tab in (a, b):
+            tab.goto(viewer.url)
+        for tab in (a, b):
+            tab.get_by_text("Connected").first.wait_for(timeout=30_000)
+        assert wait_until(lambda: len(viewer.server.get_clients()) == 3)
         viewer.play()
         a.close()
-        assert wait_until(lambda: len(viewer.server.get_clients()) == 1)
+        assert wait_until(lambda: len(viewer.server.get_clients()) == 2)
         t = viewer.snapshot()["t"]
         assert wait_until(lambda: viewer.snapshot()["t"] != t)
         assert viewer.snapshot()["playing"]
-        # The tab that stayed sees the run: its status panel follows the server's steps.
+        # A tab that stayed sees the run: its status panel follows the server's steps.
         step = viewer.snapshot()["step"]
         b.wait_for_function(
             "s => [...document.querySelectorAll('[data-step]')].some(e => +e.dataset.step !== s)",
@@ -164,6 +182,7 @@ def test_several_tabs_and_closing_one_does_not_stop_the_run(viewer, browser, art
         )
         save_rgb(artifacts / "second_tab.png", png_to_rgb(b.screenshot()))
     finally:
+        viewer.pause()
         ctx.close()
 
 
@@ -185,15 +204,20 @@ def exported(result, tmp_path):
 def test_exported_html_plays_without_a_server(exported, page, artifacts):
     page.goto(exported)
     page.wait_for_selector("canvas", timeout=30_000)
-    time.sleep(2.5)
-    shot = png_to_rgb(page.screenshot())
+    # The player fades the scene in: poll until the tactile object shows.
+    shot = None
+    deadline = time.time() + 30.0
+    while time.time() < deadline:
+        shot = png_to_rgb(page.screenshot())
+        if orange_pixels(shot) > 300:
+            break
+        time.sleep(0.5)
     save_rgb(artifacts / "export.png", shot)
     assert orange_pixels(shot) > 300, "the exported replay did not draw the tactile object"
     # The player's timeline moves by itself.
     t1 = page.evaluate(PLAYER_TIME)
-    time.sleep(1.0)
-    t2 = page.evaluate(PLAYER_TIME)
-    assert t1 is not None and t2 is not None and t2 != t1, (t1, t2)
+    assert t1 is not None, "no time readout in the player"
+    assert wait_until(lambda: page.evaluate(PLAYER_TIME) != t1, timeout=15.0)
 
 
 # The embedded player's time readout: the first input whose value parses as a number.

@@ -26,7 +26,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _viewer_args.add_run(p)
     p.add_argument("--fps", type=float, default=30.0, help="scene updates per second (30)")
     p.add_argument(
-        "--frame-rate", type=float, default=10.0, help="camera frames per second shown (10; 0: none)"
+        "--frame-rate",
+        type=float,
+        default=10.0,
+        help="camera frames per second shown (10; 0: none)",
     )
     p.add_argument("--frame-width", type=int, default=240, help="width of those frames [px]")
     p.add_argument("--estimator", default=None, help="tactile source shown, e.g. tactile_rigid")

@@ -1,4 +1,4 @@
-"""``workbench view SCENE.toml | SESSION_DIR``: a simulated scene or a recorded session, in the browser.
+"""``workbench view SCENE.toml | SESSION_DIR``: a simulated scene or a recorded session, viewed.
 
 The run is computed first (simulation or session reading, frames, every estimator), then
 served: open the printed URL (several tabs may be open at once; closing one does not stop

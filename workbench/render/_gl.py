@@ -5,7 +5,9 @@ variable ``PYOPENGL_PLATFORM``. :func:`ensure_gl` therefore decides before pyren
 it OpenGL) is imported: a value the user set is kept; with a display (``DISPLAY`` or
 ``WAYLAND_DISPLAY``) pyrender's default window platform is used; otherwise EGL is probed with
 ctypes (device enumeration as pyrender does it, then ``eglInitialize``) and OSMesa is the
-fallback. No usable GL raises :class:`workbench.errors.RenderError` saying what to install.
+fallback (it needs ``libosmesa6`` and a PyOpenGL with ``OSMesaCreateContextAttribs``, which the
+PyOpenGL 3.1.0 that pyrender pins lacks, so in practice EGL is the way). No usable GL raises
+:class:`workbench.errors.RenderError` saying what to install.
 """
 
 from __future__ import annotations
@@ -75,13 +77,17 @@ def _probe_osmesa() -> str | None:
         ctypes.CDLL(name)
     except OSError as e:
         return f"libOSMesa not loadable ({e})"
-    try:  # pyrender's OSMesa path needs a newer PyOpenGL than 3.1.0
-        from importlib.util import find_spec
+    # pyrender's OSMesa path calls OSMesaCreateContextAttribs, which PyOpenGL 3.1.0 (the
+    # version pyrender pins) lacks; check without importing OpenGL (that would fix its platform).
+    from importlib.util import find_spec
+    from pathlib import Path
 
-        if find_spec("OpenGL") is None:
-            return "PyOpenGL is not installed"
-    except ImportError as e:  # pragma: no cover
-        return str(e)
+    spec = find_spec("OpenGL")
+    if spec is None or spec.origin is None:
+        return "PyOpenGL is not installed"
+    osmesa = Path(spec.origin).parent / "osmesa" / "__init__.py"
+    if not osmesa.is_file() or "OSMesaCreateContextAttribs" not in osmesa.read_text():
+        return "this PyOpenGL has no OSMesaCreateContextAttribs (pyrender needs it for OSMesa)"
     return None
 
 

@@ -239,8 +239,14 @@ class ReplayViewer:
             self.layer_checkboxes = {}
             for layer in LAYERS:
                 cb = gui.add_checkbox(layer, True)
-                cb.on_update(lambda ev, layer=layer: self.set_layer(layer, ev.target.value))
+                cb.on_update(self._layer_callback(layer))
                 self.layer_checkboxes[layer] = cb
+
+    def _layer_callback(self, layer: str) -> Any:
+        def cb(event: Any) -> None:
+            self.set_layer(layer, bool(event.target.value))
+
+        return cb
 
     def _build_plots(self) -> None:
         for p in self.plots:
@@ -257,7 +263,10 @@ class ReplayViewer:
             if fits:
                 self.plots.append(
                     PlayheadPlot(
-                        self.server.gui, f"Fitting error and eps ({self.estimator})", x, fits,
+                        self.server.gui,
+                        f"Fitting error and eps ({self.estimator})",
+                        x,
+                        fits,
                         y_label="mm" if fits[0].scale == "y" and "fit" in fits[0].label else "",
                         second_axis="eps" if any(s.scale == "eps" for s in fits) else None,
                     )  # fmt: skip
@@ -266,9 +275,12 @@ class ReplayViewer:
             if np.isfinite(vis).any():
                 self.plots.append(
                     PlayheadPlot(
-                        self.server.gui, "Marker visible [%]", x,
+                        self.server.gui,
+                        "Marker visible [%]",
+                        x,
                         [SeriesSpec("visible", 100 * vis, hex_colour("vision"))],
-                        y_label="%", height=110,
+                        y_label="%",
+                        height=110,
                     )  # fmt: skip
                 )
         for p in self.plots:
@@ -340,7 +352,7 @@ class ReplayViewer:
     def set_speed(self, speed: float) -> None:
         with self._lock:
             self.speed = float(np.clip(speed, *SPEED_RANGE))
-            self.speed_slider.value = self.speed
+            self.speed_slider.value = self.speed  # type: ignore[misc]
 
     def set_estimator(self, estimator: str) -> None:
         if estimator not in self.playback.estimators:
@@ -389,7 +401,7 @@ class ReplayViewer:
                     )  # fmt: skip
                 if new_frame:
                     self._shown_frame = fi
-                self.time_slider.value = float(np.clip(m.t, self.t0, self.t1))
+                self.time_slider.value = float(np.clip(m.t, self.t0, self.t1))  # type: ignore[misc]
                 if force_plots or self._tick % self.plot_every == 0 or not self.playing:
                     for p in self.plots:
                         p.set_playhead(m.t)
@@ -462,9 +474,7 @@ class ReplayViewer:
             }
 
 
-def serve_forever(
-    server: viser.ViserServer, *, on_exit: Callable[[], None] | None = None
-) -> None:
+def serve_forever(server: viser.ViserServer, *, on_exit: Callable[[], None] | None = None) -> None:
     """Block until Ctrl-C, then stop the server."""
     try:
         while True:

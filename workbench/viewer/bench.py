@@ -1,12 +1,13 @@
 """Benchmark of the viewer: scene updates per second with the full scene.
 
-``bench_viewer()`` starts a viewer on a free localhost port with the synthetic run (hand URDF
-with 12 joints, the object three times, four contacts with projections, normals and force
-arrows, the camera frustum with a new frame on every update, the status panel and three
-plots), connects one websocket client that reads everything the server sends (as a browser
-tab would), and times :meth:`ReplayViewer.render_step` over consecutive steps. The baseline,
-measured in the same run, is the same loop with only the three object poses changing (the
-least a scene update can be); the issue's target is 30 updates/s.
+``bench_viewer()`` starts a viewer on a free localhost port with the synthetic run and the
+packaged Shadow-like hand (22 joints, all moving; the object three times, four contacts with
+projections, normals and force arrows, the camera frustum with a new frame on every update,
+the status panel and three plots with their playhead), connects one websocket client that
+reads and decodes everything the server sends (as a browser tab would), and times updates
+closed-loop: each step is pushed, flushed, and waited for until the client has received it.
+The baseline, measured in the same run, is the same loop with only the three object poses
+changing (the least a scene update can be); the issue's target is 30 updates/s.
 
 Run it with ``python -m workbench.viewer.bench`` or through ``workbench bench``.
 """
@@ -17,6 +18,7 @@ import asyncio
 import collections
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 #: Scene updates per second the viewer must sustain with the full scene (issue 5).
@@ -47,7 +49,9 @@ class _DrainingClient:
 
         self._zstd = zstandard.ZstdDecompressor()
         async with websockets.connect(
-            self.url, max_size=None, subprotocols=["viser-v" + _viser_version()]
+            self.url,
+            max_size=None,
+            subprotocols=["viser-v" + _viser_version()],  # type: ignore[list-item]
         ) as ws:
             self.connected.set()
             while not self._stop.is_set():
@@ -67,9 +71,7 @@ class _DrainingClient:
     def wait_for(self, token: bytes, timeout: float = 5.0) -> bool:
         """Wait until a message containing ``token`` arrives."""
         with self.seen:
-            return self.seen.wait_for(
-                lambda: any(token in m for m in self.recent), timeout=timeout
-            )
+            return self.seen.wait_for(lambda: any(token in m for m in self.recent), timeout=timeout)
 
     def close(self) -> None:
         self._stop.set()
@@ -88,7 +90,7 @@ def _rate(viewer: Any, client: _DrainingClient, steps: int, *, full: bool) -> fl
     n = pb.n_steps
     layers = viewer.layers
     t0 = time.perf_counter()
-    for i in range(steps):
+    for _ in range(steps):
         k = (viewer.shown_step + 1) % n
         if full:
             viewer._shown_frame = -2  # a new camera frame on every update (worst case)
@@ -115,6 +117,28 @@ def _rate(viewer: Any, client: _DrainingClient, steps: int, *, full: bool) -> fl
     return steps / (time.perf_counter() - t0)
 
 
+def _with_shadow_hand(result: Any) -> Any:
+    """The synthetic run with the packaged Shadow-like hand (22 joints, all moving), if any."""
+    import dataclasses
+    from importlib import resources
+
+    import numpy as np
+    import yourdfpy
+
+    from ..episode import JointTrajectory
+
+    urdf = Path(str(resources.files("workbench") / "data" / "hands" / "shadow_like.urdf"))
+    if not urdf.is_file():
+        return result
+    names = tuple(yourdfpy.URDF.load(str(urdf), load_meshes=False).actuated_joint_names)
+    ep = result.episode
+    t = np.array([s.t for s in ep.tactile])
+    q = 0.3 + 0.25 * np.sin(2 * np.pi * t[:, None] / 4.0 + np.arange(len(names))[None, :])
+    joints = JointTrajectory(names=names, t=t, q=q)
+    ep = dataclasses.replace(ep, hand_urdf=urdf, joints=joints)
+    return dataclasses.replace(result, episode=ep)
+
+
 def bench_viewer(*, steps: int = 150) -> list[dict[str, Any]]:
     """Scene updates per second, full scene vs poses only; see the module docstring.
 
@@ -124,7 +148,7 @@ def bench_viewer(*, steps: int = 150) -> list[dict[str, Any]]:
     from .playback import build_playback
     from .synthetic import synthetic_result
 
-    result = synthetic_result(duration=4.0, rate=50.0, fps=15.0)
+    result = _with_shadow_hand(synthetic_result(duration=4.0, rate=50.0, fps=15.0))
     playback = build_playback(result)
     server = make_server(port=0)
     viewer = ReplayViewer(server, playback, start_thread=False)

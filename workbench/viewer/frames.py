@@ -32,7 +32,8 @@ def shrink(image: Image, max_width: int) -> Image:
     if w <= max_width:
         return np.ascontiguousarray(image)
     s = max_width / w
-    return cv2.resize(image, (max_width, max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+    out = cv2.resize(image, (max_width, max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+    return np.asarray(out, dtype=np.uint8)
 
 
 def draw_detection(
@@ -109,7 +110,7 @@ class FrameCache:
         source,
         *,
         max_width: int = 320,
-        capacity: int = 512,
+        capacity: int = 256,
         ahead: int = 8,
         on_ready: Callable[[int], None] | None = None,
     ) -> None:
@@ -230,7 +231,7 @@ class RecordingFrames:
             data = self._kept.get(i)
         if data is not None:
             bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-            return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)  # type: ignore[arg-type]
         img = self.inner.get(i)
         if img is not None:
             small = shrink(img, self.max_width)

@@ -5,7 +5,8 @@ The viser world frame is the palm frame (all poses are ``T_palm_*``). Scene tree
 - ``/palm``: the palm frame axes.
 - ``/hand``: the hand URDF (viser's ``ViserUrdf`` through yourdfpy), joints updated each step.
 - ``/objects/ground_truth``, ``/objects/tactile``, ``/objects/vision``: the object model placed
-  at each source's pose, each in its own colour and style (with short object-frame axes);
+  at each source's pose, each in its own colour and style: truth a green wireframe, touch
+  solid orange, vision translucent blue (each with short object-frame axes);
   ``/objects/vision_lost`` is the vision object greyed at its last pose while vision is lost,
   with the ``/badges/vision_lost`` label.
 - ``/contacts/palm`` (measured contacts on the fingertips), ``/contacts/projected`` (the
@@ -123,7 +124,10 @@ class SceneLayers:
 
             hand_root = scene.add_frame("/hand", show_axes=False)
             self.urdf = ViserUrdf(
-                server, Path(urdf), root_node_name="/hand", mesh_color_override=(*COLOURS["hand"], 0.55)
+                server,
+                Path(urdf),
+                root_node_name="/hand",
+                mesh_color_override=(*COLOURS["hand"], 0.55),
             )
             self.nodes["hand"].append(hand_root)
             actuated = self.urdf.get_actuated_joint_names()
@@ -131,10 +135,13 @@ class SceneLayers:
             # -1: a URDF joint the trajectory does not drive (held at 0 rad, or its lower limit).
             self._joint_map = np.array([index.get(n, -1) for n in actuated], dtype=np.int64)
             limits = self.urdf.get_actuated_joint_limits()
+            # Undriven joints rest at 0 rad, or at the nearest limit when 0 is outside.
             self._joint_rest = np.array(
-                [float(np.clip(0.0, lo if lo is not None else -np.inf, hi if hi is not None else np.inf))
-                 for lo, hi in limits.values()]
-            )  # fmt: skip
+                [
+                    float(np.clip(0.0, -np.inf if lo is None else lo, np.inf if hi is None else hi))
+                    for lo, hi in limits.values()
+                ]
+            )
             self.urdf.update_cfg(self._joint_rest)
 
         V = np.asarray(mesh.vertices, dtype=np.float32)
@@ -142,7 +149,7 @@ class SceneLayers:
         axes = dict(axes_length=0.6 * scale, axes_radius=0.01 * scale)
         self.objects: dict[str, Any] = {}
         for key, layer, style in (
-            ("ground_truth", "ground truth", dict(opacity=0.35, wireframe=False)),
+            ("ground_truth", "ground truth", dict(opacity=0.7, wireframe=True)),
             ("tactile", "tactile", dict(opacity=None, wireframe=False)),
             ("vision", "vision", dict(opacity=0.6, wireframe=False)),
             ("vision_lost", "vision", dict(opacity=0.25, wireframe=True)),
@@ -243,8 +250,10 @@ class SceneLayers:
             self._last_vision_pose = T_vision
         # Greyed at its last pose (or, never seen yet, at the truth); the badge goes there, or
         # on the tactile estimate when there is neither.
-        ghost = self._last_vision_pose if self._last_vision_pose is not None else poses.get(
-            "ground_truth"
+        ghost = (
+            self._last_vision_pose
+            if self._last_vision_pose is not None
+            else poses.get("ground_truth")
         )
         anchor = ghost if ghost is not None else poses.get(estimator)
         lost = T_vision is None and has_vision_track

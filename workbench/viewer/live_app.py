@@ -99,7 +99,13 @@ class LiveViewer:
         with gui.add_folder("Layers", expand_by_default=False):
             for layer in LAYERS:
                 cb = gui.add_checkbox(layer, True)
-                cb.on_update(lambda ev, layer=layer: self.layers.set_layer(layer, ev.target.value))
+                cb.on_update(self._layer_callback(layer))
+
+    def _layer_callback(self, layer: str) -> Any:
+        def cb(event: Any) -> None:
+            self.layers.set_layer(layer, bool(event.target.value))
+
+        return cb
 
     # ----------------------------------------------------------------- state -> scene
     def moment(self, state: dict[str, Any]) -> Moment:

@@ -357,6 +357,7 @@ def build_playback(result: RunResult) -> Playback:
         Ts[ok] = tr.Ts_palm_object[index[ok]]
         errs = _track_errors(tr, ep)
         fit = _resample(tr.fitting_error, index)
+        lat = _resample(tr.latency_s, index)
         tracks[name] = TrackView(
             source=name,
             index=index,
@@ -369,7 +370,7 @@ def build_playback(result: RunResult) -> Playback:
             trans_err_mm=_resample(errs["trans_err_mm"], index),  # type: ignore[arg-type]
             fitting_error_mm=None if fit is None else fit * 1e3,
             eps=_resample(tr.correction, index),
-            latency_ms=None if tr.latency_s is None else _resample(tr.latency_s, index) * 1e3,  # type: ignore[operator]
+            latency_ms=None if lat is None else lat * 1e3,
         )
 
     sample_index = hold_index(np.array([s.t for s in ep.tactile]), t) if ep.tactile else None

@@ -159,7 +159,9 @@ def rotation_series(
     for name in names:
         v = playback.series(name, key)
         if v is not None:
-            out.append(SeriesSpec(name, v[idx], hex_colour("fused" if name == "fused" else "tactile")))
+            out.append(
+                SeriesSpec(name, v[idx], hex_colour("fused" if name == "fused" else "tactile"))
+            )
     v = playback.series("vision", key)
     if v is not None:
         out.append(SeriesSpec("vision", v[idx], hex_colour("vision"), points_only=True))

@@ -45,7 +45,9 @@ def default_scene_path() -> Path:
     raise SceneError("no embedded default scene found under the package's data/ folder")
 
 
-def load_episode(path: str | Path, *, noise: float | None = None, seed: int | None = None) -> Episode:
+def load_episode(
+    path: str | Path, *, noise: float | None = None, seed: int | None = None
+) -> Episode:
     """A scene TOML (simulated) or a session folder (read) as an Episode."""
     p = Path(path)
     if p.is_dir():

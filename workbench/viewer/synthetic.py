@@ -12,6 +12,7 @@ numbers only have to look like the real ones so the viewer has something to show
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,7 +105,7 @@ def synthetic_urdf_text() -> str:
 """
 
 
-@dataclass(frozen=True)
+@dataclass
 class SyntheticFrames:
     """A :class:`~workbench.episode.FrameSource` drawing a dark square that moves with the turn.
 
@@ -274,7 +275,7 @@ def synthetic_result(
         "fused": tactile_track("fused", 0.8, 0.4, 0.4e-3),
     }
     visible = np.clip(1.0 - np.abs(np.degrees(turn(t_frames))) / 20.0, 0.0, 1.0)
-    contacts_object = {
+    contacts_object: dict[str, Sequence[NDArray[np.float64]]] = {
         name: [
             transform_points(inv_T(tr.Ts_palm_object[k]), samples[k].ps_palm) for k in range(len(t))
         ]

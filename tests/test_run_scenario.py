@@ -1,0 +1,79 @@
+"""The paper's Fig. 5 experiment on the shipped scenes, offscreen, through ``workbench run``.
+
+What it must show (paper Sec. VI): vision loses the marker while the fingers turn the object
+(the paper: at 25 deg), never reporting a pose for a mostly hidden marker; the tactile default
+estimator stays within +-1 deg of the truth throughout; vision's error while the marker is
+visible is reported beside the paper's 4-5 deg. Ground truth is the simulation's.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.render
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+
+
+@pytest.fixture(scope="module", params=["cylinder_rotate.toml", "box_rotate.toml"])
+def run_dir(request, tmp_path_factory):
+    from workbench.cli import main
+
+    out = tmp_path_factory.mktemp(request.param.split(".")[0])
+    assert main(["run", str(SCENES / request.param), "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_outputs_have_every_source(run_dir):
+    rows = _rows(run_dir / "estimates.csv")
+    assert {r["source"] for r in rows} == {
+        "ground_truth",
+        "vision",
+        "tactile_paper",
+        "tactile_rigid",
+        "fused",
+    }
+    for r in rows:
+        assert (r["status"] == "ok") == (r["x"] != ""), r
+    occ = _rows(run_dir / "occlusion.csv")
+    vision = [r for r in rows if r["source"] == "vision"]
+    assert len(occ) == len(vision) > 0
+    # camera at 30 fps on the same timeline as the tactile samples
+    t = np.array([float(r["t"]) for r in vision])
+    np.testing.assert_allclose(np.diff(t), 1 / 30, atol=1e-6)
+    assert (run_dir / "fig5.png").stat().st_size > 10_000
+
+
+def test_vision_loses_the_marker_during_the_rotation(run_dir):
+    m = json.loads((run_dir / "metrics.json").read_text())
+    v = m["sources"]["vision"]
+    assert v["ok"] > 0.2 * v["samples"], "the marker must be seen at rest"
+    assert v["fraction_lost"] > 0.1, "the fingers must hide the marker during the turns"
+    # lost while the object is turned, not at rest (the paper: at 25 deg)
+    assert abs(v["first_lost_at_gt_angle_deg"]) > 8.0
+    occ = m["occlusion"]
+    assert occ["visible_fraction_min"] < 0.5
+    assert occ["vision_pose_while_half_hidden"] == 0  # never a pose for a mostly hidden marker
+    # vision's error while visible is reported beside the paper's 4-5 deg
+    assert v["rotation_about_axis_deg"]["n"] > 0
+    assert m["paper_reference"]["vision_mean_error_deg"] == {"cylinder": 5.0, "box": 4.0}
+
+
+def test_tactile_default_estimator_within_one_degree(run_dir):
+    m = json.loads((run_dir / "metrics.json").read_text())
+    r = m["sources"]["tactile_rigid"]["rotation_about_axis_deg"]
+    assert -1.0 <= r["min"] and r["max"] <= 1.0, r
+    assert m["sources"]["tactile_rigid"]["fraction_lost"] == 0.0
+    # at the camera frames too (both estimators on the same moments)
+    at = m["sources"]["tactile_rigid"]["at_camera_frames"]["rotation_about_axis_deg"]
+    assert -1.0 <= at["min"] and at["max"] <= 1.0
