@@ -103,8 +103,9 @@ class FingerIK:
 
     ``q`` (J,) is the whole hand's joint vector with this finger's joints solved; ``residual`` [m] the
     final distance between the tip-surface centre and where it must be (equivalently between the
-    tip surface and the contact); ``p_sensor`` (3,) the contact on the tip in the tip frame;
-    ``T_palm_fingertip`` (4, 4) the tip pose.
+    tip surface and the contact); ``p_sensor`` (3,) the contact on the tip in the tip frame (the
+    tip-surface point whose outward normal is opposite the object's normal: exactly on the tip,
+    within ``residual`` of the target); ``T_palm_fingertip`` (4, 4) the tip pose.
     """
 
     finger: str
@@ -140,6 +141,15 @@ def _axis_R(axis: Array, angle: float) -> Array:
     """Rodrigues rotation for a unit axis (fast scalar form)."""
     x, y, z = axis
     c, s = math.cos(angle), math.sin(angle)
+    if y == 0.0 and z == 0.0:
+        s = s if x > 0 else -s
+        return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    if x == 0.0 and z == 0.0:
+        s = s if y > 0 else -s
+        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    if x == 0.0 and y == 0.0:
+        s = s if z > 0 else -s
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     C = 1.0 - c
     return np.array(
         [
@@ -499,23 +509,40 @@ class Hand:
     def _fk_jac(self, ch: _Chain, q: Array) -> tuple[Array, Array]:
         """Tip pose (4, 4) and the position Jacobian (3, J) w.r.t. the full joint vector."""
         T = np.eye(4)
-        frames: list[tuple[int, Array, Array, str]] = []
+        cols: list[int] = []
+        axes: list[Array] = []
+        origins: list[Array] = []
+        prismatic: list[bool] = []
+        M = np.eye(4)
         for j, i in zip(ch.joints, ch.q_index, strict=True):
             if i is None:
                 T = T @ j.origin
                 continue
             Tj = T @ j.origin
-            frames.append((i, Tj[:3, :3] @ j.axis, Tj[:3, 3].copy(), j.kind))
-            M = np.eye(4)
+            cols.append(i)
+            axes.append(Tj[:3, :3] @ j.axis)
+            origins.append(Tj[:3, 3])
             if j.kind == "prismatic":
+                prismatic.append(True)
+                M[:3, :3] = np.eye(3)
                 M[:3, 3] = j.axis * q[i]
             else:
+                prismatic.append(False)
                 M[:3, :3] = _axis_R(j.axis, q[i])
+                M[:3, 3] = 0.0
             T = Tj @ M
-        p = T[:3, 3]
         J = np.zeros((3, len(self.joint_names)))
-        for i, a, o, kind in frames:
-            J[:, i] = a if kind == "prismatic" else np.cross(a, p - o)
+        if cols:
+            A = np.array(axes)
+            D = T[:3, 3] - np.array(origins)
+            C = np.empty_like(A)
+            C[:, 0] = A[:, 1] * D[:, 2] - A[:, 2] * D[:, 1]
+            C[:, 1] = A[:, 2] * D[:, 0] - A[:, 0] * D[:, 2]
+            C[:, 2] = A[:, 0] * D[:, 1] - A[:, 1] * D[:, 0]
+            pm = np.array(prismatic)
+            if pm.any():
+                C[pm] = A[pm]
+            J[:, cols] = C.T
         return T, J
 
     # ------------------------------------------------------------------ inverse kinematics
@@ -571,6 +598,7 @@ class Hand:
         err = np.inf
         it = 0
         T = np.eye(4)
+        converged_T: Array | None = None
         lam2 = damping**2
         for it in range(1, max_iter + 1):  # noqa: B007
             T, Jfull = self._fk_jac(ch, q)
@@ -582,6 +610,7 @@ class Hand:
             e = target - T[:3, 3]
             err = float(np.linalg.norm(e))
             if err < tol:
+                converged_T = T
                 break
             for fo, le, r in follow:
                 Jfull[:, le] += r * Jfull[:, fo]
@@ -623,8 +652,10 @@ class Hand:
                 f"{err * 1000:.2f} mm away within the joint limits (contact at "
                 f"{np.round(p, 4).tolist()} m in the palm frame)"
             )
-        T = self.fk_finger(finger, q)
-        p_sensor = T[:3, :3].T @ (p - T[:3, 3])
+        T = converged_T if converged_T is not None else self.fk_finger(finger, q)
+        # The contact on the tip: the tip-surface point whose outward normal is -n (exactly on
+        # the tip surface; within the residual of p).
+        p_sensor = tip.point_with_normal((T[:3, :3].T @ -n)[None])[0]
         return FingerIK(finger, q, err, it, p_sensor, T)
 
     def contact_residual(self, finger: str, q: ArrayLike, p_palm: ArrayLike, n_palm: ArrayLike) -> float:

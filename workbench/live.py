@@ -396,7 +396,11 @@ class LiveSession:
         if frame_source is None and camera_device is not None:
             from .vision import LiveCamera
 
-            self._camera = LiveCamera(camera_device)
+            try:
+                self._camera = LiveCamera(camera_device)
+            except BaseException:
+                self.close()
+                raise
             frame_source = iter(self._camera)
         if frame_source is not None:
             self._camera_thread = threading.Thread(
