@@ -144,15 +144,16 @@ def test_step_buttons_and_timeline_scrub(viewer, viewer_page, artifacts):
     time_box.fill("1.5")
     time_box.press("Enter")
     assert wait_until(lambda: abs(viewer.snapshot()["t"] - 1.5) < 0.05), viewer.snapshot()
-    # Dragging the slider's thumb: with the keyboard, one slider step per key press.
+    # The slider itself, from the keyboard: Home scrubs to the start, then one step right.
     thumb = page.locator(
         "xpath=//label[text()='Time [s]']/ancestor::div[contains(@class, 'mantine-Flex-root')][1]"
         "//div[@role='slider']"
     )
-    t = viewer.snapshot()["t"]
     thumb.focus()
     thumb.press("Home")
-    assert wait_until(lambda: viewer.snapshot()["t"] == viewer.t0), (t, viewer.snapshot())
+    assert wait_until(lambda: viewer.snapshot()["t"] == viewer.t0), viewer.snapshot()
+    thumb.press("ArrowRight")
+    assert wait_until(lambda: viewer.snapshot()["t"] > viewer.t0), viewer.snapshot()
     save_rgb(artifacts / "viewer_scrubbed.png", png_to_rgb(page.screenshot()))
 
 

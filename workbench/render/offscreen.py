@@ -191,13 +191,13 @@ class SceneRenderer:
             module = marker.size / (bits + 2)
             half = 0.5 * marker.size + margin_modules * module
             img = marker_image(
-                marker.dictionary, marker.id, module_px=16, margin_modules=margin_modules
+                marker.dictionary, marker.id, module_px=int(__import__('os').environ.get('MPX','16')), margin_modules=margin_modules
             )
             tex = pyrender.Texture(
                 source=np.ascontiguousarray(np.dstack([img] * 3)),
                 source_channels="RGB",
                 sampler=pyrender.Sampler(
-                    magFilter=9728, minFilter=9987
+                    magFilter=int(__import__('os').environ.get('MAG','9728')), minFilter=int(__import__('os').environ.get('MIN','9987'))
                 ),  # NEAREST, LINEAR_MIPMAP_LINEAR
             )
             mat = pyrender.MetallicRoughnessMaterial(
