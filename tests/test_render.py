@@ -208,3 +208,36 @@ def test_no_gl_gives_render_error():
     env = {k: v for k, v in __import__("os").environ.items() if k not in ("PYOPENGL_PLATFORM",)}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert "RenderError:" in out.stdout and "apt-get install" in out.stdout, out.stderr
+
+
+def test_skinned_hand_matches_one_node_per_link():
+    """The one-draw-call skinned hand against pyrender drawing every link as its own node, and
+    the fast Lambert shader against pyrender's PBR shader (same scene, same poses)."""
+    from pathlib import Path
+
+    from workbench.hand import Hand
+    from workbench.render import SceneRenderer
+    from workbench.tactile.surfaces import Cylinder
+
+    hand = Hand.from_urdf(Path(__file__).resolve().parents[1] / "scenes/hands/shadow_like.urdf")
+    links = [(name, mesh) for name, mesh, _ in hand.link_meshes()]
+    eye = np.array([0.02, -0.3, 0.35])
+    target = np.array([0.0, -0.05, 0.1])
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, -1.0])
+    x /= np.linalg.norm(x)
+    cam = CameraSpec.kinect_like(make_T(np.column_stack([x, np.cross(z, x), z]), eye))
+    cyl = Cylinder(0.02, 0.08)
+    T_obj = make_T(rot_y(np.pi / 2), [0.01, -0.07, 0.12])
+    images = {}
+    for label, kw in (("skin", {}), ("nodes", {"skin": False}), ("pbr", {"shading": "pbr"})):
+        with SceneRenderer(cam, cyl, None, hand_links=links, **kw) as r:
+            for q in (hand.preferred, 0.5 * (hand.lower + hand.upper) * 0.3):
+                images[label, len(images) % 2] = r.render(T_obj, link_poses=hand.link_transforms(q)).rgb
+    for k in (0, 1):
+        a, b = images["skin", k].astype(int), images["nodes", k].astype(int)
+        assert np.abs(a - b).max() <= 2
+        assert np.abs(a - images["pbr", k]).mean() < 4.0
+        bg = images["skin", k][0, 0]
+        assert np.count_nonzero(np.any(images["skin", k] != bg, axis=2)) > 5000  # the hand is drawn
+    assert np.abs(images["skin", 0].astype(int) - images["skin", 1]).max() > 50  # and it moved

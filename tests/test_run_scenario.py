@@ -62,8 +62,10 @@ def test_vision_loses_the_marker_during_the_rotation(run_dir):
     # lost while the object is turned, not at rest (the paper: at 25 deg)
     assert abs(v["first_lost_at_gt_angle_deg"]) > 8.0
     occ = m["occlusion"]
-    assert occ["visible_fraction_min"] < 0.5
-    assert occ["vision_pose_while_half_hidden"] == 0  # never a pose for a mostly hidden marker
+    assert occ["visible_fraction_min"] < 0.95  # a finger over the marker
+    # never a pose while more than 5 % of the marker is hidden (a finger on its border is enough
+    # to make ArUco miss it or its corners untrustworthy)
+    assert occ["vision_pose_while_partly_hidden"] == 0
     # vision's error while visible is reported beside the paper's 4-5 deg
     assert v["rotation_about_axis_deg"]["n"] > 0
     assert m["paper_reference"]["vision_mean_error_deg"] == {"cylinder": 5.0, "box": 4.0}

@@ -29,9 +29,10 @@ def _marker(size=0.03, marker_id=7, dictionary="DICT_4X4_50"):
     return MarkerSpec(dictionary, marker_id, size, make_T(R, [0.0, -0.0253, 0.0]))
 
 
-def synthetic_view(camera, marker, T_palm_object, *, noise=0.0, seed=0, bg=110):
+def synthetic_view(camera, marker, T_palm_object, *, noise=0.0, seed=0, bg=110, ss=4):
     """RGB image of the marker (with a one-module quiet zone) at the true pose, by a
-    homography warp: an image generator independent of the renderer."""
+    homography warp at ``ss`` x the resolution, area-averaged down (anti-aliased): an image
+    generator independent of the renderer."""
     import cv2
 
     img = marker_image(marker.dictionary, marker.id, module_px=40, margin_modules=1.0)
@@ -42,15 +43,19 @@ def synthetic_view(camera, marker, T_palm_object, *, noise=0.0, seed=0, bg=110):
     T_cm = inv_T(camera.T_palm_camera) @ T_palm_object @ marker.T_object_marker
     ps = corners_m @ T_cm[:3, :3].T + T_cm[:3, 3]
     uv = ps @ camera.K.T
-    uv = (uv[:, :2] / uv[:, 2:3]).astype(np.float32)
-    # pixel centres: image pixel (i, j) covers [i - 0.5, i + 0.5]
+    uv = uv[:, :2] / uv[:, 2:3]
+    # pixel centres at integers: low-res pixel u covers [u - 0.5, u + 0.5], which is ss high-res
+    # pixels whose centres are ss * u + (ss - 1) / 2 + k - (ss - 1)
+    uv_hi = (ss * uv + (ss - 1) / 2.0).astype(np.float32)
     src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], np.float32)
-    H = cv2.getPerspectiveTransform(src, uv)
-    out = cv2.warpPerspective(
-        img, H, (camera.width, camera.height), flags=cv2.INTER_AREA, borderValue=bg
-    ).astype(np.float64)
-    mask = cv2.warpPerspective(np.ones_like(img), H, (camera.width, camera.height)) > 0
-    out[~mask] = bg
+    H = cv2.getPerspectiveTransform(src, uv_hi)
+    size = (camera.width * ss, camera.height * ss)
+    hi = cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR, borderValue=bg)
+    mask = cv2.warpPerspective(np.full_like(img, 255), H, size, flags=cv2.INTER_LINEAR)
+    hi = (hi.astype(np.float32) * mask + bg * (255.0 - mask)) / 255.0
+    out = cv2.resize(hi, (camera.width, camera.height), interpolation=cv2.INTER_AREA).astype(
+        np.float64
+    )
     if noise:
         out += np.random.default_rng(seed).normal(0, noise, out.shape)
     g = np.clip(out, 0, 255).astype(np.uint8)
@@ -83,10 +88,33 @@ def test_full_view_synthetic_pose_matches_truth():
         rot.append(rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]))
         trans.append(np.linalg.norm(e.T_palm_object[:3, 3] - T[:3, 3]))
         assert e.reprojection_error_px < 0.6
-    # A 30 mm marker 0.4 m away spans ~40 px: a few degrees and millimetres. Nearly head-on, a
-    # 0.3 px corner bias alone tilts the pose by ~7 deg (error ~ distance^2 / (f side^2)).
-    assert np.median(rot) < 2.0 and np.mean(rot) < 2.5 and max(rot) < 8.0, rot
-    assert np.median(trans) < 0.004 and max(trans) < 0.010, trans  # object centre 25 mm behind
+    # A 30 mm marker 0.4 m away spans ~40 px. Nearly head-on a 0.3 px corner error tilts the
+    # pose by ~7 deg (error ~ distance^2 / (f side^2)); the edge-line corners are within ~0.1 px.
+    assert np.median(rot) < 0.6 and max(rot) < 2.5, rot
+    assert max(trans) < 0.002, trans
+
+
+def test_edge_line_corners_beat_opencv_subpix_on_oblique_views():
+    """Anti-aliased synthetic views 25-55 deg off-axis: the estimator's edge-line corners are
+    within a fraction of a pixel of the truth, well inside OpenCV's sub-pixel corners'."""
+    from workbench.vision import make_detector
+
+    cam, mk = _camera(), _marker()
+    standard = make_detector(mk.dictionary, refine="subpix")
+    rng = np.random.default_rng(5)
+    err_edges, err_subpix = [], []
+    for k in range(12):
+        a = np.radians(rng.uniform(25, 55)) * rng.choice([-1, 1])
+        T = make_T(rot_z(a) @ rot_x(np.radians(rng.uniform(-15, 15))), [0.0, 0.0, 0.0])
+        img = synthetic_view(cam, mk, T, noise=1.0, seed=k)
+        truth = _true_corners(cam, mk, T)
+        e = ArucoEstimator(cam, mk, prior=T).estimate(img, t=0.0)
+        assert e.status == "ok", e.reason
+        err_edges.append(np.abs(e.corners_px - truth).max())
+        raw, _, _ = standard.detectMarkers(img)
+        err_subpix.append(np.abs(raw[0].reshape(4, 2) - truth).max())
+    assert np.median(err_edges) < 0.2 and max(err_edges) < 0.4, err_edges
+    assert np.median(err_edges) < 0.5 * np.median(err_subpix), (err_edges, err_subpix)
 
 
 def test_ambiguity_resolved_by_the_previous_pose():
@@ -242,10 +270,14 @@ def test_fingers_covering_the_marker_give_lost_never_a_pose():
 
 @pytest.mark.render
 def test_partly_covered_marker_with_a_pulled_corner_is_caught():
-    """A fingertip at a corner: the detector often still finds the marker, with that corner
-    pulled onto the finger's outline by pixels; the estimator must not report that pose."""
+    """A fingertip at a corner: standard ArUco often still finds the marker, with that corner
+    pulled onto the finger's outline by pixels; the estimator must not report the pose that
+    implies: it reports "lost", or (rarely) corners recovered to the truth by its edge fit."""
     import trimesh
 
+    from workbench.vision import make_detector
+
+    standard = make_detector("DICT_4X4_50", refine="subpix")
     rng = np.random.default_rng(0)
     links = [("tip", trimesh.creation.capsule(height=0.06, radius=0.008))]
     pulled = []
@@ -258,13 +290,22 @@ def test_partly_covered_marker_with_a_pulled_corner_is_caught():
             p = np.array([cx, -0.035, cz]) - Rl @ np.array([0, 0, 0.038])
             T = make_T(rot_z(rng.uniform(-0.4, 0.4)) @ rot_x(rng.uniform(-0.2, 0.2)), [0, 0, 0])
             f = r.render(T, link_poses={"tip": make_T(Rl, p)}, noise_seed=k)
-            e = ArucoEstimator(r.camera, r.marker, prior=T).estimate(f.rgb, t=0.0)
-            if e.corners_px is None:
+            # what standard ArUco (OpenCV's detector with sub-pixel corners) finds
+            raw, ids, _ = standard.detectMarkers(f.rgb)
+            if ids is None or len(raw) == 0 or r.marker.id not in ids.ravel():
                 continue
-            err = np.abs(e.corners_px - f.corners_px).max()
+            k_id = int(np.flatnonzero(ids.ravel() == r.marker.id)[0])
+            err = np.abs(raw[k_id].reshape(4, 2) - f.corners_px).max()
+            e = ArucoEstimator(r.camera, r.marker, prior=T).estimate(f.rgb, t=0.0)
             if err > 2.0:
                 pulled.append((err, e.status, e.reason))
-                assert e.status == "lost" and e.T_palm_object is None, (err, e.reason)
+                if e.status == "ok":
+                    # not the pose the pulled corner implies: the edge-line fit recovered the
+                    # true corners from the straight, unhidden parts of the edges
+                    assert np.abs(e.corners_px - f.corners_px).max() < 0.5, (err, e)
+                    assert rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]) < 3.0
+                else:
+                    assert e.T_palm_object is None
         # the same poses without the finger: trusted
         for k in range(20):
             T = make_T(rot_z(rng.uniform(-0.4, 0.4)) @ rot_x(rng.uniform(-0.2, 0.2)), [0, 0, 0])
@@ -275,6 +316,7 @@ def test_partly_covered_marker_with_a_pulled_corner_is_caught():
                 ArucoEstimator(r.camera, r.marker, prior=T).estimate(f.rgb, t=0.0).status == "ok"
             )
     assert len(pulled) >= 5, f"the sweep must produce found-but-pulled detections: {pulled}"
+    assert sum(p[1] == "lost" for p in pulled) >= len(pulled) // 2, pulled
     assert clean_ok == 20
 
 

@@ -7,17 +7,19 @@ A contact measured on the tip in that frame, ``p_sensor`` (what the Eq 18 contac
 maps to the palm frame by Eq 17: ``p_palm = T_palm_fingertip @ p_sensor``.
 
 The URDF is parsed once with ``yourdfpy``; forward kinematics and Jacobians are then computed here
-with small numpy products (yourdfpy's scene graph is too slow to call in the simulation loop), and a
-test checks them against ``yourdfpy``'s own ``get_transform``.
+(on Python floats along each finger's chain: yourdfpy's scene graph, and numpy on 3x3 arrays, cost
+too much per call in the simulation loop), and a test checks them against ``yourdfpy``'s own
+``get_transform``.
 
-Inverse kinematics (:meth:`Hand.ik_finger`) solves, for one finger, the tip-centre position that makes
-the tip surface touch a target point ``p`` with the tip's outward normal opposite to the object's
-outward normal ``n`` at ``p``. For a sphere tip of radius r that centre is ``p + r n``; for an
-ellipsoid it depends on the tip orientation and is re-evaluated at every iteration. It minimizes
-``||c(q) - c*||^2`` by damped least squares (Levenberg-Marquardt steps
-``dq = J^T (J J^T + lambda^2 I)^-1 e``) over the finger's free joints with an active set for the joint
-limits, optional joint couplings (``follower = ratio * leader``, e.g. the coupled distal joints J0 = J1
-of the real hand) and a small null-space pull towards a preferred posture for redundant fingers.
+Inverse kinematics (:meth:`Hand.ik_finger`) solves, for one finger, the tip-centre position that
+makes the tip surface touch a target point ``p`` with the tip's outward normal opposite to the
+object's outward normal ``n`` at ``p``. For a sphere tip of radius r that centre is ``p + r n``;
+for an ellipsoid it depends on the tip orientation and is re-evaluated at every iteration. It
+minimizes ``||c(q) - c*||^2`` by damped least squares (Levenberg-Marquardt steps
+``dq = J^T (J J^T + lambda^2 I)^-1 e``) over the finger's free joints with an active set for the
+joint limits, optional joint couplings (``follower = ratio * leader``, e.g. the coupled distal
+joints J0 = J1 of the real hand) and a small null-space pull towards a preferred posture for
+redundant fingers.
 """
 
 from __future__ import annotations
@@ -101,11 +103,11 @@ class TipSurface:
 class FingerIK:
     """The result of :meth:`Hand.ik_finger`.
 
-    ``q`` (J,) is the whole hand's joint vector with this finger's joints solved; ``residual`` [m] the
-    final distance between the tip-surface centre and where it must be (equivalently between the
-    tip surface and the contact); ``p_sensor`` (3,) the contact on the tip in the tip frame (the
-    tip-surface point whose outward normal is opposite the object's normal: exactly on the tip,
-    within ``residual`` of the target); ``T_palm_fingertip`` (4, 4) the tip pose.
+    ``q`` (J,) is the whole hand's joint vector with this finger's joints solved; ``residual``
+    [m] the final distance between the tip-surface centre and where it must be (equivalently
+    between the tip surface and the contact); ``p_sensor`` (3,) the contact on the tip in the tip
+    frame (the tip-surface point whose outward normal is opposite the object's normal: exactly on
+    the tip, within ``residual`` of the target); ``T_palm_fingertip`` (4, 4) the tip pose.
     """
 
     finger: str
@@ -134,7 +136,7 @@ class _Visual:
     kind: str  # "box" | "cylinder" | "sphere" | "mesh"
     T_link_visual: Array
     params: dict[str, Any]
-    rgba: tuple[float, float, float, float] | None
+    rgba: tuple[float, ...] | None
 
 
 def _axis_R(axis: Array, angle: float) -> Array:
@@ -170,6 +172,95 @@ class _Chain:
     # for each joint in the chain: index in the hand's joint vector (None for fixed joints)
     q_index: list[int | None]
     free: list[int] = field(default_factory=list)  # IK variables (indices into the joint vector)
+    # per joint, as Python floats for :func:`_fk_jac_floats`: (index or -1, prismatic,
+    # origin rotation row-major 9-tuple or None when identity, origin translation, axis)
+    consts: list[
+        tuple[int, bool, tuple[float, ...] | None, tuple[float, ...], tuple[float, ...]]
+    ] = field(default_factory=list)
+
+
+def _chain_consts(
+    joints: list[_Joint], q_index: list[int | None]
+) -> list[tuple[int, bool, tuple[float, ...] | None, tuple[float, ...], tuple[float, ...]]]:
+    out = []
+    for j, i in zip(joints, q_index, strict=True):
+        Ro = j.origin[:3, :3]
+        rot = None if np.array_equal(Ro, np.eye(3)) else tuple(float(x) for x in Ro.ravel())
+        out.append(
+            (
+                -1 if i is None else int(i),
+                j.kind == "prismatic",
+                rot,
+                tuple(float(x) for x in j.origin[:3, 3]),
+                tuple(float(x) for x in j.axis),
+            )
+        )
+    return out
+
+
+def _mat3(A: list[float], B: tuple[float, ...] | list[float]) -> list[float]:
+    """Row-major 3x3 product on Python floats."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
+    return [
+        a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+        a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+        a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8,
+    ]  # fmt: skip
+
+
+def _fk_jac_floats(
+    consts: list[tuple[int, bool, tuple[float, ...] | None, tuple[float, ...], tuple[float, ...]]],
+    q: Array,
+    n_joints: int,
+) -> tuple[Array, Array]:
+    """Tip pose (4, 4) and position Jacobian (3, n_joints) of a chain, on Python floats (the
+    per-call cost of numpy on 3x3 arrays dominates otherwise). Same result as
+    :meth:`Hand._fk_jac` (a test compares them)."""
+    R = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    px = py = pz = 0.0
+    cols: list[tuple[int, bool, float, float, float, float, float, float]] = []
+    for i, prism, Ro, po, ax in consts:
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
+        ox, oy, oz = po
+        px += r0 * ox + r1 * oy + r2 * oz
+        py += r3 * ox + r4 * oy + r5 * oz
+        pz += r6 * ox + r7 * oy + r8 * oz
+        if Ro is not None:
+            R = _mat3(R, Ro)
+        if i < 0:
+            continue
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
+        x, y, z = ax
+        aw = (r0 * x + r1 * y + r2 * z, r3 * x + r4 * y + r5 * z, r6 * x + r7 * y + r8 * z)
+        cols.append((i, prism, aw[0], aw[1], aw[2], px, py, pz))
+        qi = float(q[i])
+        if prism:
+            px += aw[0] * qi
+            py += aw[1] * qi
+            pz += aw[2] * qi
+            continue
+        c, s_ = math.cos(qi), math.sin(qi)
+        C = 1.0 - c
+        Rq = (
+            c + x * x * C, x * y * C - z * s_, x * z * C + y * s_,
+            y * x * C + z * s_, c + y * y * C, y * z * C - x * s_,
+            z * x * C - y * s_, z * y * C + x * s_, c + z * z * C,
+        )  # fmt: skip
+        R = _mat3(R, Rq)
+    J = np.zeros((3, n_joints))
+    for i, prism, ax_, ay, az, ox, oy, oz in cols:
+        if prism:
+            J[0, i], J[1, i], J[2, i] = ax_, ay, az
+        else:
+            dx, dy, dz = px - ox, py - oy, pz - oz
+            J[0, i] = ay * dz - az * dy
+            J[1, i] = az * dx - ax_ * dz
+            J[2, i] = ax_ * dy - ay * dx
+    T = np.array(
+        [[R[0], R[1], R[2], px], [R[3], R[4], R[5], py], [R[6], R[7], R[8], pz], [0, 0, 0, 1.0]]
+    )
+    return T, J
 
 
 class Hand:
@@ -178,8 +269,8 @@ class Hand:
     ``fingertips`` maps a finger name to its tip link; ``tips`` maps a finger to its
     :class:`TipSurface`; ``couplings`` maps a follower joint to ``(leader, ratio)`` so that
     ``q[follower] = ratio * q[leader]`` (used by :meth:`ik_finger` and enforced by
-    :meth:`full_q`); ``preferred`` is a joint posture (name -> rad) that redundant fingers are pulled
-    towards in IK's null space (default: the middle of each joint's range).
+    :meth:`full_q`); ``preferred`` is a joint posture (name -> rad) that redundant fingers are
+    pulled towards in IK's null space (default: the middle of each joint's range).
 
     Build it with :meth:`from_urdf`.
     """
@@ -303,9 +394,7 @@ class Hand:
                     float(0.0 if j.mimic.offset is None else j.mimic.offset),
                 )
             origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float)
-            joints.append(
-                _Joint(j.name, kind, j.parent, j.child, origin, axis, lo, hi, mimic)
-            )
+            joints.append(_Joint(j.name, kind, j.parent, j.child, origin, axis, lo, hi, mimic))
         roots = [lk.name for lk in robot.links if lk.name not in {j.child for j in joints}]
         if len(roots) != 1:
             raise KinematicsError(f"{path}: expected one root link, found {roots}")
@@ -343,7 +432,10 @@ class Hand:
                         _Visual(
                             "cylinder",
                             T,
-                            {"radius": float(g.cylinder.radius), "height": float(g.cylinder.length)},
+                            {
+                                "radius": float(g.cylinder.radius),
+                                "height": float(g.cylinder.length),
+                            },
                             rgba,
                         )
                     )
@@ -408,8 +500,8 @@ class Hand:
                 q_index.append(None)
             elif j.mimic is not None:
                 raise KinematicsError(
-                    f"finger {finger!r}: mimic joint {j.name!r} in a finger chain is not supported; "
-                    "use couplings= instead"
+                    f"finger {finger!r}: mimic joint {j.name!r} in a finger chain is not "
+                    "supported; use couplings= instead"
                 )
             else:
                 q_index.append(self._jidx[j.name])
@@ -427,11 +519,11 @@ class Hand:
                     )
                 continue
             free.append(i)
-        return _Chain(finger, tip_link, path, q_index, free)
+        return _Chain(finger, tip_link, path, q_index, free, _chain_consts(path, q_index))
 
     # ------------------------------------------------------------------ joints
     def q_vector(self, q: Mapping[str, float] | ArrayLike | None = None) -> Array:
-        """Joint vector (J,) in ``joint_names`` order from a mapping (missing joints: 0) or array."""
+        """Joint vector (J,) in ``joint_names`` order from a mapping (missing: 0) or an array."""
         if q is None:
             return np.zeros(len(self.joint_names))
         if isinstance(q, Mapping):
@@ -560,8 +652,8 @@ class Hand:
         damping: float = 1e-3,
         null_gain: float = 0.05,
     ) -> FingerIK:
-        """Solve ``finger``'s joints so its tip surface touches ``p_palm`` (3,) [m], palm frame, with
-        the tip's outward normal at the contact equal to ``-n_palm`` (``n_palm``: the object's
+        """Solve ``finger``'s joints so its tip surface touches ``p_palm`` (3,) [m], palm frame,
+        with the tip's outward normal at the contact equal to ``-n_palm`` (``n_palm``: the object's
         outward unit normal at the contact).
 
         Warm-starts from ``q_init`` (J,) (default: the preferred posture); other fingers' joints
@@ -601,7 +693,7 @@ class Hand:
         converged_T: Array | None = None
         lam2 = damping**2
         for it in range(1, max_iter + 1):  # noqa: B007
-            T, Jfull = self._fk_jac(ch, q)
+            T, Jfull = _fk_jac_floats(ch.consts, q, len(self.joint_names))
             if sphere:
                 target = p + r_sphere * n
             else:
@@ -620,20 +712,27 @@ class Hand:
             e_eff = e.copy()
             # Levenberg-Marquardt damping scaled to the error: fast near the solution.
             lam = lam2 * min(1.0, err / 1e-3)
-            for _ in range(len(free) + 1):
+            # Null-space pull towards the preferred posture (redundant fingers only), dropped
+            # in an iteration where a joint limit binds: there it would leak into the task.
+            use_null = null_gain > 0 and len(free) > 3
+            for _ in range(len(free) + 2):
                 Ja = J[:, active]
                 A = Ja @ Ja.T + lam * np.eye(3)
                 step = Ja.T @ np.linalg.solve(A, e_eff)
-                # Null-space pull towards the preferred posture (redundant fingers only).
-                if null_gain > 0 and Ja.shape[1] > 3:
+                if use_null and Ja.shape[1] > 3:
                     Jp = Ja.T @ np.linalg.solve(A, Ja)
-                    step += (np.eye(Ja.shape[1]) - Jp) @ (null_gain * (pref[active] - q[free][active]))
+                    step += (np.eye(Ja.shape[1]) - Jp) @ (
+                        null_gain * (pref[active] - q[free][active])
+                    )
                 dq[:] = 0.0
                 dq[active] = step
                 qn = q[free] + dq
                 viol = active & ((qn < lo - 1e-12) | (qn > hi + 1e-12))
                 if not viol.any():
                     break
+                if use_null:
+                    use_null = False
+                    continue
                 # Fix the violating joints at their limit and solve again for the rest.
                 clamp = np.clip(qn, lo, hi)
                 fixed_step = clamp - q[free]
@@ -658,7 +757,9 @@ class Hand:
         p_sensor = tip.point_with_normal((T[:3, :3].T @ -n)[None])[0]
         return FingerIK(finger, q, err, it, p_sensor, T)
 
-    def contact_residual(self, finger: str, q: ArrayLike, p_palm: ArrayLike, n_palm: ArrayLike) -> float:
+    def contact_residual(
+        self, finger: str, q: ArrayLike, p_palm: ArrayLike, n_palm: ArrayLike
+    ) -> float:
         """Distance [m] between where ``finger``'s tip centre is at ``q`` and where it must be for
         its surface to touch ``p_palm`` with normal ``-n_palm`` (what :meth:`ik_finger` reduces)."""
         T = self.fk_finger(finger, q)
@@ -672,11 +773,11 @@ class Hand:
     def link_meshes(
         self, q: Mapping[str, float] | ArrayLike | None = None, *, tip_surfaces: bool = True
     ) -> list[tuple[str, trimesh.Trimesh, Array]]:
-        """``[(link, mesh in the link frame, T_palm_link (4, 4)), ...]`` for every link with geometry.
+        """``[(link, mesh in its link frame, T_palm_link (4, 4)), ...]``, links with geometry.
 
         Meshes are the URDF's visual geometry (primitives, or mesh files relative to the URDF),
-        coloured by their material (``mesh.visual.face_colors``). With ``tip_surfaces`` the tip links
-        show the :class:`TipSurface` the simulation uses instead of their URDF geometry.
+        coloured by their material (``mesh.visual.face_colors``). With ``tip_surfaces`` the tip
+        links show the :class:`TipSurface` the simulation uses instead of their URDF geometry.
         Mesh objects are cached: treat them as read-only.
         """
         Ts = self.link_transforms(q)
@@ -699,7 +800,7 @@ class Hand:
         if tip_surfaces and link in tip_of:
             m = self.tips[tip_of[link]].to_trimesh()
             rgba = next((v.rgba for v in self._visuals.get(link, []) if v.rgba), None)
-            m.visual.face_colors = _rgba255(rgba or (0.85, 0.55, 0.2, 1.0))
+            m.visual.face_colors = _rgba255(rgba or (0.85, 0.55, 0.2, 1.0))  # type: ignore[union-attr]
             parts.append(m)
         else:
             for v in self._visuals.get(link, []):
@@ -712,14 +813,14 @@ class Hand:
                 elif v.kind == "sphere":
                     m = trimesh.creation.icosphere(subdivisions=2, radius=v.params["radius"])
                 else:
-                    m = trimesh.load(v.params["path"], force="mesh")
+                    m = trimesh.load(v.params["path"], force="mesh")  # type: ignore[assignment]
                     m.apply_scale(v.params["scale"])
                 m.apply_transform(v.T_link_visual)
-                m.visual.face_colors = _rgba255(v.rgba or (0.6, 0.6, 0.6, 1.0))
+                m.visual.face_colors = _rgba255(v.rgba or (0.6, 0.6, 0.6, 1.0))  # type: ignore[union-attr]
                 parts.append(m)
-        mesh = None
+        mesh: trimesh.Trimesh | None = None
         if parts:
-            mesh = parts[0] if len(parts) == 1 else trimesh.util.concatenate(parts)
+            mesh = parts[0] if len(parts) == 1 else trimesh.util.concatenate(parts)  # type: ignore[assignment]
         cache[key] = mesh
         return mesh
 

@@ -86,6 +86,55 @@ def _wrap_deg(a: Array) -> Array:
 # --------------------------------------------------------------------------- run
 
 
+class _Prefetcher:
+    """Calls ``frames.get(0), get(1), ...`` in one background thread, a few frames ahead.
+
+    ``get(i)`` must be asked in increasing order (the pipeline's timeline is); an exception in
+    the thread is raised again in the caller.
+    """
+
+    def __init__(self, frames: Any, *, depth: int = 4) -> None:
+        import queue
+        import threading
+
+        self._frames = frames
+        self._q: Any = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="frame-prefetch", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import queue
+
+        try:
+            for i in range(len(self._frames)):
+                if self._stop.is_set():
+                    return
+                item: tuple[int, Any, BaseException | None] = (i, self._frames.get(i), None)
+                while not self._stop.is_set():
+                    try:
+                        self._q.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+        except BaseException as e:  # handed to the consumer
+            self._q.put((-1, None, e))
+
+    def get(self, i: int) -> Any:
+        while True:
+            k, img, err = self._q.get()
+            if err is not None:
+                raise err
+            if k == i:
+                return img
+            if k > i:
+                raise RuntimeError(f"frame prefetch out of order: wanted {i}, got {k}")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+
 def _vision_source(episode: Episode, vision: bool) -> tuple[Any, str]:
     """The frame source to run vision on (or None) and a note saying why not."""
     if not vision:
@@ -112,6 +161,7 @@ def run_episode(
     fused_from: str | None = None,
     vision_options: dict[str, Any] | None = None,
     fusion_params: Any = None,
+    prefetch_frames: bool = True,
 ) -> RunResult:
     """Run the tactile estimators, vision and fusion over ``episode``; score them.
 
@@ -121,6 +171,8 @@ def run_episode(
     ground truth). ``fused``: the touch+vision estimate, from the ``fused_from`` estimator
     (default ``rigid`` when run, else the first). ``vision_options`` go to ArucoEstimator;
     ``fusion_params`` is a :class:`workbench.fusion.FusionParams`. ``progress``: a tqdm bar.
+    ``prefetch_frames``: get (render, read) the frames in a background thread, in order, while
+    the tactile estimators run (the frame source is used from that one thread only).
 
     Returns a RunResult whose ``episode.frames`` is the frame source used (the rendered one for
     a simulated episode), with ``occlusion_t`` / ``marker_visible_fraction`` per frame.
@@ -204,6 +256,8 @@ def run_episode(
         mininterval=0.25,
     )
     t_wall = time.perf_counter()
+    prefetch = _Prefetcher(frames) if frames is not None and prefetch_frames else None
+    fetch = prefetch.get if prefetch is not None else (frames.get if frames is not None else None)
     try:
         for t, kind, idx in events:
             if kind == 1:
@@ -226,7 +280,7 @@ def run_episode(
                         "ok" if (ok or t - last_vision_ok_t < 0.5) else "underdetermined"
                     )
             else:
-                img = frames.get(idx)
+                img = fetch(idx)
                 if img is None:
                     vis["missing"] += 1
                     vis["reason"][idx] = "missing"
@@ -252,6 +306,8 @@ def run_episode(
             bar.update(1)
     finally:
         bar.close()
+        if prefetch is not None:
+            prefetch.stop()
         if frames is not None and hasattr(frames, "close"):
             frames.close()  # a rendered source re-opens on demand (e.g. --save-frames)
     notes["wall_time_s"] = time.perf_counter() - t_wall
@@ -460,8 +516,12 @@ def compute_metrics(result: RunResult) -> dict[str, Any]:
         }
         vt = result.tracks.get("vision")
         if vt is not None and known.any():
-            hidden = known & (v < 0.5)
-            out["occlusion"]["vision_pose_while_half_hidden"] = int(np.sum(vt.ok & hidden))
+            out["occlusion"]["vision_pose_while_partly_hidden"] = int(
+                np.sum(vt.ok & known & (v < 0.95))
+            )
+            out["occlusion"]["vision_pose_while_half_hidden"] = int(
+                np.sum(vt.ok & known & (v < 0.5))
+            )
     return out
 
 

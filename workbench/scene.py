@@ -149,8 +149,8 @@ class MotionSpec:
     tactile_rate: float = 100.0
     camera_rate: float = 30.0
     seed: int = 0
-    axis: Array = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
-    pivot: Array = field(default_factory=lambda: np.zeros(3))
+    axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    pivot: tuple[float, float, float] = (0.0, 0.0, 0.0)
     angles_deg: tuple[float, ...] = (25.0, 0.0, -25.0, 0.0)
     move_time: float = 2.0
     pause: float = 2.5
@@ -161,6 +161,16 @@ class MotionSpec:
     wobble_deg: float = 5.0
     trans_amplitude: float = 0.002
     bandwidth_hz: float = 0.3
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.axis, dtype=float).reshape(3)
+        n = float(np.linalg.norm(a))
+        if not (np.isfinite(n) and n > 0):
+            raise ValueError(f"motion axis must be a non-zero 3-vector, got {self.axis!r}")
+        object.__setattr__(self, "axis", tuple(float(x) for x in a / n))
+        p = np.asarray(self.pivot, dtype=float).reshape(3)
+        object.__setattr__(self, "pivot", tuple(float(x) for x in p))
+        object.__setattr__(self, "angles_deg", tuple(float(x) for x in self.angles_deg))
 
     def tactile_times(self) -> Array:
         """Tactile sample times (K,) [s]: 0, 1/rate, ... up to ``duration``."""
@@ -194,25 +204,26 @@ class MotionSpec:
 
         t = np.asarray(t, dtype=float).ravel()
         out = np.tile(np.eye(4), (len(t), 1, 1))
+        pivot = np.asarray(self.pivot)
         if self.kind in ("steps", "sinusoid"):
             ang = np.radians(self.angle_deg(t))
             for k, a in enumerate(ang):
                 R = axis_angle_to_R(self.axis, float(a))
                 out[k, :3, :3] = R
-                out[k, :3, 3] = self.pivot - R @ self.pivot
+                out[k, :3, 3] = pivot - R @ pivot
             return out
         rv, tr = self._random_signals(t)
         from scipy.spatial.transform import Rotation
 
         R = Rotation.from_rotvec(rv).as_matrix()
         out[:, :3, :3] = R
-        out[:, :3, 3] = self.pivot - np.einsum("kij,j->ki", R, self.pivot) + tr
+        out[:, :3, 3] = pivot - np.einsum("kij,j->ki", R, pivot) + tr
         return out
 
     def _random_signals(self, t: Array) -> tuple[Array, Array]:
         rng = np.random.default_rng(self.seed)
         # an orthonormal frame whose first axis is the manipulation axis
-        a = self.axis / np.linalg.norm(self.axis)
+        a = np.asarray(self.axis)
         helper = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 1.0, 0])
         b = np.cross(a, helper)
         b /= np.linalg.norm(b)
@@ -295,16 +306,15 @@ class NoiseSpec:
 class SweepSpec:
     """``[sweep]``: the noise study of Sec. IV / Fig. 3 (see :mod:`workbench.study`).
 
-    ``levels`` noise percentages; ``trajectories`` random trajectories per level;
-    ``estimators`` rows of the study; ``reading`` of "noise %" ("step" or "size");
-    ``rate`` [Hz] of the contact-level simulation; ``seed``.
+    ``levels`` noise percentages; ``trajectories`` random trajectories per level (the scene's
+    ``[motion]``, kind "random", drawn with seeds ``seed + j`` at its ``tactile_rate``);
+    ``estimators`` rows of the study; ``reading`` of "noise %" ("step" or "size").
     """
 
     levels: tuple[float, ...]
     trajectories: int = 10
     estimators: tuple[str, ...] = ("paper", "rigid", "robust")
     reading: NoiseReading = "step"
-    rate: float = 100.0
     seed: int = 0
 
 
@@ -339,7 +349,8 @@ class Scene:
 
     @property
     def manipulation_axis_object(self) -> Array:
-        return self.motion.axis
+        """The object-frame axis the hand turns the object about (3,), unit."""
+        return np.array(self.motion.axis)
 
     @property
     def fingers(self) -> tuple[str, ...]:
@@ -503,8 +514,7 @@ class _Table:
         if unknown:
             what = f"[{self.key}]" if self.key else "the top level"
             raise SceneError(
-                f"{self.file}: {what}: unknown key(s) {unknown}; expected some of "
-                f"{sorted(allowed)}"
+                f"{self.file}: {what}: unknown key(s) {unknown}; expected some of {sorted(allowed)}"
             )
 
 
@@ -622,7 +632,9 @@ def _initial(t: _Table) -> Array:
         try:
             return check_transform(T, name="T_palm_object")
         except ValueError as e:
-            raise SceneError(f"{t.file}: [initial] T_palm_object: expected a rigid transform: {e}")
+            raise SceneError(
+                f"{t.file}: [initial] T_palm_object: expected a rigid transform: {e}"
+            ) from None
     pos = t.vector("position", 3, unit="m")
     n_rot = sum(t.has(k) for k in ("quat_wxyz", "rpy_deg"))
     if n_rot != 1:
@@ -667,8 +679,12 @@ def _motion(t: _Table) -> MotionSpec:
         move = t.number("move_time", 2.0, lo=0.0, lo_open=True, unit="s")
         pause = t.number("pause", 2.5, lo=0.0, unit="s")
         start = t.number("start_pause", 1.0, lo=0.0, unit="s")
-        kw = dict(angles_deg=tuple(float(a) for a in angles), move_time=move, pause=pause,
-                  start_pause=start)
+        kw = dict(
+            angles_deg=tuple(float(a) for a in angles),
+            move_time=move,
+            pause=pause,
+            start_pause=start,
+        )
         natural = start + len(angles) * (move + pause)
     elif kind == "sinusoid":
         kw = dict(
@@ -695,8 +711,8 @@ def _motion(t: _Table) -> MotionSpec:
         tactile_rate=rate,
         camera_rate=cam_rate,
         seed=seed,
-        axis=axis,
-        pivot=pivot,
+        axis=tuple(axis),  # type: ignore[arg-type]
+        pivot=tuple(pivot),  # type: ignore[arg-type]
         **kw,
     )
 
@@ -718,7 +734,6 @@ def _tip(t: _Table) -> TipSurface:
 
 def _hand(t: _Table, base: Path) -> HandSpec:
     from .errors import KinematicsError
-    from .hand import Hand
 
     urdf = t.path("urdf", base)
     if not t.has("fingers"):
@@ -770,7 +785,7 @@ def _hand(t: _Table, base: Path) -> HandSpec:
         rest=postures["rest"],
     )
     try:
-        hand: Hand = spec.load()
+        hand = spec.load()
     except KinematicsError as e:
         raise SceneError(f"{t.file}: [hand]: {e}") from None
     except FileNotFoundError as e:
@@ -784,8 +799,14 @@ def _hand(t: _Table, base: Path) -> HandSpec:
     return spec
 
 
-_FACES = {"+x": (0, 1.0), "-x": (0, -1.0), "+y": (1, 1.0), "-y": (1, -1.0), "+z": (2, 1.0),
-          "-z": (2, -1.0)}
+_FACES = {
+    "+x": (0, 1.0),
+    "-x": (0, -1.0),
+    "+y": (1, 1.0),
+    "-y": (1, -1.0),
+    "+z": (2, 1.0),
+    "-z": (2, -1.0),
+}
 
 
 def _contacts(
@@ -821,25 +842,33 @@ def _contact(t: _Table, finger: str, surface: Surface) -> ContactSpec:
     kind = surface.kind
     ways = [k for k in ("point", "angle_deg", "face", "azimuth_deg") if t.has(k)]
     if len(ways) != 1:
-        t.fail("", "exactly one way to place the contact: point = [x, y, z]; "
-               "cylinder: angle_deg + height; box: face + uv; sphere: azimuth_deg + elevation_deg")
+        t.fail(
+            "",
+            "exactly one way to place the contact: point = [x, y, z]; "
+            "cylinder: angle_deg + height; box: face + uv; sphere: azimuth_deg + elevation_deg",
+        )
     way = ways[0]
     if way == "point":
         p = t.vector("point", 3, unit="m")
         q, n = surface.closest_points(p[None])
         d = float(np.linalg.norm(q[0] - p))
         if d > 1e-5:
-            t.fail("point", f"a point on the object's surface (within 0.01 mm), got one "
-                   f"{d * 1000:.3f} mm away from it")
+            t.fail(
+                "point",
+                f"a point on the object's surface (within 0.01 mm), got one "
+                f"{d * 1000:.3f} mm away from it",
+            )
         t.finish()
         return ContactSpec(finger, q[0], n[0], "point")
     if way == "angle_deg":
         if kind != "cylinder":
-            t.fail("angle_deg", f"angle_deg/height place contacts on a cylinder; the object is "
-                   f"a {kind}")
+            t.fail(
+                "angle_deg",
+                f"angle_deg/height place contacts on a cylinder; the object is a {kind}",
+            )
         a = math.radians(t.number("angle_deg", unit="deg"))
-        r = float(surface.radius)  # type: ignore[attr-defined]
-        h = float(surface.height)  # type: ignore[attr-defined]
+        r = float(getattr(surface, "radius"))  # noqa: B009 (a Cylinder)
+        h = float(getattr(surface, "height"))  # noqa: B009
         z = t.number("height", lo=-h / 2, hi=h / 2, unit="m")
         t.finish()
         n = np.array([math.cos(a), math.sin(a), 0.0])
@@ -852,7 +881,7 @@ def _contact(t: _Table, finger: str, surface: Surface) -> ContactSpec:
         if np.any(np.abs(uv) > 1):
             t.fail("uv", f"fractions of the face's half sides in [-1, 1], got {uv.tolist()}")
         t.finish()
-        half = 0.5 * np.asarray(surface.extents, dtype=float)  # type: ignore[attr-defined]
+        half = 0.5 * np.array(getattr(surface, "extents"), dtype=np.float64)  # noqa: B009 (a Box)
         axis, sign = _FACES[face]
         others = [i for i in range(3) if i != axis]
         p = np.zeros(3)
@@ -863,13 +892,15 @@ def _contact(t: _Table, finger: str, surface: Surface) -> ContactSpec:
         n[axis] = sign
         return ContactSpec(finger, p, n, f"box face {face}")
     if kind != "sphere":
-        t.fail("azimuth_deg", f"azimuth/elevation place contacts on a sphere; the object is a "
-               f"{kind}")
+        t.fail(
+            "azimuth_deg", f"azimuth/elevation place contacts on a sphere; the object is a {kind}"
+        )
     az = math.radians(t.number("azimuth_deg", unit="deg"))
     el = math.radians(t.number("elevation_deg", 0.0, lo=-90.0, hi=90.0, unit="deg"))
     t.finish()
     n = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-    return ContactSpec(finger, float(surface.radius) * n, n, "sphere")  # type: ignore[attr-defined]
+    radius = float(getattr(surface, "radius"))  # noqa: B009 (a Sphere)
+    return ContactSpec(finger, radius * n, n, "sphere")
 
 
 def _noise(t: _Table, hand: HandSpec | None) -> NoiseSpec:
@@ -936,8 +967,9 @@ def _camera(t: _Table, motion: MotionSpec) -> tuple[CameraSpec, float, float]:
     if t.has("fps"):
         fps = t.number("fps", lo=0.0, lo_open=True, unit="Hz")
         if abs(fps - motion.camera_rate) > 1e-9:
-            t.fail("fps", f"the same rate as [motion] camera_rate ({motion.camera_rate} Hz), "
-                   f"got {fps}")
+            t.fail(
+                "fps", f"the same rate as [motion] camera_rate ({motion.camera_rate} Hz), got {fps}"
+            )
     noise_std = t.number("noise_std", 0.0, lo=0.0, hi=255.0, unit="grey levels")
     blur = t.number("blur_sigma", 0.0, lo=0.0, hi=50.0, unit="px")
     t.finish()
@@ -957,7 +989,9 @@ def _marker(raw: Any, surface: Surface, base: Path, file: str) -> MarkerSpec:
         mp = Path(raw["file"])
         mp = mp if mp.is_absolute() else base / mp
         if not mp.is_file():
-            raise SceneError(f"{file}: [marker] file: file not found: {raw['file']!r} (looked at {mp})")
+            raise SceneError(
+                f"{file}: [marker] file: file not found: {raw['file']!r} (looked at {mp})"
+            )
     try:
         return marker_from_table(raw, surface, base_dir=base, where=f"{file}: [marker]")
     except (ValueError, FileNotFoundError) as e:
@@ -979,7 +1013,6 @@ def _sweep(t: _Table) -> SweepSpec:
         trajectories=t.integer("trajectories", 10, lo=1),
         estimators=est,
         reading=t.string("reading", "step", choices=("step", "size")),  # type: ignore[arg-type]
-        rate=t.number("rate", 100.0, lo=0.0, lo_open=True, hi=10000.0, unit="Hz"),
         seed=t.integer("seed", 0, lo=0),
     )
     t.finish()

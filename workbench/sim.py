@@ -14,11 +14,12 @@
    orientation) and stays on the surface,
    ``p_object(k) = closest(p_object(k-1) + R_palm_object(k-1)^T R_palm_tip(k) (s(k) - s(k-1)))``
    where ``s`` is the contact on the tip (tip frame, Eq 17's ``p_s``). ``s(k)`` itself depends on
-   where the finger ends up, so each step is a fixed point, iterated to 1e-9 m; the
-   recorded contact is the rule's output for the recorded ``s(k)``, so the rule holds exactly. This is the
+   where the finger ends up, so each step is a fixed point, iterated to 1e-9 m; the recorded
+   contact is the rule's output for the recorded ``s(k)``, so the rule holds exactly. This is the
    discrete rolling rule of the anchored tracker (Fig. 2), so a noise-free tracker follows the
    contacts exactly. With ``model = "fixed"`` the object-frame contacts never move (the tip
-   slides over them).
+   slides over them); the samples still carry the contact sensed on the tip, whose motion the
+   anchored tracker takes for rolling: that is what slip looks like to it.
 4. Measurements per tactile sample: the contact on the fingertip ``ps_sensor`` and the
    fingertip orientation ``Rs_palm_sensor``, and the palm-frame contact ``ps_palm`` (Eq 17).
    Noise (``[noise]``): the sensor-level chain (F/T noise -> Eq 18 contact sensing ->
@@ -211,8 +212,6 @@ def simulate(
     """
     from dataclasses import replace
 
-    from .geometry import inv_T
-
     motion = scene.motion
     if seed is not None:
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
@@ -243,9 +242,9 @@ def simulate(
     joints_q = None
     if hand is None:
         for i, f in enumerate(fingers):
-            c = scene.contacts[f]
-            ps_obj[:, i] = c.p_object
-            ns_obj[:, i] = c.n_object
+            spec = scene.contacts[f]
+            ps_obj[:, i] = spec.p_object
+            ns_obj[:, i] = spec.n_object
         Tt = Ts[is_tac]
         ps_palm = np.einsum("kij,fj->kfi", Tt[:, :3, :3], ps_obj[0]) + Tt[:, None, :3, 3]
     else:
@@ -258,8 +257,9 @@ def simulate(
         seeds = [hand.preferred.copy()] + [
             seed_rng.uniform(hand.lower, hand.upper) for _ in range(8)
         ]
-        states = {f: _FingerState(scene.contacts[f].p_object, scene.contacts[f].n_object)
-                  for f in fingers}
+        states = {
+            f: _FingerState(scene.contacts[f].p_object, scene.contacts[f].n_object) for f in fingers
+        }
         joints_q = np.zeros((len(times), len(hand.joint_names)))
         rolling = scene.contact_model == "rolling"
         bar = None
@@ -276,9 +276,7 @@ def simulate(
             for i, f in enumerate(fingers):
                 st = states[f]
                 try:
-                    c, n, ik, _ = _step_finger(
-                        hand, surface, f, st, T, q, float(t), rolling, seeds
-                    )
+                    c, n, ik, _ = _step_finger(hand, surface, f, st, T, q, float(t), rolling, seeds)
                 except KinematicsError as e:
                     where = f" in scene {scene.path}" if scene.path else ""
                     raise KinematicsError(f"{e}{where}") from None
@@ -312,8 +310,9 @@ def simulate(
         Ts_palm_fingertip=Ts_tip,
         ik_residual=residual,
     )
-    samples = _measure(scene, noise, truth, hand, rng, joints_q[is_tac] if joints_q is not None
-                       else None)
+    samples = _measure(
+        scene, noise, truth, hand, rng, joints_q[is_tac] if joints_q is not None else None
+    )
     meta: dict[str, Any] = {
         "truth": truth,
         "ik_residual_max": float(residual.max()) if residual.size else 0.0,
@@ -332,7 +331,6 @@ def simulate(
         meta["hand"] = hand
         assert joints_q is not None
         joints = JointTrajectory(names=hand.joint_names, t=times, q=joints_q)
-    _ = inv_T  # (kept for symmetry with callers that invert poses)
     return Episode(
         name=scene.name,
         surface=surface,
@@ -345,7 +343,7 @@ def simulate(
         frames=None,
         joints=joints,
         hand_urdf=scene.hand.urdf if scene.hand is not None else None,
-        manipulation_axis_object=scene.motion.axis.copy(),
+        manipulation_axis_object=scene.manipulation_axis_object,
         meta=meta,
     )
 

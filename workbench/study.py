@@ -49,7 +49,6 @@ problem functions (tests compare them, and the batched tracker with the real
 from __future__ import annotations
 
 import csv
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -129,14 +128,17 @@ class StudyTrial:
 
     ``Ts_true`` (K, 4, 4) ground truth; ``ps_palm`` (K, F, 3) measured palm contacts (Eq 15);
     ``ps_object_loop`` (K, F, 3) the object-frame contacts of the paper's loop (Eq 16, carried
-    or fresh by reading); ``anchor_noise`` (F, 3) the Eq 16 noise of the tracker's one
-    projection at touch-down [m]; ``contacts`` (F, 3) the true object-frame contacts.
+    or fresh by reading); ``anchor_noise`` (F, 3) the Eq 16 noise of the tracker's projection
+    at touch-down [m]; ``reanchor_noise`` (K, F, 3) the Eq 16 noise of a projection at sample
+    k, should the robust tracker re-anchor a finger there; ``contacts`` (F, 3) the true
+    object-frame contacts.
     """
 
     Ts_true: Array
     ps_palm: Array
     ps_object_loop: Array
     anchor_noise: Array
+    reanchor_noise: Array
     contacts: Array
 
 
@@ -170,6 +172,7 @@ def simulate_trial(
     v = rng.normal(size=(K, F, 3))
     u = rng.normal(size=(K, F, 3))
     u0 = rng.normal(size=(F, 3))
+    w = rng.normal(size=(K, F, 3))
     if reading == "step":
         step = np.zeros((K, F))
         step[1:] = np.linalg.norm(np.diff(P, axis=0), axis=2)
@@ -181,27 +184,70 @@ def simulate_trial(
             c, _ = surface.closest_points(c + (s * step[k])[:, None] * u[k])
             C_loop[k] = c
         anchor_noise = np.zeros((F, 3))  # the touch-down projection at k = 0: step 0
+        reanchor_noise = (s * step)[:, :, None] * w
     else:
         size = float(surface.characteristic_size())
         P_hat = P + s * size * v
         C_loop, _ = surface.closest_points((C[None] + s * size * u).reshape(-1, 3))
         C_loop = C_loop.reshape(K, F, 3)
         anchor_noise = s * size * u0
-    return StudyTrial(Ts, P_hat, C_loop, anchor_noise, C)
+        reanchor_noise = s * size * w
+    return StudyTrial(Ts, P_hat, C_loop, anchor_noise, reanchor_noise, C)
 
 
 # ----------------------------------------------------------------------------- batched solvers
 
 
-def _polar_batch(A: Array) -> Array:
-    """Batched :func:`workbench.tactile.polar_rotation` (rotation part only), (B, 3, 3)."""
-    U, _S, Vt = np.linalg.svd(A)
-    det = np.linalg.det(U @ Vt)
-    neg = det < 0.0
+def _cof_det(X: Array) -> tuple[Array, Array]:
+    """Cofactor matrices (B, 3, 3) and determinants (B,) of a batch of 3x3 matrices."""
+    a, b, c = X[:, 0, 0], X[:, 0, 1], X[:, 0, 2]
+    d, e, f = X[:, 1, 0], X[:, 1, 1], X[:, 1, 2]
+    g, h, i = X[:, 2, 0], X[:, 2, 1], X[:, 2, 2]
+    C = np.empty_like(X)
+    C[:, 0, 0] = e * i - f * h
+    C[:, 0, 1] = f * g - d * i
+    C[:, 0, 2] = d * h - e * g
+    C[:, 1, 0] = c * h - b * i
+    C[:, 1, 1] = a * i - c * g
+    C[:, 1, 2] = b * g - a * h
+    C[:, 2, 0] = b * f - c * e
+    C[:, 2, 1] = c * d - a * f
+    C[:, 2, 2] = a * e - b * d
+    det = a * C[:, 0, 0] + b * C[:, 0, 1] + c * C[:, 0, 2]
+    return C, det
+
+
+def _polar_batch(A: Array, *, max_iter: int = 30) -> Array:
+    """The rotation of the polar decomposition (Eq 9) for a batch (B, 3, 3), as
+    :func:`workbench.tactile.polar_rotation` computes it by SVD (with its det fix).
+
+    Matrices with det > 0 use the scaled Newton iteration ``X <- (g X + (g X)^-T) / 2``
+    (``g = |det X|^(-1/3)``), which converges quadratically to the same orthogonal factor
+    ``U V^T``; the others (where the det fix applies) go through the SVD."""
+    A = np.asarray(A, dtype=float)
+    out = np.empty_like(A)
+    C, det = _cof_det(A)
+    pos = det > 1e-300
+    if pos.any():
+        X = A[pos].copy()
+        C, det = C[pos], det[pos]
+        for _ in range(max_iter):
+            g = np.abs(det) ** (-1.0 / 3.0)
+            Xn = 0.5 * (g[:, None, None] * X + C / (g * det)[:, None, None])
+            delta = np.max(np.abs(Xn - X))
+            X = Xn
+            C, det = _cof_det(X)
+            if delta < 1e-15:
+                break
+        # one unscaled step polishes to the last bit
+        out[pos] = 0.5 * (X + C / det[:, None, None])
+    neg = ~pos
     if neg.any():
-        U = U.copy()
-        U[neg, :, -1] *= -1.0
-    return U @ Vt
+        U, _S, Vt = np.linalg.svd(A[neg])
+        flip = np.linalg.det(U @ Vt) < 0.0
+        U[flip, :, -1] *= -1.0
+        out[neg] = U @ Vt
+    return out
 
 
 def paper_batch(
@@ -235,6 +281,8 @@ def paper_batch(
         M = np.linalg.solve(B, W)
         A = M[:, :3]
         B1 = B[:, :, :3]
+        # pinv(B1 R) = R^T pinv(B1) for a rotation R: one pseudo-inverse per member.
+        B1_pinv = np.linalg.pinv(B1)
         Rp = _polar_batch(A)
         d = (W - B1 @ Rp).mean(axis=1)
         active = np.ones(len(idx), dtype=bool)
@@ -243,11 +291,12 @@ def paper_batch(
             a = np.nonzero(active)[0]
             if not len(a):
                 break
-            G = B1[a] @ Rp[a]
-            Delta = np.linalg.pinv(G) @ (W[a] - d[a][:, None, :])
+            Ra = Rp[a]
+            Delta = np.swapaxes(Ra, 1, 2) @ (B1_pinv[a] @ (W[a] - d[a][:, None, :]))
             Dr = _polar_batch(Delta)
-            Rp[a] = Rp[a] @ Dr
-            d[a] = (W[a] - B1[a] @ Rp[a]).mean(axis=1)
+            Ra = Ra @ Dr
+            Rp[a] = Ra
+            d[a] = (W[a] - B1[a] @ Ra).mean(axis=1)
             done = np.linalg.norm(Dr - I3, axis=(1, 2)) < tol
             active[a[done]] = False
         out[idx, :3, :3] = np.swapaxes(Rp, 1, 2)
@@ -280,10 +329,17 @@ def _rms(P: Array, Q: Array, T: Array) -> Array:
     return np.sqrt(np.mean(np.sum(r * r, axis=2), axis=1))
 
 
-def robust_batch(ps_object: Array, ps_palm: Array, *, threshold: float | None = None) -> Array:
+def robust_batch(
+    ps_object: Array,
+    ps_palm: Array,
+    *,
+    threshold: float | None = None,
+    return_dropped: bool = False,
+) -> Any:
     """:func:`workbench.tactile.solve_robust` for a batch (B, N, 3), N >= 4: the rigid fit,
     or the best leave-one-out fit when the full fit's RMS residual exceeds ``threshold`` [m],
-    the rest agree within it and the left-out contact misses by more. Returns (B, 4, 4)."""
+    the rest agree within it and the left-out contact misses by more. Returns (B, 4, 4), and
+    with ``return_dropped`` also the dropped contact of each member (B,) (-1: none)."""
     from .tactile.robust import DEFAULT_THRESHOLD
 
     thr = DEFAULT_THRESHOLD if threshold is None else float(threshold)
@@ -291,9 +347,10 @@ def robust_batch(ps_object: Array, ps_palm: Array, *, threshold: float | None = 
     Q = np.asarray(ps_palm, dtype=float)
     full = _rigid_batch_safe(P, Q)
     n = P.shape[1]
+    dropped = np.full(len(P), -1)
     bad = np.nonzero(_rms(P, Q, full) > thr)[0]
     if n < 4 or not len(bad):
-        return full
+        return (full, dropped) if return_dropped else full
     Pb, Qb = P[bad], Q[bad]
     errs = np.full((len(bad), n), np.inf)
     fits = np.empty((n, len(bad), 4, 4))
@@ -313,7 +370,8 @@ def robust_batch(ps_object: Array, ps_palm: Array, *, threshold: float | None = 
     take = (rest <= thr) & (thr < miss)
     out = full.copy()
     out[bad[take]] = T[take]
-    return out
+    dropped[bad[take]] = kbest[take]
+    return (out, dropped) if return_dropped else out
 
 
 def _solve_batch(estimator: str, P: Array, Q: Array) -> Array:
@@ -342,18 +400,34 @@ def estimate_trial(
 ) -> Array:
     """Estimates (T, K, 4, 4) for trials of equal length, with ``estimator`` in ``loop``:
     ``"paper"`` (object-frame contacts re-estimated at every update) or ``"tracker"``
-    (anchored at touch-down, as :class:`~workbench.tactile.Tracker` does without rolling)."""
+    (anchored at touch-down, as :class:`~workbench.tactile.Tracker` does without rolling; with
+    the robust estimator a rejected finger is re-anchored by projection at the new pose, with
+    the Eq 16 noise of that projection, as the Tracker does)."""
     if loop not in LOOPS:
         raise ValueError(f"loop must be one of {LOOPS}, got {loop!r}")
     K, F = trials[0].ps_palm.shape[:2]
-    Q = np.concatenate([t.ps_palm for t in trials])
     if loop == "paper":
+        Q = np.concatenate([t.ps_palm for t in trials])
         P = np.concatenate([t.ps_object_loop for t in trials])
-    else:
-        P = np.concatenate(
-            [np.broadcast_to(tracker_anchors(surface, t), (K, F, 3)) for t in trials]
-        )
-    return _solve_batch(estimator, P, Q).reshape(len(trials), K, 4, 4)
+        return _solve_batch(estimator, P, Q).reshape(len(trials), K, 4, 4)
+    anchors = np.stack([tracker_anchors(surface, t) for t in trials])  # (T, F, 3)
+    if estimator != "robust":
+        Q = np.concatenate([t.ps_palm for t in trials])
+        P = np.concatenate([np.broadcast_to(a, (K, F, 3)) for a in anchors])
+        return _solve_batch(estimator, P, Q).reshape(len(trials), K, 4, 4)
+    from .geometry import inv_T
+
+    Qs = np.stack([t.ps_palm for t in trials])  # (T, K, F, 3)
+    out = np.empty((len(trials), K, 4, 4))
+    for k in range(K):
+        Tk, dropped = robust_batch(anchors, Qs[:, k], return_dropped=True)
+        out[:, k] = Tk
+        for m in np.nonzero(dropped >= 0)[0]:
+            f = int(dropped[m])
+            Ti = inv_T(Tk[m])
+            p, _ = surface.closest_points((Ti[:3, :3] @ Qs[m, k, f] + Ti[:3, 3])[None])
+            anchors[m, f] = p[0] + trials[int(m)].reanchor_noise[k, f]
+    return out
 
 
 def _errors(Ts_hat: Array, Ts_true: Array) -> tuple[Array, Array]:
@@ -489,10 +563,22 @@ def plot_sweep(rows: Sequence[SweepRow], path: str | Path, *, reading: str) -> P
             (axes[0], "rot_err_mean_deg", "rot_err_lo_deg", "rot_err_hi_deg"),
             (axes[1], "trans_err_mean_cm", "trans_err_lo_cm", "trans_err_hi_cm"),
         ):
-            ax.plot(x, [getattr(r, m) for r in rs], "-o", ms=3, color=c,
-                    label=labels.get(name, name))
-            ax.fill_between(x, [getattr(r, lo) for r in rs], [getattr(r, hi) for r in rs],
-                            color=c, alpha=0.15, lw=0)
+            ax.plot(
+                x,
+                [getattr(r, m) for r in rs],
+                "--s" if name == "robust" else "-o",
+                ms=3,
+                color=c,
+                label=labels.get(name, name),
+            )
+            ax.fill_between(
+                x,
+                [getattr(r, lo) for r in rs],
+                [getattr(r, hi) for r in rs],
+                color=c,
+                alpha=0.15,
+                lw=0,
+            )
     axes[0].set_ylabel("orientation error [deg]")
     axes[1].set_ylabel("translation error [cm]")
     for ax in axes:
@@ -532,37 +618,38 @@ def _shipped_sweep_scene() -> Path:
 
 
 def bench_sweep(*, quick: bool = False) -> list[dict[str, Any]]:
-    """Wall time of the whole noise study (both readings are the same work), beside the time
-    of one plain per-sample loop of ``solve_rigid`` over the same number of samples measured in
-    the same run (what the study would cost without batching, for one estimator)."""
+    """Wall time of the whole noise study of ``scenes/noise_sweep.toml`` (its default reading),
+    beside the same study done with one call of the single-problem solvers per sample
+    (``solve_paper``, ``solve_rigid``, ``solve_robust``, in both loops), extrapolated from 200
+    samples of each measured in the same run."""
     from .scene import load_scene
-    from .tactile import solve_rigid
+    from .tactile import solve_paper, solve_rigid, solve_robust
 
-    path = _shipped_sweep_scene()
-    scene = load_scene(path)
+    scene = load_scene(_shipped_sweep_scene())
+    assert scene.sweep is not None
     if quick:
-        assert scene.sweep is not None
         scene = replace(scene, sweep=replace(scene.sweep, levels=scene.sweep.levels[::4]))
     res = run_sweep(scene)
-    assert scene.sweep is not None
     n_levels = len(scene.sweep.levels)
-    total_samples = res.samples_per_level * n_levels
-    trial = simulate_trial(scene, 5.0, "step", 0)
-    m = min(2000, len(trial.ps_palm))
-    t0 = time.perf_counter()
-    for k in range(m):
-        solve_rigid(trial.ps_object_loop[k], trial.ps_palm[k])
-    per = (time.perf_counter() - t0) / m
+    total = res.samples_per_level * n_levels
+    trial = simulate_trial(scene, 5.0, scene.sweep.reading, 0)
+    m = min(200, len(trial.ps_palm))
+    per = 0.0
+    for solve in (solve_paper, solve_rigid, solve_robust):
+        t0 = time.perf_counter()
+        for k in range(m):
+            solve(trial.ps_object_loop[k], trial.ps_palm[k])
+        per += (time.perf_counter() - t0) / m
     return [
         {
-            "name": f"noise sweep ({n_levels} levels x {scene.sweep.trajectories} trajectories, "
-            f"{len(scene.sweep.estimators)} estimators x 2 loops)",
+            "name": f"noise sweep ({n_levels} levels x {scene.sweep.trajectories} trajectories x "
+            f"{len(trial.ps_palm)} samples, 3 estimators x 2 loops, {scene.sweep.reading} reading)",
             "value": res.wall_time_s,
             "unit": "s",
-            "baseline_name": "per-sample solve_rigid loop, 1 estimator",
-            "baseline_value": per * total_samples,
+            "baseline_name": "per-sample solver calls (extrapolated)",
+            "baseline_value": 2 * per * total,
             "target": "< 60 s on 2 cores",
-            "note": f"{total_samples} samples per estimator and loop",
+            "note": f"{total} samples per estimator and loop; the study is batched over samples",
         }
     ]
 
@@ -579,4 +666,3 @@ def _cli_main() -> None:  # pragma: no cover - convenience for `python -m workbe
 
 if __name__ == "__main__":  # pragma: no cover
     _cli_main()
-    _ = math

@@ -91,16 +91,60 @@ def _acquire_renderer(pyrender: Any, width: int, height: int) -> Any:
     if free:
         return free.pop()
     try:
-        return pyrender.OffscreenRenderer(width, height)
+        r = pyrender.OffscreenRenderer(width, height)
+        _release_context(r)
+        return r
     except Exception as e:
         raise RenderError(
             f"could not create a {width}x{height} offscreen GL context: {type(e).__name__}: {e}"
         ) from e
 
 
+def _release_context(renderer: Any) -> None:
+    """Make the renderer's GL context current in no thread, so that any thread can render next
+    (an EGL context can be current in one thread at a time; pyrender never releases it)."""
+    platform = getattr(renderer, "_platform", None)
+    if platform is None:
+        return
+    display = getattr(platform, "_egl_display", None)
+    if display is not None:  # pyrender's EGL make_uncurrent() does nothing
+        from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglMakeCurrent
+
+        eglMakeCurrent(display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
+    else:
+        platform.make_uncurrent()
+
+
 def _release_renderer(renderer: Any) -> None:
     key = (int(renderer.viewport_width), int(renderer.viewport_height))
     _POOL.setdefault(key, []).append(renderer)
+
+
+def _skinned_primitive(pyrender: Any, links: Sequence[tuple[str, Any]]) -> Any:
+    """All link meshes as one flat-shaded primitive; texcoord_1.x holds each vertex's link
+    index (the fast vertex shader poses it by ``link_poses[index]``)."""
+    pos, nrm, col, idx = [], [], [], []
+    for k, (_, mesh) in enumerate(links):
+        faces = np.asarray(mesh.faces)
+        pos.append(np.asarray(mesh.vertices, dtype=float)[faces].reshape(-1, 3))
+        nrm.append(np.repeat(np.asarray(mesh.face_normals, dtype=float), 3, axis=0))
+        try:
+            fc = np.asarray(mesh.visual.face_colors, dtype=float)[:, :4] / 255.0
+        except Exception:  # textured visuals have no face colours
+            fc = np.tile([0.6, 0.6, 0.6, 1.0], (len(faces), 1))
+        col.append(np.repeat(fc, 3, axis=0))
+        idx.append(np.full(3 * len(faces), float(k)))
+    uv1 = np.zeros((sum(len(i) for i in idx), 2))
+    uv1[:, 0] = np.concatenate(idx)
+    return pyrender.Primitive(
+        positions=np.concatenate(pos),
+        normals=np.concatenate(nrm),
+        color_0=np.concatenate(col),
+        texcoord_1=uv1,
+        material=pyrender.MetallicRoughnessMaterial(
+            baseColorFactor=[1.0, 1.0, 1.0, 1.0], metallicFactor=0.0, roughnessFactor=0.8
+        ),
+    )
 
 
 def _material(pyrender: Any, rgba: Sequence[float]) -> Any:
@@ -119,7 +163,11 @@ class SceneRenderer:
     ``noise_std`` [grey levels] Gaussian sensor noise per pixel and channel, ``blur_sigma`` [px]
     Gaussian blur (optics/motion), both applied to the colour image; ``seed`` makes the noise
     repeatable. ``margin_modules``: the label's white quiet zone in marker modules.
-    ``keep_depth``: return the depth image in each frame.
+    ``keep_depth``: return the depth image in each frame. ``skin``: draw the hand as one skinned
+    mesh (needs ``shading="fast"``; one draw call instead of one per link). ``shading``:
+    ``"fast"`` (default) a Lambert shader (:mod:`workbench.render._shaders`, ~3x faster on the
+    CPU) or ``"pbr"``
+    pyrender's own physically based one.
     """
 
     def __init__(
@@ -138,6 +186,8 @@ class SceneRenderer:
         background_rgb: Sequence[float] = (0.35, 0.37, 0.40),
         depth_tol: float = 1.5e-3,
         keep_depth: bool = False,
+        shading: Literal["fast", "pbr"] = "fast",
+        skin: bool = True,
         znear: float = 0.02,
         zfar: float = 5.0,
     ) -> None:
@@ -167,6 +217,12 @@ class SceneRenderer:
         W, H = camera.width, camera.height
         K = camera.K
         self._renderer = _acquire_renderer(pyrender, W, H)
+        if shading not in ("fast", "pbr"):
+            raise ValueError(f"shading must be 'fast' or 'pbr', got {shading!r}")
+        from ._shaders import install
+
+        self._shaders = install(self._renderer, pyrender)
+        self.shading = shading
         self._scene = pyrender.Scene(
             ambient_light=[0.45, 0.45, 0.45], bg_color=[*background_rgb, 1.0]
         )
@@ -191,13 +247,13 @@ class SceneRenderer:
             module = marker.size / (bits + 2)
             half = 0.5 * marker.size + margin_modules * module
             img = marker_image(
-                marker.dictionary, marker.id, module_px=int(__import__('os').environ.get('MPX','16')), margin_modules=margin_modules
+                marker.dictionary, marker.id, module_px=16, margin_modules=margin_modules
             )
             tex = pyrender.Texture(
                 source=np.ascontiguousarray(np.dstack([img] * 3)),
                 source_channels="RGB",
                 sampler=pyrender.Sampler(
-                    magFilter=int(__import__('os').environ.get('MAG','9728')), minFilter=int(__import__('os').environ.get('MIN','9987'))
+                    magFilter=9728, minFilter=9987
                 ),  # NEAREST, LINEAR_MIPMAP_LINEAR
             )
             mat = pyrender.MetallicRoughnessMaterial(
@@ -215,17 +271,34 @@ class SceneRenderer:
             )
             self._marker_node = self._scene.add(pyrender.Mesh([prim]), pose=marker.T_object_marker)
             self._corners_marker = marker_corners_marker(marker.size)
-        # Hand links
+        # Hand links: one skinned mesh (one draw call; each vertex follows its link's pose,
+        # uploaded once per frame) with the fast shaders, else one node per link.
+        from ._shaders import MAX_SKIN_LINKS
+
         self._link_nodes: dict[str, Any] = {}
-        for name, mesh in hand_links:
-            self._link_nodes[name] = self._scene.add(
-                pyrender.Mesh.from_trimesh(mesh, smooth=False), pose=np.eye(4), name=name
+        self._hand_nodes: list[Any] = []
+        self._skin_index: dict[str, int] = {}
+        self._skin_poses = np.zeros((0, 4, 4), dtype=np.float32)
+        if hand_links and skin and shading == "fast" and len(hand_links) <= MAX_SKIN_LINKS:
+            self._skin_index = {name: k for k, (name, _) in enumerate(hand_links)}
+            self._skin_poses = np.tile(np.eye(4, dtype=np.float32), (len(hand_links), 1, 1))
+            node = self._scene.add(
+                pyrender.Mesh([_skinned_primitive(pyrender, hand_links)]),
+                pose=np.eye(4),
+                name="hand",
             )
+            self._hand_nodes.append(node)
+        else:
+            for name, mesh in hand_links:
+                self._link_nodes[name] = self._scene.add(
+                    pyrender.Mesh.from_trimesh(mesh, smooth=False), pose=np.eye(4), name=name
+                )
+            self._hand_nodes.extend(self._link_nodes.values())
         self._seg_with = None
         self._seg_without = None
         if self._marker_node is not None:
             self._seg_with = {self._object_node: (0, 0, 255), self._marker_node: (255, 0, 0)}
-            self._seg_with.update({n: (0, 255, 0) for n in self._link_nodes.values()})
+            self._seg_with.update({n: (0, 255, 0) for n in self._hand_nodes})
             self._seg_without = {self._object_node: (0, 0, 255), self._marker_node: (255, 0, 0)}
 
     # ------------------------------------------------------------------ lifecycle
@@ -273,20 +346,31 @@ class SceneRenderer:
             T_camera_marker = inv_T(self.camera.T_palm_camera) @ T_palm_marker
         if link_poses:
             for name, T in link_poses.items():
+                k = self._skin_index.get(name)
+                if k is not None:
+                    self._skin_poses[k] = T
+                    continue
                 node = self._link_nodes.get(name)
                 if node is not None:
                     scene.set_pose(node, T)
-        for node in self._link_nodes.values():
+        for node in self._hand_nodes:
             node.mesh.is_visible = show_hand
-        color, depth = self._renderer.render(scene, flags=pr.RenderFlags.NONE)
-        corners_px = np.full((4, 2), np.nan)
-        marker_px = visible_px = 0
-        fraction = float("nan")
-        if T_camera_marker is not None:
-            corners_px, marker_px, visible_px = self._marker_visibility(
-                T_camera_marker, depth, show_hand
-            )
-            fraction = visible_px / marker_px if marker_px > 0 else 0.0
+        self._shaders.fast = self.shading == "fast"
+        if self._skin_index:
+            self._shaders.skin_poses = self._skin_poses
+            self._shaders.skin_version += 1
+        try:
+            color, depth = self._renderer.render(scene, flags=pr.RenderFlags.NONE)
+            corners_px = np.full((4, 2), np.nan)
+            marker_px = visible_px = 0
+            fraction = float("nan")
+            if T_camera_marker is not None:
+                corners_px, marker_px, visible_px = self._marker_visibility(
+                    T_camera_marker, depth, show_hand
+                )
+                fraction = visible_px / marker_px if marker_px > 0 else 0.0
+        finally:
+            _release_context(self._renderer)
         rng = self._rng if noise_seed is None else np.random.default_rng(noise_seed)
         rgb = self._sensor(color, rng)
         return RenderedFrame(

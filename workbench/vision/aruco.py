@@ -2,9 +2,15 @@
 
 :class:`ArucoEstimator` turns one camera image into ``T_palm_object`` or a "lost" state:
 
-1. detection: ``cv2.aruco.ArucoDetector`` (sub-pixel corner refinement) once, on the grayscale
-   image; only the scene's marker id counts (dictionary, id and size come from the
-   :class:`workbench.episode.MarkerSpec`, never from a constant);
+1. detection: ``cv2.aruco.ArucoDetector`` once on the image; only the scene's marker id counts
+   (dictionary, id and size come from the :class:`workbench.episode.MarkerSpec`, never from a
+   constant). Corner refinement (``refine``): ``"edges"`` (default) fits a straight line to
+   each of the black square's four edges, through sub-pixel edge points (the gradient centroid
+   of 12 intensity profiles across the edge, bilinear samples over +-0.6 module) and intersects
+   neighbouring lines. OpenCV's ``CORNER_REFINE_SUBPIX`` assumes a right-angled corner and is
+   off by 0.5-1.5 px on a marker seen obliquely (measured here on rendered and on exactly warped
+   images), which at 25 px per side is several degrees; the line fit is within ~0.1 px.
+   ``"subpix"`` and ``"none"`` select OpenCV's own;
 2. pose: ``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)`` returns both solutions of the
    planar pose problem with their reprojection errors ``e1 <= e2``. When ``e2 / e1`` exceeds
    ``ambiguity_ratio`` the first is taken; otherwise the marker is seen nearly head-on and the
@@ -18,6 +24,8 @@
      [``min_reprojection_px``, ``max_reprojection_px``] (four points give 8 equations for 6
      unknowns: a quad that is no calibrated square leaves a residual, and the pose error a
      residual implies grows as it over the side), or
+   - an edge is not straight: the RMS distance of its edge points from the fitted line exceeds
+     ``max_edge_residual_px`` (a finger on the quiet zone bends the dark-to-light transition), or
    - the corners are inconsistent with the marker's own border: along every edge the image must
      go from the black border (half a module inside) to the white quiet zone (half a module
      outside); an edge sample whose contrast is below ``min_edge_contrast`` of the median
@@ -79,13 +87,19 @@ class VisionEstimate:
     latency_s: float = math.nan
 
 
-def make_detector(dictionary: str, *, refine: bool = True) -> Any:
-    """A ``cv2.aruco.ArucoDetector`` for ``dictionary``, with sub-pixel corner refinement."""
+def make_detector(dictionary: str, *, refine: bool | str = True) -> Any:
+    """A ``cv2.aruco.ArucoDetector`` for ``dictionary``.
+
+    ``refine``: True or ``"subpix"``: OpenCV's sub-pixel corner refinement; False, ``"none"``
+    or ``"edges"`` (the estimator's own line fit comes after): none.
+    """
     import cv2
 
     params = cv2.aruco.DetectorParameters()
-    if refine:
+    if refine is True or refine == "subpix":
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    elif refine not in (False, "none", "edges"):
+        raise ValueError(f"refine must be 'edges', 'subpix' or 'none', got {refine!r}")
     return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
 
 
@@ -110,7 +124,8 @@ class ArucoEstimator:
         marker: MarkerSpec,
         *,
         prior: Array | None = None,
-        refine: bool = True,
+        refine: Literal["edges", "subpix", "none"] = "edges",
+        max_edge_residual_px: float = 0.25,
         max_reprojection_px: float = 1.0,
         max_reprojection_rel: float = 0.015,
         min_reprojection_px: float = 0.3,
@@ -123,6 +138,8 @@ class ArucoEstimator:
         max_speed_deg_s: float = 180.0,
         max_speed_m_s: float = 0.5,
         jump_window_s: float = 0.5,
+        roi: bool = True,
+        roi_margin: float = 1.0,
     ) -> None:
         import cv2
 
@@ -130,7 +147,9 @@ class ArucoEstimator:
             raise VisionError(f"marker must be a MarkerSpec, got {type(marker).__name__}")
         self.camera = camera
         self.marker = marker
+        self.refine = refine
         self.detector = make_detector(marker.dictionary, refine=refine)
+        self.max_edge_residual_px = float(max_edge_residual_px)
         self._bits = int(aruco_dictionary(marker.dictionary).markerSize)
         self._obj = marker_corners_marker(marker.size)
         self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
@@ -154,8 +173,11 @@ class ArucoEstimator:
         self._prior = None if prior is None else check_transform(prior, name="prior")
         self._last_T: Array | None = None
         self._last_t = -math.inf
+        self._last_corners: Array | None = None
         self._state = "lost"
         self._cv2 = cv2
+        self.roi = bool(roi)
+        self.roi_margin = float(roi_margin)
         # Edge samples in marker-plane module units (square from (0, 0) to (n, n), y down as in
         # the image, ArUco corner order): 7 per edge, inside (first half) then outside.
         n = self._bits + 2
@@ -178,6 +200,15 @@ class ArucoEstimator:
         both = np.concatenate([inside, outside])
         self._edge_samples = np.column_stack([both, np.ones(len(both))])
         self._gray_weights = np.array([0.299, 0.587, 0.114])  # RGB -> luma
+        # Edge-line refinement: 12 profiles per edge (15..85 % of its length, away from the
+        # corners), each 13 samples across it over +-0.6 module [module units].
+        self._line_s = np.linspace(0.15, 0.85, 12)
+        self._line_offs = np.linspace(-0.6, 0.6, 13)
+        self._line_mid = 0.5 * (self._line_offs[1:] + self._line_offs[:-1])
+        self._next = np.array([1, 2, 3, 0])
+        self._prev = np.array([3, 0, 1, 2])
+        self._next2 = np.array([2, 3, 0, 1])
+        self._flip = np.array([1.0, -1.0])
 
     @property
     def state(self) -> str:
@@ -187,6 +218,7 @@ class ArucoEstimator:
     def reset(self, prior: Array | None = None) -> None:
         """Forget the last trusted pose (and set a new prior when given)."""
         self._last_T = None
+        self._last_corners = None
         self._last_t = -math.inf
         self._state = "lost"
         if prior is not None:
@@ -197,27 +229,66 @@ class ArucoEstimator:
         """Estimate from one image (RGB (H, W, 3) or grayscale (H, W) uint8) taken at ``t`` [s].
 
         The image goes to the detector as it is (OpenCV converts a colour image to gray once,
-        inside); the edge checks read a few dozen pixels of it, no copy is made.
+        inside), no copy is made. While the marker is tracked (``roi``), detection runs on a
+        view of the image around the last corners, and on the whole image only when it is not
+        found there.
         """
         t0 = time.perf_counter()
         if image.ndim not in (2, 3) or image.dtype != np.uint8:
             raise VisionError(
                 f"image must be uint8 (H, W, 3) RGB or (H, W) gray, got {image.dtype} {image.shape}"
             )
-        corners, ids, _ = self.detector.detectMarkers(image)
+        found = None
+        if self.roi and self._last_corners is not None:
+            found = self._detect(image, self._roi_box(image.shape, self._last_corners))
+        if found is None:
+            found = self._detect(image, None)
+        self._last_corners = None
+        if isinstance(found, str):
+            return self._lost(t, found, t0)
+        c = found
+        contrast = math.nan
+        if self.refine == "edges":
+            refined = self._refine_edges(image, c)
+            if refined is None:
+                return self._lost(t, "edges", t0, corners_px=c)
+            c, residual, contrast = refined
+            if residual > self.max_edge_residual_px or not contrast >= self.min_edge_contrast:
+                return self._lost(t, "edges", t0, corners_px=c, edge_contrast=contrast)
+        return self._from_corners(image, c, t, t0, contrast)
+
+    def _roi_box(self, shape: tuple[int, ...], c: Array) -> tuple[int, int, int, int]:
+        """Pixel box (x0, y0, x1, y1) around corners ``c``, grown by ``roi_margin`` sides."""
+        lo = c.min(axis=0)
+        hi = c.max(axis=0)
+        m = self.roi_margin * float(np.max(hi - lo)) + 8.0
+        x0 = max(int(lo[0] - m), 0)
+        y0 = max(int(lo[1] - m), 0)
+        x1 = min(int(hi[0] + m) + 1, shape[1])
+        y1 = min(int(hi[1] + m) + 1, shape[0])
+        return x0, y0, x1, y1
+
+    def _detect(self, image: NDArray[np.uint8], box: tuple[int, int, int, int] | None) -> Any:
+        """The marker's corners (4, 2) in full-image pixels, None when ``box`` was given and it
+        is not in it, or the reason it is lost ("not_found", "duplicate")."""
+        if box is None:
+            view, dx, dy = image, 0, 0
+        else:
+            x0, y0, x1, y1 = box
+            view, dx, dy = image[y0:y1, x0:x1], x0, y0
+        corners, ids, _ = self.detector.detectMarkers(view)
         # OpenCV 5 may give ids that are not None while corners is empty: test both.
-        hit = -1
+        where = np.zeros(0, dtype=np.intp)
         if ids is not None and len(corners) > 0:
-            flat = ids.ravel()
-            where = np.flatnonzero(flat == self.marker.id)
-            if len(where) > 1:
-                return self._lost(t, "duplicate", t0)
-            if len(where) == 1:
-                hit = int(where[0])
-        if hit < 0:
-            return self._lost(t, "not_found", t0)
-        c = corners[hit].reshape(4, 2).astype(np.float64)
-        return self._from_corners(image, c, t, t0)
+            where = np.flatnonzero(ids.ravel() == self.marker.id)
+        if len(where) > 1:
+            return "duplicate"
+        if len(where) == 0:
+            return None if box is not None else "not_found"
+        c = corners[int(where[0])].reshape(4, 2).astype(np.float64)
+        if dx or dy:
+            c += (dx, dy)
+        return c
 
     def _lost(self, t: float, reason: str, t0: float, **kw: Any) -> VisionEstimate:
         self._state = "lost"
@@ -226,7 +297,7 @@ class ArucoEstimator:
         )
 
     def _from_corners(
-        self, image: NDArray[np.uint8], c: Array, t: float, t0: float
+        self, image: NDArray[np.uint8], c: Array, t: float, t0: float, contrast: float
     ) -> VisionEstimate:
         cv2 = self._cv2
         H, W = image.shape[:2]
@@ -270,14 +341,17 @@ class ArucoEstimator:
         )
         if rms > limit:
             return self._lost(t, "reprojection", t0, **common)
-        contrast = self._edge_contrast(image, c)
+        if self.refine != "edges":
+            contrast = self._edge_contrast(image, c)
+            if not contrast >= self.min_edge_contrast:
+                common["edge_contrast"] = contrast
+                return self._lost(t, "edges", t0, **common)
         common["edge_contrast"] = contrast
-        if not contrast >= self.min_edge_contrast:
-            return self._lost(t, "edges", t0, **common)
         if self._jumped(T_po, t):
             return self._lost(t, "jump", t0, **common)
         self._last_T = T_po
         self._last_t = t if math.isfinite(t) else self._last_t
+        self._last_corners = c
         self._state = "ok"
         return VisionEstimate(
             t=t,
@@ -287,6 +361,72 @@ class ArucoEstimator:
             latency_s=time.perf_counter() - t0,
             **common,
         )
+
+    # ------------------------------------------------------------------ refinement
+    def _refine_edges(
+        self, image: NDArray[np.uint8], c: Array
+    ) -> tuple[Array, float, float] | None:
+        """Corners (4, 2) from straight lines fitted to the square's edges, the worst edge's
+        RMS line residual [px] and the worst profile's contrast over the median one; None when
+        an edge shows no dark-to-light transition."""
+        d = c[self._next] - c
+        L = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+        if L.min() < 4.0:
+            return None
+        d /= L[:, None]
+        nrm = d[:, ::-1] * self._flip  # (dy, -dx): outward (corners run clockwise, y down)
+        module = L * (1.0 / (self._bits + 2))
+        # the module across each edge (foreshortened differently from the one along it): the
+        # two neighbouring edges' extents along this edge's normal
+        e_prev = c - c[self._prev]
+        e_next = c[self._next2] - c[self._next]
+        across = 0.5 * (
+            np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1))
+        ) * (1.0 / (self._bits + 2))
+        if across.min() < 0.5:
+            return None
+        ns, npf = len(self._line_s), len(self._line_offs)
+        pts = c[:, None, :] + (self._line_s[None, :, None] * L[:, None, None]) * d[:, None, :]
+        off = self._line_offs[None, :] * across[:, None]  # (4, P) px
+        grid = pts[:, :, None, :] + off[:, None, :, None] * nrm[:, None, None, :]
+        prof = self._cv2.remap(
+            image, grid.reshape(4 * ns, npf, 2).astype(np.float32), None, self._cv2.INTER_LINEAR
+        )
+        prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
+        # contrast of each profile: quiet zone (outer end) minus black border (inner end)
+        contrast = np.sort(prof[:, -1] - prof[:, 0])
+        med = 0.5 * (contrast[(len(contrast) - 1) // 2] + contrast[len(contrast) // 2])
+        if med < self.min_contrast_levels:
+            return None
+        g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
+        np.maximum(g, 0.0, out=g)
+        wsum = g.sum(axis=1)
+        loc = (g @ self._line_mid) / np.maximum(wsum, 1e-9)  # in module units
+        loc = loc.reshape(4, ns) * across[:, None]
+        p = pts + loc[:, :, None] * nrm[:, None, :]  # (4, ns, 2) edge points
+        cen = p.mean(axis=1)
+        q = p - cen[:, None, :]
+        qx, qy = q[..., 0], q[..., 1]
+        sxx = (qx * qx).sum(axis=1)
+        syy = (qy * qy).sum(axis=1)
+        sxy = (qx * qy).sum(axis=1)
+        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal direction of each edge
+        ux, uy = np.cos(ang), np.sin(ang)
+        resid = qy * ux[:, None] - qx * uy[:, None]
+        worst = math.sqrt(float((resid * resid).mean(axis=1).max()))
+        # corner k is where edge k-1 (ending at it) meets edge k (starting at it)
+        pv = self._prev
+        cross = ux[pv] * uy - uy[pv] * ux
+        if np.abs(cross).min() < 1e-3:
+            return None
+        w = cen - cen[pv]
+        s1 = (w[:, 0] * uy - w[:, 1] * ux) / cross
+        out = np.empty((4, 2))
+        out[:, 0] = cen[pv, 0] + s1 * ux[pv]
+        out[:, 1] = cen[pv, 1] + s1 * uy[pv]
+        if np.abs(out - c).max() > 0.5 * float(module.min()) + 2.0:
+            return None  # the fit wandered: not the square the detector found
+        return out, worst, float(contrast[0] / med)
 
     # ------------------------------------------------------------------ checks
     def _jumped(self, T_po: Array, t: float) -> bool:

@@ -42,8 +42,12 @@ def _episode(duration: float | None = None) -> Any:
 
         keep = tuple(s for s in ep.tactile if s.t <= duration)
         k = ep.gt_t <= duration
+        meta = dict(ep.meta)
+        if meta.get("camera_times") is not None:
+            ct = np.asarray(meta["camera_times"])
+            meta["camera_times"] = ct[ct <= duration]
         ep = dataclasses.replace(
-            ep, tactile=keep, gt_t=ep.gt_t[k], Ts_palm_object_gt=ep.Ts_palm_object_gt[k]
+            ep, tactile=keep, gt_t=ep.gt_t[k], Ts_palm_object_gt=ep.Ts_palm_object_gt[k], meta=meta
         )
     return ep, note
 
@@ -82,11 +86,9 @@ def _synthetic_episode(duration: float = 20.0, rate: float = 100.0) -> Any:
 
 def bench_vision(*, quick: bool = False) -> list[Row]:
     """Measure vision and rendering; return table rows (see the module docstring)."""
-    import cv2
 
     from ..pipeline import run_episode
     from ..render import RenderedFrameSource
-    from .aruco import ArucoEstimator
 
     rows: list[Row] = []
     ep, note = _episode(5.0 if quick else None)
@@ -95,10 +97,10 @@ def bench_vision(*, quick: bool = False) -> list[Row]:
     src.render(0)  # GL context, uploads
     t0 = time.perf_counter()
     frames = []
-    keep_every = max(1, len(src) // (40 if quick else 120))
+    step = 4  # keep every 4th frame, in order (the estimator tracks from frame to frame)
     for i in range(len(src)):
         f = src.render(i)
-        if i % keep_every == 0:
+        if i % step == 0:
             frames.append(f.rgb)
     t_render = time.perf_counter() - t0
     src.close()
@@ -153,28 +155,48 @@ def bench_vision(*, quick: bool = False) -> list[Row]:
         }
     )
     # --- vision estimate vs bare detectMarkers on the same frames -----------------------------
-    est = ArucoEstimator(ep.camera, ep.marker, prior=ep.T_palm_object_initial)
-    bare = est.detector  # the same detector object and parameters
     repeats = 4 if quick else 10
+    for label, opts in (
+        ("vision estimate per 640x480 frame (detect + edge-line corners + IPPE + checks)", {}),
+        ("  the same, whole-image detection every frame (roi=False)", {"roi": False}),
+    ):
+        rows.append(_time_vision(ep, frames, repeats, label, opts, dt=step / ep.camera.fps))
+    return rows
+
+
+def _time_vision(
+    ep: Any, frames: list[Any], repeats: int, label: str, opts: dict, *, dt: float
+) -> Row:
+    """Full estimate vs bare ``detectMarkers`` (OpenCV default parameters), alternately."""
+    import cv2
+
+    from ..markers import aruco_dictionary
+    from .aruco import ArucoEstimator
+
+    bare = cv2.aruco.ArucoDetector(
+        aruco_dictionary(ep.marker.dictionary), cv2.aruco.DetectorParameters()
+    )
     t_bare = t_full = 0.0
+    n_ok = 0
     for img in frames:  # warm up
         bare.detectMarkers(img)
-        est.estimate(img)
-    n_ok = 0
-    # ABBA order: whichever call comes second finds the frame in cache, so alternate.
+    # The estimator tracks frame to frame, so it sees the frames in order; ABBA order per
+    # frame: whichever call comes second finds the image in cache.
     for r in range(repeats):
+        est = ArucoEstimator(ep.camera, ep.marker, prior=ep.T_palm_object_initial, **opts)
         for j, img in enumerate(frames):
+            t = j * dt
             if (r + j) % 2 == 0:
                 a = time.perf_counter()
                 bare.detectMarkers(img)
                 b = time.perf_counter()
-                e = est.estimate(img)
+                e = est.estimate(img, t)
                 c = time.perf_counter()
                 t_bare += b - a
                 t_full += c - b
             else:
                 a = time.perf_counter()
-                e = est.estimate(img)
+                e = est.estimate(img, t)
                 b = time.perf_counter()
                 bare.detectMarkers(img)
                 c = time.perf_counter()
@@ -182,16 +204,13 @@ def bench_vision(*, quick: bool = False) -> list[Row]:
                 t_bare += c - b
             n_ok += e.status == "ok"
     n = repeats * len(frames)
-    rows.append(
-        {
-            "name": "vision estimate per 640x480 frame (detect + IPPE + ambiguity + checks)",
-            "value": 1000 * t_full / n,
-            "unit": "ms",
-            "baseline_name": "bare detectMarkers, same frames",
-            "baseline_value": 1000 * t_bare / n,
-            "target": "<= 1.2x",
-            "note": f"{len(frames)} frames x {repeats}, marker found and trusted in "
-            f"{100 * n_ok / n:.0f} %, cv2 threads {cv2.getNumThreads()}",
-        }
-    )
-    return rows
+    return {
+        "name": label,
+        "value": 1000 * t_full / n,
+        "unit": "ms",
+        "baseline_name": "bare detectMarkers, same frames",
+        "baseline_value": 1000 * t_bare / n,
+        "target": "<= 1.2x",
+        "note": f"{len(frames)} frames x {repeats}, trusted in {100 * n_ok / n:.0f} %, "
+        f"cv2 threads {cv2.getNumThreads()}",
+    }
