@@ -329,6 +329,22 @@ def _rms(P: Array, Q: Array, T: Array) -> Array:
     return np.sqrt(np.mean(np.sum(r * r, axis=2), axis=1))
 
 
+def _spread_ratio_batch(P: Array) -> Array:
+    """:func:`workbench.tactile.estimate._spread_ratio` for (B, N, 3) -> (B,)."""
+    Xc = P - P.mean(axis=1, keepdims=True)
+    C = np.einsum("bni,bnj->bij", Xc, Xc)
+    tr = np.trace(C, axis1=1, axis2=2)
+    i2 = (
+        C[:, 0, 0] * C[:, 1, 1]
+        - C[:, 0, 1] * C[:, 1, 0]
+        + C[:, 0, 0] * C[:, 2, 2]
+        - C[:, 0, 2] * C[:, 2, 0]
+        + C[:, 1, 1] * C[:, 2, 2]
+        - C[:, 1, 2] * C[:, 2, 1]
+    )
+    return np.sqrt(np.maximum(i2, 0.0)) / np.where(tr > 0, tr, np.inf)
+
+
 def robust_batch(
     ps_object: Array,
     ps_palm: Array,
@@ -340,7 +356,7 @@ def robust_batch(
     or the best leave-one-out fit when the full fit's RMS residual exceeds ``threshold`` [m],
     the rest agree within it and the left-out contact misses by more. Returns (B, 4, 4), and
     with ``return_dropped`` also the dropped contact of each member (B,) (-1: none)."""
-    from .tactile.robust import DEFAULT_THRESHOLD
+    from .tactile.robust import DEFAULT_THRESHOLD, MIN_SUBSET_SPREAD
 
     thr = DEFAULT_THRESHOLD if threshold is None else float(threshold)
     P = np.asarray(ps_object, dtype=float)
@@ -354,12 +370,14 @@ def robust_batch(
     Pb, Qb = P[bad], Q[bad]
     errs = np.full((len(bad), n), np.inf)
     fits = np.empty((n, len(bad), 4, 4))
+    full_spread = _spread_ratio_batch(Pb)
     for k in range(n):
         keep = [i for i in range(n) if i != k]
         fk = _rigid_batch_safe(Pb[:, keep], Qb[:, keep])
         fits[k] = fk
         e = _rms(Pb[:, keep], Qb[:, keep], fk)
-        errs[:, k] = np.where(np.isfinite(e), e, np.inf)
+        spread_ok = _spread_ratio_batch(Pb[:, keep]) >= MIN_SUBSET_SPREAD * full_spread
+        errs[:, k] = np.where(np.isfinite(e) & spread_ok, e, np.inf)
     # the first minimum, as solve_robust's strict '<' over k = 0..n-1
     kbest = np.argmin(errs, axis=1)
     rest = errs[np.arange(len(bad)), kbest]

@@ -9,6 +9,10 @@ the leave-one-out fit -- the rest agree on a rigid motion and ``k`` does not. Wi
 the remaining three still discriminate: three contacts fit exactly only if their triangle has
 the same side lengths in both frames, which a slipped contact breaks.
 
+A left-out contact is only considered when the others are well spread (not close to a line,
+``MIN_SUBSET_SPREAD``): three nearly collinear contacts fit exactly under a pose flipped about
+their line, and would wrongly outvote a good fourth.
+
 With three contacts nothing can be rejected (two do not fix a pose), so the result is the
 plain rigid fit.
 """
@@ -19,11 +23,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..errors import DegenerateContacts
-from .estimate import PoseEstimate
+from .estimate import PoseEstimate, _spread_ratio
 from .rigid import solve_rigid
 
 #: Default residual [m] above which a contact counts as slipped or wrong.
 DEFAULT_THRESHOLD = 0.002
+#: A leave-one-out subset whose spread ratio (~ sigma_2 / sigma_1, see
+#: :func:`workbench.tactile.estimate._spread_ratio`) is below this fraction of the full set's
+#: is too close to a line to be trusted: its exact fit can flip the pose about that line.
+MIN_SUBSET_SPREAD = 0.25
 
 
 def solve_robust(
@@ -58,8 +66,11 @@ def solve_robust(
     if n < 4 or full.fitting_error <= threshold:
         return _as_robust(full, P, Q, used=tuple(range(n)), dropped=())
     best: tuple[float, int, PoseEstimate] | None = None
+    full_spread = _spread_ratio(P)
     for k in range(n):
         keep = [i for i in range(n) if i != k]
+        if _spread_ratio(P[keep]) < MIN_SUBSET_SPREAD * full_spread:
+            continue  # the others nearly fix only a line: they cannot outvote k
         try:
             fit = solve_rigid(P[keep], Q[keep], weights=None if w is None else w[keep])
         except DegenerateContacts:
