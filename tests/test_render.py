@@ -233,7 +233,8 @@ def test_skinned_hand_matches_one_node_per_link():
     for label, kw in (("skin", {}), ("nodes", {"skin": False}), ("pbr", {"shading": "pbr"})):
         with SceneRenderer(cam, cyl, None, hand_links=links, **kw) as r:
             for q in (hand.preferred, 0.5 * (hand.lower + hand.upper) * 0.3):
-                images[label, len(images) % 2] = r.render(T_obj, link_poses=hand.link_transforms(q)).rgb
+                poses = hand.link_transforms(q)
+                images[label, len(images) % 2] = r.render(T_obj, link_poses=poses).rgb
     for k in (0, 1):
         a, b = images["skin", k].astype(int), images["nodes", k].astype(int)
         assert np.abs(a - b).max() <= 2

@@ -19,6 +19,8 @@ plain rigid fit.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -64,7 +66,7 @@ def solve_robust(
     n = len(P)
     w = None if weights is None else np.asarray(weights, dtype=float)
     if n < 4 or full.fitting_error <= threshold:
-        return _as_robust(full, P, Q, used=tuple(range(n)), dropped=())
+        return replace(full, method="robust")
     best: tuple[float, int, PoseEstimate] | None = None
     full_spread = _spread_ratio(P)
     for k in range(n):
@@ -78,14 +80,14 @@ def solve_robust(
         if best is None or fit.fitting_error < best[0]:
             best = (fit.fitting_error, k, fit)
     if best is None:
-        return _as_robust(full, P, Q, used=tuple(range(n)), dropped=())
+        return replace(full, method="robust")
     rest_error, k, fit = best
     T = fit.T_palm_object
     miss = float(np.linalg.norm(T[:3, :3] @ P[k] + T[:3, 3] - Q[k]))
     if rest_error <= threshold < miss:
         used = tuple(i for i in range(n) if i != k)
         return _as_robust(fit, P, Q, used=used, dropped=(k,))
-    return _as_robust(full, P, Q, used=tuple(range(n)), dropped=())
+    return replace(full, method="robust")
 
 
 def _as_robust(

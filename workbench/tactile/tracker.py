@@ -122,6 +122,8 @@ class Tracker:
     _T: Array = field(init=False, repr=False)
     _anchors: dict[str, _Anchor] = field(init=False, repr=False, default_factory=dict)
     _t: float | None = field(init=False, repr=False, default=None)
+    # the stacked anchors of the last update's fingers, valid until an anchor changes
+    _stack: tuple[tuple[str, ...], Array] | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -145,6 +147,7 @@ class Tracker:
         self._T = check_transform(T_palm_object, name="T_palm_object")
         self._anchors.clear()
         self._t = None
+        self._stack = None
 
     def _project(self, T_palm_object: Array, fingers: list[str], ps_palm: Array) -> Array:
         T_object_palm = inv_T(T_palm_object)
@@ -224,11 +227,16 @@ class Tracker:
                     s = None if sample.ps_sensor is None else sample.ps_sensor[i].copy()
                     self._anchors[fingers[i]] = _Anchor(Pn[k], s)
                     touched.append(fingers[i])
-            P = (
-                np.array([self._anchors[f].p_object for f in fingers])
-                if fingers
-                else np.zeros((0, 3))
-            )
+            key = tuple(fingers)
+            if touched or lifted or self._stack is None or self._stack[0] != key:
+                P = (
+                    np.array([self._anchors[f].p_object for f in fingers])
+                    if fingers
+                    else np.zeros((0, 3))
+                )
+                self._stack = (key, P)
+            else:
+                P = self._stack[1]
         if len(fingers) < 3:
             return self._underdetermined(
                 sample.t,
@@ -252,6 +260,7 @@ class Tracker:
             for k, f in enumerate(dropped):
                 a = self._anchors[f]
                 a.p_object = Pd[k]
+            self._stack = None
         return TrackerUpdate(
             t=sample.t,
             T_palm_object=self._T.copy(),
@@ -287,6 +296,7 @@ class Tracker:
             ps, _ = self.surface.closest_points(np.array(guesses))
             for f, p in zip(moved, ps, strict=True):
                 self._anchors[f].p_object = p
+            self._stack = None
 
     def _underdetermined(
         self,
