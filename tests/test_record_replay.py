@@ -121,10 +121,9 @@ def test_record_export_import_replay_same_estimates(tmp_path, storage):
 @needs_sim
 def test_record_then_replay_matches_the_simulated_run(tmp_path):
     """Replaying the recorded session gives what running the simulated episode directly gives."""
+    from workbench import pipeline
     from workbench.scene import load_scene
     from workbench.sim import simulate
-
-    from workbench import pipeline
 
     rec = tmp_path / "rec"
     assert (

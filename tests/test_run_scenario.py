@@ -62,7 +62,8 @@ def test_vision_loses_the_marker_during_the_rotation(run_dir):
     # lost while the object is turned, not at rest (the paper: at 25 deg)
     assert abs(v["first_lost_at_gt_angle_deg"]) > 8.0
     occ = m["occlusion"]
-    assert occ["visible_fraction_min"] < 0.95  # a finger over the marker
+    assert occ["visible_fraction_min"] < 0.99  # a finger over the marker
+    assert occ["vision_lost_while_occluded"] > 0.8  # lost because of the fingers
     # never a pose while more than 5 % of the marker is hidden (a finger on its border is enough
     # to make ArUco miss it or its corners untrustworthy)
     assert occ["vision_pose_while_partly_hidden"] == 0

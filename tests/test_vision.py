@@ -157,6 +157,22 @@ def test_ambiguity_resolved_by_the_previous_pose():
     assert np.mean(err_prior) < np.mean(err_lowest)
 
 
+def test_tracking_roi_gives_the_whole_image_result():
+    """Detection in a window around the last corners (the default) finds what whole-image
+    detection finds, and falls back to the whole image when the marker left the window."""
+    cam, mk = _camera(), _marker()
+    Ts = [make_T(rot_z(np.radians(-20 + 4 * k)), [0.002 * k, 0.0, 0.0]) for k in range(8)]
+    Ts.append(make_T(rot_z(0.1), [0.09, 0.0, 0.06]))  # jumps far across the image
+    roi = ArucoEstimator(cam, mk, prior=Ts[0], max_jump_m=1.0, max_speed_m_s=100.0)
+    whole = ArucoEstimator(cam, mk, prior=Ts[0], roi=False, max_jump_m=1.0, max_speed_m_s=100.0)
+    for k, T in enumerate(Ts):
+        img = synthetic_view(cam, mk, T, noise=1.0, seed=k)
+        a, b = roi.estimate(img, t=0.1 * k), whole.estimate(img, t=0.1 * k)
+        assert a.status == b.status == "ok", (k, a.reason, b.reason)
+        np.testing.assert_allclose(a.corners_px, b.corners_px, atol=0.02)
+        assert rotation_error_deg(a.T_palm_object[:3, :3], T[:3, :3]) < 2.0
+
+
 def test_jump_from_last_pose_is_rejected():
     cam, mk = _camera(), _marker()
     est = ArucoEstimator(cam, mk, max_jump_deg=8.0, max_speed_deg_s=90.0)

@@ -150,7 +150,8 @@ def fig5(result: RunResult, path: str | Path, *, gt_dot_period_s: float = 0.2) -
         ax_v.set_ylim(-0.05, 1.05)
         ax_v.set_ylabel("marker visible")
         ax_v.legend(loc="lower right", fontsize=7)
-    ax_c.legend(loc="upper left", fontsize=7)
+    if ax_c.get_legend_handles_labels()[0]:
+        ax_c.legend(loc="upper left", fontsize=7)
     ax_c.set_xlabel("t [s]")
     ax_c.grid(alpha=0.3)
     fig.tight_layout()

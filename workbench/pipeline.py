@@ -280,7 +280,7 @@ def run_episode(
                         "ok" if (ok or t - last_vision_ok_t < 0.5) else "underdetermined"
                     )
             else:
-                img = fetch(idx)
+                img = fetch(idx)  # type: ignore[misc]  # (frames exist when there are frame events)
                 if img is None:
                     vis["missing"] += 1
                     vis["reason"][idx] = "missing"
@@ -521,6 +521,10 @@ def compute_metrics(result: RunResult) -> dict[str, Any]:
             )
             out["occlusion"]["vision_pose_while_half_hidden"] = int(
                 np.sum(vt.ok & known & (v < 0.5))
+            )
+            lost = ~vt.ok & known
+            out["occlusion"]["vision_lost_while_occluded"] = (
+                float(np.sum(lost & (v < 0.999)) / np.sum(lost)) if lost.any() else None
             )
     return out
 

@@ -96,7 +96,7 @@ def test_orange_detector_matches_the_tactile_colour():
     assert orange_pixels(patch) == 8
 
 
-def test_play_advances_the_timeline_and_the_scene_is_drawn(viewer, viewer_page, artifacts):
+def test_play_advances_the_timeline_and_the_scene_is_drawn(result, viewer, viewer_page, artifacts):
     page = viewer_page
     assert wait_until(lambda: len(viewer.server.get_clients()) == 1)
     assert not viewer.snapshot()["playing"]
@@ -117,7 +117,13 @@ def test_play_advances_the_timeline_and_the_scene_is_drawn(viewer, viewer_page, 
     assert orange_pixels(scene) > 300, "the tactile object is not on screen"
 
     client = next(iter(viewer.server.get_clients().values()))
-    render = client.get_render(360, 480, timeout=30.0)
+    # get_render draws from the client's camera at the requested size: bring it close enough
+    # that the object is more than its ground-truth wireframe at this resolution
+    target = np.asarray(result.episode.T_palm_object_initial)[:3, 3]
+    client.camera.look_at = target
+    client.camera.position = target + np.array([0.08, -0.10, 0.05])
+    time.sleep(0.5)
+    render = client.get_render(480, 640, timeout=30.0)
     save_rgb(artifacts / "viewer_get_render.png", render)
     assert orange_pixels(render) > 100
     page.get_by_role("button", name="Pause").click()

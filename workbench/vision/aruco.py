@@ -26,17 +26,21 @@
      residual implies grows as it over the side), or
    - an edge is not straight: the RMS distance of its edge points from the fitted line exceeds
      ``max_edge_residual_px`` (a finger on the quiet zone bends the dark-to-light transition), or
-   - the corners are inconsistent with the marker's own border: along every edge the image must
-     go from the black border (half a module inside) to the white quiet zone (half a module
-     outside); an edge sample whose contrast is below ``min_edge_contrast`` of the median
-     contrast means something else lies on that edge, or
+   - the corners are inconsistent with the marker's own border: across every edge the image
+     must go from the black border to the white quiet zone; a profile (with ``"edges"``: the
+     48 fitting profiles' ends, +-0.6 module; else samples half a module either side, mapped
+     through the corners' homography, plus one pair on each corner's diagonal) whose contrast
+     is below ``min_edge_contrast`` of the median one means something else lies there, or
    - a corner touches the image border, or
    - the pose jumps from the last trusted one by more than ``max_jump_deg`` / ``max_jump_m``
      plus ``max_speed_deg_s`` / ``max_speed_m_s`` times the elapsed time (checked while the last
      trusted pose is at most ``jump_window_s`` old).
 
-The checks cost a few dozen pixel reads and one 4-point PnP: the whole estimate stays close to
-the bare ``detectMarkers`` (see ``workbench.vision.bench``).
+The refinement and checks cost one ``cv2.remap`` of ~600 points and one 4-point PnP (about
+0.2 ms). While the marker is tracked (``roi``, default), detection runs on a view of the image
+around the last corners (one marker side of margin), and on the whole image only when the
+marker is not there: ``workbench.vision.bench`` times the whole estimate against the bare
+``detectMarkers`` on the same frames.
 """
 
 from __future__ import annotations
@@ -380,9 +384,11 @@ class ArucoEstimator:
         # two neighbouring edges' extents along this edge's normal
         e_prev = c - c[self._prev]
         e_next = c[self._next2] - c[self._next]
-        across = 0.5 * (
-            np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1))
-        ) * (1.0 / (self._bits + 2))
+        across = (
+            0.5
+            * (np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1)))
+            * (1.0 / (self._bits + 2))
+        )
         if across.min() < 0.5:
             return None
         ns, npf = len(self._line_s), len(self._line_offs)

@@ -37,8 +37,10 @@ def _episode(duration: float | None = None) -> Any:
     except (ImportError, FileNotFoundError) as e:  # scene module or file not there
         ep = _synthetic_episode()
         note = f"synthetic box ({type(e).__name__})"
-    if duration is not None and ep.duration > duration:
+    if duration is not None and ep.duration > duration and ep.gt_t is not None:
         import dataclasses
+
+        assert ep.Ts_palm_object_gt is not None
 
         keep = tuple(s for s in ep.tactile if s.t <= duration)
         k = ep.gt_t <= duration
