@@ -648,9 +648,11 @@ def bench_sweep(*, quick: bool = False) -> list[dict[str, Any]]:
     if quick:
         scene = replace(scene, sweep=replace(scene.sweep, levels=scene.sweep.levels[::4]))
     res = run_sweep(scene)
-    n_levels = len(scene.sweep.levels)
+    sw = scene.sweep
+    assert sw is not None
+    n_levels = len(sw.levels)
     total = res.samples_per_level * n_levels
-    trial = simulate_trial(scene, 5.0, scene.sweep.reading, 0)
+    trial = simulate_trial(scene, 5.0, sw.reading, 0)
     m = min(200, len(trial.ps_palm))
     per = 0.0
     for solve in (solve_paper, solve_rigid, solve_robust):
@@ -660,8 +662,8 @@ def bench_sweep(*, quick: bool = False) -> list[dict[str, Any]]:
         per += (time.perf_counter() - t0) / m
     return [
         {
-            "name": f"noise sweep ({n_levels} levels x {scene.sweep.trajectories} trajectories x "
-            f"{len(trial.ps_palm)} samples, 3 estimators x 2 loops, {scene.sweep.reading} reading)",
+            "name": f"noise sweep ({n_levels} levels x {sw.trajectories} trajectories x "
+            f"{len(trial.ps_palm)} samples, 3 estimators x 2 loops, {sw.reading} reading)",
             "value": res.wall_time_s,
             "unit": "s",
             "baseline_name": "per-sample solver calls (extrapolated)",

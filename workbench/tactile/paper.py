@@ -159,7 +159,7 @@ def solve_paper(
     W = Q4
     # Eq 8
     M = np.linalg.solve(B, W)
-    A: Array = M[:3]  # = R^T in the paper's row convention (Eq 7)
+    A: Array = np.asarray(M[:3], dtype=np.float64)  # = R^T in the paper's row convention (Eq 7)
     B1, B2 = B[:, :3], B[:, 3:]
     B2_pinv = np.linalg.pinv(B2)  # = 1/4 [1 1 1 1]
     # Eq 9 (in the paper's row convention, R_p = R^T)

@@ -229,8 +229,10 @@ def _solve_chunk(P: Array, Q: Array, weights: Array | None, newton_iterations: i
     """One cache-sized pass of :func:`solve_rigid_batch` (inputs already shape-checked)."""
     nb, n, _ = P.shape
     if not (np.isfinite(P).all() and np.isfinite(Q).all()):
-        bad = np.nonzero(~(np.isfinite(P).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2))))
-        raise _BadMembers(bad[0][:10].tolist(), "not finite")
+        bad_rows = np.flatnonzero(
+            ~(np.isfinite(P).all(axis=(1, 2)) & np.isfinite(Q).all(axis=(1, 2)))
+        )
+        raise _BadMembers(bad_rows[:10].tolist(), "not finite")
     Pt = np.ascontiguousarray(P.transpose(2, 1, 0))  # (3, N, B)
     Qt = np.ascontiguousarray(Q.transpose(2, 1, 0))
     if weights is None:
