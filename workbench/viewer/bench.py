@@ -139,8 +139,10 @@ def _with_shadow_hand(result: Any) -> Any:
     return dataclasses.replace(result, episode=ep)
 
 
-def bench_viewer(*, steps: int = 150) -> list[dict[str, Any]]:
+def bench_viewer(*, steps: int = 150, quick: bool = False) -> list[dict[str, Any]]:
     """Scene updates per second, full scene vs poses only; see the module docstring.
+
+    ``quick`` (from ``workbench bench --quick``): a third of the steps.
 
     Returns ``[{name, value, unit, baseline_name, baseline_value}, ...]``.
     """
@@ -148,6 +150,8 @@ def bench_viewer(*, steps: int = 150) -> list[dict[str, Any]]:
     from .playback import build_playback
     from .synthetic import synthetic_result
 
+    if quick:
+        steps = max(30, steps // 3)
     result = _with_shadow_hand(synthetic_result(duration=4.0, rate=50.0, fps=15.0))
     playback = build_playback(result)
     server = make_server(port=0)
@@ -172,6 +176,7 @@ def bench_viewer(*, steps: int = 150) -> list[dict[str, Any]]:
             "unit": "updates/s",
             "baseline_name": "required (issue 5)",
             "baseline_value": TARGET_UPDATES_PER_S,
+            "target": f">= {TARGET_UPDATES_PER_S:.0f} updates/s",
         },
         {
             "name": "viewer scene updates (full scene)",
