@@ -102,19 +102,24 @@ def bench_tactile(*, quick: bool = False) -> list[Row]:
         for k, Tk in enumerate(Ts)
     ]
     cyl = Cylinder(radius=0.03, height=0.12)
-    # the same cylinder as a mesh of ~10k reasonably shaped faces (a 64-section cylinder
-    # subdivided to 15 mm edges), as a scanned or CAD object would be
+    # Two meshes of ~10k faces: a well-shaped one (a 30 mm capsule of 10k near-equilateral
+    # faces, like a scanned or remeshed object) and a hard one: the 3 cm cylinder as a
+    # 64-section mesh subdivided to 15 mm edges, 10k sliver faces (9:1) as a CAD export
+    # gives, which the exact query must cut into ~90k small pieces to index.
+    capsule_tm = trimesh.creation.capsule(height=0.06, radius=0.03, count=[72, 72])
     coarse = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=64)
     v, f = trimesh.remesh.subdivide_to_size(coarse.vertices, coarse.faces, max_edge=0.015)
-    mesh_tm = trimesh.Trimesh(v, f)
-    mesh = MeshSurface(mesh_tm)
-    Pm = mesh.closest_points(P * 1.0)[0]
-    samples_mesh = [
-        TactileSample(
-            t=1e-3 * k, fingers=("th", "ff", "mf", "rf"), ps_palm=transform_points(Tk, Pm)
-        )
-        for k, Tk in enumerate(Ts)
-    ]
+    sliver_tm = trimesh.Trimesh(v, f)
+
+    def mesh_samples(surface: Any) -> tuple[list[TactileSample], np.ndarray]:
+        Pm = surface.closest_points(P * 1.0)[0]
+        ss = [
+            TactileSample(
+                t=1e-3 * k, fingers=("th", "ff", "mf", "rf"), ps_palm=transform_points(Tk, Pm)
+            )
+            for k, Tk in enumerate(Ts)
+        ]
+        return ss, Pm
 
     def tracker_latency(surface: Any, mode: str, ss: list[TactileSample]) -> float:
         tr = Tracker(surface, Ts[0], mode=mode)  # type: ignore[arg-type]
@@ -129,13 +134,6 @@ def bench_tactile(*, quick: bool = False) -> list[Row]:
     for label, surface, mode, ss, target in (
         ("tracker update, cylinder, anchored", cyl, "anchored", samples, "<= 20 us"),
         ("tracker update, cylinder, reproject", cyl, "reproject", samples, "<= 20 us"),
-        (
-            f"tracker update, {len(mesh_tm.faces)}-face mesh, reproject",
-            mesh,
-            "reproject",
-            samples_mesh,
-            "<= 200 us (10k faces)",
-        ),
     ):
         t = tracker_latency(surface, mode, ss)
         rows.append(
@@ -148,6 +146,27 @@ def bench_tactile(*, quick: bool = False) -> list[Row]:
                 "baseline_value": t_solve * 1e6,
                 "target": target,
                 "note": "",
+            }
+        )
+    for what, tm in (("well-shaped capsule", capsule_tm), ("sliver cylinder", sliver_tm)):
+        surface = MeshSurface(tm)
+        ss, Pm = mesh_samples(surface)
+        t = tracker_latency(surface, "reproject", ss)
+        # trimesh's own exact closest-point query on the same 4 points (rtree candidates)
+        q = Pm + 5e-4
+        tm_query = _median_time(
+            lambda tm=tm, q=q: trimesh.proximity.closest_point(tm, q), repeat=5, number=20
+        )
+        rows.append(
+            {
+                "section": "tactile",
+                "name": f"tracker update, {len(tm.faces)}-face mesh ({what}), reproject",
+                "value": t * 1e6,
+                "unit": "us",
+                "baseline_name": "trimesh closest_point, 4 points",
+                "baseline_value": tm_query * 1e6,
+                "target": "<= 200 us (10k faces)",
+                "note": f"{len(surface._cache['parent'])} index pieces",
             }
         )
 
