@@ -159,3 +159,17 @@ def test_markers_command_writes_true_scale_images(tmp_path):
         c = found[d.id]
         side = np.mean(np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1))
         assert side / px_per_m == pytest.approx(d.size, rel=0.02), d.name
+
+
+@pytest.mark.parametrize(
+    "scene,name", [("cylinder_rotate.toml", "cylinder_label"), ("box_rotate.toml", "box_side")]
+)
+def test_shipped_scenes_use_the_printed_markers(scene, name):
+    """What ``workbench markers`` prints (the registry) is what the shipped scenes expect:
+    same dictionary, id and size, so a printed marker on a real object matches the scene."""
+    from workbench.scene import load_scene
+
+    mk = load_scene(REGISTRY.parents[1] / "scenes" / scene).marker
+    d = load_markers(REGISTRY)[name]
+    assert (mk.dictionary, mk.id) == (d.dictionary, d.id)
+    assert mk.size == pytest.approx(d.size)
