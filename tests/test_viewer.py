@@ -142,10 +142,11 @@ def test_step_and_seek(viewer):
 
 
 def test_scene_places_each_object_at_its_source(viewer, result):
+    assert viewer.estimator == "tactile_rigid"  # the workbench's default estimator
     for k in (0, 23, 61):
         viewer.render_step(k)
         t = viewer.playback.t[k]
-        for key, source in (("ground_truth", "ground_truth"), ("tactile", "tactile_paper")):
+        for key, source in (("ground_truth", "ground_truth"), ("tactile", viewer.estimator)):
             tr = result.tracks[source]
             T = tr.Ts_palm_object[hold_index(tr.t, np.array([t]))[0]]
             node = viewer.layers.objects[key]
@@ -324,7 +325,7 @@ def test_export_records_the_run(playback, result, tmp_path):
         if m.get("type") == "SetPositionMessage" and m.get("name") == "/objects/tactile"
     ]
     assert len(moves) > 20
-    tr = result.tracks["tactile_paper"]
+    tr = result.tracks["tactile_rigid"]  # the default estimator is the one exported
     for t_rec, pos in moves[5::7]:
         # Recorded at time t_rec, the object sits where the estimate was at run time t_rec.
         T = tr.Ts_palm_object[hold_index(tr.t, np.array([t_rec]))[0]]
@@ -505,9 +506,9 @@ def test_bench_viewer_reports_rates():
     from workbench.viewer.bench import TARGET_UPDATES_PER_S, bench_viewer
 
     rows = bench_viewer(steps=10)
-    assert {tuple(sorted(r)) for r in rows} == {
-        ("baseline_name", "baseline_value", "name", "unit", "value")
-    }
+    for r in rows:
+        assert {"baseline_name", "baseline_value", "name", "unit", "value"} <= set(r)
+    assert rows[0]["target"] == f">= {TARGET_UPDATES_PER_S:.0f} updates/s"
     assert rows[0]["baseline_value"] == TARGET_UPDATES_PER_S
     assert all(r["value"] > 0 and r["unit"] == "updates/s" for r in rows)
 

@@ -117,7 +117,8 @@ class ReplayViewer:
         loop: wrap around at the end instead of pausing.
         speed: initial playback speed (multiple of real time).
         tick_hz: playback thread rate [Hz] (scene updates per second while playing).
-        estimator: the tactile source shown first (default: ``tactile_paper`` if present).
+        estimator: the tactile source shown first (default: ``tactile_rigid``, the workbench's
+                default estimator, if present).
         frame_width: width [px] camera frames are shrunk to for the browser.
         plot_every: update the plots' playhead every this many ticks.
     """
@@ -145,7 +146,7 @@ class ReplayViewer:
         self.plot_every = max(1, int(plot_every))
         ests = playback.estimators
         if estimator is None:
-            estimator = "tactile_paper" if "tactile_paper" in ests else (ests[0] if ests else "")
+            estimator = "tactile_rigid" if "tactile_rigid" in ests else (ests[0] if ests else "")
         if ests and estimator not in ests:
             raise ValueError(f"estimator must be one of {', '.join(ests)}, got {estimator!r}")
         self.estimator = estimator

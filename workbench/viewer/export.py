@@ -60,7 +60,7 @@ def export_html(
 
     Args:
         fps: recorded scene updates per second of the run.
-        estimator: the tactile source shown (default: ``tactile_paper`` if present).
+        estimator: the tactile source shown (default: ``tactile_rigid`` if present).
         frame_rate: camera frames per second put on the frustum (0: none).
         frame_width: width [px] of those frames.
     """
@@ -73,7 +73,7 @@ def export_html(
         raise ValueError(f"the output must be an .html file, got {out}")
     ests = playback.estimators
     if estimator is None:
-        estimator = "tactile_paper" if "tactile_paper" in ests else (ests[0] if ests else "")
+        estimator = "tactile_rigid" if "tactile_rigid" in ests else (ests[0] if ests else "")
     if ests and estimator not in ests:
         raise ValueError(f"estimator must be one of {', '.join(ests)}, got {estimator!r}")
     ep = playback.episode

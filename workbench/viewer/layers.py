@@ -83,6 +83,25 @@ def camera_fov_aspect(camera: CameraSpec) -> tuple[float, float]:
     return 2.0 * float(np.arctan2(camera.height / 2.0, fy)), camera.width / camera.height
 
 
+def outline_segments(mesh: Any, *, crease_deg: float = 1.0, max_segments: int = 600) -> Any:
+    """Line segments (M, 2, 3) float32 of a mesh's edges that are not flat: boundary edges and
+    edges between faces meeting at more than ``crease_deg`` (a cylinder's rims and its
+    generator lines, a box's 12 edges; no triangulation diagonals). Beyond ``max_segments``
+    (a finely curved mesh) every k-th is kept, evenly."""
+    import trimesh
+
+    if not isinstance(mesh, trimesh.Trimesh):
+        mesh = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False)
+    crease = mesh.face_adjacency_edges[mesh.face_adjacency_angles > np.radians(crease_deg)]
+    boundary = trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)
+    edges = np.concatenate([crease, mesh.edges_sorted[boundary]]).reshape(-1, 2)
+    if len(edges) == 0:  # a flat mesh: all of its unique edges
+        edges = mesh.edges_unique
+    if len(edges) > max_segments:
+        edges = edges[:: int(np.ceil(len(edges) / max_segments))]
+    return np.asarray(mesh.vertices, dtype=np.float32)[edges]
+
+
 class SceneLayers:
     """Builds the scene nodes once and places them for each :class:`Moment`.
 
@@ -155,9 +174,20 @@ class SceneLayers:
             ("vision_lost", "vision", dict(opacity=0.25, wireframe=True)),
         ):
             frame = scene.add_frame(f"/objects/{key}", visible=False, **axes)  # type: ignore[arg-type]
-            scene.add_mesh_simple(
-                f"/objects/{key}/mesh", V, F, color=COLOURS[key], side="double", **style
-            )  # type: ignore[arg-type]
+            if style["wireframe"]:
+                # the model's edges only (no triangulation diagonals or cap spokes): a
+                # 64-section cylinder's triangle wireframe hides the solid object inside it
+                scene.add_line_segments(
+                    f"/objects/{key}/mesh",
+                    outline_segments(mesh),
+                    colors=COLOURS[key],
+                    thickness=1.5,
+                    thickness_units="screen",
+                )
+            else:
+                scene.add_mesh_simple(
+                    f"/objects/{key}/mesh", V, F, color=COLOURS[key], side="double", **style
+                )  # type: ignore[arg-type]
             self.objects[key] = frame
             self.nodes[layer].append(frame)
         self.badge = scene.add_label(
