@@ -110,3 +110,43 @@ def test_fusion_is_pure():
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
             mods.add(node.module.split(".")[0])
     assert mods <= {"__future__", "math", "dataclasses", "numpy"}, mods
+
+
+def test_touch_error_grows_with_touch_motion():
+    """Touch's uncertainty grows with how far touch moves the object (slip is systematic along
+    a motion): after a 30 deg turn, a vision pose 6 deg off is taken in with a far larger gain
+    than after the same time at rest."""
+    T0 = _truth(0.0)
+    gains = {}
+    for moving in (False, True):
+        f = FusedEstimator(T0)
+        for k in range(1, 101):  # 1 s at 100 Hz
+            ang = np.radians(30.0) * k / 100 if moving else 0.0
+            f.touch(0.01 * k, T0 @ make_T(rot_z(ang), [0, 0, 0]))
+        T_v = f.T_palm_object @ make_T(rot_z(np.radians(6.0)), [0, 0, 0])
+        u = f.vision(1.0, T_v)
+        assert u.accepted
+        gains[moving] = u.gain_rotation
+    # moving: the std is at least 0.5 deg (initial) + 10 % of 30 deg, and at most that plus the
+    # 1 s random walk of 0.5 deg/sqrt(s); against 4 deg of vision, K = s^2 / (s^2 + 16)
+    lo, hi = 3.5**2 / (3.5**2 + 16.0), 4.0**2 / (4.0**2 + 16.0)
+    assert lo <= gains[True] <= hi
+    # at rest: P = 0.5^2 + 0.5^2 * 0.99 s (the clock starts at the first event, t = 0.01 s)
+    P = 0.25 * 1.99
+    assert gains[False] == pytest.approx(P / (P + 16.0), rel=1e-9)
+
+
+def test_head_on_vision_pose_is_trusted_less_in_rotation():
+    """A marker seen head-on fixes its tilt poorly (foreshortening changes with sin of the
+    viewing angle): the same vision pose moves the fused rotation far less at 1 deg than at
+    30 deg, and its translation just as much."""
+    T0 = _truth(0.0)
+    T_v = T0 @ make_T(rot_z(np.radians(3.0)), [0.002, 0, 0])
+    got = {}
+    for view in (1.0, 30.0):
+        f = FusedEstimator(T0, params=FusionParams(initial_sigma_deg=4.0, initial_sigma_m=0.005))
+        got[view] = f.vision(0.0, T_v, view_angle_deg=view)
+    assert got[30.0].gain_rotation == pytest.approx(0.5, abs=1e-9)  # 4 deg vs 4 deg
+    ratio = (np.sin(np.radians(20.0)) / np.sin(np.radians(1.0))) ** 2
+    assert got[1.0].gain_rotation == pytest.approx(1.0 / (1.0 + ratio), rel=1e-9)
+    assert got[1.0].gain_translation == got[30.0].gain_translation

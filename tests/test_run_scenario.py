@@ -80,3 +80,36 @@ def test_tactile_default_estimator_within_one_degree(run_dir):
     # at the camera frames too (both estimators on the same moments)
     at = m["sources"]["tactile_rigid"]["at_camera_frames"]["rotation_about_axis_deg"]
     assert -1.0 <= at["min"] and at["max"] <= 1.0
+
+
+def test_fused_pulls_out_the_drift_slip_puts_into_touch(tmp_path_factory):
+    """cylinder_slip: the fingertips slide over the object, which the anchored tracker reads
+    as rolling (A2), so touch drifts by ~20 deg; whenever the marker is trusted the fused
+    estimate is pulled back to the truth, and while it is hidden touch carries it."""
+    from workbench.cli import main
+
+    out = tmp_path_factory.mktemp("cylinder_slip")
+    assert main(["run", str(SCENES / "cylinder_slip.toml"), "--out", str(out), "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())["sources"]
+    touch = m["tactile_rigid"]["rotation_about_axis_deg"]
+    fused = m["fused"]["rotation_about_axis_deg"]
+    assert max(abs(touch["min"]), abs(touch["max"])) > 10.0  # touch alone has drifted
+    assert fused["mean_abs"] < 0.6 * touch["mean_abs"]
+    assert fused["rms"] < 0.7 * touch["rms"]
+    # during the pause at -30 deg the marker is in view: touch is ~20 deg off, fused is pulled
+    # back to the truth within a second of trusted vision
+    rows = _rows(out / "estimates.csv")
+    q = {
+        (r["source"], r["t"]): np.array([float(r[k]) for k in ("qw", "qx", "qy", "qz")])
+        for r in rows
+        if r["status"] == "ok"
+    }
+    hold = [r["t"] for r in rows if r["source"] == "fused" and 12.5 <= float(r["t"]) <= 14.5]
+    assert len(hold) > 150
+
+    def err(src, t):
+        c = min(1.0, abs(float(q[(src, t)] @ q[("ground_truth", t)])))
+        return np.degrees(2 * np.arccos(c))
+
+    assert min(err("tactile_rigid", t) for t in hold) > 15.0
+    assert max(err("fused", t) for t in hold) < 2.0

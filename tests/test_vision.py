@@ -88,6 +88,11 @@ def test_full_view_synthetic_pose_matches_truth():
         rot.append(rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]))
         trans.append(np.linalg.norm(e.T_palm_object[:3, 3] - T[:3, 3]))
         assert e.reprojection_error_px < 0.6
+        # viewing angle: the marker normal against the line of sight, from the true pose
+        T_cm = inv_T(cam.T_palm_camera) @ T @ mk.T_object_marker
+        ray = T_cm[:3, 3] / np.linalg.norm(T_cm[:3, 3])
+        view = np.degrees(np.arccos(abs(T_cm[:3, 2] @ ray)))
+        assert e.view_angle_deg == pytest.approx(view, abs=1.5)
     # A 30 mm marker 0.4 m away spans ~40 px. Nearly head-on a 0.3 px corner error tilts the
     # pose by ~7 deg (error ~ distance^2 / (f side^2)); the edge-line corners are within ~0.1 px.
     assert np.median(rot) < 0.6 and max(rot) < 2.5, rot

@@ -18,11 +18,20 @@ for rotation ``P_r`` [rad^2] and one for translation ``P_t`` [m^2] (isotropic pe
 - prediction: the touch error is a random walk, so between events ``P += q * dt`` with
   ``q_r = touch_drift_deg^2 / s`` and ``q_t = touch_drift_m^2 / s`` (how fast touch is expected to
   drift; more when the tracker is underdetermined, when it cannot follow the object at all);
+  and it grows with touch's own motion, as odometry does: slip, and rolling that the tracker's
+  model gets wrong, put an error into touch in proportion to how far it turns and moves the
+  object, the same way along one motion (systematic, not a random walk). So at every touch
+  update the standard deviation grows by ``touch_slip_fraction`` of the touch motion:
+  ``sqrt(P_r) += f * |angle(R_prev^T R_new)|`` and ``sqrt(P_t) += f * |d_new - d_prev|``;
 - update with a trusted vision pose ``T_v``: the innovation ``D = inv(T_touch C) T_v`` as a
   rotation vector ``w`` and a translation ``e`` (object frame); the weight of vision is the
   scalar Kalman gain ``K = P / (P + R)`` with ``R`` the vision variance (``vision_sigma_deg``,
   ``vision_sigma_m``, inflated by ``(ambiguity_ref / ratio)^2`` when the two IPPE solutions were
-  close, i.e. the out-of-plane rotation is poorly determined); then
+  close, i.e. the out-of-plane rotation is poorly determined, and by
+  ``(sin frontal_ref / sin view_angle)^2`` when the marker is seen nearly head-on: the
+  foreshortening a tilt causes changes with the sine of the viewing angle, so the tilt error of
+  a head-on marker grows as ``1 / sin`` (measured on the shipped cylinder scene: 0.2 deg at a
+  21 deg view, 6.6 deg at 0.6 deg, the 34x that ``1 / sin`` predicts); then
   ``C <- C @ make_T(exp(K_r w), K_t e)`` and ``P <- (1 - K) P``. An innovation beyond
   ``gate_sigma`` standard deviations (``sqrt(P + R)``) is rejected as a vision outlier.
 
@@ -77,11 +86,17 @@ class FusionParams:
     vision pose's standard error [deg, m]. ambiguity_ref: IPPE error ratio below which the
     vision rotation variance is inflated by ``(ambiguity_ref / ratio)^2``. gate_sigma: innovation
     gate [standard deviations]. initial_sigma_deg, initial_sigma_m: uncertainty of the known
-    initial pose.
+    initial pose. touch_slip_fraction: growth of touch's error standard deviation per unit of its
+    own motion (rotation angle, translation) [1]; 0 turns the motion term off. frontal_ref_deg:
+    viewing angle (marker normal to line of sight) below which the vision rotation variance is
+    inflated by ``(sin frontal_ref / sin max(angle, frontal_min_deg))^2`` [deg]; 0 turns it off.
     """
 
     touch_drift_deg: float = 0.5
     touch_drift_m: float = 0.0005
+    touch_slip_fraction: float = 0.1
+    frontal_ref_deg: float = 20.0
+    frontal_min_deg: float = 0.5
     underdetermined_factor: float = 25.0
     vision_sigma_deg: float = 4.0
     vision_sigma_m: float = 0.005
@@ -102,7 +117,13 @@ class FusionParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"FusionParams.{name} must be a positive number, got {v!r}")
-        for name in ("initial_sigma_deg", "initial_sigma_m", "ambiguity_ref"):
+        for name in (
+            "initial_sigma_deg",
+            "initial_sigma_m",
+            "ambiguity_ref",
+            "touch_slip_fraction",
+            "frontal_ref_deg",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"FusionParams.{name} must be >= 0, got {v!r}")
@@ -166,14 +187,29 @@ class FusedEstimator:
     def touch(self, t: float, T_palm_object_touch: ArrayLike, *, ok: bool = True) -> Array:
         """Take touch's pose at ``t`` [s] (``ok``: the tracker was determined); return fused."""
         self._predict(t)
-        self._T_touch = np.asarray(T_palm_object_touch, dtype=float)
+        T_new = np.asarray(T_palm_object_touch, dtype=float)
+        f = self.params.touch_slip_fraction
+        if f > 0.0:
+            R0, R1 = self._T_touch[:3, :3], T_new[:3, :3]
+            c = 0.5 * (float(np.sum(R0 * R1)) - 1.0)  # cos of the angle of R0^T R1
+            turn = math.acos(min(1.0, max(-1.0, c)))
+            move = float(np.linalg.norm(T_new[:3, 3] - self._T_touch[:3, 3]))
+            self._P_r = (math.sqrt(self._P_r) + f * turn) ** 2
+            self._P_t = (math.sqrt(self._P_t) + f * move) ** 2
+        self._T_touch = T_new
         self._touch_ok = bool(ok)
         return self.T_palm_object
 
     def vision(
-        self, t: float, T_palm_object_vision: ArrayLike, *, ambiguity_ratio: float = math.inf
+        self,
+        t: float,
+        T_palm_object_vision: ArrayLike,
+        *,
+        ambiguity_ratio: float = math.inf,
+        view_angle_deg: float = math.nan,
     ) -> FusionUpdate:
-        """Fold a trusted vision pose taken at ``t`` [s] into the correction."""
+        """Fold a trusted vision pose taken at ``t`` [s] into the correction (``ambiguity_ratio``
+        and ``view_angle_deg`` [deg] from the vision estimate, when known)."""
         self._predict(t)
         p = self.params
         T_v = np.asarray(T_palm_object_vision, dtype=float)
@@ -183,6 +219,9 @@ class FusedEstimator:
         R_r = self._R_r
         if math.isfinite(ambiguity_ratio) and ambiguity_ratio > 0 and p.ambiguity_ref > 0:
             R_r *= max(1.0, (p.ambiguity_ref / ambiguity_ratio) ** 2)
+        if math.isfinite(view_angle_deg) and view_angle_deg < p.frontal_ref_deg:
+            a = math.radians(max(view_angle_deg, p.frontal_min_deg))
+            R_r *= (math.sin(math.radians(p.frontal_ref_deg)) / math.sin(a)) ** 2
         # Per-axis variances: the gate compares the innovation norm (3 axes) with sqrt(3) sigma.
         ang = float(np.linalg.norm(w))
         dist = float(np.linalg.norm(e))

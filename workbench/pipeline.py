@@ -298,7 +298,10 @@ def run_episode(
                         vis["T"][idx] = v.T_palm_object
                         if src_fused is not None:
                             fu = fusion.vision(
-                                t, v.T_palm_object, ambiguity_ratio=v.ambiguity_ratio
+                                t,
+                                v.T_palm_object,
+                                ambiguity_ratio=v.ambiguity_ratio,
+                                view_angle_deg=v.view_angle_deg,
                             )
                             fus_gain[idx] = fu.gain_rotation if fu.accepted else 0.0
                             if fu.accepted:

@@ -75,7 +75,10 @@ class VisionEstimate:
     ``T_camera_marker`` (4, 4) the chosen PnP solution when there was one;
     ``reprojection_error_px`` RMS [px] of the chosen solution; ``ambiguity_ratio`` e2/e1 of the
     two IPPE solutions (inf when only one); ``ambiguous`` whether the prior decided;
-    ``edge_contrast`` the worst edge sample's contrast over the median; ``latency_s`` [s].
+    ``edge_contrast`` the worst edge sample's contrast over the median; ``latency_s`` [s];
+    ``view_angle_deg`` the angle between the marker's normal and the line of sight to it [deg]
+    (0: seen head-on, where the marker's tilt is least determined: the foreshortening a tilt
+    causes changes with ``sin`` of this angle).
     """
 
     t: float
@@ -89,6 +92,7 @@ class VisionEstimate:
     ambiguous: bool = False
     edge_contrast: float = math.nan
     latency_s: float = math.nan
+    view_angle_deg: float = math.nan
 
 
 def make_detector(dictionary: str, *, refine: bool | str = True) -> Any:
@@ -331,12 +335,16 @@ class ArucoEstimator:
         T_cm[:3, 3] = tvecs[k].ravel()
         rms = float(errs[k])
         T_po = self._T_palm_camera @ T_cm @ self._T_marker_object
+        tv = T_cm[:3, 3]
+        dist = math.sqrt(float(tv @ tv))
+        cos_view = abs(float(T_cm[:3, 2] @ tv)) / dist if dist > 0.0 else 1.0
         common: dict[str, Any] = {
             "corners_px": c,
             "T_camera_marker": T_cm,
             "reprojection_error_px": rms,
             "ambiguity_ratio": ratio,
             "ambiguous": bool(ambiguous),
+            "view_angle_deg": math.degrees(math.acos(min(1.0, cos_view))),
         }
         side = 0.25 * float(np.sum(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
         limit = min(
