@@ -149,14 +149,16 @@ def bench_tactile(*, quick: bool = False) -> list[Row]:
             }
         )
     for what, tm in (("well-shaped capsule", capsule_tm), ("sliver cylinder", sliver_tm)):
-        surface = MeshSurface(tm)
-        ss, Pm = mesh_samples(surface)
-        t = tracker_latency(surface, "reproject", ss)
+        msurf = MeshSurface(tm)
+        ss, Pm = mesh_samples(msurf)
+        t = tracker_latency(msurf, "reproject", ss)
         # trimesh's own exact closest-point query on the same 4 points (rtree candidates)
         q = Pm + 5e-4
-        tm_query = _median_time(
-            lambda tm=tm, q=q: trimesh.proximity.closest_point(tm, q), repeat=5, number=20
-        )
+
+        def tm_closest(tm: Any = tm, q: np.ndarray = q) -> object:
+            return trimesh.proximity.closest_point(tm, q)
+
+        tm_query = _median_time(tm_closest, repeat=5, number=20)
         rows.append(
             {
                 "section": "tactile",
@@ -166,7 +168,7 @@ def bench_tactile(*, quick: bool = False) -> list[Row]:
                 "baseline_name": "trimesh closest_point, 4 points",
                 "baseline_value": tm_query * 1e6,
                 "target": "<= 200 us (10k faces)",
-                "note": f"{len(surface._cache['parent'])} index pieces",
+                "note": f"{len(msurf._cache['parent'])} index pieces",
             }
         )
 
