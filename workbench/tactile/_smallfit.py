@@ -81,15 +81,6 @@ def _det3(a0, a1, a2, b0, b1, b2, c0, c1, c2):  # type: ignore[no-untyped-def]
     return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
 
 
-def _null4(r0: Vec, r1: Vec, r2: Vec) -> Vec:
-    return [
-        _det3(r0[1], r0[2], r0[3], r1[1], r1[2], r1[3], r2[1], r2[2], r2[3]),
-        -_det3(r0[0], r0[2], r0[3], r1[0], r1[2], r1[3], r2[0], r2[2], r2[3]),
-        _det3(r0[0], r0[1], r0[3], r1[0], r1[1], r1[3], r2[0], r2[1], r2[3]),
-        -_det3(r0[0], r0[1], r0[2], r1[0], r1[1], r1[2], r2[0], r2[1], r2[2]),
-    ]
-
-
 def rigid_fit_small(
     Pl: list[Vec],
     Ql: list[Vec],
@@ -227,16 +218,37 @@ def rigid_fit_small(
         lam -= step
         if abs(step) < 1e-15 * scale:
             break
-    r0 = [k00 - lam, k01, k02, k03]
-    r1 = [k01, k11 - lam, k12, k13]
-    r2 = [k02, k12, k22 - lam, k23]
-    r3 = [k03, k13, k23, k33 - lam]
-    v = _null4(r1, r2, r3)
-    nv = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + v[3] * v[3]
-    v2 = _null4(r0, r1, r2)
-    nv2 = v2[0] * v2[0] + v2[1] * v2[1] + v2[2] * v2[2] + v2[3] * v2[3]
-    if nv2 > nv:
-        v, nv = v2, nv2
+    # The eigenvector: the null vector of K - lam I from the cofactors of two of its row
+    # triples (rows 1-3, and rows 0-2 when those are better conditioned), with the 2x2 minors
+    # of each triple's last two rows shared between its four 3x3 cofactors.
+    a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
+    # rows 1, 2, 3: (k01 a11 k12 k13), (k02 k12 a22 k23), (k03 k13 k23 a33); minors of rows 2, 3
+    x01 = k02 * k13 - k12 * k03
+    x02 = k02 * k23 - a22 * k03
+    x03 = k02 * a33 - k23 * k03
+    x12 = k12 * k23 - a22 * k13
+    x13 = k12 * a33 - k23 * k13
+    x23 = a22 * a33 - k23 * k23
+    v0 = a11 * x23 - k12 * x13 + k13 * x12
+    v1 = -(k01 * x23 - k12 * x03 + k13 * x02)
+    v2_ = k01 * x13 - a11 * x03 + k13 * x01
+    v3 = -(k01 * x12 - a11 * x02 + k12 * x01)
+    nv = v0 * v0 + v1 * v1 + v2_ * v2_ + v3 * v3
+    # rows 0, 1, 2: (a00 k01 k02 k03), (k01 a11 k12 k13), (k02 k12 a22 k23); minors of rows 1, 2
+    y01 = k01 * k12 - a11 * k02
+    y02 = k01 * a22 - k12 * k02
+    y03 = k01 * k23 - k13 * k02
+    y12 = a11 * a22 - k12 * k12
+    y13 = a11 * k23 - k13 * k12
+    y23 = k12 * k23 - k13 * a22
+    w0 = k01 * y23 - k02 * y13 + k03 * y12
+    w1 = -(a00 * y23 - k02 * y03 + k03 * y02)
+    w2 = a00 * y13 - k01 * y03 + k03 * y01
+    w3 = -(a00 * y12 - k01 * y02 + k02 * y01)
+    nw = w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3
+    if nw > nv:
+        v0, v1, v2_, v3, nv = w0, w1, w2, w3, nw
+    v = (v0, v1, v2_, v3)
     nv = math.sqrt(nv)
     if not nv > ILL_POSED * scale**3:
         return None

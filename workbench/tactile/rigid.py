@@ -92,7 +92,9 @@ def solve_rigid(
             raise DegenerateContacts(fit)
         if fit is not None:
             Rl, dl, r = fit
-            T = np.array([[*Rl[0], dl[0]], [*Rl[1], dl[1]], [*Rl[2], dl[2]], [0.0, 0.0, 0.0, 1.0]])
+            T = np.array([*Rl[0], dl[0], *Rl[1], dl[1], *Rl[2], dl[2], 0.0, 0.0, 0.0, 1.0]).reshape(
+                4, 4
+            )
             return PoseEstimate(
                 T_palm_object=T,
                 fitting_error=math.sqrt(sum(x * x for x in r) / n),

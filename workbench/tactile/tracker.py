@@ -190,7 +190,7 @@ class Tracker:
             sample = TactileSample(t=float(t), fingers=names, ps_palm=ps)
         if self._t is not None and not sample.t > self._t:
             raise ValueError(f"sample time must increase: got t={sample.t} after t={self._t}")
-        if not math.isfinite(float(sample.ps_palm.sum())):
+        if not math.isfinite(sum(sample.ps_palm.ravel().tolist())):
             bad = [
                 f
                 for f, p in zip(sample.fingers, sample.ps_palm, strict=True)
@@ -200,9 +200,14 @@ class Tracker:
         self._t = sample.t
         fingers = list(sample.fingers)
         Q = sample.ps_palm
-        lifted = tuple(f for f in self._anchors if f not in sample.fingers)
+        anchors = self._anchors
+        lifted = (
+            tuple(f for f in anchors if f not in sample.fingers)
+            if anchors.keys() != set(sample.fingers)
+            else ()
+        )
         for f in lifted:
-            del self._anchors[f]
+            del anchors[f]
         touched: list[str] = []
         if self.mode == "reproject":
             P = self._project(self._T, fingers, Q) if fingers else np.zeros((0, 3))
@@ -253,7 +258,7 @@ class Tracker:
         except DegenerateContacts as e:
             return self._underdetermined(sample.t, fingers, P, Q, start, touched, lifted, str(e))
         self._T = est.T_palm_object
-        dropped = tuple(fingers[i] for i in est.dropped)
+        dropped = tuple(fingers[i] for i in est.dropped) if est.dropped else ()
         if dropped and self.mode == "anchored":
             idx = [fingers.index(f) for f in dropped]
             Pd = self._project(self._T, list(dropped), Q[idx])
