@@ -229,3 +229,33 @@ def test_mapping_input():
     assert u.ok and u.fingers == FINGERS
     assert_poses_close(u.T_palm_object, T)
     np.testing.assert_allclose(transform_points(inv_T(T), P), u.ps_object, atol=1e-12)
+
+
+def test_fast_constructors_set_every_field():
+    """The hot paths' constructors (no frozen-dataclass setattr) give objects equal, field by
+    field, to the validating constructors' on the same values, and still frozen."""
+    import dataclasses
+
+    from workbench.tactile import PoseEstimate
+    from workbench.tactile.tracker import TrackerUpdate
+
+    ang = np.radians([0.0, 100.0, 180.0, 260.0])
+    P = np.c_[0.03 * np.cos(ang), 0.03 * np.sin(ang), [0.02, -0.015, 0.03, -0.01]]
+    T0 = make_T(rot_z(0.2), [0.0, 0.0, 0.1])
+    tr = Tracker(Cylinder(radius=0.03, height=0.12), T0)
+    u = tr.update(
+        TactileSample(t=0.01, fingers=("a", "b", "c", "d"), ps_palm=P @ T0[:3, :3].T + T0[:3, 3])
+    )
+    assert u.ok
+    for obj, cls in ((u, TrackerUpdate), (u.estimate, PoseEstimate)):
+        names = [f.name for f in dataclasses.fields(cls)]
+        assert set(vars(obj)) == set(names)
+        ref = cls(**{n: getattr(obj, n) for n in names})
+        for n in names:
+            a, b = getattr(obj, n), getattr(ref, n)
+            if isinstance(a, np.ndarray):
+                np.testing.assert_array_equal(a, b)
+            else:
+                assert a == b or n == "estimate", n
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            obj.method = "x"  # type: ignore[misc,union-attr]

@@ -60,6 +60,39 @@ class PoseEstimate:
             raise ValueError(f"T_palm_object must be 4x4, got {T.shape}")
         object.__setattr__(self, "T_palm_object", T)
 
+    @classmethod
+    def _construct(
+        cls,
+        T_palm_object: Array,
+        fitting_error: float,
+        correction: float,
+        iterations: int,
+        ps_object: Array,
+        ps_palm: Array,
+        used: tuple[int, ...],
+        dropped: tuple[int, ...],
+        method: str,
+        residuals: Array,
+    ) -> PoseEstimate:
+        """Build from fields that are already valid (a float64 (4, 4) ``T_palm_object``), without
+        the frozen dataclass's per-field ``object.__setattr__`` (about 1 us, half the cost of a
+        small fit's wrapper): for the estimators' hot paths, like pydantic's
+        ``model_construct``. Every field must be given."""
+        obj = object.__new__(cls)
+        obj.__dict__.update(
+            T_palm_object=T_palm_object,
+            fitting_error=fitting_error,
+            correction=correction,
+            iterations=iterations,
+            ps_object=ps_object,
+            ps_palm=ps_palm,
+            used=used,
+            dropped=dropped,
+            method=method,
+            residuals=residuals,
+        )
+        return obj
+
     @property
     def R(self) -> Array:
         return self.T_palm_object[:3, :3]

@@ -35,6 +35,7 @@ from .estimate import (
 RANK_RATIO = 1e-12
 #: Up to this many contacts, solve_rigid runs on Python floats (faster than numpy there).
 SMALL_N = 12
+_RANGES = [tuple(range(n)) for n in range(SMALL_N + 1)]
 
 
 def _check_weights(weights: ArrayLike | None, n: int) -> Array | None:
@@ -95,16 +96,17 @@ def solve_rigid(
             T = np.array([*Rl[0], dl[0], *Rl[1], dl[1], *Rl[2], dl[2], 0.0, 0.0, 0.0, 1.0]).reshape(
                 4, 4
             )
-            return PoseEstimate(
-                T_palm_object=T,
-                fitting_error=math.sqrt(sum(x * x for x in r) / n),
-                correction=0.0,
-                iterations=0,
-                ps_object=P,
-                ps_palm=Q,
-                used=tuple(range(n)),
-                method="rigid",
-                residuals=np.array(r),
+            return PoseEstimate._construct(
+                T,
+                math.sqrt(sum(x * x for x in r) / n),
+                0.0,
+                0,
+                P,
+                Q,
+                _RANGES[n],
+                (),
+                "rigid",
+                np.array(r),
             )
     else:
         P, Q = check_contacts(P, Q)

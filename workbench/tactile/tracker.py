@@ -37,7 +37,7 @@ from numpy.typing import ArrayLike
 
 from ..episode import TactileSample
 from ..errors import DegenerateContacts
-from ..geometry import check_transform, inv_T
+from ..geometry import check_transform
 from .estimate import Array, PoseEstimate
 from .paper import solve_paper
 from .rigid import solve_rigid
@@ -85,6 +85,14 @@ class TrackerUpdate:
     @property
     def ok(self) -> bool:
         return self.status == "ok"
+
+    @classmethod
+    def _construct(cls, **fields: object) -> TrackerUpdate:
+        """Build from valid fields, every one given, without the frozen dataclass's per-field
+        ``object.__setattr__`` (the tracker's hot path; see ``PoseEstimate._construct``)."""
+        obj = object.__new__(cls)
+        obj.__dict__.update(fields)
+        return obj
 
 
 @dataclass
@@ -150,8 +158,8 @@ class Tracker:
         self._stack = None
 
     def _project(self, T_palm_object: Array, fingers: list[str], ps_palm: Array) -> Array:
-        T_object_palm = inv_T(T_palm_object)
-        guess = ps_palm @ T_object_palm[:3, :3].T + T_object_palm[:3, 3]
+        # the palm contacts in the object frame at that pose: R^T (q - d), as rows
+        guess = (ps_palm - T_palm_object[:3, 3]) @ T_palm_object[:3, :3]
         ps, _normals = self.surface.closest_points(guess)
         if self.perturb_object is not None:
             ps = np.array([self.perturb_object(f, p) for f, p in zip(fingers, ps, strict=True)])
@@ -266,7 +274,7 @@ class Tracker:
                 a = self._anchors[f]
                 a.p_object = Pd[k]
             self._stack = None
-        return TrackerUpdate(
+        return TrackerUpdate._construct(
             t=sample.t,
             T_palm_object=self._T.copy(),
             status="ok",
@@ -278,6 +286,7 @@ class Tracker:
             touched_down=tuple(touched),
             lifted_off=lifted,
             latency_s=time.perf_counter() - start,
+            message="",
         )
 
     def _roll(self, sample: TactileSample, fresh: set[str]) -> None:
