@@ -81,6 +81,35 @@ def _det3(a0, a1, a2, b0, b1, b2, c0, c1, c2):  # type: ignore[no-untyped-def]
     return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
 
 
+def _null4(
+    a0: float,
+    a1: float,
+    a2: float,
+    a3: float,
+    b0: float,
+    b1: float,
+    b2: float,
+    b3: float,
+    c0: float,
+    c1: float,
+    c2: float,
+    c3: float,
+) -> tuple[float, float, float, float, float]:
+    """Null vector of the 3x4 rows (a; b; c): their signed 3x3 cofactors, the 2x2 minors of rows
+    b and c shared between the four; and its squared norm, last."""
+    m01 = b0 * c1 - b1 * c0
+    m02 = b0 * c2 - b2 * c0
+    m03 = b0 * c3 - b3 * c0
+    m12 = b1 * c2 - b2 * c1
+    m13 = b1 * c3 - b3 * c1
+    m23 = b2 * c3 - b3 * c2
+    v0 = a1 * m23 - a2 * m13 + a3 * m12
+    v1 = a2 * m03 - a0 * m23 - a3 * m02
+    v2 = a0 * m13 - a1 * m03 + a3 * m01
+    v3 = a1 * m02 - a0 * m12 - a2 * m01
+    return v0, v1, v2, v3, v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
+
+
 def rigid_fit_small(
     Pl: list[Vec],
     Ql: list[Vec],
@@ -218,37 +247,14 @@ def rigid_fit_small(
         lam -= step
         if abs(step) < 1e-15 * scale:
             break
-    # The eigenvector: the null vector of K - lam I from the cofactors of two of its row
-    # triples (rows 1-3, and rows 0-2 when those are better conditioned), with the 2x2 minors
-    # of each triple's last two rows shared between its four 3x3 cofactors.
+    # The eigenvector: the null vector of K - lam I from the cofactors of rows 1-3, or of
+    # rows 0-2 when those are larger (better conditioned).
     a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
-    # rows 1, 2, 3: (k01 a11 k12 k13), (k02 k12 a22 k23), (k03 k13 k23 a33); minors of rows 2, 3
-    x01 = k02 * k13 - k12 * k03
-    x02 = k02 * k23 - a22 * k03
-    x03 = k02 * a33 - k23 * k03
-    x12 = k12 * k23 - a22 * k13
-    x13 = k12 * a33 - k23 * k13
-    x23 = a22 * a33 - k23 * k23
-    v0 = a11 * x23 - k12 * x13 + k13 * x12
-    v1 = -(k01 * x23 - k12 * x03 + k13 * x02)
-    v2_ = k01 * x13 - a11 * x03 + k13 * x01
-    v3 = -(k01 * x12 - a11 * x02 + k12 * x01)
-    nv = v0 * v0 + v1 * v1 + v2_ * v2_ + v3 * v3
-    # rows 0, 1, 2: (a00 k01 k02 k03), (k01 a11 k12 k13), (k02 k12 a22 k23); minors of rows 1, 2
-    y01 = k01 * k12 - a11 * k02
-    y02 = k01 * a22 - k12 * k02
-    y03 = k01 * k23 - k13 * k02
-    y12 = a11 * a22 - k12 * k12
-    y13 = a11 * k23 - k13 * k12
-    y23 = k12 * k23 - k13 * a22
-    w0 = k01 * y23 - k02 * y13 + k03 * y12
-    w1 = -(a00 * y23 - k02 * y03 + k03 * y02)
-    w2 = a00 * y13 - k01 * y03 + k03 * y01
-    w3 = -(a00 * y12 - k01 * y02 + k02 * y01)
-    nw = w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3
-    if nw > nv:
-        v0, v1, v2_, v3, nv = w0, w1, w2, w3, nw
-    v = (v0, v1, v2_, v3)
+    v = _null4(k01, a11, k12, k13, k02, k12, a22, k23, k03, k13, k23, a33)
+    w = _null4(a00, k01, k02, k03, k01, a11, k12, k13, k02, k12, a22, k23)
+    if w[4] > v[4]:
+        v = w
+    nv = v[4]
     nv = math.sqrt(nv)
     if not nv > ILL_POSED * scale**3:
         return None
