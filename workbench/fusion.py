@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .geometry import check_transform, inv_T, make_T
+from .geometry import check_transform, inv_T, make_T, rotation_angle
 
 Array = NDArray[np.float64]
 
@@ -190,9 +190,7 @@ class FusedEstimator:
         T_new = np.asarray(T_palm_object_touch, dtype=float)
         f = self.params.touch_slip_fraction
         if f > 0.0:
-            R0, R1 = self._T_touch[:3, :3], T_new[:3, :3]
-            c = 0.5 * (float(np.sum(R0 * R1)) - 1.0)  # cos of the angle of R0^T R1
-            turn = math.acos(min(1.0, max(-1.0, c)))
+            turn = float(rotation_angle(self._T_touch[:3, :3].T @ T_new[:3, :3]))
             move = float(np.linalg.norm(T_new[:3, 3] - self._T_touch[:3, 3]))
             self._P_r = (math.sqrt(self._P_r) + f * turn) ** 2
             self._P_t = (math.sqrt(self._P_t) + f * move) ** 2

@@ -527,7 +527,7 @@ def compute_metrics(result: RunResult) -> dict[str, Any]:
             )
             lost = ~vt.ok & known
             out["occlusion"]["vision_lost_while_occluded"] = (
-                float(np.sum(lost & (v < 0.999)) / np.sum(lost)) if lost.any() else None
+                float(np.sum(lost & (v < OCCLUDED_BELOW)) / np.sum(lost)) if lost.any() else None
             )
     return out
 

@@ -250,15 +250,14 @@ def rigid_fit_small(
     # The eigenvector: the null vector of K - lam I from the cofactors of rows 1-3, or of
     # rows 0-2 when those are larger (better conditioned).
     a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
-    v = _null4(k01, a11, k12, k13, k02, k12, a22, k23, k03, k13, k23, a33)
-    w = _null4(a00, k01, k02, k03, k01, a11, k12, k13, k02, k12, a22, k23)
-    if w[4] > v[4]:
-        v = w
-    nv = v[4]
-    nv = math.sqrt(nv)
+    ev = _null4(k01, a11, k12, k13, k02, k12, a22, k23, k03, k13, k23, a33)
+    alt = _null4(a00, k01, k02, k03, k01, a11, k12, k13, k02, k12, a22, k23)
+    if alt[4] > ev[4]:
+        ev = alt
+    nv = math.sqrt(ev[4])
     if not nv > ILL_POSED * scale**3:
         return None
-    qw, qx, qy, qz = v[0] / nv, v[1] / nv, v[2] / nv, v[3] / nv
+    qw, qx, qy, qz = ev[0] / nv, ev[1] / nv, ev[2] / nv, ev[3] / nv
     R0 = [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)]
     R1 = [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)]
     R2 = [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]
