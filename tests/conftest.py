@@ -21,3 +21,24 @@ settings.load_profile("ci" if os.environ.get("CI") else "default")
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+def _shared_dir():
+    from pathlib import Path
+
+    env = os.environ.get("WORKBENCH_SHARED")
+    return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared"
+
+
+#: Data no part of the project made (scanned meshes, real photos): ``shared/`` beside the
+#: checkout (CI lays a copy there), or the folder named by ``WORKBENCH_SHARED``.
+SHARED_DIR = _shared_dir()
+
+
+@pytest.fixture
+def shared_dir():
+    """The ``shared/`` data folder; the test fails (not skips) when it is missing, since the
+    figures measured on data the project did not make must not silently disappear."""
+    if not SHARED_DIR.is_dir():
+        pytest.fail(f"shared data folder not found at {SHARED_DIR} (set WORKBENCH_SHARED)")
+    return SHARED_DIR
