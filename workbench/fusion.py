@@ -162,6 +162,11 @@ class FusedEstimator:
         self._R_t = p.vision_sigma_m**2
         self._t: float | None = None
         self._touch_ok = True
+        # Covariance mode (once touch gives its own covariance): 3x3 object-frame variances of
+        # the correction's rotation and translation instead of the isotropic scalars.
+        self._M_r: Array | None = None
+        self._M_t: Array | None = None
+        self._cov_prev: tuple[Array, Array] | None = None
         self.rejected = 0
         self.accepted = 0
 
@@ -172,28 +177,86 @@ class FusedEstimator:
 
     @property
     def sigma_deg(self) -> float:
-        """Current rotation standard deviation of the correction [deg]."""
+        """Current rotation standard deviation of the correction [deg] (RMS over the axes)."""
+        if self._M_r is not None:
+            return math.degrees(math.sqrt(float(np.trace(self._M_r)) / 3.0))
         return math.degrees(math.sqrt(self._P_r))
+
+    @property
+    def rotation_covariance(self) -> Array:
+        """(3, 3) rotation covariance of the correction in the object frame [rad^2]."""
+        return self._M_r.copy() if self._M_r is not None else self._P_r * np.eye(3)
+
+    def _grow(self, dP_r: float, dP_t: float) -> None:
+        if self._M_r is not None and self._M_t is not None:
+            self._M_r += dP_r * np.eye(3)
+            self._M_t += dP_t * np.eye(3)
+        else:
+            self._P_r += dP_r
+            self._P_t += dP_t
 
     def _predict(self, t: float) -> None:
         if self._t is not None and t > self._t:
             dt = t - self._t
             f = 1.0 if self._touch_ok else self.params.underdetermined_factor
-            self._P_r += f * self._q_r * dt
-            self._P_t += f * self._q_t * dt
+            self._grow(f * self._q_r * dt, f * self._q_t * dt)
         if self._t is None or t > self._t:
             self._t = t
 
-    def touch(self, t: float, T_palm_object_touch: ArrayLike, *, ok: bool = True) -> Array:
-        """Take touch's pose at ``t`` [s] (``ok``: the tracker was determined); return fused."""
+    def _touch_covariance(self, T_palm_object_touch: ArrayLike, covariance: ArrayLike) -> None:
+        """Weigh touch by its own covariance: what the estimator says it lost, direction by
+        direction, the correction (which vision estimated against touch) loses too.
+
+        The (6, 6) covariance (palm-frame rotation vector, then translation) is turned into
+        the object frame (``R^T S R``, the frame the correction lives in) and its growth since
+        the last touch update (the positive part: an estimator growing sure again does not
+        make an earlier correction surer) is added to the correction's 3x3 variances. Along a
+        direction touch cannot observe (the axis of a cylinder the tips slide round) the
+        variance then grows with touch's and vision's word wins there at the next frame.
+        The isotropic drift model keeps running beside it, as a floor."""
+        S = np.asarray(covariance, dtype=float).reshape(6, 6)
+        R = np.asarray(T_palm_object_touch, dtype=float)[:3, :3]
+        S_r = R.T @ S[:3, :3] @ R
+        S_t = R.T @ S[3:, 3:] @ R
+        if self._M_r is None:
+            self._M_r = self._P_r * np.eye(3)
+            self._M_t = self._P_t * np.eye(3)
+        assert self._M_t is not None
+        if self._cov_prev is not None:
+            self._M_r += _psd_part(S_r - self._cov_prev[0])
+            self._M_t += _psd_part(S_t - self._cov_prev[1])
+        self._cov_prev = (S_r, S_t)
+
+    def touch(
+        self,
+        t: float,
+        T_palm_object_touch: ArrayLike,
+        *,
+        ok: bool = True,
+        covariance: ArrayLike | None = None,
+    ) -> Array:
+        """Take touch's pose at ``t`` [s] (``ok``: the tracker was determined); return fused.
+
+        ``covariance``: the touch estimator's own (6, 6) pose covariance, when it gives one
+        (:data:`workbench.tactile.protocol.COVARIANCE_CONVENTION`); see :meth:`_touch_covariance`.
+        """
         self._predict(t)
+        if covariance is not None:
+            self._touch_covariance(T_palm_object_touch, covariance)
         T_new = np.asarray(T_palm_object_touch, dtype=float)
         f = self.params.touch_slip_fraction
         if f > 0.0:
             turn = float(rotation_angle(self._T_touch[:3, :3].T @ T_new[:3, :3]))
             move = float(np.linalg.norm(T_new[:3, 3] - self._T_touch[:3, 3]))
-            self._P_r = (math.sqrt(self._P_r) + f * turn) ** 2
-            self._P_t = (math.sqrt(self._P_t) + f * move) ** 2
+            if self._M_r is not None:
+                p_r = float(np.trace(self._M_r)) / 3.0
+                p_t = float(np.trace(self._M_t)) / 3.0  # type: ignore[arg-type]
+                self._grow(
+                    (math.sqrt(p_r) + f * turn) ** 2 - p_r, (math.sqrt(p_t) + f * move) ** 2 - p_t
+                )
+            else:
+                self._P_r = (math.sqrt(self._P_r) + f * turn) ** 2
+                self._P_t = (math.sqrt(self._P_t) + f * move) ** 2
         self._T_touch = T_new
         self._touch_ok = bool(ok)
         return self.T_palm_object
@@ -220,6 +283,8 @@ class FusedEstimator:
         if math.isfinite(view_angle_deg) and view_angle_deg < p.frontal_ref_deg:
             a = math.radians(max(view_angle_deg, p.frontal_min_deg))
             R_r *= (math.sin(math.radians(p.frontal_ref_deg)) / math.sin(a)) ** 2
+        if self._M_r is not None:
+            return self._vision_matrix(t, w, e, R_r)
         # Per-axis variances: the gate compares the innovation norm (3 axes) with sqrt(3) sigma.
         ang = float(np.linalg.norm(w))
         dist = float(np.linalg.norm(e))
@@ -235,3 +300,38 @@ class FusedEstimator:
         self._P_t *= 1.0 - K_t
         self.accepted += 1
         return FusionUpdate(t, True, K_r, K_t, math.degrees(ang), dist)
+
+    def _vision_matrix(self, t: float, w: Array, e: Array, R_r: float) -> FusionUpdate:
+        """The vision update in covariance mode: 3x3 Kalman gains per block, Mahalanobis gate
+        (the scalar gate's ``|x| > g sqrt(3 (P + R))`` becomes ``x^T S^-1 x > 3 g^2``)."""
+        assert self._M_r is not None and self._M_t is not None
+        p = self.params
+        S_r = self._M_r + R_r * np.eye(3)
+        S_t = self._M_t + self._R_t * np.eye(3)
+        ang = float(np.linalg.norm(w))
+        dist = float(np.linalg.norm(e))
+        g2 = 3.0 * p.gate_sigma**2
+        if float(w @ np.linalg.solve(S_r, w)) > g2 or float(e @ np.linalg.solve(S_t, e)) > g2:
+            self.rejected += 1
+            return FusionUpdate(t, False, 0.0, 0.0, math.degrees(ang), dist)
+        K_r = self._M_r @ np.linalg.inv(S_r)
+        K_t = self._M_t @ np.linalg.inv(S_t)
+        self._C = self._C @ make_T(_exp_R(K_r @ w), K_t @ e)
+        I3 = np.eye(3)
+        self._M_r = (I3 - K_r) @ self._M_r
+        self._M_r = 0.5 * (self._M_r + self._M_r.T)
+        self._M_t = (I3 - K_t) @ self._M_t
+        self._M_t = 0.5 * (self._M_t + self._M_t.T)
+        self.accepted += 1
+        # the gain reported is the largest along any axis (how far vision's word was taken)
+        k_r = float(np.max(np.linalg.eigvals(K_r).real))
+        k_t = float(np.max(np.linalg.eigvals(K_t).real))
+        return FusionUpdate(t, True, k_r, k_t, math.degrees(ang), dist)
+
+
+def _psd_part(A: Array) -> Array:
+    """The positive semi-definite part of a symmetric matrix (negative eigenvalues dropped)."""
+    A = 0.5 * (A + A.T)
+    lam, V = np.linalg.eigh(A)
+    lam = np.clip(lam, 0.0, None)
+    return (V * lam) @ V.T

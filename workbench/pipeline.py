@@ -1,9 +1,11 @@
 """Run every estimator over an episode on one timeline, score them, write the outputs.
 
 :func:`run_episode` plays an :class:`workbench.episode.Episode` in time order: each tactile
-sample goes to one :class:`workbench.tactile.Tracker` per estimator (sources ``tactile_paper``,
-``tactile_rigid``, ``tactile_robust``), each camera frame (30 fps for the shipped scenes) to
-the :class:`workbench.vision.ArucoEstimator` (source ``vision``), and both to the
+sample goes to each requested estimator registered in :mod:`workbench.tactile.registry`
+(sources ``tactile_<name>``: ``tactile_paper``, ``tactile_rigid``, ``tactile_ekf``, ...; the
+pipeline knows them only through :mod:`workbench.tactile.protocol`), each camera frame (30 fps
+for the shipped scenes) to the :class:`workbench.vision.ArucoEstimator` (source ``vision``),
+and both to the
 :class:`workbench.fusion.FusedEstimator` (source ``fused``, at the tactile samples). The
 estimators thus see the same moments. Frames come from ``episode.frames`` (a recorded folder,
 a video) or, for a simulated episode with a camera and a marker but no frames, are rendered
@@ -27,7 +29,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -150,6 +152,57 @@ def _vision_source(episode: Episode, vision: bool) -> tuple[Any, str]:
     return RenderedFrameSource(episode), ""
 
 
+class _SourceLog:
+    """One tactile source's timeline while the run goes: what each update said, per sample."""
+
+    def __init__(self, K: int) -> None:
+        self.T = _nan_T(K)
+        self.status = ["underdetermined"] * K
+        self.fit = np.full(K, np.nan)
+        self.eps = np.full(K, np.nan)
+        self.lat = np.full(K, np.nan)
+        self.cov: Array | None = None
+        self.contacts: list[Array] = []
+        self.extras: dict[str, Array] = {}
+        self.K = K
+
+    def add(self, idx: int, u: Any) -> None:
+        if u.T_palm_object is not None:
+            self.T[idx] = u.T_palm_object
+        self.status[idx] = u.status
+        self.lat[idx] = u.latency_s
+        self.fit[idx] = u.fitting_error
+        self.eps[idx] = u.correction
+        self.contacts.append(np.asarray(u.ps_object, dtype=float))
+        if u.covariance is not None:
+            if self.cov is None:
+                self.cov = np.full((self.K, 6, 6), np.nan)
+            self.cov[idx] = u.covariance
+        for key, v in u.extras.items():
+            if isinstance(v, bool | int | float | np.integer | np.floating):
+                col = self.extras.get(key)
+                if col is None:
+                    col = self.extras[key] = np.full(self.K, np.nan)
+                col[idx] = float(v)
+
+    def track(self, source: str, tt: Array) -> EstimateTrack:
+        T = self.T.copy()
+        T[[s != "ok" for s in self.status]] = np.nan
+        extra: dict[str, Array] = dict(self.extras)
+        if self.cov is not None:
+            extra["covariance"] = self.cov
+        return EstimateTrack(
+            source=source,
+            t=tt,
+            Ts_palm_object=T,
+            status=tuple(self.status),
+            fitting_error=self.fit,
+            correction=self.eps,
+            latency_s=self.lat,
+            extra=extra,
+        )
+
+
 def run_episode(
     episode: Episode,
     *,
@@ -162,49 +215,57 @@ def run_episode(
     vision_options: dict[str, Any] | None = None,
     fusion_params: Any = None,
     prefetch_frames: bool = True,
+    estimator_options: dict[str, dict[str, Any]] | None = None,
+    on_update: Callable[[str, int, float, Any], None] | None = None,
 ) -> RunResult:
-    """Run the tactile estimators, vision and fusion over ``episode``; score them.
+    """Run the tactile estimators, vision and fusion over ``episode`` on one timeline; score them.
 
-    ``estimators``: tracker estimators, one source ``tactile_<name>`` each; ``mode``: the
-    tracker's contact mode (``anchored`` | ``reproject``). ``vision``: run ArUco on the camera
-    frames when the episode has a camera and a marker (rendering them when it has none but
-    ground truth). ``fused``: the touch+vision estimate, from the ``fused_from`` estimator
-    (default ``rigid`` when run, else the first). ``vision_options`` go to ArucoEstimator;
-    ``fusion_params`` is a :class:`workbench.fusion.FusionParams`. ``progress``: a tqdm bar.
-    ``prefetch_frames``: get (render, read) the frames in a background thread, in order, while
-    the tactile estimators run (the frame source is used from that one thread only).
+    ``estimators``: names registered in :mod:`workbench.tactile.registry` (any of
+    :func:`~workbench.tactile.registry.estimator_names`), one source ``tactile_<name>`` each,
+    built with ``make_estimator(name, surface, T_palm_object_initial, mode=mode,
+    **estimator_options.get(name, {}))``; ``mode``: how contacts are carried (``anchored`` |
+    ``reproject``). ``vision``: run ArUco on the camera frames when the episode has a camera and
+    a marker (rendering them when it has none but ground truth). ``fused``: the touch+vision
+    estimate, from the ``fused_from`` estimator (default: the registry's default estimator when
+    run, else the first); when that estimator reports a covariance, fusion weighs touch by it.
+    ``vision_options`` go to ArucoEstimator; ``fusion_params`` is a
+    :class:`workbench.fusion.FusionParams`. ``progress``: a tqdm bar. ``prefetch_frames``: get
+    (render, read) the frames in a background thread, in order, while the tactile estimators
+    run (the frame source is used from that one thread only).
 
+    ``on_update(source, index, t, update)`` is called after each source's update, in timeline
+    order: ``source`` is ``"tactile_<name>"`` (``update`` its
+    :class:`~workbench.tactile.protocol.SourceUpdate`, ``index`` the tactile sample),
+    ``"vision"`` (the :class:`~workbench.vision.VisionEstimate`, or None for a missing frame;
+    ``index`` the frame) or ``"fused"`` (a SourceUpdate; ``index`` the tactile sample).
+
+    Each source's timeline is kept as it comes; the result's tracks are their merge (covariance,
+    when a source gives one, in ``track.extra["covariance"]`` (K, 6, 6), NaN where none).
     Returns a RunResult whose ``episode.frames`` is the frame source used (the rendered one for
     a simulated episode), with ``occlusion_t`` / ``marker_visible_fraction`` per frame.
     """
     from tqdm import tqdm
 
-    from .tactile import Tracker
+    from .tactile.protocol import SourceUpdate
+    from .tactile.registry import DEFAULT_ESTIMATOR, check_estimator_names, make_estimator
 
-    estimators = tuple(estimators)
+    estimators = check_estimator_names(estimators)
     if not estimators:
         raise ValueError("run_episode needs at least one tactile estimator")
     frames, vision_note = _vision_source(episode, vision)
     notes: dict[str, Any] = {}
     if vision and frames is None:
         notes["vision_skipped"] = vision_note
-    trackers = {
-        e: Tracker(episode.surface, episode.T_palm_object_initial, estimator=e, mode=mode)  # type: ignore[arg-type]
+    opts = estimator_options or {}
+    sources = {
+        e: make_estimator(
+            e, episode.surface, episode.T_palm_object_initial, mode=mode, **opts.get(e, {})
+        )
         for e in estimators
     }
     K = len(episode.tactile)
     tt = np.array([s.t for s in episode.tactile], dtype=float)
-    tac: dict[str, dict[str, Any]] = {
-        e: {
-            "T": _nan_T(K),
-            "status": ["underdetermined"] * K,
-            "fit": np.full(K, np.nan),
-            "eps": np.full(K, np.nan),
-            "lat": np.full(K, np.nan),
-            "contacts": [],
-        }
-        for e in estimators
-    }
+    tac = {e: _SourceLog(K) for e in estimators}
     estimator = None
     F = 0
     if frames is not None:
@@ -233,7 +294,8 @@ def run_episode(
     if fused and estimator is not None:
         from .fusion import FusedEstimator
 
-        src_fused = fused_from or ("rigid" if "rigid" in estimators else estimators[0])
+        default = DEFAULT_ESTIMATOR if DEFAULT_ESTIMATOR in estimators else estimators[0]
+        src_fused = fused_from or default
         if src_fused not in estimators:
             raise ValueError(f"fused_from={src_fused!r} is not among estimators {estimators}")
         fusion = FusedEstimator(episode.T_palm_object_initial, params=fusion_params)
@@ -262,25 +324,47 @@ def run_episode(
         for t, kind, idx in events:
             if kind == 1:
                 sample = episode.tactile[idx]
-                for e, tr in trackers.items():
-                    u = tr.update(sample)
-                    d = tac[e]
-                    d["T"][idx] = u.T_palm_object
-                    d["status"][idx] = u.status
-                    d["lat"][idx] = u.latency_s
-                    d["contacts"].append(np.asarray(u.ps_object, dtype=float))
-                    if u.estimate is not None:
-                        d["fit"][idx] = u.estimate.fitting_error
-                        d["eps"][idx] = u.estimate.correction
+                for e, src in sources.items():
+                    u = src.update(sample)
+                    tac[e].add(idx, u)
+                    if on_update is not None:
+                        on_update(f"tactile_{e}", idx, t, u)
                 if src_fused is not None:
                     d = tac[src_fused]
-                    ok = d["status"][idx] == "ok"
-                    fus_T[idx] = fusion.touch(t, d["T"][idx], ok=ok)
+                    ok = d.status[idx] == "ok"
+                    cov = d.cov[idx] if d.cov is not None else None
+                    fus_T[idx] = fusion.touch(
+                        t,
+                        d.T[idx],
+                        ok=ok,
+                        covariance=cov if cov is not None and np.isfinite(cov).all() else None,
+                    )
                     fus_status[idx] = (
                         "ok" if (ok or t - last_vision_ok_t < 0.5) else "underdetermined"
                     )
+                    if on_update is not None:
+                        on_update(
+                            "fused",
+                            idx,
+                            t,
+                            SourceUpdate._construct(
+                                t=t,
+                                T_palm_object=fus_T[idx].copy(),
+                                status=fus_status[idx],
+                                covariance=None,
+                                latency_s=math.nan,
+                                fitting_error=math.nan,
+                                correction=math.nan,
+                                fingers=(),
+                                ps_object=np.zeros((0, 3)),
+                                dropped_fingers=(),
+                                message="",
+                                extras={},
+                            ),
+                        )
             else:
                 img = fetch(idx)  # type: ignore[misc]  # (frames exist when there are frame events)
+                v = None
                 if img is None:
                     vis["missing"] += 1
                     vis["reason"][idx] = "missing"
@@ -306,6 +390,8 @@ def run_episode(
                             fus_gain[idx] = fu.gain_rotation if fu.accepted else 0.0
                             if fu.accepted:
                                 last_vision_ok_t = t
+                if on_update is not None:
+                    on_update("vision", idx, t, v)
             bar.update(1)
     finally:
         bar.close()
@@ -341,19 +427,8 @@ def run_episode(
         notes["frames_missing"] = vis["missing"]
     contacts: dict[str, Sequence[Array]] = {}
     for e in estimators:
-        d = tac[e]
-        T = d["T"].copy()
-        T[[s != "ok" for s in d["status"]]] = np.nan
-        tracks[f"tactile_{e}"] = EstimateTrack(
-            source=f"tactile_{e}",
-            t=tt,
-            Ts_palm_object=T,
-            status=tuple(d["status"]),
-            fitting_error=d["fit"],
-            correction=d["eps"],
-            latency_s=d["lat"],
-        )
-        contacts[f"tactile_{e}"] = d["contacts"]
+        tracks[f"tactile_{e}"] = tac[e].track(f"tactile_{e}", tt)
+        contacts[f"tactile_{e}"] = tac[e].contacts
     if src_fused is not None:
         T = fus_T.copy()
         T[[s != "ok" for s in fus_status]] = np.nan

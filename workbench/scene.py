@@ -999,15 +999,15 @@ def _marker(raw: Any, surface: Surface, base: Path, file: str) -> MarkerSpec:
 
 
 def _sweep(t: _Table) -> SweepSpec:
-    from .tactile.tracker import ESTIMATORS
+    from .tactile.registry import estimator_names
 
     levels = t.numbers("levels", unit="%")
     if np.any(levels < 0) or np.any(levels > 100) or np.any(np.diff(levels) <= 0):
         t.fail("levels", f"increasing percentages in [0, 100], got {levels.tolist()}")
     est = t.strings("estimators", ("paper", "rigid", "robust"))
     for e in est:
-        if e not in ESTIMATORS:
-            t.fail("estimators", f"names from {list(ESTIMATORS)}, got {e!r}")
+        if e not in estimator_names():
+            t.fail("estimators", f"registered estimator names {list(estimator_names())}, got {e!r}")
     spec = SweepSpec(
         levels=tuple(float(x) for x in levels),
         trajectories=t.integer("trajectories", 10, lo=1),

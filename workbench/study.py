@@ -448,6 +448,33 @@ def estimate_trial(
     return out
 
 
+#: Estimators with a batched copy here (both loops); any other registered estimator runs
+#: through the registry, one trial at a time, in the tracker loop only.
+BATCHED = ("paper", "rigid", "robust")
+
+
+def estimate_trial_registered(
+    surface: Surface, trials: Sequence[StudyTrial], estimator: str, *, dt: float = 0.01
+) -> Array:
+    """Estimates (T, K, 4, 4) of any registered estimator (``make_estimator``) fed each trial's
+    palm contacts (Eq 15) as tactile samples ``dt`` apart, from the trial's initial truth (A5).
+    The estimator takes its object-frame contacts itself (the Eq 16 projection noise of the
+    batched tracker loop is not applied). A sample it does not call ``ok`` counts as failed."""
+    from .episode import TactileSample
+    from .tactile.registry import make_estimator
+
+    K, F = trials[0].ps_palm.shape[:2]
+    fingers = tuple(f"f{i}" for i in range(F))
+    out = np.full((len(trials), K, 4, 4), np.nan)
+    for m, trial in enumerate(trials):
+        est = make_estimator(estimator, surface, trial.Ts_true[0])
+        for k in range(K):
+            u = est.update(TactileSample(t=k * dt, fingers=fingers, ps_palm=trial.ps_palm[k]))
+            if u.status == "ok" and u.T_palm_object is not None:
+                out[m, k] = u.T_palm_object
+    return out
+
+
 def _errors(Ts_hat: Array, Ts_true: Array) -> tuple[Array, Array]:
     from .geometry import rotation_error_deg
 
@@ -522,7 +549,12 @@ def run_sweep(
         samples = Ts_true.shape[0] * Ts_true.shape[1]
         cache: dict[tuple[str, str], tuple[Array, Array]] = {}
         for est in ests:
-            for loop in LOOPS:
+            if est not in BATCHED:
+                Ts_hat = estimate_trial_registered(scene.surface, trials, est)
+                rot, trans = _errors(Ts_hat, Ts_true)
+                cache[(est, "tracker")] = (rot, trans)
+                abl.append(_row(f"{est}@tracker", level, rot, trans))
+            for loop in LOOPS if est in BATCHED else ():
                 rot, trans = _errors(estimate_trial(scene.surface, trials, est, loop), Ts_true)
                 cache[(est, loop)] = (rot, trans)
                 abl.append(_row(f"{est}@{loop}", level, rot, trans))

@@ -12,17 +12,21 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-ESTIMATORS = ("paper", "rigid", "robust")
-
 
 def _estimators(text: str) -> tuple[str, ...]:
-    names = tuple(s.strip() for s in text.split(",") if s.strip())
-    bad = [n for n in names if n not in ESTIMATORS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(
-            f"expected a comma-separated subset of {','.join(ESTIMATORS)}, got {text!r}"
-        )
-    return names
+    """``--estimators``: a comma-separated list of registered estimator names."""
+    from ..tactile.registry import UnknownEstimator, parse_estimator_names
+
+    try:
+        return parse_estimator_names(text)
+    except UnknownEstimator as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _names() -> tuple[str, ...]:
+    from ..tactile.registry import estimator_names
+
+    return estimator_names()
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,7 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--estimators",
         type=_estimators,
         default=("paper", "rigid"),
-        help="comma-separated: paper,rigid,robust (default: paper,rigid)",
+        help=f"comma-separated registered names: {','.join(_names())} (default: paper,rigid)",
     )
     p.add_argument(
         "--mode",

@@ -19,17 +19,21 @@ import sys
 from pathlib import Path
 from typing import Any
 
-ESTIMATORS = ("paper", "rigid", "robust")
-
 
 def _estimators(text: str) -> tuple[str, ...]:
-    names = tuple(s.strip() for s in text.split(",") if s.strip())
-    bad = [n for n in names if n not in ESTIMATORS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(
-            f"expected a comma-separated subset of {','.join(ESTIMATORS)}, got {text!r}"
-        )
-    return names
+    """``--estimators``: a comma-separated list of registered estimator names."""
+    from ..tactile.registry import UnknownEstimator, parse_estimator_names
+
+    try:
+        return parse_estimator_names(text)
+    except UnknownEstimator as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _names() -> tuple[str, ...]:
+    from ..tactile.registry import estimator_names
+
+    return estimator_names()
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -47,7 +51,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--estimators",
         type=_estimators,
         default=("paper", "rigid"),
-        help="tactile estimators, comma-separated subset of paper,rigid,robust (paper,rigid)",
+        help="tactile estimators, comma-separated registered names: "
+        f"{','.join(_names())} (paper,rigid)",
     )
     p.add_argument("--mode", choices=("anchored", "reproject"), default="anchored")
     p.add_argument("--noise", type=float, default=None, help="contact noise [%%] (scene default)")

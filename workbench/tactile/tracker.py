@@ -40,6 +40,7 @@ from ..errors import DegenerateContacts
 from ..geometry import check_transform
 from .estimate import Array, PoseEstimate
 from .paper import solve_paper
+from .protocol import SourceUpdate
 from .rigid import solve_rigid
 from .robust import DEFAULT_THRESHOLD, solve_robust
 from .surfaces import Surface
@@ -335,4 +336,38 @@ class Tracker:
             lifted_off=lifted,
             latency_s=time.perf_counter() - start,
             message=message,
+        )
+
+
+class TrackerEstimator:
+    """A :class:`Tracker` behind the estimator protocol (:mod:`workbench.tactile.protocol`):
+    the registered ``paper``, ``rigid`` and ``robust`` estimators. Covariance: None (the fits
+    give a pose, not its uncertainty; fusion then uses its own drift model)."""
+
+    def __init__(self, surface: Surface, T_palm_object_initial: ArrayLike, **options: object):
+        self.tracker = Tracker(surface, T_palm_object_initial, **options)  # type: ignore[arg-type]
+
+    @property
+    def T_palm_object(self) -> Array:
+        return self.tracker.T_palm_object
+
+    def reset(self, T_palm_object: ArrayLike) -> None:
+        self.tracker.reset(T_palm_object)
+
+    def update(self, sample: TactileSample) -> SourceUpdate:
+        u = self.tracker.update(sample)
+        est = u.estimate
+        return SourceUpdate._construct(
+            t=u.t,
+            T_palm_object=u.T_palm_object,
+            status=u.status,
+            covariance=None,
+            latency_s=u.latency_s,
+            fitting_error=est.fitting_error if est is not None else math.nan,
+            correction=est.correction if est is not None else math.nan,
+            fingers=u.fingers,
+            ps_object=u.ps_object,
+            dropped_fingers=u.dropped_fingers,
+            message=u.message,
+            extras={},
         )

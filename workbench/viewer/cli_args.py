@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import argparse
 
+#: Tactile estimators the viewer commands run by default (the Tracker's three fits).
 ESTIMATORS = ("paper", "rigid", "robust")
 
 
 def estimators(text: str) -> tuple[str, ...]:
-    names = tuple(s.strip() for s in text.split(",") if s.strip())
-    bad = [n for n in names if n not in ESTIMATORS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(
-            f"expected a comma-separated subset of {','.join(ESTIMATORS)}, got {text!r}"
-        )
-    return names
+    """``--estimators``: a comma-separated list of registered estimator names."""
+    from ..tactile.registry import UnknownEstimator, parse_estimator_names
+
+    try:
+        return parse_estimator_names(text)
+    except UnknownEstimator as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def port(text: str) -> int:
@@ -32,12 +33,19 @@ def add_server(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=port, default=8080, help="port (default 8080; 0: any free)")
 
 
+def _names() -> tuple[str, ...]:
+    from ..tactile.registry import estimator_names
+
+    return estimator_names()
+
+
 def add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--estimators",
         type=estimators,
         default=ESTIMATORS,
-        help="tactile estimators, comma-separated subset of paper,rigid,robust (all)",
+        help="tactile estimators, comma-separated registered names: "
+        f"{','.join(_names())} (default: {','.join(ESTIMATORS)})",
     )
     p.add_argument("--mode", choices=("anchored", "reproject"), default="anchored")
     p.add_argument("--no-vision", action="store_true", help="touch only: no frames, no vision")
