@@ -27,7 +27,7 @@ from workbench.tactile.registry import (
 )
 
 #: The built-in estimators every checkout registers.
-BUILTINS = ("paper", "rigid", "robust")
+BUILTINS = ("paper", "rigid", "robust", "ekf", "slip")
 
 
 def _rot_err_deg(Ra, Rb):

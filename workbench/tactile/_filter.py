@@ -1,0 +1,233 @@
+"""Shared machinery of the filtering estimators (ekf, slip): SE(3) perturbations, the
+contact motion prediction and one iterated MAP update with point and plane measurements.
+
+Perturbation convention (:data:`workbench.tactile.protocol.COVARIANCE_CONVENTION`): a pose
+``T = (R, d)`` is perturbed on the left in the palm frame, ``R' = exp([w]) R``, ``d' = d + v``,
+``x = (w, v)``. For a contact measured at ``q`` (palm frame):
+
+- *point* measurement (an anchored object-frame point ``p``: the contact sticks):
+  ``r = R p + d - q`` (3), ``dr/dx = [-[R p]_x, I]``;
+- *plane* measurement (the contact lies on the surface, wherever it is: it slides):
+  ``s = n . (R^T (q - d) - c)`` with ``c, n`` the closest surface point and outward normal of
+  the contact mapped into the object frame, ``ds/dx = [-((q - d) x R n)^T, -(R n)^T]``.
+
+The update minimizes ``e^T P^-1 e + sum r^T r / sigma^2`` over the perturbation ``e`` of the
+predicted pose by Gauss-Newton (an iterated EKF), and returns the posterior
+``(P^-1 + J^T W J)^-1``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .estimate import Array
+from .surfaces import Surface
+
+
+def exp_so3(w: Array) -> Array:
+    a = math.sqrt(float(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]))
+    if a < 1e-12:
+        return np.array([[1.0, -w[2], w[1]], [w[2], 1.0, -w[0]], [-w[1], w[0], 1.0]], dtype=float)
+    x, y, z = w[0] / a, w[1] / a, w[2] / a
+    s, c = math.sin(a), math.cos(a)
+    C = 1.0 - c
+    return np.array(
+        [
+            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+        ]
+    )
+
+
+def log_so3(R: Array) -> Array:
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = 0.5 * math.sqrt(float(w @ w))
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    if s < 1e-12:
+        return 0.5 * w
+    return w * (math.atan2(s, c) / (2.0 * s))
+
+
+def left_update(T: Array, x: Array) -> Array:
+    """``(exp([w]) R, d + v)`` for ``x = (w, v)``."""
+    out = np.empty((4, 4))
+    out[:3, :3] = exp_so3(x[:3]) @ T[:3, :3]
+    out[:3, 3] = T[:3, 3] + x[3:]
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def skew_rows(P: Array) -> Array:
+    """(N, 3, 3) skew matrices [p]_x of rows of P."""
+    n = len(P)
+    S = np.zeros((n, 3, 3))
+    S[:, 0, 1] = -P[:, 2]
+    S[:, 0, 2] = P[:, 1]
+    S[:, 1, 0] = P[:, 2]
+    S[:, 1, 2] = -P[:, 0]
+    S[:, 2, 0] = -P[:, 1]
+    S[:, 2, 1] = P[:, 0]
+    return S
+
+
+def point_terms(T: Array, P_obj: Array, Q: Array) -> tuple[Array, Array]:
+    """Residuals (A, 3) and Jacobians (A, 3, 6) of point measurements."""
+    Rp = P_obj @ T[:3, :3].T
+    r = Rp + T[:3, 3] - Q
+    J = np.zeros((len(P_obj), 3, 6))
+    J[:, :, :3] = -skew_rows(Rp)
+    J[:, 0, 3] = J[:, 1, 4] = J[:, 2, 5] = 1.0
+    return r, J
+
+
+def plane_terms(surface: Surface, T: Array, Q: Array) -> tuple[Array, Array, Array, Array]:
+    """Signed distances (B,), Jacobians (B, 6), closest points (B, 3) and normals (B, 3)
+    (object frame) of plane measurements at pose ``T``."""
+    R = T[:3, :3]
+    rq = Q - T[:3, 3]
+    p = rq @ R
+    c, n = surface.closest_points(p)
+    s = np.einsum("ij,ij->i", n, p - c)
+    n_palm = n @ R.T
+    J = np.empty((len(Q), 6))
+    J[:, :3] = -np.cross(rq, n_palm)
+    J[:, 3:] = -n_palm
+    return s, J, c, n
+
+
+def _cross(a: Array, b: Array) -> Array:
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def normal_equations(
+    surface: Surface,
+    T: Array,
+    P_point: Array,
+    Q_point: Array,
+    w_point: Array,
+    Q_plane: Array,
+    w_plane: Array,
+) -> tuple[Array, Array, Array, Array]:
+    """``J^T W J`` (6, 6) and ``J^T W r`` (6,) of the point and plane measurements at ``T``,
+    summed in closed form (for a point term with ``a = R p``: ``J^T J = [[|a|^2 I - a a^T,
+    [a]_x], [-[a]_x, I]]``, ``J^T r = (a x r, r)``); also the residuals."""
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    R = T[:3, :3]
+    r_pt = np.zeros((0, 3))
+    s_pl = np.zeros(0)
+    if len(Q_point):
+        a = P_point @ R.T
+        r_pt = a + T[:3, 3] - Q_point
+        wa = a * w_point[:, None]
+        sw = float(w_point.sum())
+        H[:3, :3] = float(np.einsum("ij,ij->", wa, a)) * np.eye(3) - wa.T @ a
+        m = wa.sum(0)
+        S = np.array([[0.0, -m[2], m[1]], [m[2], 0.0, -m[0]], [-m[1], m[0], 0.0]])
+        H[:3, 3:] = S
+        H[3:, :3] = -S
+        H[3, 3] = H[4, 4] = H[5, 5] = sw
+        wr = r_pt * w_point[:, None]
+        g[:3] = _cross(a, wr).sum(0)
+        g[3:] = wr.sum(0)
+    if len(Q_plane):
+        rq = Q_plane - T[:3, 3]
+        p = rq @ R
+        c, n = surface.closest_points(p)
+        d = p - c
+        s_pl = n[:, 0] * d[:, 0] + n[:, 1] * d[:, 1] + n[:, 2] * d[:, 2]
+        n_palm = n @ R.T
+        Jb = np.empty((len(Q_plane), 6))
+        Jb[:, :3] = -_cross(rq, n_palm)
+        Jb[:, 3:] = -n_palm
+        Jbw = Jb * w_plane[:, None]
+        H += Jbw.T @ Jb
+        g += Jbw.T @ s_pl
+    return H, g, r_pt, s_pl
+
+
+def map_update(
+    surface: Surface,
+    T_pred: Array,
+    P_pred: Array,
+    *,
+    P_point: Array,
+    Q_point: Array,
+    sigma_point: Array,
+    Q_plane: Array,
+    sigma_plane: Array,
+    iterations: int = 3,
+    tol: float = 1e-9,
+    Pinv: Array | None = None,
+) -> tuple[Array, Array, Array, Array]:
+    """Iterated MAP update of the pose from point and plane measurements.
+
+    ``sigma_point`` (A,) and ``sigma_plane`` (B,) are per-contact standard deviations [m].
+    Returns ``(T, P, r_point (A, 3), s_plane (B,))``, the residuals at the pose before the last
+    step (converged: the returned pose, to ``tol``).
+    """
+    if Pinv is None:
+        Pinv = np.linalg.inv(P_pred)
+    T = T_pred
+    e = np.zeros(6)
+    wa = 1.0 / np.square(sigma_point) if len(sigma_point) else np.zeros(0)
+    wb = 1.0 / np.square(sigma_plane) if len(sigma_plane) else np.zeros(0)
+    H = Pinv
+    r_pt = np.zeros((0, 3))
+    s_pl = np.zeros(0)
+    for _ in range(max(iterations, 1)):
+        Hm, gm, r_pt, s_pl = normal_equations(surface, T, P_point, Q_point, wa, Q_plane, wb)
+        H = Pinv + Hm
+        dx = -np.linalg.solve(H, Pinv @ e + gm)
+        T = left_update(T, dx)
+        e = e + dx
+        if float(dx @ dx) < tol * tol:
+            break
+    P = np.linalg.inv(H)
+    P = 0.5 * (P + P.T)
+    return T, P, r_pt, s_pl
+
+
+def contact_motion(Q_prev: Array, Q_now: Array) -> Array | None:
+    """The rigid motion (4, 4, palm frame) that carries the held contacts from their previous
+    to their current palm positions (the object follows sticking fingers: the kinematic
+    prediction), or None with fewer than three contacts or a degenerate set."""
+    if len(Q_now) < 3:
+        return None
+    from ..errors import DegenerateContacts
+    from .rigid import solve_rigid
+
+    try:
+        return solve_rigid(Q_prev, Q_now).T_palm_object
+    except DegenerateContacts:
+        return None
+
+
+def process_noise(
+    dt: float,
+    turn: float,
+    move: float,
+    *,
+    q_rot: float,
+    q_trans: float,
+    motion_fraction: float,
+) -> Array:
+    """Diagonal (6, 6) process noise: a random walk (``q_rot`` [rad/sqrt(s)], ``q_trans``
+    [m/sqrt(s)]) plus ``motion_fraction`` of the predicted motion (``turn`` [rad], ``move``
+    [m]) as a standard deviation (a motion predicted from the fingers is wrong in proportion to
+    its size, the odometry model)."""
+    sr = q_rot * q_rot * dt + (motion_fraction * turn) ** 2
+    st = q_trans * q_trans * dt + (motion_fraction * move) ** 2
+    return np.diag([sr, sr, sr, st, st, st])
+
+
+def rotation_angle(R: Array) -> float:
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    return math.acos(max(-1.0, min(1.0, c)))

@@ -1,0 +1,273 @@
+"""``slip``: a tracker that decides, per contact, stick / roll / slip, and filters the pose.
+
+The anchored tracker (Fig. 2, A2) reads every displacement of a contact on the fingertip
+sensor as rolling and moves the contact's object-frame anchor by it. When the tip slides over
+the object instead, that reading turns the object too far (``scenes/cylinder_slip.toml``: 20
+deg). This estimator keeps, per finger, both readings of the sensor displacement since the
+finger touched down:
+
+- ``roll``: the anchor moved by the rolled displacement (the Tracker's rule);
+- ``stick``: the anchor where it touched down (the tip slides over a fixed object point, or
+  nothing moved);
+
+and lets the contacts say which holds: the pose is fitted under each reading for all fingers
+(least-squares rigid fit, Kabsch), the one with the smaller residual is taken, and each finger
+then takes whichever of its two anchors lies closer to its measured contact under that pose.
+A finger that neither reading explains (residual beyond ``gate`` x ``sigma_anchor``), whose
+friction cone is saturated (tangential force >= ``cone`` x mu times the normal force, from
+``forces_palm`` / ``normals_palm``; mu from the ``mu`` option or learned online as the force
+ratio of contacts the geometry found sliding), **slips**: it constrains the pose only through the
+surface (point-to-plane: the contact, mapped into the object frame, lies on the surface) and is
+re-anchored at the new pose.
+
+The pose is then the iterated MAP update of a filter (:mod:`workbench.tactile._filter`):
+constant-pose process model with a random walk plus a share of the sliding tips' travel (a
+tip sliding a distance ``s`` at lever ``r`` can turn the object ``s / r`` unseen), point
+measurements for sticking and rolling anchors, plane measurements for every contact (so what
+slips still holds the object to the surface). Where the surface constraints leave a direction
+free (tips sliding round a cylinder: the turn about its axis) the covariance grows along it
+and ``extras["unobservable_deg"]`` reports the standard deviation of the worst-determined
+rotation; ``fused`` then takes vision's word there.
+
+Per-update extras: ``slipping``, ``rolling``, ``sticking`` (counts), ``mu_hat`` and
+``unobservable_deg``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ..episode import TactileSample
+from ..errors import DegenerateContacts
+from ._filter import map_update
+from .ekf import ContactFilter
+from .estimate import Array
+from .protocol import check_options
+from .rigid import solve_rigid
+from .surfaces import Surface
+
+DESCRIPTION = "per-contact stick/roll/slip, anchors + point-to-plane, filtered (covariance)"
+
+OPTIONS = (
+    "mode",
+    "sigma_surface",
+    "sigma_anchor",
+    "q_rot_deg",
+    "q_trans",
+    "slide_fraction",
+    "initial_sigma_deg",
+    "initial_sigma_m",
+    "gate",
+    "iterations",
+    "mu",
+    "cone",
+    "evidence_rate",
+    "hysteresis",
+)
+
+
+class SlipTracker(ContactFilter):
+    """The ``slip`` estimator (see the module docstring)."""
+
+    method = "slip"
+
+    def __init__(
+        self,
+        surface: Surface,
+        T_palm_object_initial: ArrayLike,
+        *,
+        mode: str = "anchored",
+        sigma_surface: float = 0.5e-3,
+        sigma_anchor: float = 0.5e-3,
+        q_rot_deg: float = 20.0,
+        q_trans: float = 1e-2,
+        slide_fraction: float = 1.0,
+        initial_sigma_deg: float = 0.5,
+        initial_sigma_m: float = 0.5e-3,
+        gate: float = 6.0,
+        iterations: int = 2,
+        mu: float | None = None,
+        cone: float = 0.95,
+        evidence_rate: float = 0.05,
+        hysteresis: float = 0.25,
+    ) -> None:
+        super().__init__(
+            surface,
+            T_palm_object_initial,
+            mode=mode,
+            process="constant",
+            sigma_surface=sigma_surface,
+            sigma_anchor=sigma_anchor,
+            q_rot_deg=q_rot_deg,
+            q_trans=q_trans,
+            motion_fraction=0.0,
+            initial_sigma_deg=initial_sigma_deg,
+            initial_sigma_m=initial_sigma_m,
+            gate=gate,
+            iterations=iterations,
+        )
+        if mu is not None and not (math.isfinite(mu) and mu > 0):
+            raise ValueError(f"slip: mu must be a positive friction coefficient, got {mu!r}")
+        self.mu = mu
+        self.cone = float(cone)
+        self.slide_fraction = float(slide_fraction)
+        self._fixed: dict[str, Array] = {}
+        self._fix_reading = False
+        self._ev = (0.0, 0.0)
+        self.evidence_rate = float(evidence_rate)
+        self.hysteresis = float(hysteresis)
+        self._slipping: set[str] = set()
+        self._mu_samples: list[float] = []
+        self._size = float(surface.characteristic_size())
+
+    # the touch-down anchor is both readings' start
+    def _anchor(self, fingers, Q, idx, T, sample):  # type: ignore[no-untyped-def]
+        super()._anchor(fingers, Q, idx, T, sample)
+        for i in idx:
+            self._fixed[fingers[i]] = self._anchors[fingers[i]].copy()
+
+    def _process(self, dt, turn, move, sample, held):  # type: ignore[no-untyped-def]
+        sr = self.q_rot * self.q_rot * dt
+        st = self.q_trans * self.q_trans * dt
+        # tips that slid last update may turn/move the object unseen by their travel
+        travel = 0.0
+        for i in held:
+            f = sample.fingers[i]
+            if f in self._slipping:
+                travel = max(travel, float(np.linalg.norm(sample.ps_palm[i] - self._q_prev[f])))
+        if travel > 0.0:
+            lever = max(0.5 * self._size, 1e-3)
+            sr += (self.slide_fraction * travel / lever) ** 2
+            st += (self.slide_fraction * travel) ** 2
+        return np.diag([sr, sr, sr, st, st, st])
+
+    def _force_slip(self, sample: TactileSample) -> tuple[Array | None, Array]:
+        """Per contact: friction-cone ratio |f_t| / |f_n| (NaN unknown) and whether the cone
+        is saturated (mu given or learned)."""
+        n = len(sample.fingers)
+        if sample.forces_palm is None or sample.normals_palm is None:
+            return None, np.zeros(n, dtype=bool)
+        f = sample.forces_palm
+        nrm = sample.normals_palm
+        nn = np.linalg.norm(nrm, axis=1)
+        nrm = nrm / np.where(nn > 0, nn, 1.0)[:, None]
+        fn = np.einsum("ij,ij->i", f, nrm)
+        ft = np.linalg.norm(f - fn[:, None] * nrm, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(np.abs(fn) > 1e-9, ft / np.abs(fn), np.nan)
+        mu = self.mu if self.mu is not None else self.mu_hat
+        if mu is None:
+            return ratio, np.zeros(n, dtype=bool)
+        return ratio, np.nan_to_num(ratio, nan=0.0) >= self.cone * mu
+
+    @property
+    def mu_hat(self) -> float | None:
+        """Friction coefficient learned from contacts the geometry found sliding (median of
+        their force ratios, once 20 are seen), or None."""
+        if len(self._mu_samples) < 20:
+            return None
+        return float(np.median(self._mu_samples))
+
+    def _correct(self, sample: TactileSample, dt: float) -> tuple[Array, Array, dict[str, Any]]:
+        fingers = sample.fingers
+        Q = sample.ps_palm
+        n = len(fingers)
+        if n == 0:
+            return self._T, self._P, {"extras": self._extras(0, 0, 0)}
+        A_roll = np.array([self._anchors[f] for f in fingers])
+        A_fix = np.array([self._fixed[f] for f in fingers])
+        ratio, cone_slip = self._force_slip(sample)
+        thr = self.gate * self.sigma_anchor
+        # the pose under each reading for all fingers; each fit's residual, smoothed over time
+        # (the evidence between the readings builds up with the sensor displacement), decides
+        # with hysteresis; each finger then takes whichever of its anchors lies closer
+        T_best = self._T
+        if self.mode == "anchored" and n >= 3:
+            fits = []
+            for A in (A_roll, A_fix):
+                try:
+                    est = solve_rigid(A, Q)
+                    fits.append((est.fitting_error, est.T_palm_object))
+                except DegenerateContacts:
+                    fits.append((math.inf, self._T))
+            a = self.evidence_rate
+            er = (1 - a) * self._ev[0] + a * min(fits[0][0], 1.0) ** 2
+            ef = (1 - a) * self._ev[1] + a * min(fits[1][0], 1.0) ** 2
+            self._ev = (er, ef)
+            if self._fix_reading and er < self.hysteresis * ef:
+                self._fix_reading = False
+            elif not self._fix_reading and ef < self.hysteresis * er:
+                self._fix_reading = True
+            T_best = fits[1 if self._fix_reading else 0][1]
+        R, d = T_best[:3, :3], T_best[:3, 3]
+        e_roll = np.linalg.norm(A_roll @ R.T + d - Q, axis=1)
+        e_fix = np.linalg.norm(A_fix @ R.T + d - Q, axis=1)
+        choice = e_fix < e_roll
+        e = np.where(choice, e_fix, e_roll)
+        slip = (e > thr) | cone_slip
+        if self.mode == "reproject":
+            slip[:] = True
+        if ratio is not None:
+            for i in np.flatnonzero((e > thr) & np.isfinite(ratio)):
+                self._mu_samples.append(float(ratio[i]))
+            if len(self._mu_samples) > 500:
+                del self._mu_samples[:-500]
+        keep = np.flatnonzero(~slip)
+        A = np.where(choice[:, None], A_fix, A_roll)
+        T, P, _, s_pl = map_update(
+            self.surface,
+            self._T,
+            self._P,
+            P_point=A[keep],
+            Q_point=Q[keep],
+            sigma_point=np.full(len(keep), self.sigma_anchor),
+            Q_plane=Q,
+            sigma_plane=np.full(n, self.sigma_surface),
+            iterations=self.iterations,
+        )
+        # both readings keep their history while both are plausible (the evidence between
+        # them accumulates with the sensor displacement); a reading the contact clearly
+        # contradicts restarts from the other; slipping fingers are re-anchored at the new pose
+        for k, f in enumerate(fingers):
+            if slip[k]:
+                continue
+            if choice[k] and e_roll[k] > thr:
+                self._anchors[f] = A_fix[k].copy()
+            elif not choice[k] and e_fix[k] > thr:
+                self._fixed[f] = A_roll[k].copy()
+        slipping = [k for k in range(n) if slip[k]]
+        if slipping:
+            self._anchor(fingers, Q, slipping, T, None)
+        self._slipping = {fingers[k] for k in slipping}
+        moved = np.any(A_roll != A_fix, axis=1)
+        n_roll = int(np.sum(~slip & ~choice & moved))
+        n_stick = int(np.sum(~slip)) - n_roll
+        return (
+            T,
+            P,
+            {
+                "fitting_error": float(np.sqrt(np.mean(s_pl**2))) if len(s_pl) else math.nan,
+                "dropped": [fingers[k] for k in slipping],
+                "extras": self._extras(len(slipping), n_roll, n_stick, P),
+            },
+        )
+
+    def _extras(self, n_slip: int, n_roll: int, n_stick: int, P: Array | None = None) -> dict:
+        P = self._P if P is None else P
+        lam = np.linalg.eigvalsh(P[:3, :3])
+        return {
+            "slipping": n_slip,
+            "rolling": n_roll,
+            "sticking": n_stick,
+            "mu_hat": math.nan if self.mu_hat is None else self.mu_hat,
+            "unobservable_deg": math.degrees(math.sqrt(max(float(lam[-1]), 0.0))),
+        }
+
+
+def make(surface: Surface, T_palm_object_initial: ArrayLike, **options: Any) -> SlipTracker:
+    check_options("slip", options, OPTIONS)
+    return SlipTracker(surface, T_palm_object_initial, **options)
