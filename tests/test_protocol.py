@@ -27,7 +27,7 @@ from workbench.tactile.registry import (
 )
 
 #: The built-in estimators every checkout registers.
-BUILTINS = ("paper", "rigid", "robust", "ekf", "slip")
+BUILTINS = ("paper", "rigid", "robust", "ekf", "pf", "slip")
 
 
 def _rot_err_deg(Ra, Rb):
@@ -141,7 +141,11 @@ def test_every_estimator_recovers_noise_free_truth(name):
     assert tr.ok.mean() == 1.0
     err = _rot_err_deg(tr.Ts_palm_object[:, :3, :3], ep.Ts_palm_object_gt[:, :3, :3])
     trans = np.linalg.norm(tr.Ts_palm_object[:, :3, 3] - ep.Ts_palm_object_gt[:, :3, 3], axis=1)
-    tol_deg, tol_m = (1.0, 1e-3) if name == "pf" else (0.05, 1e-4)
+    # the fits are exact; a filter's prior lags a 30 deg turn in 1 s by a little; the particle
+    # filter is as good as its particles' spread
+    tol_deg, tol_m = {"pf": (1.0, 1e-3), "slip": (0.1, 1e-4), "ekf": (0.1, 1e-4)}.get(
+        name, (0.05, 1e-4)
+    )
     assert err.max() < tol_deg, f"{name}: max rotation error {err.max():.3f} deg"
     assert trans.max() < tol_m, f"{name}: max translation error {1000 * trans.max():.3f} mm"
     if name in ("ekf", "pf", "slip"):
