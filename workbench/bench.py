@@ -17,6 +17,7 @@ from typing import Any
 #: (section, module, function) in the order printed.
 SECTIONS: tuple[tuple[str, str, str], ...] = (
     ("tactile", "workbench.tactile.bench", "bench_tactile"),
+    ("estimators", "workbench.tactile.bench", "bench_estimators"),
     ("sweep", "workbench.study", "bench_sweep"),
     ("replay", "workbench.session", "bench_replay"),
     ("vision", "workbench.vision.bench", "bench_vision"),

@@ -166,31 +166,37 @@ def map_update(
     iterations: int = 3,
     tol: float = 1e-9,
     Pinv: Array | None = None,
+    T_start: Array | None = None,
 ) -> tuple[Array, Array, Array, Array]:
     """Iterated MAP update of the pose from point and plane measurements.
 
     ``sigma_point`` (A,) and ``sigma_plane`` (B,) are per-contact standard deviations [m].
     Returns ``(T, P, r_point (A, 3), s_plane (B,))``, the residuals at the pose before the last
-    step (converged: the returned pose, to ``tol``).
+    step (converged: the returned pose, to ``tol``). ``T_start``: where the iterations start
+    (default ``T_pred``).
     """
     if Pinv is None:
         Pinv = np.linalg.inv(P_pred)
     T = T_pred
     e = np.zeros(6)
+    if T_start is not None:  # start the Gauss-Newton iterations there (e.g. a fit's pose)
+        T = T_start
+        e = np.concatenate(
+            [log_so3(T_start[:3, :3] @ T_pred[:3, :3].T), T_start[:3, 3] - T_pred[:3, 3]]
+        )
     wa = 1.0 / np.square(sigma_point) if len(sigma_point) else np.zeros(0)
     wb = 1.0 / np.square(sigma_plane) if len(sigma_plane) else np.zeros(0)
-    H = Pinv
     r_pt = np.zeros((0, 3))
     s_pl = np.zeros(0)
+    P = P_pred
     for _ in range(max(iterations, 1)):
         Hm, gm, r_pt, s_pl = normal_equations(surface, T, P_point, Q_point, wa, Q_plane, wb)
-        H = Pinv + Hm
-        dx = -np.linalg.solve(H, Pinv @ e + gm)
+        P = np.linalg.inv(Pinv + Hm)
+        dx = -(P @ (Pinv @ e + gm))
         T = left_update(T, dx)
         e = e + dx
         if float(dx @ dx) < tol * tol:
             break
-    P = np.linalg.inv(H)
     P = 0.5 * (P + P.T)
     return T, P, r_pt, s_pl
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -213,4 +214,101 @@ def bench_tactile(*, quick: bool = False) -> list[Row]:
             "note": "",
         }
     )
+    return rows
+
+
+def _shared_meshes() -> list[Path]:
+    """The scanned YCB meshes in ``shared/meshes/ycb`` beside the checkout (none if absent)."""
+    d = Path(__file__).resolve().parents[2] / ".." / "shared" / "meshes" / "ycb"
+    return sorted(d.glob("*.stl")) if d.is_dir() else []
+
+
+def bench_estimators(*, quick: bool = False) -> list[Row]:
+    """Update latency of every registered estimator (4 contacts) beside ``rigid`` in the same
+    run: on a cylinder (closed-form closest points) and on a 16k-face scanned mesh (skipped,
+    with a row saying so, when ``shared/meshes/ycb`` is absent); the particle filter's particle
+    count in its note. Samples: an object turning 25 deg about its axis under four fingers."""
+    from ..episode import TactileSample
+    from ..geometry import make_T, rot_z, transform_points
+    from .registry import estimator_names, make_estimator
+    from .surfaces import Cylinder, MeshSurface
+
+    steps = 150 if quick else 600
+    ang = np.radians([0.0, 100.0, 180.0, 260.0])
+    P = np.c_[0.03 * np.cos(ang), 0.03 * np.sin(ang), [0.02, -0.015, 0.03, -0.01]]
+    Ts = [make_T(rot_z(np.radians(25.0) * k / steps), [0.0, 0.0, 0.1]) for k in range(steps + 1)]
+    rng = np.random.default_rng(0)
+
+    def samples(Pm: np.ndarray) -> list[TactileSample]:
+        return [
+            TactileSample(
+                t=1e-2 * k,
+                fingers=("th", "ff", "mf", "rf"),
+                ps_palm=transform_points(Tk, Pm) + rng.normal(scale=2e-4, size=Pm.shape),
+            )
+            for k, Tk in enumerate(Ts)
+        ]
+
+    def latency(name: str, surface: Any, ss: list[TactileSample]) -> tuple[float, dict]:
+        est = make_estimator(name, surface, Ts[0])
+        lat = []
+        extras: dict = {}
+        for s in ss:
+            t0 = time.perf_counter()
+            u = est.update(s)
+            lat.append(time.perf_counter() - t0)
+            extras = dict(u.extras)
+        return float(np.median(lat[1:])), extras
+
+    targets = {"slip": "<= 100 us (4 contacts, primitive)"}
+    rows: list[Row] = []
+    cyl = Cylinder(radius=0.03, height=0.12)
+    ss = samples(P)
+    cases: list[tuple[str, Any, list[TactileSample], dict[str, str]]] = [
+        ("cylinder", cyl, ss, targets)
+    ]
+    meshes = _shared_meshes()
+    if meshes:
+        ms = MeshSurface.from_file(meshes[0])
+        Pm = ms.closest_points(P)[0]
+        cases.append(
+            (
+                f"{meshes[0].stem} scan, {len(ms.to_trimesh().faces)} faces",
+                ms,
+                samples(Pm),
+                {"slip": "<= 500 us (16k-face scan)"},
+            )
+        )
+    else:
+        rows.append(
+            {
+                "section": "estimators",
+                "name": "estimators on a scanned mesh",
+                "value": None,
+                "unit": "us",
+                "baseline_name": "",
+                "baseline_value": None,
+                "target": "",
+                "note": "skipped: no shared/meshes/ycb/*.stl beside the checkout",
+            }
+        )
+    for what, surface, ss_, tg in cases:
+        base, _ = latency("rigid", surface, ss_)
+        for name in estimator_names():
+            t, extras = (base, {}) if name == "rigid" else latency(name, surface, ss_)
+            note = f"{t / base:.1f}x rigid"
+            if "particles" in extras:
+                note += f"; {int(extras['particles'])} particles"
+            rows.append(
+                {
+                    "section": "estimators",
+                    "name": f"{name} update, {what}, 4 contacts",
+                    "value": t * 1e6,
+                    "unit": "us",
+                    "baseline_name": "rigid (same run)",
+                    "baseline_value": base * 1e6,
+                    "target": tg.get(name, ""),
+                    "note": note,
+                }
+            )
     return rows

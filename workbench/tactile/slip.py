@@ -43,7 +43,7 @@ from numpy.typing import ArrayLike
 
 from ..episode import TactileSample
 from ..errors import DegenerateContacts
-from ._filter import map_update
+from ._filter import left_update, log_so3, map_update
 from .ekf import ContactFilter
 from .estimate import Array
 from .protocol import check_options
@@ -180,20 +180,24 @@ class SlipTracker(ContactFilter):
             return self._T, self._P, {"extras": self._extras(0, 0, 0)}
         A_roll = np.array([self._anchors[f] for f in fingers])
         A_fix = np.array([self._fixed[f] for f in fingers])
-        ratio, cone_slip = self._force_slip(sample)
+        know_mu = self.mu is not None or self.mu_hat is not None
+        ratio, cone_slip = self._force_slip(sample) if know_mu else (None, np.zeros(n, bool))
         thr = self.gate * self.sigma_anchor
         # the pose under each reading for all fingers; each fit's residual, smoothed over time
         # (the evidence between the readings builds up with the sensor displacement), decides
         # with hysteresis; each finger then takes whichever of its anchors lies closer
         T_best = self._T
         if self.mode == "anchored" and n >= 3:
-            fits = []
-            for A in (A_roll, A_fix):
+            fits: list[tuple[float, Array]] = []
+            differ = bool(np.any(A_roll != A_fix))
+            for A in (A_roll, A_fix) if differ else (A_roll,):
                 try:
                     est = solve_rigid(A, Q)
                     fits.append((est.fitting_error, est.T_palm_object))
                 except DegenerateContacts:
                     fits.append((math.inf, self._T))
+            if not differ:
+                fits.append(fits[0])
             a = self.evidence_rate
             er = (1 - a) * self._ev[0] + a * min(fits[0][0], 1.0) ** 2
             ef = (1 - a) * self._ev[1] + a * min(fits[1][0], 1.0) ** 2
@@ -211,24 +215,28 @@ class SlipTracker(ContactFilter):
         slip = (e > thr) | cone_slip
         if self.mode == "reproject":
             slip[:] = True
+        if ratio is None and not know_mu and np.any(e > thr):
+            ratio, _ = self._force_slip(sample)
         if ratio is not None:
             for i in np.flatnonzero((e > thr) & np.isfinite(ratio)):
                 self._mu_samples.append(float(ratio[i]))
             if len(self._mu_samples) > 500:
                 del self._mu_samples[:-500]
         keep = np.flatnonzero(~slip)
+        sl = np.flatnonzero(slip)
         A = np.where(choice[:, None], A_fix, A_roll)
-        T, P, _, s_pl = map_update(
-            self.surface,
-            self._T,
-            self._P,
-            P_point=A[keep],
-            Q_point=Q[keep],
-            sigma_point=np.full(len(keep), self.sigma_anchor),
-            Q_plane=Q,
-            sigma_plane=np.full(n, self.sigma_surface),
-            iterations=self.iterations,
-        )
+        # Sticking and rolling contacts: point terms (their anchors lie on the surface);
+        # slipping ones: plane terms. Gauss-Newton from the fit's pose: with point terms only
+        # the cost is exactly quadratic in the translation and nearly so in the rotation, one
+        # step converges.
+        fit_ok = T_best is not self._T
+        if fit_ok and len(sl) == 0:
+            # every contact sticks or rolls: the fit's pose minimizes the (equally weighted)
+            # point terms, so their gradient vanishes there and the MAP pose is one step
+            # from it towards the prediction, in closed form
+            T, P = _fuse_fit(T_best, A, self._T, self._P, self.sigma_anchor)
+        else:
+            T, P = self._map(A, Q, keep, sl, T_best if fit_ok else None)
         # both readings keep their history while both are plausible (the evidence between
         # them accumulates with the sensor displacement); a reading the contact clearly
         # contradicts restarts from the other; slipping fingers are re-anchored at the new pose
@@ -250,22 +258,82 @@ class SlipTracker(ContactFilter):
             T,
             P,
             {
-                "fitting_error": float(np.sqrt(np.mean(s_pl**2))) if len(s_pl) else math.nan,
+                "fitting_error": float(np.sqrt(np.mean(e**2))),
                 "dropped": [fingers[k] for k in slipping],
                 "extras": self._extras(len(slipping), n_roll, n_stick, P),
             },
         )
 
+    def _map(
+        self, A: Array, Q: Array, keep: Array, sl: Array, T_start: Array | None
+    ) -> tuple[Array, Array]:
+        T, P, _, _ = map_update(
+            self.surface,
+            self._T,
+            self._P,
+            P_point=A[keep],
+            Q_point=Q[keep],
+            sigma_point=np.full(len(keep), self.sigma_anchor),
+            Q_plane=Q[sl],
+            sigma_plane=np.full(len(sl), self.sigma_surface),
+            iterations=self.iterations,
+            T_start=T_start,
+        )
+        return T, P
+
     def _extras(self, n_slip: int, n_roll: int, n_stick: int, P: Array | None = None) -> dict:
         P = self._P if P is None else P
-        lam = np.linalg.eigvalsh(P[:3, :3])
         return {
             "slipping": n_slip,
             "rolling": n_roll,
             "sticking": n_stick,
             "mu_hat": math.nan if self.mu_hat is None else self.mu_hat,
-            "unobservable_deg": math.degrees(math.sqrt(max(float(lam[-1]), 0.0))),
+            "unobservable_deg": math.degrees(math.sqrt(_max_eig_sym3(P[:3, :3]))),
         }
+
+
+def _fuse_fit(
+    T_fit: Array, A: Array, T_pred: Array, P_pred: Array, sigma: float
+) -> tuple[Array, Array]:
+    """MAP of the prediction ``(T_pred, P_pred)`` and point terms whose least-squares optimum is
+    ``T_fit`` (anchors ``A``, equal ``sigma``): the point terms' information in closed form
+    (:func:`~workbench.tactile._filter.normal_equations`), one Gauss-Newton step from the fit."""
+    w = 1.0 / (sigma * sigma)
+    a = A @ T_fit[:3, :3].T
+    m = a.sum(0)
+    H = np.empty((6, 6))
+    H[:3, :3] = w * (float(np.einsum("ij,ij->", a, a)) * np.eye(3) - a.T @ a)
+    S = w * np.array([[0.0, -m[2], m[1]], [m[2], 0.0, -m[0]], [-m[1], m[0], 0.0]])
+    H[:3, 3:] = S
+    H[3:, :3] = -S
+    H[3:, 3:] = (w * len(A)) * np.eye(3)
+    Pinv = np.linalg.inv(P_pred)
+    P = np.linalg.inv(Pinv + H)
+    e = np.empty(6)
+    e[:3] = log_so3(T_fit[:3, :3] @ T_pred[:3, :3].T)
+    e[3:] = T_fit[:3, 3] - T_pred[:3, 3]
+    T = left_update(T_fit, -(P @ (Pinv @ e)))
+    return T, 0.5 * (P + P.T)
+
+
+def _max_eig_sym3(M: Array) -> float:
+    """Largest eigenvalue of a symmetric 3x3 (closed form, Smith 1961), >= 0."""
+    a, b, c = float(M[0, 0]), float(M[1, 1]), float(M[2, 2])
+    d, e, f = float(M[0, 1]), float(M[1, 2]), float(M[0, 2])
+    p1 = d * d + e * e + f * f
+    q = (a + b + c) / 3.0
+    if p1 <= 1e-30 * max(q * q, 1e-300):
+        return max(a, b, c, 0.0)
+    p2 = (a - q) ** 2 + (b - q) ** 2 + (c - q) ** 2 + 2.0 * p1
+    p = math.sqrt(p2 / 6.0)
+    B = [[(a - q) / p, d / p, f / p], [d / p, (b - q) / p, e / p], [f / p, e / p, (c - q) / p]]
+    detB = (
+        B[0][0] * (B[1][1] * B[2][2] - B[1][2] * B[2][1])
+        - B[0][1] * (B[1][0] * B[2][2] - B[1][2] * B[2][0])
+        + B[0][2] * (B[1][0] * B[2][1] - B[1][1] * B[2][0])
+    )
+    r = max(-1.0, min(1.0, detB / 2.0))
+    return max(q + 2.0 * p * math.cos(math.acos(r) / 3.0), 0.0)
 
 
 def make(surface: Surface, T_palm_object_initial: ArrayLike, **options: Any) -> SlipTracker:
