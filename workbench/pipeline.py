@@ -453,6 +453,8 @@ def compute_metrics(result: RunResult) -> dict[str, Any]:
     axis = np.asarray(ep.manipulation_axis_object, dtype=float)
     T0 = ep.T_palm_object_initial
     out: dict[str, Any] = {"paper_reference": PAPER_REFERENCE, "sources": {}}
+    if "physics" in ep.meta:  # a physics episode: the engine's slip, sink, contacts
+        out["physics"] = dict(ep.meta["physics"])
     ft = result.occlusion_t
     for name, tr in result.tracks.items():
         m: dict[str, Any] = {"samples": len(tr.t), "ok": int(tr.ok.sum())}

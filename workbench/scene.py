@@ -346,6 +346,8 @@ class Scene:
     sweep: SweepSpec | None = None
     camera_noise_std: float = 0.0
     camera_blur_sigma: float = 0.0
+    engine: str = "kinematic"
+    physics: Any = None  # a workbench.physics.PhysicsSpec when engine == "mujoco"
 
     @property
     def manipulation_axis_object(self) -> Array:
@@ -540,6 +542,8 @@ _TOP_KEYS = {
     "camera",
     "marker",
     "sweep",
+    "engine",
+    "physics",
 }
 
 
@@ -588,6 +592,7 @@ def scene_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
     if top.has("marker"):
         marker = _marker(top.raw("marker"), surface, base, file)
     sweep = _sweep(top.table("sweep")) if top.has("sweep") else None
+    engine, physics = _engine(top, hand)
     top.finish(_TOP_KEYS)
     return Scene(
         name=name,
@@ -606,7 +611,25 @@ def scene_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
         sweep=sweep,
         camera_noise_std=cam_noise,
         camera_blur_sigma=cam_blur,
+        engine=engine,
+        physics=physics,
     )
+
+
+def _engine(top: _Table, hand: HandSpec | None) -> tuple[str, Any]:
+    """The top-level ``engine`` key and, for ``"mujoco"``, its ``[physics]`` table
+    (:mod:`workbench.physics.spec`)."""
+    from .physics.spec import ENGINES, physics_from_table
+
+    engine = top.string("engine", "kinematic", choices=ENGINES)
+    if engine == "kinematic":
+        if top.has("physics"):
+            top.fail("physics", 'engine = "mujoco" beside a [physics] table')
+        return engine, None
+    if hand is None:
+        top.fail("engine", 'a [hand] table: engine = "mujoco" drives the hand\'s fingertips')
+    table = top.table("physics") if top.has("physics") else None
+    return engine, physics_from_table(table, top.file)
 
 
 def _object(t: _Table, base: Path) -> tuple[dict[str, Any], Surface]:

@@ -208,10 +208,15 @@ def simulate(
     ``noise_percent`` overrides the scene's contact-level noise [%]; ``seed`` its random seed
     (``[motion] seed``), which draws the noise (and a ``"random"`` trajectory).
     Raises :class:`KinematicsError` (naming the finger and the time) when a contact is out of
-    the hand's reach.
+    the hand's reach. A scene with ``engine = "mujoco"`` is simulated by
+    :func:`workbench.physics.simulate_physics` instead (the engine decides the object's motion).
     """
     from dataclasses import replace
 
+    if scene.engine == "mujoco":  # the one place scenes are dispatched on their engine
+        from .physics import simulate_physics
+
+        return simulate_physics(scene, noise_percent=noise_percent, seed=seed, progress=progress)
     motion = scene.motion
     if seed is not None:
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
