@@ -1,0 +1,173 @@
+"""The ekf, pf and slip estimators against scripted ground truth (no noise unless said).
+
+References: scripted truth poses, errors measured with scipy's Rotation; the rigid tracker as
+the second method where a test says "below rigid's".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from workbench.episode import TactileSample
+from workbench.fusion import FusedEstimator
+from workbench.geometry import make_T, rot_z, transform_points
+from workbench.tactile.registry import make_estimator
+from workbench.tactile.surfaces import Box, Cylinder
+
+FINGERS = ("th", "ff", "mf", "rf", "lf", "wr")
+
+
+def rot_err_deg(Ta, Tb):
+    return float(np.degrees(Rotation.from_matrix(Ta[:3, :3].T @ Tb[:3, :3]).magnitude()))
+
+
+def box_episode(n=150, dt=0.01):
+    """A 60 x 40 x 100 mm box turned 20 deg about z; six sticking contacts on five faces."""
+    box = Box((0.06, 0.04, 0.1))
+    C = np.array(
+        [
+            [0.03, 0.005, 0.02],
+            [-0.03, -0.01, 0.03],
+            [0.01, 0.02, -0.02],
+            [-0.015, -0.02, 0.0],
+            [0.005, 0.0, 0.05],
+            [0.02, 0.02, 0.03],
+        ]
+    )
+    T0 = make_T(np.eye(3), [0.0, 0.0, 0.12])
+    Ts = [T0 @ make_T(rot_z(np.radians(20.0) * k / n), [0.0, 0.0, 0.0]) for k in range(n + 1)]
+    ss = [
+        TactileSample(t=k * dt, fingers=FINGERS, ps_palm=transform_points(T, C))
+        for k, T in enumerate(Ts)
+    ]
+    return box, T0, Ts, ss
+
+
+def perturbed(T0, deg=4.0, mm=4.0):
+    R = Rotation.from_rotvec(np.radians(deg) * np.array([0.6, -0.48, 0.64])).as_matrix()
+    return make_T(R @ T0[:3, :3], T0[:3, 3] + 1e-3 * mm * np.array([0.8, 0.0, -0.6]))
+
+
+@pytest.mark.parametrize(
+    "name,opts,tol_deg,tol_mm",
+    [
+        ("ekf", {"initial_sigma_deg": 5.0, "initial_sigma_m": 5e-3}, 0.3, 0.3),
+        (
+            "pf",
+            {"initial_sigma_deg": 5.0, "initial_sigma_m": 5e-3, "particles": 400, "seed": 3},
+            1.5,
+            1.5,
+        ),
+    ],
+)
+def test_filters_converge_from_a_perturbed_pose(name, opts, tol_deg, tol_mm):
+    """Surface measurements alone (reproject) pull a 4 deg / 4 mm initial error out on a box."""
+    box, T0, Ts, ss = box_episode()
+    est = make_estimator(name, box, perturbed(T0), mode="reproject", **opts)
+    errs = []
+    for T, s in zip(Ts, ss, strict=True):
+        u = est.update(s)
+        errs.append(
+            (rot_err_deg(u.T_palm_object, T), np.linalg.norm(u.T_palm_object[:3, 3] - T[:3, 3]))
+        )
+    r0, t0 = rot_err_deg(perturbed(T0), T0), 4.0
+    r_end, t_end = errs[-1][0], 1000 * errs[-1][1]
+    assert r0 > 3.9
+    assert r_end < tol_deg, f"{name}: {r_end:.2f} deg after {len(ss)} updates"
+    assert t_end < tol_mm, f"{name}: {t_end:.2f} mm after {len(ss)} updates"
+    assert u.covariance is not None and np.all(np.linalg.eigvalsh(u.covariance) > 0)
+
+
+def test_pf_reports_particles_and_resamples():
+    box, T0, Ts, ss = box_episode(n=40)
+    est = make_estimator("pf", box, perturbed(T0, 2.0, 2.0), particles=150, initial_sigma_deg=3.0)
+    got = [est.update(s) for s in ss]
+    assert all(u.extras["particles"] == 150 for u in got)
+    assert any(u.extras["resampled"] for u in got)
+    assert all(0 < u.extras["n_eff"] <= 150 for u in got)
+
+
+def cylinder_slide_episode(*, slide_mm=12.0, n=200, dt=0.01):
+    """Cylinder turned 20 deg about its axis; th, ff, mf stick, rf slides along the axis by
+    ``slide_mm`` over the run (its object-frame contact moves)."""
+    cyl = Cylinder(0.03, 0.12)
+    a = np.radians([0.0, 100.0, 190.0, 270.0])
+    C = np.c_[0.03 * np.cos(a), 0.03 * np.sin(a), [0.02, -0.02, 0.03, -0.03]]
+    T0 = make_T(np.eye(3), [0.0, 0.0, 0.12])
+    Ts, ss = [], []
+    for k in range(n + 1):
+        T = T0 @ make_T(rot_z(np.radians(20.0) * k / n), [0.0, 0.0, 0.0])
+        Ck = C.copy()
+        Ck[3, 2] += 1e-3 * slide_mm * k / n
+        Ts.append(T)
+        ss.append(TactileSample(t=k * dt, fingers=FINGERS[:4], ps_palm=transform_points(T, Ck)))
+    return cyl, T0, Ts, ss
+
+
+def test_slip_tracker_detects_the_slipping_finger_and_beats_rigid():
+    cyl, T0, Ts, ss = cylinder_slide_episode()
+    slip = make_estimator("slip", cyl, T0)
+    rigid = make_estimator("rigid", cyl, T0)
+    e_slip, e_rigid, flagged = [], [], set()
+    for T, s in zip(Ts, ss, strict=True):
+        us, ur = slip.update(s), rigid.update(s)
+        flagged |= set(us.dropped_fingers)
+        e_slip.append(rot_err_deg(us.T_palm_object, T))
+        e_rigid.append(rot_err_deg(ur.T_palm_object, T))
+    assert flagged == {"rf"}
+    assert max(e_rigid) > 1.0  # the slide does bias the anchored fit
+    assert max(e_slip) < 0.5 * max(e_rigid)
+    assert np.mean(e_slip) < 0.5 * np.mean(e_rigid)
+
+
+def cylinder_turning_under_sliding_tips(n=300, dt=0.01, mu=0.5):
+    """The cylinder turns 20 deg about its axis under tips that stay put in the palm and slide
+    over it (tangential force at mu times the normal force): touch cannot see the turn."""
+    cyl = Cylinder(0.03, 0.12)
+    a = np.radians([0.0, 100.0, 190.0, 270.0])
+    C = np.c_[0.03 * np.cos(a), 0.03 * np.sin(a), [0.02, -0.02, 0.03, -0.03]]
+    T0 = make_T(np.eye(3), [0.0, 0.0, 0.12])
+    Q = transform_points(T0, C)
+    n_palm = C * np.array([1, 1, 0]) / 0.03
+    t_palm = np.cross([0.0, 0.0, 1.0], n_palm)  # the object's surface moves along +t
+    F = -2.0 * n_palm + mu * 2.0 * t_palm
+    Ts, ss = [], []
+    for k in range(n + 1):
+        Ts.append(T0 @ make_T(rot_z(np.radians(20.0) * k / n), [0.0, 0.0, 0.0]))
+        ss.append(
+            TactileSample(
+                t=k * dt, fingers=FINGERS[:4], ps_palm=Q, normals_palm=n_palm, forces_palm=F
+            )
+        )
+    return cyl, T0, Ts, ss
+
+
+def test_axis_covariance_grows_when_tips_slide_round_a_cylinder_and_fused_follows_vision():
+    cyl, T0, Ts, ss = cylinder_turning_under_sliding_tips()
+    est = make_estimator("slip", cyl, T0, mu=0.5)
+    fused = FusedEstimator(T0)
+    rng = np.random.default_rng(0)
+    sig_axis, sig_other, e_fused, e_touch = [], [], [], []
+    for k, (T, s) in enumerate(zip(Ts, ss, strict=True)):
+        u = est.update(s)
+        assert u.extras["slipping"] == 4
+        R = u.T_palm_object[:3, :3]
+        S = R.T @ u.covariance[:3, :3] @ R  # object frame
+        sig_axis.append(np.degrees(np.sqrt(S[2, 2])))
+        sig_other.append(np.degrees(np.sqrt(max(S[0, 0], S[1, 1]))))
+        Tf = fused.touch(s.t, u.T_palm_object, ok=u.ok, covariance=u.covariance)
+        if k % 3 == 0:  # vision at ~33 Hz: the truth with 1 deg noise
+            noise = Rotation.from_rotvec(np.radians(1.0) * rng.normal(size=3)).as_matrix()
+            fused.vision(s.t, make_T(noise @ T[:3, :3], T[:3, 3]))
+            Tf = fused.T_palm_object
+        e_fused.append(rot_err_deg(Tf, T))
+        e_touch.append(rot_err_deg(u.T_palm_object, T))
+    # touch alone says the turn is unknown: its axis uncertainty grows, the others do not
+    assert sig_axis[-1] > 5 * sig_axis[5] and sig_axis[-1] > 10.0
+    assert sig_other[-1] < 0.2 * sig_axis[-1]  # the tilt stays bounded by the surface
+    assert sig_other[-1] < 1.05 * sig_other[100]
+    assert e_touch[-1] > 15.0  # it cannot see the turn...
+    assert max(e_fused[30:]) < 3.0  # ...and fused takes vision's word
+    assert np.mean(e_fused[30:]) < 1.5
