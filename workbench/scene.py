@@ -638,7 +638,7 @@ def _object(t: _Table, base: Path) -> tuple[dict[str, Any], Surface]:
     spec = dict(t.data)
     if "mesh" in spec:
         mp = t.path("mesh", base)
-        spec["mesh"] = str(mp)
+        spec["mesh"] = str(mp.resolve())  # absolute: surface_from_spec joins base_dir again
     try:
         surface = surface_from_spec(spec, base_dir=base, where=f"{t.file}: [object]")
     except FileNotFoundError as e:

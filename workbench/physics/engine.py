@@ -468,13 +468,11 @@ def _run_engine(
         from tqdm import tqdm
 
         bar = tqdm(total=n_settle + n_run, desc=f"physics {scene.name}", unit="step", leave=False)
-    ctrl = np.zeros(model.nu)
+    ctrl_all = np.concatenate([targets, ang], axis=2).reshape(len(steps_t), model.nu)
     mujoco.mj_forward(model, data)
     for step in range(n_settle + n_run + 1):
         if step > 0:
-            ctrl.reshape(F, 6)[:, :3] = targets[step]
-            ctrl.reshape(F, 6)[:, 3:] = ang[step]
-            data.ctrl[:] = ctrl
+            data.ctrl[:] = ctrl_all[step]
             if step <= n_settle:
                 g_ramp = np.clip((step / max(n_settle, 1) - 0.2) / 0.4, 0.0, 1.0)
                 model.opt.gravity[:] = g_ramp * g_full
@@ -502,9 +500,9 @@ def _run_engine(
                 for bi in range(nb):
                     mujoco.mj_objectVelocity(model, data, OBJ_BODY, bodies[bi], vel[bi], 0)
                 com = data.xipos[bodies]
-                v_o = vel[0, 3:] + np.cross(vel[0, :3], p - com[0])
+                v_o = vel[0, 3:] + _cross(vel[0, :3], p - com[0])
                 tb = fi + 1
-                v_t = vel[tb, 3:] + np.cross(vel[tb, :3], p - com[tb])
+                v_t = vel[tb, 3:] + _cross(vel[tb, :3], p - com[tb])
                 v_rel = v_o - v_t
                 v_rel -= np.sum(v_rel * n, axis=1, keepdims=True) * n
                 sp = np.linalg.norm(v_rel, axis=1)
@@ -613,6 +611,13 @@ def _run_engine(
         Ts_gt=Ts_gt,
         metrics=metrics,
     )
+
+
+def _cross(a: Array, b: Array) -> Array:
+    """Row-wise cross product (broadcasting), without np.cross's per-call overhead."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def _nearest(ts: Any, q: Array) -> NDArray[np.intp]:
