@@ -4,9 +4,10 @@ Each command module defines ``register(subparsers)`` which adds its parser and s
 ``func=run`` where ``run(args) -> int``. Command modules import their heavy dependencies
 inside ``run`` so that ``workbench --help`` stays fast.
 
-Errors the workbench raises on purpose (:class:`workbench.errors.WorkbenchError`), missing
-files and bad values end in one line on stderr and exit code 2, never a traceback
-(``--traceback`` shows it for debugging).
+Errors the workbench raises on purpose (:class:`workbench.errors.WorkbenchError`), any
+:class:`OSError` (a missing file, a folder where a file was expected, no permission, a full
+disk: the line names the path) and bad values end in one line on stderr and exit code 2, never
+a traceback (``--traceback`` shows it for debugging).
 """
 
 from __future__ import annotations
@@ -67,12 +68,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (WorkbenchError, FileNotFoundError, NotADirectoryError, ValueError) as e:
+    except (WorkbenchError, OSError, ValueError) as e:
         if args.traceback:
             raise
-        kind = type(e).__name__
-        print(f"workbench {args.command}: {kind}: {e}", file=sys.stderr)
+        print(f"workbench {args.command}: {error_line(e)}", file=sys.stderr)
         return 2
+
+
+def error_line(e: BaseException) -> str:
+    """``Kind: message`` on one line; an OSError as ``Kind: PATH: reason`` (its path named even
+    when the message the OS gave does not)."""
+    kind = type(e).__name__
+    if isinstance(e, OSError) and e.filename is not None:
+        path = str(e.filename)
+        if e.filename2 is not None:
+            path += f" -> {e.filename2}"
+        text = f"{path}: {e.strerror or e}"
+    else:
+        text = str(e) or "(no message)"
+    return f"{kind}: {' '.join(text.split())}"
 
 
 if __name__ == "__main__":

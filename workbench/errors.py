@@ -33,3 +33,7 @@ class RenderError(WorkbenchError):
 
 class VisionError(WorkbenchError):
     """A camera or marker description that cannot be used (unknown dictionary, bad intrinsics)."""
+
+
+class OutputError(WorkbenchError):
+    """An output path that cannot be written: a file where a folder is expected, and the like."""

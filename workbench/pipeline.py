@@ -7,7 +7,8 @@ the :class:`workbench.vision.ArucoEstimator` (source ``vision``), and both to th
 :class:`workbench.fusion.FusedEstimator` (source ``fused``, at the tactile samples). The
 estimators thus see the same moments. Frames come from ``episode.frames`` (a recorded folder,
 a video) or, for a simulated episode with a camera and a marker but no frames, are rendered
-offscreen (:class:`workbench.render.RenderedFrameSource`). Episodes without a camera (a
+offscreen (:class:`workbench.render.RenderedFrameSource`, in worker processes ahead of the
+pipeline: :func:`workbench.render.pool.frame_source`). Episodes without a camera (a
 touch-only session) run the tactile sources alone.
 
 :func:`write_outputs` writes, for ``workbench run`` and ``workbench replay`` alike:
@@ -145,9 +146,9 @@ def _vision_source(episode: Episode, vision: bool) -> tuple[Any, str]:
         return (episode.frames, "") if len(episode.frames) else (None, "no frames")
     if episode.gt_t is None:
         return None, "no frames and no ground truth to render them from"
-    from .render import RenderedFrameSource
+    from .render.pool import frame_source
 
-    return RenderedFrameSource(episode), ""
+    return frame_source(episode), ""  # rendered in worker processes when worth it
 
 
 def run_episode(

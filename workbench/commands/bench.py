@@ -10,14 +10,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "bench",
         help="print every speed figure of the project beside its same-run baseline",
         description=(
-            "Measure the estimators, tracker, sweep, replay, vision and viewer on this machine "
-            "and print each figure beside a baseline measured in the same run."
+            "Measure the estimators, tracker, sweep, replay, vision, viewer and the whole "
+            "`workbench run` on this machine and print each figure beside a baseline measured "
+            "in the same run."
         ),
     )
     p.add_argument(
         "--only",
         default="",
-        help="comma-separated sections: tactile,sweep,replay,vision,viewer (default: all)",
+        help="comma-separated sections: tactile,sweep,replay,vision,viewer,run (default: all)",
     )
     p.add_argument("--quick", action="store_true", help="fewer repetitions (rougher figures)")
     p.add_argument("--json", dest="json_out", default=None, help="also write the rows to FILE")

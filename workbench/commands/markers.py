@@ -171,7 +171,10 @@ def write_markers(
 
 
 def run(args: argparse.Namespace) -> int:
+    from . import check_out_dir
+
     names = [n.strip() for n in args.names.split(",")] if args.names else None
+    check_out_dir(args.out)
     paths = write_markers(args.out, registry=args.registry, dpi=args.dpi, names=names)
     for p in paths:
         print(p)

@@ -92,6 +92,10 @@ def replay_session(
 
 
 def run(args: argparse.Namespace) -> int:
+    from . import check_out_dir
+
+    if args.out is not None:
+        check_out_dir(args.out)
     result = replay_session(
         args.session,
         args.out,

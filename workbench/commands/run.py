@@ -143,8 +143,9 @@ def _run_stream(args: argparse.Namespace) -> int:
         source = VideoFileSource(args.frames, fps=args.fps)
     est = ArucoEstimator(camera, marker)
     from ..geometry import T_to_pos_quat
+    from . import check_out_dir
 
-    out = Path(args.out)
+    out = check_out_dir(Path(args.out))
     out.mkdir(parents=True, exist_ok=True)
     n = lost = 0
     reasons: dict[str, int] = {}
@@ -191,11 +192,18 @@ def run(args: argparse.Namespace) -> int:
         return _run_stream(args)
     if args.scene is None:
         raise ValueError("expected a scene TOML (or --frames/--live with --camera)")
+    from . import check_out_dir
+
+    check_out_dir(args.out)
     from ..pipeline import run_episode, write_outputs
     from ..scene import load_scene
     from ..sim import simulate
 
     scene = load_scene(args.scene)
+    if not args.no_vision and scene.camera is not None and scene.marker is not None:
+        from ..render.pool import warm_up
+
+        warm_up()  # the render workers start up while the scene is simulated
     episode = simulate(scene, noise_percent=args.noise, seed=args.seed)
     progress = not args.quiet and sys.stderr.isatty()
     result = run_episode(

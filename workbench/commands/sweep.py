@@ -50,7 +50,9 @@ def run(args: argparse.Namespace) -> int:
     readings = [main]
     if args.reading == "both":
         readings += [r for r in READINGS if r != main]
-    out: Path = args.out
+    from . import check_out_dir
+
+    out: Path = check_out_dir(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for i, reading in enumerate(readings):
         res = run_sweep(
