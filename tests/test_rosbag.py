@@ -363,11 +363,73 @@ def test_foreign_bag_sensor_chain_with_hand_gives_contacts(tmp_path):
     np.testing.assert_allclose(ep.tactile[0].ps_palm[0], expected, atol=1e-9)
 
 
-def test_bag_without_session_topic_needs_meta(tmp_path):
+_LAB_TOPICS = '[topics]\nwrench = "/hand/{finger}/ft"\njoint_states = "/hand/joints"\n'
+
+
+def test_bag_without_session_topic_needs_meta(tmp_path, capsys):
     bag = tmp_path / "robot_bag"
     _foreign_bag(bag, storage="sqlite3")
-    with pytest.raises(SessionError, match=r"no /workbench/session topic; give meta="):
-        import_bag(bag, tmp_path / "out")
+    mapping = tmp_path / "lab.toml"
+    mapping.write_text(_LAB_TOPICS)
+    with pytest.raises(SessionError, match=r"no /workbench/session topic.*--meta SESSION.toml"):
+        import_bag(bag, tmp_path / "out", topics=TopicMap.from_toml(mapping))
+    assert not (tmp_path / "out").exists()
+    # the CLI says the same in one line, naming its flag
+    argv = ["bag", "import", str(bag), "--out", str(tmp_path / "o"), "--topics", str(mapping)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--meta" in err[0] and "meta=" not in err[0].split("--meta")[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_bag_with_none_of_the_mapped_topics_lists_its_topics(tmp_path, capsys):
+    """The default mapping on a robot's bag: the error names the bag's topics and types, the
+    --topics flag, and a mapping guessed from the message types; no session folder is left."""
+    bag = tmp_path / "robot_bag"
+    _foreign_bag(bag)
+    meta = tmp_path / "session.toml"
+    meta.write_text(
+        '[object]\nprimitive = "sphere"\nradius = 0.03\n'
+        "[initial]\nT_palm_object = [[1,0,0,0],[0,1,0,0],[0,0,1,0.1],[0,0,0,1]]\n"
+    )
+    out = tmp_path / "out"
+    assert main(["bag", "import", str(bag), "--out", str(out), "--meta", str(meta)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    line = err[0]
+    assert "no tactile data" in line and "--topics" in line
+    for topic, kind in [
+        ("/hand/ff/ft", "geometry_msgs/msg/WrenchStamped"),
+        ("/hand/joints", "sensor_msgs/msg/JointState"),
+        ("/cam/info", "sensor_msgs/msg/CameraInfo"),
+    ]:
+        assert f"{topic} ({kind})" in line
+    assert 'wrench = "/hand/{finger}/ft"' in line and 'joint_states = "/hand/joints"' in line
+    assert not out.exists()
+    # the guessed mapping is the one that works
+    mapping = tmp_path / "lab.toml"
+    mapping.write_text(_LAB_TOPICS)
+    with pytest.raises(SessionError, match=r"does not read back \(removed\).*\[hand\]"):
+        import_bag(bag, out, topics=TopicMap.from_toml(mapping), meta=meta)
+    assert not out.exists()  # wrenches without a hand: refused, and nothing half-written
+
+
+def test_failed_import_leaves_an_existing_folder_alone(tmp_path):
+    bag = tmp_path / "robot_bag"
+    _foreign_bag(bag)
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("not a session")
+    mapping = tmp_path / "lab.toml"
+    mapping.write_text(_LAB_TOPICS)
+    meta = tmp_path / "meta.toml"
+    meta.write_text(
+        '[object]\nprimitive = "sphere"\nradius = 0.03\n'
+        "[initial]\nT_palm_object = [[1,0,0,0],[0,1,0,0],[0,0,1,0.1],[0,0,0,1]]\n"
+    )
+    with pytest.raises(ValueError, match="not empty"):
+        import_bag(bag, out, topics=TopicMap.from_toml(mapping), meta=meta)
+    assert (out / "notes.txt").read_text() == "not a session"
 
 
 def test_topic_map_validation(tmp_path):

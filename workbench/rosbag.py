@@ -568,9 +568,11 @@ def import_bag(
     singles.pop("", None)
     matchers = {k: m.matcher(k) for k in TopicMap._TEMPLATES}
     got: dict[str, list[tuple[int, str | None, Any]]] = defaultdict(list)
+    bag_topics: dict[str, str] = {}
     try:
         reader_cm = AnyReader([bag])
         with reader_cm as reader:
+            bag_topics = {c.topic: c.msgtype for c in reader.connections}
             for conn, bag_ns, raw in reader.messages():
                 kind, finger = singles.get(conn.topic), None
                 if kind is None:
@@ -592,6 +594,8 @@ def import_bag(
 
     out = Path(session_dir)
     base_dir: Path | None = None
+    if not got["contacts"] and not (got["wrench"] and got["joint_states"]):
+        raise SessionError(_no_tactile_message(bag, bag_topics, m, got))
     if got["session"]:
         try:
             doc = json.loads(got["session"][0][2].data)
@@ -610,8 +614,9 @@ def import_bag(
         has_session_topic = False
     else:
         raise SessionError(
-            f"{bag}: no {m.session or 'session'} topic; give meta= (a session.toml with "
-            "[object] and [initial]) for a bag the workbench did not write"
+            f"{bag}: no {m.session or 'session'} topic, so no object and initial pose; for a "
+            "bag the workbench did not write give them with --meta SESSION.toml (a session.toml "
+            "with [object] and [initial]; import_bag(meta=...) from Python)"
         )
     if not isinstance(doc, dict):
         raise SessionError(f"{bag}: session metadata must be a table, got {type(doc).__name__}")
@@ -668,9 +673,40 @@ def import_bag(
         doc["camera"] = _camera_from_bag(bag, got, m)
 
     counts: dict[str, int] = {}
-    writer = SessionWriter(
-        out, document=doc, attachments=attachments, overwrite=overwrite, fsync_interval_s=5.0
-    )
+    existed = out.exists()
+    writer = None
+    try:
+        writer = SessionWriter(
+            out, document=doc, attachments=attachments, overwrite=overwrite, fsync_interval_s=5.0
+        )
+        _write_bag_events(writer, bag, got, m, vis, sec, counts)
+        try:  # the imported session must read back: say so here, not at replay
+            read_session(out)
+        except SessionError as e:
+            raise SessionError(
+                f"{bag}: imported into {out}, but it does not read back (removed): {e}"
+            ) from None
+    except BaseException:
+        # No half-written session is left behind: the folder goes when this import made it (or
+        # replaced an old session in it); a folder the writer refused to touch stays as it was.
+        if out.is_dir() and (writer is not None or not existed):
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+    return counts
+
+
+def _write_bag_events(
+    writer: SessionWriter,
+    bag: Path,
+    got: Mapping[str, list[tuple[int, str | None, Any]]],
+    m: TopicMap,
+    vis: list[Any],
+    sec: Any,
+    counts: dict[str, int],
+) -> None:
+    """Every stream of the bag into ``writer``, in time order; ``counts`` per stream."""
     with writer:
         # events in time order across streams, contacts grouped by stamp
         events: list[tuple[int, int, str, Any]] = []
@@ -720,11 +756,73 @@ def import_bag(
                 writer.write_ground_truth(t, pos_quat_to_T([p.x, p.y, p.z], [o.w, o.x, o.y, o.z]))
             else:
                 _import_image(writer, t, payload[0], bag, visible_fraction=payload[1])
-    try:  # the imported session must read back: say so here, not at replay
-        read_session(out)
-    except SessionError as e:
-        raise SessionError(f"{bag}: imported into {out}, but it does not read back: {e}") from None
-    return counts
+
+
+#: Message types of the topic-map keys a foreign bag most often needs mapped.
+_KEY_OF_TYPE = {
+    "geometry_msgs/msg/PointStamped": "contacts",
+    "geometry_msgs/msg/WrenchStamped": "wrench",
+    "sensor_msgs/msg/JointState": "joint_states",
+    "geometry_msgs/msg/PoseStamped": "ground_truth",
+    "sensor_msgs/msg/Image": "image",
+    "sensor_msgs/msg/CompressedImage": "image_compressed",
+    "sensor_msgs/msg/CameraInfo": "camera_info",
+}
+
+
+def _template(topics: list[str]) -> str | None:
+    """``/hand/{finger}/ft`` from ``/hand/ff/ft``, ``/hand/th/ft``: the one path segment in
+    which topics of one message type differ, when there is exactly one."""
+    parts = [t.split("/") for t in topics]
+    if len(parts) < 2 or len({len(p) for p in parts}) != 1:
+        return None
+    differ = [i for i in range(len(parts[0])) if len({p[i] for p in parts}) > 1]
+    if len(differ) != 1 or not all(re.fullmatch(r"[A-Za-z0-9_]+", p[differ[0]]) for p in parts):
+        return None
+    out = list(parts[0])
+    out[differ[0]] = "{finger}"
+    return "/".join(out)
+
+
+def _no_tactile_message(
+    bag: Path, bag_topics: Mapping[str, str], m: TopicMap, got: Mapping[str, Any]
+) -> str:
+    """Which topics the bag has, and how to map them (``--topics``), when none carries touch."""
+    found = sorted(k for k, v in got.items() if v)
+    wanted = (
+        f"contacts on {m.contacts or '(off)'}, or wrenches on {m.wrench or '(off)'} with joint "
+        f"states on {m.joint_states or '(off)'}"
+    )
+    if not bag_topics:
+        listing = "the bag has no topics"
+    else:
+        shown = [f"{t} ({ty})" for t, ty in sorted(bag_topics.items())][:40]
+        more = len(bag_topics) - len(shown)
+        listing = "the bag has " + ", ".join(shown) + (f" and {more} more" if more > 0 else "")
+    by_key: dict[str, list[str]] = defaultdict(list)
+    for t, ty in sorted(bag_topics.items()):
+        if ty in _KEY_OF_TYPE:
+            by_key[_KEY_OF_TYPE[ty]].append(t)
+    lines = []
+    for key, ts in by_key.items():
+        if key in TopicMap._TEMPLATES:
+            tpl = _template(ts) if len(ts) > 1 else None
+            if tpl is None and len(ts) == 1:
+                continue  # one topic of a per-finger stream: no template to guess
+            lines.append(f'{key} = "{tpl or ts[0]}"')
+        else:
+            lines.append(f'{key} = "{ts[0]}"')
+    example = (
+        "; for this bag perhaps [topics] " + ", ".join(lines)
+        if lines
+        else " (keys with {finger} are per-finger templates)"
+    )
+    return (
+        f"{bag}: no tactile data under the topic mapping: expected {wanted}"
+        + (f" (matched only: {', '.join(found)})" if found else " (none of the mapped topics)")
+        + f"; {listing}. Map the bag's topics with --topics MAPPING.toml (`workbench bag "
+        f"topics > MAPPING.toml` prints the defaults to edit){example}"
+    )
 
 
 def _group_by_stamp(items: list[tuple[int, str | None, Any]]) -> dict[int, dict[str, Any]]:

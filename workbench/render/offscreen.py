@@ -115,6 +115,66 @@ def _release_context(renderer: Any) -> None:
         platform.make_uncurrent()
 
 
+def _single_sample(renderer: Any) -> None:
+    """Let the pyrender renderer draw without multisampling when its ``_wb_single`` flag is set.
+
+    pyrender draws every pass into a 4x multisampled framebuffer and resolves it into a single
+    sampled one with two blits before reading back. On a CPU rasterizer the four samples per
+    pixel and the resolve cost about half of the frame; drawn straight into the single-sampled
+    framebuffer the edges are not anti-aliased and everything else is the same (depth is then
+    the pixel centre's, which the depth occlusion measure assumes anyway).
+    """
+    inner = renderer._renderer
+    if getattr(inner, "_wb_patched", False):
+        return
+    from OpenGL import GL
+
+    configure = inner._configure_forward_pass_viewport
+    read = inner._read_main_framebuffer
+    pr = import_pyrender()
+
+    def configure_single(flags: int) -> None:
+        if not (inner._wb_single and flags & pr.RenderFlags.OFFSCREEN):
+            return configure(flags)
+        inner._configure_main_framebuffer()
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, inner._main_fb)
+        GL.glViewport(0, 0, inner.viewport_width, inner.viewport_height)
+        GL.glEnable(GL.GL_DEPTH_TEST)
+        GL.glDepthMask(GL.GL_TRUE)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glDepthRange(0.0, 1.0)
+        return None
+
+    def read_single(scene: Any, flags: int) -> Any:
+        if not inner._wb_single:
+            return read(scene, flags)
+        w, h = inner._main_fb_dims
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, inner._main_fb)
+        buf = GL.glReadPixels(0, 0, w, h, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT)
+        z = np.frombuffer(buf, dtype=np.float32).reshape(h, w)[::-1]
+        far = z == 1.0
+        cam = scene.main_camera_node.camera
+        zn, zf = cam.znear, cam.zfar
+        ndc = 2.0 * z - 1.0
+        if zf is None:
+            depth = 2.0 * zn / (1.0 - ndc)
+        else:
+            depth = (2.0 * zn * zf) / (zf + zn - ndc * (zf - zn))
+        depth[far] = 0.0
+        depth = depth.astype(np.float32, copy=False)
+        if flags & pr.RenderFlags.DEPTH_ONLY:
+            return depth
+        fmt, k = (GL.GL_RGBA, 4) if flags & pr.RenderFlags.RGBA else (GL.GL_RGB, 3)
+        buf = GL.glReadPixels(0, 0, w, h, fmt, GL.GL_UNSIGNED_BYTE)
+        color = np.frombuffer(buf, dtype=np.uint8).reshape(h, w, k)[::-1]
+        return color, depth
+
+    inner._configure_forward_pass_viewport = configure_single
+    inner._read_main_framebuffer = read_single
+    inner._wb_single = False
+    inner._wb_patched = True
+
+
 def _release_renderer(renderer: Any) -> None:
     key = (int(renderer.viewport_width), int(renderer.viewport_height))
     _POOL.setdefault(key, []).append(renderer)
@@ -167,7 +227,9 @@ class SceneRenderer:
     mesh (needs ``shading="fast"``; one draw call instead of one per link). ``shading``:
     ``"fast"`` (default) a Lambert shader (:mod:`workbench.render._shaders`, ~3x faster on the
     CPU) or ``"pbr"``
-    pyrender's own physically based one.
+    pyrender's own physically based one. ``antialias``: draw with pyrender's 4x multisampling
+    (smooth edges, about twice the frame time on the CPU); off (default) each pixel is sampled
+    at its centre, as the pinhole model and the depth occlusion measure take it.
     """
 
     def __init__(
@@ -188,6 +250,7 @@ class SceneRenderer:
         keep_depth: bool = False,
         shading: Literal["fast", "pbr"] = "fast",
         skin: bool = True,
+        antialias: bool = False,
         znear: float = 0.02,
         zfar: float = 5.0,
     ) -> None:
@@ -222,6 +285,8 @@ class SceneRenderer:
         from ._shaders import install
 
         self._shaders = install(self._renderer, pyrender)
+        self.antialias = bool(antialias)
+        _single_sample(self._renderer)
         self.shading = shading
         self._scene = pyrender.Scene(
             ambient_light=[0.45, 0.45, 0.45], bg_color=[*background_rgb, 1.0]
@@ -359,6 +424,7 @@ class SceneRenderer:
         if self._skin_index:
             self._shaders.skin_poses = self._skin_poses
             self._shaders.skin_version += 1
+        self._renderer._renderer._wb_single = not self.antialias
         try:
             color, depth = self._renderer.render(scene, flags=pr.RenderFlags.NONE)
             corners_px = np.full((4, 2), np.nan)
