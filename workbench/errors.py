@@ -37,3 +37,8 @@ class VisionError(WorkbenchError):
 
 class OutputError(WorkbenchError):
     """An output path that cannot be written: a file where a folder is expected, and the like."""
+
+
+class InputNotFound(WorkbenchError, FileNotFoundError):
+    """An input file or folder that is not there (also a FileNotFoundError, for callers that
+    catch that)."""

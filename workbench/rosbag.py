@@ -587,10 +587,9 @@ def import_bag(
                 got[kind].append((_stamp_ns(msg, bag_ns), finger, msg))
     except SessionError:
         raise
-    except Exception as e:  # rosbags raises its own error types for unreadable bags
-        if isinstance(e, FileNotFoundError | ValueError):
-            raise
-        raise SessionError(f"{bag}: cannot read the bag: {type(e).__name__}: {e}") from None
+    except Exception as e:  # rosbags raises its own error types (and others) for broken bags
+        reason = " ".join(str(e).split())  # YAML errors come over several lines
+        raise SessionError(f"{bag}: cannot read the bag: {type(e).__name__}: {reason}") from None
 
     out = Path(session_dir)
     base_dir: Path | None = None

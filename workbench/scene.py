@@ -544,10 +544,13 @@ _TOP_KEYS = {
 
 
 def load_scene(path: str | Path) -> Scene:
-    """Read and validate a scene file (TOML). Raises SceneError / FileNotFoundError."""
+    """Read and validate a scene file (TOML). Raises SceneError, or InputNotFound (a
+    FileNotFoundError too) when there is no file at ``path``."""
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"scene file not found: {p}")
+        from .errors import InputNotFound
+
+        raise InputNotFound(f"scene file not found: {p}")
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:

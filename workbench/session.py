@@ -1077,6 +1077,8 @@ def _read_joints(path: Path) -> tuple[JointTrajectory, int]:
 
     def parse(p: _Parser) -> JointTrajectory:
         v = p.floats(table.header)
+        if len(v) == 0:
+            raise SessionError(f"{path}: expected at least one row of joint angles, got none")
         _check_time(p, v[:, 0], strict=True)
         return JointTrajectory(names=tuple(names), t=v[:, 0], q=v[:, 1:])
 
@@ -1395,6 +1397,8 @@ def read_session(session_dir: str | Path) -> Episode:
                 f"with a urdf in {SESSION_TOML} (to compute contacts, Eq 17-18)"
             )
         readings, n = _read_wrench(d / WRENCH_CSV)
+        if not readings:
+            raise SessionError(f"{d / WRENCH_CSV}: expected at least one reading, got none")
         note_trunc(WRENCH_CSV, n)
         notes["files"].append(WRENCH_CSV)
         tactile = _contacts_from_wrench(
@@ -1406,6 +1410,14 @@ def read_session(session_dir: str | Path) -> Episode:
             f"{d}: missing {CONTACTS_CSV}: a session needs {CONTACTS_CSV} "
             f"(or {WRENCH_CSV} + {JOINTS_CSV} with a [hand] urdf)"
         )
+    if not tactile:
+        src = notes["contacts_source"]
+        why = (
+            "no rows after the header"
+            if src == CONTACTS_CSV
+            else "no fingertip force above the [tactile] force_threshold"
+        )
+        raise SessionError(f"{d / src.split('+')[0]}: expected at least one contact, got {why}")
     notes["samples"] = len(tactile)
     notes["contact_rows"] = int(sum(len(s.fingers) for s in tactile))
     meta = dict(info["meta"])
