@@ -1,0 +1,113 @@
+"""Frames rendered in worker processes (workbench.render.pool) against the in-process renderer.
+
+Reference: :class:`workbench.render.RenderedFrameSource` rendering the same episode in the test's
+process; the pooled frames must be the same images (noise included: drawn from the seed and
+the frame index) with the same occlusion, in any read order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from test_pipeline import make_episode
+
+from workbench.errors import RenderError
+
+pytestmark = pytest.mark.render
+
+
+@pytest.fixture(scope="module")
+def pool():
+    from workbench.render.pool import RenderPool
+
+    p = RenderPool(1)
+    yield p
+    p.close()
+
+
+def _noisy(ep):
+    return dataclasses.replace(ep, meta={**ep.meta, "camera_noise_std": 3.0, "seed": 5})
+
+
+def test_pooled_frames_equal_in_process_frames(pool):
+    from workbench.render import RenderedFrameSource
+    from workbench.render.pool import PooledFrameSource
+
+    ep = _noisy(make_episode(duration=0.5))
+    ref = RenderedFrameSource(ep)
+    src = PooledFrameSource(ep, pool=pool, chunk=3, ahead=6)
+    assert len(src) == len(ref) and np.array_equal(src.times, ref.times)
+    order = [*range(len(src)), 4, 0, 9]  # in order, then again out of order
+    for i in order:
+        np.testing.assert_array_equal(src.get(i), ref.render(i).rgb)
+    ref.close()
+    np.testing.assert_array_equal(src.visible_fraction, ref.visible_fraction)
+    np.testing.assert_array_equal(src.corners_px, ref.corners_px)
+    assert np.isfinite(src.visible_fraction).all() and src.render_cpu_s > 0
+    src.close()
+
+
+def test_pipeline_gets_the_same_result_from_the_pool(pool, monkeypatch):
+    """run_episode through frame_source (pooled) and with rendering in-process agree."""
+    from workbench.pipeline import run_episode
+    from workbench.render import pool as pool_mod
+
+    ep = make_episode(duration=1.0)
+    monkeypatch.setattr(pool_mod, "MIN_POOLED_FRAMES", 1)
+    monkeypatch.setattr(pool_mod, "shared_pool", lambda workers=None: pool)
+    pooled = run_episode(ep)
+    assert type(pooled.episode.frames).__name__ == "PooledFrameSource"
+    monkeypatch.setenv("WORKBENCH_RENDER_WORKERS", "0")
+    local = run_episode(ep)
+    assert type(local.episode.frames).__name__ == "RenderedFrameSource"
+    a, b = pooled.tracks["vision"], local.tracks["vision"]
+    assert a.status == b.status
+    np.testing.assert_array_equal(a.Ts_palm_object, b.Ts_palm_object)
+    np.testing.assert_array_equal(pooled.marker_visible_fraction, local.marker_visible_fraction)
+
+
+def test_worker_errors_come_back_as_render_errors(pool):
+    from workbench.episode import CameraSpec
+    from workbench.render.pool import PooledFrameSource
+
+    ep = make_episode(duration=0.2)
+    cam = ep.camera
+    bad = CameraSpec(
+        width=cam.width,
+        height=cam.height,
+        K=cam.K,
+        dist=np.array([0.1, 0, 0, 0, 0]),  # the renderer refuses distortion
+        T_palm_camera=cam.T_palm_camera,
+        fps=cam.fps,
+    )
+    src = PooledFrameSource(dataclasses.replace(ep, camera=bad), pool=pool)
+    with pytest.raises(RenderError, match="dist all zero"):
+        src.get(0)
+
+
+def test_worker_count_from_the_environment(monkeypatch):
+    from workbench.render.pool import default_workers
+
+    monkeypatch.setenv("WORKBENCH_RENDER_WORKERS", "3")
+    assert default_workers() == 3
+    monkeypatch.setenv("WORKBENCH_RENDER_WORKERS", "two")
+    with pytest.raises(RenderError, match="WORKBENCH_RENDER_WORKERS.*'two'"):
+        default_workers()
+
+
+def test_antialiased_pass_still_available():
+    """pyrender's 4x multisampled pass (antialias=True) against the default single-sample
+    pass: the same scene, differing only along edges."""
+    from workbench.render import SceneRenderer
+
+    ep = make_episode(duration=0.2)
+    T = ep.Ts_palm_object_gt[0]
+    with SceneRenderer(ep.camera, ep.surface, ep.marker) as r:
+        single = r.render(T)
+    with SceneRenderer(ep.camera, ep.surface, ep.marker, antialias=True) as r:
+        multi = r.render(T)
+    diff = np.any(single.rgb != multi.rgb, axis=2)
+    assert 0 < diff.mean() < 0.05  # edges only
+    assert abs(single.visible_fraction - multi.visible_fraction) < 0.02
