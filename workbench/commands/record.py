@@ -65,9 +65,9 @@ def run(args: argparse.Namespace) -> int:
         and episode.camera is not None
         and episode.marker is not None
     ):
-        from ..render import RenderedFrameSource
+        from ..render.pool import frame_source
 
-        source = RenderedFrameSource(episode)
+        source = frame_source(episode)  # rendered in worker processes when worth it
         episode = dataclasses.replace(episode, frames=source)
     try:
         out = write_session(
