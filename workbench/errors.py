@@ -33,3 +33,12 @@ class RenderError(WorkbenchError):
 
 class VisionError(WorkbenchError):
     """A camera or marker description that cannot be used (unknown dictionary, bad intrinsics)."""
+
+
+class OutputError(WorkbenchError):
+    """An output path that cannot be written: a file where a folder is expected, and the like."""
+
+
+class InputNotFound(WorkbenchError, FileNotFoundError):
+    """An input file or folder that is not there (also a FileNotFoundError, for callers that
+    catch that)."""
