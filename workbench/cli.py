@@ -22,6 +22,7 @@ COMMANDS = (
     "view",
     "run",
     "sweep",
+    "study",
     "record",
     "replay",
     "bag",

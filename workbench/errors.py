@@ -33,3 +33,7 @@ class RenderError(WorkbenchError):
 
 class VisionError(WorkbenchError):
     """A camera or marker description that cannot be used (unknown dictionary, bad intrinsics)."""
+
+
+class StudyError(WorkbenchError):
+    """A study spec or run that cannot go on: unknown axis key, missing scene, no scheduler."""
