@@ -276,10 +276,15 @@ def run_study(
             if pending:
                 from dask.distributed import as_completed
 
+                # longest first (a shorter makespan on N workers; no result depends on it)
+                pending.sort(key=lambda c: (-c.cost, c.index))
                 tasks = [c.task(spec.code_version) for c in pending]
-                futures = client.map(
-                    run_cell, tasks, key=[f"cell-{c.cell_id}" for c in pending], pure=False
-                )
+                futures = [
+                    client.submit(
+                        run_cell, t, key=f"cell-{c.cell_id}", priority=len(pending) - i, pure=False
+                    )
+                    for i, (c, t) in enumerate(zip(pending, tasks, strict=True))
+                ]
                 bar = tqdm(
                     total=len(spec.cells),
                     initial=len(cached),

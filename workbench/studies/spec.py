@@ -85,7 +85,7 @@ _TOP_KEYS = {
     "axes",
     "grid",
 }
-_GRID_KEYS = {"scenes", "set", "axes", "name"}
+_GRID_KEYS = {"scenes", "set", "axes", "name", "seeds"}
 _RUN_KEYS = ("estimators", "mode", "vision", "fused")
 _MODES = ("anchored", "reproject")
 DEFAULT_METRICS = (
@@ -105,7 +105,9 @@ class Cell:
     ``scene_file`` as written in the spec, ``scene_path`` absolute; ``axis_values`` the value of
     each axis of its grid (dotted key -> value, ``run.*`` included); ``scene_data`` the resolved
     scene dict; ``run`` the run_episode options (``estimators`` tuple, ``mode``, ``vision``,
-    ``fused``); ``seed`` the scene's ``motion.seed`` in this cell.
+    ``fused``); ``seed`` the scene's ``motion.seed`` in this cell; ``cost`` a rough relative
+    estimate of its run time (longest cells are submitted first, which shortens the makespan
+    and changes no result).
     """
 
     index: int
@@ -119,6 +121,7 @@ class Cell:
     axis_values: dict[str, Any]
     scene_data: dict[str, Any]
     run: dict[str, Any]
+    cost: float = 1.0
 
     def task(self, code: str) -> dict[str, Any]:
         """What a worker needs to run the cell (plain data, cheap to ship)."""
@@ -314,6 +317,22 @@ def _scenes(sp: _Spec, raw: Any, where: str, base: Path) -> list[tuple[str, Path
     return out
 
 
+def _replicates(sp: _Spec, raw: Any, where: str) -> list[int]:
+    if isinstance(raw, int) and not isinstance(raw, bool):
+        if raw < 1:
+            sp.fail(where, f"a number of replicates >= 1 or a list of ids, got {raw}")
+        return list(range(raw))
+    ok = (
+        isinstance(raw, list)
+        and raw
+        and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in raw)
+        and len(set(raw)) == len(raw)
+    )
+    if not ok:
+        sp.fail(where, f"a number of replicates >= 1 or a list of distinct ids >= 0, got {raw!r}")
+    return list(raw)
+
+
 def load_study(path: str | Path) -> StudySpec:
     """Read and validate a study spec (TOML), resolving and validating every cell's scene.
 
@@ -362,23 +381,7 @@ def study_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
             sp.fail("[run] estimators", "estimators given once (top level or [run], not both)")
         run[k] = _run_value(sp, f"[run] {k}", k, v, known)
 
-    seeds_raw = data.get("seeds", 1)
-    if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool):
-        if seeds_raw < 1:
-            sp.fail("seeds", f"a number of replicates >= 1 or a list of ids, got {seeds_raw}")
-        replicates = list(range(seeds_raw))
-    elif (
-        isinstance(seeds_raw, list)
-        and seeds_raw
-        and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds_raw)
-        and len(set(seeds_raw)) == len(seeds_raw)
-    ):
-        replicates = list(seeds_raw)
-    else:
-        sp.fail(
-            "seeds",
-            f"a number of replicates >= 1 or a list of distinct ids >= 0, got {seeds_raw!r}",
-        )
+    replicates = _replicates(sp, data.get("seeds", 1), "seeds")
     seed_base = data.get("seed", 0)
     if isinstance(seed_base, bool) or not isinstance(seed_base, int) or seed_base < 0:
         sp.fail("seed", f"an integer >= 0, got {seed_base!r}")
@@ -415,6 +418,7 @@ def study_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
     axis_keys: dict[str, None] = {}
     scene_files: dict[str, None] = {}
     seen: dict[str, int] = {}
+    loaded: dict[str, Any] = {}
     for gi, g in enumerate(grids_raw):
         gw = f"[[grid]] {gi + 1}" if "grid" in data else "top level"
         if not isinstance(g, Mapping):
@@ -425,6 +429,7 @@ def study_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
         scenes = _scenes(sp, g.get("scenes"), f"{gw} scenes" if "grid" in data else "scenes", base)
         sets = {**shared_set, **_sets(sp, g.get("set", {}), f"{gw} set")}
         axes = {**shared_axes, **_axes(sp, g.get("axes", {}), f"{gw} axes")}
+        reps = _replicates(sp, g["seeds"], f"{gw} seeds") if "seeds" in g else replicates
         for k in axes:
             axis_keys[k] = None
         run_axes = {k: v for k, v in axes.items() if k.startswith("run.")}
@@ -455,7 +460,7 @@ def study_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
             keys = list(axes)
             for combo in itertools.product(*(axes[k] for k in keys)):
                 values = dict(zip(keys, combo, strict=True))
-                for r in replicates:
+                for r in reps:
                     d = copy.deepcopy(base_scene)
                     cell_run = dict(run)
                     for k, v in values.items():
@@ -476,7 +481,12 @@ def study_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
                         seed = int(_digest(material)[:8], 16) % (2**31)
                         apply_override(d, "motion.seed", seed)
                     what = ", ".join(f"{k} = {v!r}" for k, v in values.items()) or "no axes"
-                    _load(sp, d, scene_path, f"cell ({what}, replicate {r})", file)
+                    # replicates differ in motion.seed alone (an integer): validate once
+                    vkey = _digest([str(scene_path), _without_seed(d)])
+                    scene = loaded.get(vkey)
+                    if scene is None:
+                        scene = _load(sp, d, scene_path, f"cell ({what}, replicate {r})", file)
+                        loaded[vkey] = scene
                     key = _digest(
                         {
                             "scene": d,
@@ -508,6 +518,7 @@ def study_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
                             axis_values=values,
                             scene_data=d,
                             run=cell_run,
+                            cost=_cost(scene, cell_run),
                         )
                     )
     return StudySpec(
@@ -530,11 +541,34 @@ def _override(sp: _Spec, d: dict[str, Any], key: str, value: Any, where: str, fi
         raise StudyError(f"{sp.file}: {where}: scene {file}: {e}") from None
 
 
-def _load(sp: _Spec, d: dict[str, Any], scene_path: Path, where: str, file: str) -> None:
+def _without_seed(d: dict[str, Any]) -> dict[str, Any]:
+    motion = d.get("motion")
+    if not isinstance(motion, dict):
+        return d
+    return {**d, "motion": {k: v for k, v in motion.items() if k != "seed"}}
+
+
+def _cost(scene: Any, run: dict[str, Any]) -> float:
+    """Relative run time of a cell: per tactile sample and estimator, IK per sample when the
+    scene has a hand, a rendered frame per camera frame (weights from a profile of the shipped
+    scenes: a frame ~ 60 tracker updates, IK ~ 15)."""
+    m = scene.motion
+    n_tac = m.duration * m.tactile_rate
+    cost = n_tac * len(run["estimators"])
+    if scene.hand is not None:
+        cost += 15.0 * n_tac
+    if scene.camera is not None and scene.marker is not None and run.get("vision", True):
+        cost += 60.0 * m.duration * m.camera_rate
+    if getattr(scene, "engine", "kinematic") != "kinematic":
+        cost += 15.0 * n_tac
+    return float(cost)
+
+
+def _load(sp: _Spec, d: dict[str, Any], scene_path: Path, where: str, file: str) -> Any:
     from ..scene import scene_from_dict
 
     try:
-        scene_from_dict(d, path=scene_path)
+        return scene_from_dict(d, path=scene_path)
     except SceneError as e:
         msg = str(e)
         prefix = f"{scene_path}: "
