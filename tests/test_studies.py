@@ -356,3 +356,26 @@ def test_smoke_study_same_results_on_1_and_2_workers_and_a_dask_cli_cluster(tmp_
     assert _reproducible(_rows(tmp_path / "cli" / "results.csv")) == w1
     scenes = {r["scene"] for r in w1}
     assert len(scenes) >= 3
+
+
+def test_scheduler_without_workers_is_an_error_before_any_cell(tmp_path, capsys):
+    from dask.distributed import LocalCluster
+
+    spec = _write(tmp_path, _tiny())
+    out = tmp_path / "out"
+    with LocalCluster(
+        n_workers=0,
+        processes=False,
+        protocol="tcp",
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=40,
+    ) as cl:
+        code = main(
+            ["study", str(spec), "--out", str(out), "--scheduler", cl.scheduler_address]
+            + ["--timeout", "1", "--quiet"]
+        )
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no workers" in err[0] and cl.scheduler_address in err[0]
+    assert not (out / "cells").exists()

@@ -18,6 +18,7 @@ from typing import Any
 SECTIONS: tuple[tuple[str, str, str], ...] = (
     ("tactile", "workbench.tactile.bench", "bench_tactile"),
     ("sweep", "workbench.study", "bench_sweep"),
+    ("study", "workbench.studies.bench", "bench_study"),
     ("replay", "workbench.session", "bench_replay"),
     ("vision", "workbench.vision.bench", "bench_vision"),
     ("viewer", "workbench.viewer.bench", "bench_viewer"),

@@ -196,6 +196,14 @@ def connect(
                 f"could not reach the Dask scheduler at {addr} within {timeout_s:g} s "
                 f"(expected a running `dask scheduler`): {type(e).__name__}: {e}"
             ) from None
+        try:
+            client.wait_for_workers(1, timeout=timeout_s)
+        except TimeoutError:
+            client.close()
+            raise StudyError(
+                f"the Dask scheduler at {addr} has no workers after {timeout_s:g} s "
+                f"(expected `dask worker {addr} --nthreads 1` somewhere)"
+            ) from None
         n = len(client.scheduler_info().get("workers", {}))
         return client, None, f"scheduler {addr} ({n} workers at start)"
     n = default_workers() if workers is None else workers
