@@ -72,7 +72,7 @@ def client():
         processes=False,
         protocol="tcp",
         host="127.0.0.1",
-        dashboard_address=None,
+        dashboard_address="127.0.0.1:0",
         silence_logs=40,
     )
     c = Client(cluster)
@@ -257,7 +257,7 @@ def test_results_do_not_depend_on_worker_count(tmp_path, client):
             processes=False,
             protocol="tcp",
             host="127.0.0.1",
-            dashboard_address=None,
+            dashboard_address="127.0.0.1:0",
             silence_logs=40,
         ) as cl,
         Client(cl) as c3,
@@ -368,7 +368,7 @@ def test_scheduler_without_workers_is_an_error_before_any_cell(tmp_path, capsys)
         processes=False,
         protocol="tcp",
         host="127.0.0.1",
-        dashboard_address=None,
+        dashboard_address="127.0.0.1:0",
         silence_logs=40,
     ) as cl:
         code = main(

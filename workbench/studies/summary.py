@@ -2,7 +2,8 @@
 
 A panel per (metric, axis): the x axis is the axis' values (numeric axes to scale, others as
 categories; the scene file is an axis when the study has several), the y axis the metric's
-mean over every other cell with that value (all other axes, scenes and replicates), the bar
+mean over every other cell with that value (all other axes, scenes and replicates; only the
+cells of grids that have the axis), the bar
 one standard deviation of those cells, one line per source (``tactile_<estimator>``,
 ``vision``, ``fused``) for metrics written with ``{source}``.
 """
@@ -52,7 +53,7 @@ def plot_summary(spec: StudySpec, results_csv: str | Path, path: str | Path) -> 
         rows = [r for r in csv.DictReader(f) if r.get("status") == "ok"]
     if not rows:
         return None
-    axes = [k for k in spec.axis_keys if len({r[k] for r in rows}) > 1]
+    axes = [k for k in spec.axis_keys if len({r[k] for r in rows} - {""}) > 1]
     if len({r["scene"] for r in rows}) > 1:
         axes.append("scene")
     if not axes:
@@ -87,7 +88,8 @@ def plot_summary(spec: StudySpec, results_csv: str | Path, path: str | Path) -> 
     for i, (title, lines) in enumerate(panels):
         for j, ax_key in enumerate(axes):
             ax = grid[i][j]
-            values = list(dict.fromkeys(r[ax_key] for r in rows))
+            sub = [r for r in rows if r[ax_key] != ""]  # cells of grids with this axis
+            values = list(dict.fromkeys(r[ax_key] for r in sub))
             numeric = all(_num(v) is not None for v in values)
             if numeric:
                 values.sort(key=lambda v: _num(v))  # type: ignore[arg-type, return-value]
@@ -97,7 +99,7 @@ def plot_summary(spec: StudySpec, results_csv: str | Path, path: str | Path) -> 
             for label, col in lines:
                 means, stds = [], []
                 for v in values:
-                    ys = [_num(r[col]) for r in rows if r[ax_key] == v]
+                    ys = [_num(r[col]) for r in sub if r[ax_key] == v]
                     ys = [y for y in ys if y is not None]
                     if ys:
                         mu = sum(ys) / len(ys)
