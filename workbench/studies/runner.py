@@ -42,8 +42,13 @@ TIMING_COLUMNS = (
     "cell_wall_s",
     "cell_cpu_wall_s",
 )
-#: Leaves of metrics.json that are measured times: their columns get a ``_wall_s`` suffix.
-TIMING_LEAVES = {"latency_ms_mean", "wall_time_s"}
+
+
+def is_timing(name: str) -> bool:
+    """A metrics.json key that holds a measured time or rate (``latency_ms_mean``,
+    ``wall_time_s``, the physics table's ``wall_engine_s``, ``sim_seconds_per_wall_second``):
+    its column gets a ``_wall_s`` suffix, and it is left out of a table written whole."""
+    return "wall" in name or "latency" in name
 
 
 @dataclass(frozen=True)
@@ -71,7 +76,13 @@ def cell_sources(cell: Cell) -> list[str]:
 
 def _metric_column(path: str) -> str:
     leaf = path.rsplit(".", 1)[-1]
-    return f"{path}_wall_s" if leaf in TIMING_LEAVES and not leaf.endswith("_wall_s") else path
+    return f"{path}_wall_s" if is_timing(leaf) and not leaf.endswith("_wall_s") else path
+
+
+def _untimed(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _untimed(v) for k, v in d.items() if not is_timing(str(k))}
+    return d
 
 
 def metric_paths(spec: StudySpec) -> list[str]:
@@ -110,7 +121,7 @@ def _lookup(metrics: dict[str, Any], path: str) -> Any:
         if not isinstance(d, dict) or part not in d:
             return None
         d = d[part]
-    return d if not isinstance(d, dict) else json.dumps(d, sort_keys=True)
+    return d if not isinstance(d, dict) else json.dumps(_untimed(d), sort_keys=True)
 
 
 def _row(
