@@ -23,6 +23,7 @@ COMMANDS = (
     "view",
     "run",
     "sweep",
+    "study",
     "record",
     "replay",
     "bag",

@@ -42,3 +42,7 @@ class OutputError(WorkbenchError):
 class InputNotFound(WorkbenchError, FileNotFoundError):
     """An input file or folder that is not there (also a FileNotFoundError, for callers that
     catch that)."""
+
+
+class StudyError(WorkbenchError):
+    """A study spec or run that cannot go on: unknown axis key, missing scene, no scheduler."""
