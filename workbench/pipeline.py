@@ -27,7 +27,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -162,6 +162,7 @@ def run_episode(
     vision_options: dict[str, Any] | None = None,
     fusion_params: Any = None,
     prefetch_frames: bool = True,
+    on_update: Callable[[str, int, float, Any], None] | None = None,
 ) -> RunResult:
     """Run the tactile estimators, vision and fusion over ``episode``; score them.
 
@@ -173,6 +174,11 @@ def run_episode(
     ``fusion_params`` is a :class:`workbench.fusion.FusionParams`. ``progress``: a tqdm bar.
     ``prefetch_frames``: get (render, read) the frames in a background thread, in order, while
     the tactile estimators run (the frame source is used from that one thread only).
+    ``on_update(source, index, t, update)``: called after each source's update (source e.g.
+    ``"tactile_rigid"``, ``"vision"``, ``"fused"``; ``index`` the sample index in that
+    source's track, ``t`` [s]; ``update`` the tracker update, the VisionEstimate (None for a
+    missing frame), or for ``"fused"`` a dict with ``T_palm_object`` and ``status``), so a
+    viewer can show results as they are computed.
 
     Returns a RunResult whose ``episode.frames`` is the frame source used (the rendered one for
     a simulated episode), with ``occlusion_t`` / ``marker_visible_fraction`` per frame.
@@ -272,6 +278,8 @@ def run_episode(
                     if u.estimate is not None:
                         d["fit"][idx] = u.estimate.fitting_error
                         d["eps"][idx] = u.estimate.correction
+                    if on_update is not None:
+                        on_update(f"tactile_{e}", idx, t, u)
                 if src_fused is not None:
                     d = tac[src_fused]
                     ok = d["status"][idx] == "ok"
@@ -279,6 +287,9 @@ def run_episode(
                     fus_status[idx] = (
                         "ok" if (ok or t - last_vision_ok_t < 0.5) else "underdetermined"
                     )
+                    if on_update is not None:
+                        fu_now = {"T_palm_object": fus_T[idx], "status": fus_status[idx]}
+                        on_update("fused", idx, t, fu_now)
             else:
                 img = fetch(idx)  # type: ignore[misc]  # (frames exist when there are frame events)
                 if img is None:
@@ -306,6 +317,8 @@ def run_episode(
                             fus_gain[idx] = fu.gain_rotation if fu.accepted else 0.0
                             if fu.accepted:
                                 last_vision_ok_t = t
+                if on_update is not None:
+                    on_update("vision", idx, t, None if img is None else v)
             bar.update(1)
     finally:
         bar.close()
