@@ -1,18 +1,23 @@
-"""The 3D scene of the viewer: hand, palm axes, the object three times, contacts, camera.
+"""The 3D scene of the viewer: hand, palm axes, the object once per source, contacts, camera.
 
-The viser world frame is the palm frame (all poses are ``T_palm_*``). Scene tree:
+The viser world frame is the palm frame (all poses are ``T_palm_*``). Scene tree (one per tab:
+``target`` is the server, or one browser tab's ClientHandle):
 
-- ``/palm``: the palm frame axes.
-- ``/hand``: the hand URDF (viser's ``ViserUrdf`` through yourdfpy), joints updated each step.
-- ``/objects/ground_truth``, ``/objects/tactile``, ``/objects/vision``: the object model placed
-  at each source's pose, each in its own colour and style: truth a green wireframe, touch
-  solid orange, vision translucent blue (each with short object-frame axes);
-  ``/objects/vision_lost`` is the vision object greyed at its last pose while vision is lost,
-  with the ``/badges/vision_lost`` label.
-- ``/contacts/palm`` (measured contacts on the fingertips), ``/contacts/projected`` (the
-  estimator's object-frame contacts placed with its estimate), ``/contacts/links`` (from one to
-  the other: the residual), ``/contacts/normals`` and ``/contacts/forces`` (arrows).
-- ``/camera``: the camera frustum with the current frame.
+- ``/palm``: the palm frame axes; ``/hand``: the hand URDF (viser's ``ViserUrdf``).
+- ``/objects/<source>`` for every source of the run, listed generically (``ground_truth``,
+  every ``tactile_*``, ``fused``, ``vision``, any other): ground truth a thin outline (the
+  model's edges, no triangulation), every estimate a solid in its own colour, each with its
+  object-frame axes (they turn with the object about a symmetry axis, where the outline alone
+  would not) and the marker(s) drawn on it as textured quads from the marker definition.
+  The solids are nested shells (the tactile sources slightly inside the truth outline,
+  fused and vision translucent slightly outside), so no two surfaces coincide: no z-fighting.
+  ``ghost`` places the sources side by side (each with a copy of the truth outline).
+- ``/gaps/<source>``: where a source has no valid pose (lost, underdetermined, ambiguous...)
+  its outline is drawn greyed at its last valid pose with a label naming the state, instead of
+  the object vanishing; ``/candidates/<source>/<i>``: the candidate poses of an ambiguous
+  source (e.g. vision's two IPPE solutions), outlined in its colour.
+- ``/contacts/...``: measured contacts, the estimator's projections, residual links, normals,
+  forces; ``/camera``: the camera frustum with the current frame.
 
 :class:`SceneLayers` holds no math: it places what a :class:`~workbench.viewer.playback.Moment`
 says.
@@ -37,12 +42,16 @@ if TYPE_CHECKING:
 
 Array = NDArray[np.float64]
 
-#: RGB colours of the sources (the plots use the same ones).
+#: RGB colours of the sources and layers (the plots and the legend use the same ones).
 COLOURS: dict[str, tuple[int, int, int]] = {
     "ground_truth": (40, 170, 70),
     "tactile": (255, 140, 0),
+    "tactile_rigid": (255, 140, 0),
+    "tactile_paper": (225, 190, 30),
+    "tactile_robust": (190, 40, 90),
     "vision": (30, 110, 255),
     "vision_lost": (150, 150, 150),
+    "gap": (150, 150, 150),
     "fused": (160, 60, 200),
     "contacts": (220, 30, 30),
     "projected": (255, 200, 0),
@@ -53,28 +62,47 @@ COLOURS: dict[str, tuple[int, int, int]] = {
     "camera": (60, 60, 60),
 }
 
-#: Layer name -> scene nodes it shows/hides. The GUI makes one checkbox per layer.
-LAYERS = (
-    "hand",
-    "palm axes",
-    "ground truth",
-    "tactile",
-    "vision",
-    "contacts",
-    "projections",
-    "normals",
-    "forces",
-    "camera",
+#: Colours given, in order, to sources COLOURS does not name (new estimators).
+PALETTE = (
+    (0, 150, 150),
+    (140, 90, 40),
+    (230, 100, 160),
+    (90, 110, 20),
+    (20, 60, 140),
+    (120, 120, 0),
 )
+
+#: Layers other than the sources (one GUI checkbox each); every source is a layer of its own.
+FIXED_LAYERS = ("hand", "palm axes", "contacts", "projections", "normals", "forces", "camera")
+#: Kept for callers that list the layers of a scene without sources.
+LAYERS = ("hand", "palm axes", "ground truth", "tactile", "vision") + FIXED_LAYERS[2:]
 
 #: Arrow length per newton of contact force [m/N].
 FORCE_SCALE = 0.01
 #: Length of the drawn contact normals [m].
 NORMAL_LENGTH = 0.015
+#: Gap between the object's surface and a marker quad drawn on it [m].
+MARKER_LIFT = 0.0004
 
 
 def _hex(rgb: Sequence[int]) -> str:
     return "#{:02x}{:02x}{:02x}".format(*rgb)
+
+
+def source_colour(name: str) -> tuple[int, int, int]:
+    """RGB of a source: COLOURS, else a palette colour fixed by the name."""
+    if name in COLOURS:
+        return COLOURS[name]
+    return PALETTE[sum(name.encode()) % len(PALETTE)]
+
+
+def source_style(name: str) -> str:
+    """How a source is drawn: "outline" (ground truth), "solid" (touch) or "translucent"."""
+    if name == "ground_truth":
+        return "outline"
+    if name.startswith("tactile_"):
+        return "solid"
+    return "translucent"
 
 
 def camera_fov_aspect(camera: CameraSpec) -> tuple[float, float]:
@@ -102,36 +130,67 @@ def outline_segments(mesh: Any, *, crease_deg: float = 1.0, max_segments: int = 
     return np.asarray(mesh.vertices, dtype=np.float32)[edges]
 
 
+def marker_texture(marker: Any) -> NDArray[np.uint8]:
+    """RGB image of a marker (its black square only, as ``marker.size`` measures it)."""
+    from ..markers import marker_image
+
+    img = marker_image(marker.dictionary, int(marker.id), module_px=16, margin_modules=0.0)
+    return np.ascontiguousarray(np.repeat(img[:, :, None], 3, axis=2))
+
+
+def _shell(V: NDArray[np.float32], centre: NDArray[np.float32], s: float) -> NDArray[np.float32]:
+    return (centre + s * (V - centre)).astype(np.float32)
+
+
+def _scale_T(T: Array, centre: Array, s: float, lift: float) -> Array:
+    """A pose on the model (e.g. ``T_object_marker``) moved onto the shell scaled by ``s``
+    about ``centre`` and lifted ``lift`` [m] along its own z."""
+    out = np.array(T, dtype=float)
+    out[:3, 3] = centre + s * (out[:3, 3] - centre) + lift * out[:3, 2]
+    return out
+
+
 class SceneLayers:
     """Builds the scene nodes once and places them for each :class:`Moment`.
 
     Args:
-        server: the viser server (the scene is shared by every connected tab).
+        target: the viser server (a scene every tab shares) or one tab's ClientHandle.
         mesh: the object model in the object frame.
-        urdf: the hand URDF, or None for no hand.
+        urdf: the hand URDF (a path, or a loaded ``yourdfpy.URDF``), or None for no hand.
         joint_names: names of the joints a Moment's ``joints`` array holds, in order.
         camera: the camera, or None.
         scale: a length [m] used to size axes, points and arrows (e.g. the object's size).
+        sources: the sources drawn (default: ground truth, tactile, vision); any names.
+        markers: MarkerSpecs drawn on the object (textured quads).
     """
 
     def __init__(
         self,
-        server: viser.ViserServer,
+        target: viser.ViserServer | viser.ClientHandle,
         mesh: trimesh.Trimesh,
         *,
-        urdf: Path | None,
+        urdf: Any = None,
         joint_names: Sequence[str] = (),
         camera: CameraSpec | None = None,
         scale: float = 0.06,
+        sources: Sequence[str] = ("ground_truth", "tactile_rigid", "vision"),
+        markers: Sequence[Any] = (),
     ) -> None:
-        self.server = server
-        scene = server.scene
+        self.server = target
+        scene = target.scene
         self.scale = scale
-        self.nodes: dict[str, list[Any]] = {name: [] for name in LAYERS}
-        self.layer_on: dict[str, bool] = dict.fromkeys(LAYERS, True)
+        self.sources = tuple(dict.fromkeys(["ground_truth", *sources]))
+        self.layer_names = ("hand", "palm axes", *self.sources, *FIXED_LAYERS[2:])
+        self.nodes: dict[str, list[Any]] = {name: [] for name in self.layer_names}
+        self.layer_on: dict[str, bool] = dict.fromkeys(self.layer_names, True)
         self._last_joints: Array | None = None
         self._last_frame = -2
-        self._last_vision_pose: Array | None = None
+        self.ghost = 0.0
+        V = np.asarray(mesh.vertices, dtype=np.float32)
+        F = np.asarray(mesh.faces, dtype=np.uint32)
+        self._centre = (0.5 * (V.min(axis=0) + V.max(axis=0))).astype(np.float32)
+        extent = float(np.max(V.max(axis=0) - V.min(axis=0))) if len(V) else scale
+        self._ghost_step = 1.3 * extent
 
         palm = scene.add_frame("/palm", axes_length=0.05, axes_radius=0.0015)
         self.nodes["palm axes"].append(palm)
@@ -143,8 +202,8 @@ class SceneLayers:
 
             hand_root = scene.add_frame("/hand", show_axes=False)
             self.urdf = ViserUrdf(
-                server,
-                Path(urdf),
+                target,
+                urdf if not isinstance(urdf, str | Path) else Path(urdf),
                 root_node_name="/hand",
                 mesh_color_override=(*COLOURS["hand"], 0.55),
             )
@@ -154,7 +213,6 @@ class SceneLayers:
             # -1: a URDF joint the trajectory does not drive (held at 0 rad, or its lower limit).
             self._joint_map = np.array([index.get(n, -1) for n in actuated], dtype=np.int64)
             limits = self.urdf.get_actuated_joint_limits()
-            # Undriven joints rest at 0 rad, or at the nearest limit when 0 is outside.
             self._joint_rest = np.array(
                 [
                     float(np.clip(0.0, -np.inf if lo is None else lo, np.inf if hi is None else hi))
@@ -163,37 +221,85 @@ class SceneLayers:
             )
             self.urdf.update_cfg(self._joint_rest)
 
-        V = np.asarray(mesh.vertices, dtype=np.float32)
-        F = np.asarray(mesh.faces, dtype=np.uint32)
-        axes = dict(axes_length=0.6 * scale, axes_radius=0.01 * scale)
+        outline = outline_segments(mesh)
+        self.markers = tuple(markers)
+        textures = [marker_texture(mk) for mk in self.markers]
+        axes = dict(axes_length=0.75 * extent, axes_radius=0.012 * scale)
         self.objects: dict[str, Any] = {}
-        for key, layer, style in (
-            ("ground_truth", "ground truth", dict(opacity=0.7, wireframe=True)),
-            ("tactile", "tactile", dict(opacity=None, wireframe=False)),
-            ("vision", "vision", dict(opacity=0.6, wireframe=False)),
-            ("vision_lost", "vision", dict(opacity=0.25, wireframe=True)),
-        ):
-            frame = scene.add_frame(f"/objects/{key}", visible=False, **axes)  # type: ignore[arg-type]
-            if style["wireframe"]:
-                # the model's edges only (no triangulation diagonals or cap spokes): a
-                # 64-section cylinder's triangle wireframe hides the solid object inside it
+        self.truth_copies: dict[str, Any] = {}
+        tactile_i = 0
+        outside_i = 0
+        for name in self.sources:
+            style = source_style(name)
+            colour = source_colour(name)
+            frame = scene.add_frame(f"/objects/{name}", visible=False, **axes)  # type: ignore[arg-type]
+            if style == "outline":
+                s = 1.0
                 scene.add_line_segments(
-                    f"/objects/{key}/mesh",
-                    outline_segments(mesh),
-                    colors=COLOURS[key],
-                    thickness=1.5,
+                    f"/objects/{name}/outline", outline, colors=colour, thickness=1.5,
                     thickness_units="screen",
-                )
+                )  # fmt: skip
+                for j, mk in enumerate(self.markers):
+                    from ..markers import marker_corners_marker
+
+                    T = _scale_T(mk.T_object_marker, self._centre, s, MARKER_LIFT)
+                    c = marker_corners_marker(mk.size) @ T[:3, :3].T + T[:3, 3]
+                    seg = np.stack([c, np.roll(c, -1, axis=0)], axis=1).astype(np.float32)
+                    scene.add_line_segments(
+                        f"/objects/{name}/marker{j}", seg, colors=colour, thickness=2.0,
+                        thickness_units="screen",
+                    )  # fmt: skip
             else:
+                if style == "solid":
+                    s, opacity = 0.99 - 0.006 * tactile_i, None
+                    tactile_i += 1
+                else:
+                    s, opacity = 1.012 + 0.012 * outside_i, 0.45
+                    outside_i += 1
                 scene.add_mesh_simple(
-                    f"/objects/{key}/mesh", V, F, color=COLOURS[key], side="double", **style
-                )  # type: ignore[arg-type]
-            self.objects[key] = frame
-            self.nodes[layer].append(frame)
-        self.badge = scene.add_label(
-            "/badges/vision_lost", "vision lost", visible=False, anchor="bottom-center"
-        )
-        self.nodes["vision"].append(self.badge)
+                    f"/objects/{name}/mesh", _shell(V, self._centre, s), F, color=colour,
+                    side="double", opacity=opacity,
+                )  # fmt: skip
+                for j, (mk, tex) in enumerate(zip(self.markers, textures, strict=True)):
+                    T = _scale_T(mk.T_object_marker, self._centre, s, MARKER_LIFT)
+                    scene.add_image(
+                        f"/objects/{name}/marker{j}", tex, float(mk.size), float(mk.size),
+                        wxyz=R_to_quat_wxyz(T[:3, :3]), position=T[:3, 3],
+                        cast_shadow=False, receive_shadow=False,
+                    )  # fmt: skip
+                # the truth's outline beside this source, shown with the ghost offset only
+                self.truth_copies[name] = scene.add_line_segments(
+                    f"/objects/{name}_truth", outline, colors=COLOURS["ground_truth"],
+                    thickness=1.0, thickness_units="screen", visible=False,
+                )  # fmt: skip
+            self.objects[name] = frame
+            self.nodes[name].append(frame)
+
+        # Gaps: a greyed outline at the last valid pose and a label naming the state.
+        self.gaps: dict[str, Any] = {}
+        self.gap_labels: dict[str, Any] = {}
+        self.candidates: dict[str, list[Any]] = {}
+        for name in self.sources:
+            if name == "ground_truth":
+                continue
+            self.gaps[name] = scene.add_line_segments(
+                f"/gaps/{name}", outline, colors=COLOURS["gap"], thickness=1.0,
+                thickness_units="screen", visible=False,
+            )  # fmt: skip
+            self.gap_labels[name] = scene.add_label(
+                f"/gap_labels/{name}", f"{name}: lost", visible=False, anchor="bottom-center",
+                font_screen_scale=0.8,
+            )  # fmt: skip
+            self.nodes[name] += [self.gaps[name], self.gap_labels[name]]
+            self.candidates[name] = []
+            for i in range(2):
+                light = tuple(int(0.5 * c + 0.5 * 255) for c in source_colour(name))
+                node = scene.add_line_segments(
+                    f"/candidates/{name}/{i}", outline, colors=light, thickness=1.5,
+                    thickness_units="screen", visible=False,
+                )  # fmt: skip
+                self.candidates[name].append(node)
+                self.nodes[name].append(node)
 
         z = np.zeros((1, 3))
         r = 0.06 * scale
@@ -236,14 +342,34 @@ class SceneLayers:
             )  # fmt: skip
             self.nodes["camera"].append(self.frustum)
 
+    # ------------------------------------------------------------------ legend
+    def legend(self) -> list[tuple[str, str, str]]:
+        """(source, CSS colour, how it is drawn) for every source this scene draws."""
+        words = {
+            "outline": "thin outline",
+            "solid": "solid",
+            "translucent": "translucent",
+        }
+        return [(n, _hex(source_colour(n)), words[source_style(n)]) for n in self.sources]
+
     # ------------------------------------------------------------------ visibility
     def set_layer(self, layer: str, on: bool) -> None:
-        """Show or hide one layer (see :data:`LAYERS`)."""
+        """Show or hide one layer (a source, or one of :data:`FIXED_LAYERS`)."""
+        aliases = {"ground truth": "ground_truth"}
+        layer = aliases.get(layer, layer)
         if layer not in self.layer_on:
-            raise ValueError(f"unknown layer {layer!r}; layers are {', '.join(LAYERS)}")
+            raise ValueError(f"unknown layer {layer!r}; layers are {', '.join(self.layer_names)}")
         self.layer_on[layer] = on
         for node in self.nodes[layer]:
             node.visible = on and self._has_data.get(id(node), True)
+        if layer in self.truth_copies:
+            self.truth_copies[layer].visible = on and self.ghost > 0
+
+    def set_ghost(self, on: bool) -> None:
+        """Side by side ("ghost" offset): each source beside the truth, with its own outline."""
+        self.ghost = 1.0 if on else 0.0
+        for name, node in self.truth_copies.items():
+            node.visible = bool(on) and self.layer_on[name]
 
     def _show(self, node: Any, layer: str, has_data: bool) -> None:
         self._has_data[id(node)] = has_data
@@ -251,9 +377,17 @@ class SceneLayers:
         if node.visible != visible:
             node.visible = visible
 
-    @staticmethod
-    def _place(node: Any, T: Array) -> None:
-        node.position = T[:3, 3]
+    def _offset(self, name: str) -> Array:
+        if self.ghost <= 0 or name == "ground_truth":
+            return np.zeros(3)
+        slot = [n for n in self.sources if n != "ground_truth" and self.layer_on[n]]
+        i = slot.index(name) + 1 if name in slot else 0
+        # to the right of the default view (which looks along about (-0.16, 0.20, -0.10))
+        right = np.array([0.78, 0.62, 0.0])
+        return self.ghost * i * self._ghost_step * right
+
+    def _place(self, node: Any, T: Array, offset: Array | None = None) -> None:
+        node.position = T[:3, 3] + (0.0 if offset is None else offset)
         node.wxyz = R_to_quat_wxyz(T[:3, :3])
 
     # ------------------------------------------------------------------ one step
@@ -265,35 +399,47 @@ class SceneLayers:
         frame: NDArray[np.uint8] | None = None,
         frame_index: int = -1,
     ) -> None:
-        """Place every node for moment ``m`` (``estimator`` is the one shown as "tactile")."""
+        """Place every node for moment ``m`` (``estimator``: whose contact projections)."""
         poses: Mapping[str, Array | None] = m.poses
-        for key, source in (("ground_truth", "ground_truth"), ("tactile", estimator)):
-            T = poses.get(source)
+        T_truth = poses.get("ground_truth")
+        for name in self.sources:
+            T = poses.get(name)
+            off = self._offset(name)
             if T is not None:
-                self._place(self.objects[key], T)
-            self._show(self.objects[key], key.replace("_", " "), T is not None)
-
-        T_vision = poses.get("vision")
-        has_vision_track = "vision" in poses and m.status.get("vision", "none") != "none"
-        if T_vision is not None:
-            self._place(self.objects["vision"], T_vision)
-            self._last_vision_pose = T_vision
-        # Greyed at its last pose (or, never seen yet, at the truth); the badge goes there, or
-        # on the tactile estimate when there is neither.
-        ghost = (
-            self._last_vision_pose
-            if self._last_vision_pose is not None
-            else poses.get("ground_truth")
-        )
-        anchor = ghost if ghost is not None else poses.get(estimator)
-        lost = T_vision is None and has_vision_track
-        self._show(self.objects["vision"], "vision", T_vision is not None)
-        if lost and ghost is not None:
-            self._place(self.objects["vision_lost"], ghost)
-        if lost and anchor is not None:
-            self.badge.position = anchor[:3, 3] + np.array([0.0, 0.0, 0.8 * self.scale])
-        self._show(self.objects["vision_lost"], "vision", lost and ghost is not None)
-        self._show(self.badge, "vision", lost and anchor is not None)
+                self._place(self.objects[name], T, off)
+            self._show(self.objects[name], name, T is not None)
+            if name in self.truth_copies and self.ghost > 0:
+                tc = self.truth_copies[name]
+                if T_truth is not None:
+                    self._place(tc, T_truth, off)
+                self._show(tc, name, T_truth is not None)
+            if name == "ground_truth":
+                continue
+            st = m.status.get(name, "none")
+            has_track = name in m.status
+            gap = has_track and T is None
+            last = m.last_poses.get(name)
+            # never seen yet: the gap is drawn at the truth, else at the initial estimate
+            where = last if last is not None else T_truth
+            cands = m.candidates.get(name)
+            if gap and where is not None:
+                self._place(self.gaps[name], where, off)
+                self.gap_labels[name].position = (
+                    where[:3, 3]
+                    + off
+                    + np.array([0.0, 0.0, 0.7 * self.scale + 0.012 * self.sources.index(name)])
+                )
+                text = f"{name}: {st}"
+                if self.gap_labels[name].text != text:
+                    self.gap_labels[name].text = text
+            self._show(self.gaps[name], name, gap and where is not None)
+            self._show(self.gap_labels[name], name, gap and where is not None)
+            for i, node in enumerate(self.candidates[name]):
+                has = cands is not None and i < len(cands)
+                if has:
+                    assert cands is not None
+                    self._place(node, cands[i], off)
+                self._show(node, name, has)
 
         n = len(m.ps_palm)
         if n:
@@ -359,5 +505,5 @@ class SceneLayers:
 
 
 def hex_colour(key: str) -> str:
-    """CSS hex colour of a source or layer (see :data:`COLOURS`)."""
-    return _hex(COLOURS[key])
+    """CSS hex colour of a source or layer (see :data:`COLOURS`; other names: the palette)."""
+    return _hex(source_colour(key))

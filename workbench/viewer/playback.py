@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -77,6 +78,15 @@ class TrackView:
     fitting_error_mm: Array | None
     eps: Array | None
     latency_ms: Array | None
+    last_ok: NDArray[np.int64] | None = None
+    candidates: Array | None = None
+
+    def last_pose(self, k: int) -> Array | None:
+        """The latest valid pose at or before step ``k`` (where a gap is drawn), or None."""
+        if self.last_ok is None:
+            return None
+        j = int(self.last_ok[k])
+        return None if j < 0 else self.Ts_palm_object[j]
 
 
 @dataclass(frozen=True)
@@ -113,6 +123,23 @@ class Moment:
     frame_index: int
     visible_fraction: float
     numbers: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    #: per source not ok at this step: its last valid pose (drawn greyed, "a gap"), or None
+    last_poses: Mapping[str, Array | None] = field(default_factory=dict)
+    #: per source with an "ambiguous" status: its candidate poses (C, 4, 4)
+    candidates: Mapping[str, Array] = field(default_factory=dict)
+
+
+def episode_markers(episode: Episode) -> tuple[Any, ...]:
+    """Every marker on the episode's object: ``episode.markers`` when the episode has several
+    (a marker set), else ``(episode.marker,)``, else ()."""
+    many = getattr(episode, "markers", None)
+    if many:
+        return tuple(many)
+    return (episode.marker,) if episode.marker is not None else ()
+
+
+#: Statuses a source can report besides "ok" that the viewer names (any other is shown as is).
+GAP_STATES = ("lost", "underdetermined", "ambiguous", "none")
 
 
 def _wrap_deg(a: Array) -> Array:
@@ -170,6 +197,19 @@ class Playback:
     visible_fraction: Array
     joint_names: tuple[str, ...]
     joints: Array | None
+    #: results exist up to this time [s] (the run is still being computed beyond it)
+    available_until: float = float("inf")
+    #: fraction of the run computed (1.0 when complete)
+    progress: float = 1.0
+
+    @property
+    def complete(self) -> bool:
+        return self.progress >= 1.0
+
+    @property
+    def last_step(self) -> int:
+        """The last step with results (``n_steps - 1`` once complete)."""
+        return self.step_at(min(self.available_until, float(self.t[-1])))
 
     @property
     def episode(self) -> Episode:
@@ -199,9 +239,18 @@ class Playback:
         poses: dict[str, Array | None] = {}
         status: dict[str, str] = {}
         numbers: dict[str, dict[str, float]] = {}
+        last_poses: dict[str, Array | None] = {}
+        candidates: dict[str, Array] = {}
         for name, view in self.tracks.items():
             poses[name] = view.Ts_palm_object[k] if view.ok[k] else None
             status[name] = view.status[k]
+            if not view.ok[k]:
+                last_poses[name] = view.last_pose(k)
+            if view.candidates is not None and status[name] == "ambiguous":
+                c = view.candidates[k]
+                c = c[np.all(np.isfinite(c.reshape(len(c), -1)), axis=1)]
+                if len(c):
+                    candidates[name] = c
             numbers[name] = {
                 "rot_err_deg": float(view.rot_err_deg[k]),
                 "axis_err_deg": float(view.axis_err_deg[k]),
@@ -247,6 +296,8 @@ class Playback:
             frame_index=int(self.frame_index[k]),
             visible_fraction=float(self.visible_fraction[k]),
             numbers=numbers,
+            last_poses=last_poses,
+            candidates=candidates,
         )
 
     def _projected(self, estimator: str, k: int, T_est: Array, ps_palm: Array) -> Array | None:
@@ -319,14 +370,33 @@ def _at(a: Array | None, k: int) -> float:
     return float("nan") if a is None else float(a[k])
 
 
-def build_playback(result: RunResult) -> Playback:
+def _last_ok(ok: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """Per step, the latest step at or before it where ``ok`` (-1: none yet)."""
+    idx = np.where(ok, np.arange(len(ok)), -1)
+    return np.maximum.accumulate(idx) if len(idx) else idx.astype(np.int64)
+
+
+def build_playback(
+    result: RunResult,
+    *,
+    until: float | None = None,
+    progress: float = 1.0,
+    t_base: Array | None = None,
+) -> Playback:
     """Lay a RunResult out on playback steps (the tactile times, else ground truth, else frames).
+
+    ``until`` [s]: the run is computed up to this time only (a run streaming in): steps after it
+    show no source (their sample index is -1) and ``available_until`` says where results end;
+    ``progress`` (0..1) is carried along for the viewer's progress bar. ``t_base`` overrides the
+    time base (the skeleton of a run not simulated yet).
 
     Raises ValueError when the result has no time base at all (no tactile samples, no ground
     truth, no frames, no tracks).
     """
     ep = result.episode
-    if ep.tactile:
+    if t_base is not None:
+        t = np.asarray(t_base, dtype=float)
+    elif ep.tactile:
         t = np.array([s.t for s in ep.tactile])
     elif ep.gt_t is not None and len(ep.gt_t):
         t = np.asarray(ep.gt_t, dtype=float)
@@ -348,6 +418,8 @@ def build_playback(result: RunResult) -> Playback:
     for name in order:
         tr = result.tracks[name]
         index = hold_index(tr.t, t)
+        if until is not None:
+            index[t > until + 1e-9] = -1
         ok_samples = tr.ok
         ok = np.zeros(len(t), dtype=bool)
         has = index >= 0
@@ -371,6 +443,8 @@ def build_playback(result: RunResult) -> Playback:
             fitting_error_mm=None if fit is None else fit * 1e3,
             eps=_resample(tr.correction, index),
             latency_ms=None if lat is None else lat * 1e3,
+            last_ok=_last_ok(ok),
+            candidates=_candidates(tr, index),
         )
 
     sample_index = hold_index(np.array([s.t for s in ep.tactile]), t) if ep.tactile else None
@@ -384,7 +458,12 @@ def build_playback(result: RunResult) -> Playback:
     if result.occlusion_t is not None and result.marker_visible_fraction is not None:
         oi = hold_index(np.asarray(result.occlusion_t, dtype=float), t)
         frac = np.asarray(result.marker_visible_fraction, dtype=float)
+        oi = np.minimum(oi, len(frac) - 1)
         visible[oi >= 0] = frac[oi[oi >= 0]]
+    if until is not None:
+        later = t > until + 1e-9
+        frame_index[later] = -1
+        visible[later] = np.nan
 
     joint_names: tuple[str, ...] = ()
     joints = None
@@ -401,4 +480,24 @@ def build_playback(result: RunResult) -> Playback:
         visible_fraction=visible,
         joint_names=joint_names,
         joints=joints,
+        available_until=float(t[-1]) if until is None else float(until),
+        progress=float(progress),
     )
+
+
+#: Key of ``EstimateTrack.extra`` holding a source's candidate poses (K, C, 4, 4) where its
+#: status is "ambiguous" (vision: the two IPPE solutions of a planar marker).
+CANDIDATES_KEY = "T_candidates"
+
+
+def _candidates(track: EstimateTrack, index: NDArray[np.int64]) -> Array | None:
+    c = track.extra.get(CANDIDATES_KEY)
+    if c is None:
+        return None
+    c = np.asarray(c, dtype=float)
+    if c.ndim != 4 or c.shape[0] != len(track.t) or c.shape[2:] != (4, 4):
+        return None
+    out = np.full((len(index), c.shape[1], 4, 4), np.nan)
+    has = index >= 0
+    out[has] = c[index[has]]
+    return out

@@ -1,14 +1,20 @@
 """The viewer's time plots (viser's uPlot) with a playhead, built from a Playback.
 
-uPlot in viser takes aligned numpy columns and no JavaScript callbacks, so the playhead is a
-series of its own: two extra samples at the playhead time (NaN in every other series) joined
-by a vertical line. Vision errors are drawn as points only: NaN where vision is lost leaves a
-visible hole instead of a line bridging the occlusion. Plots are decimated to at most
-``max_points`` columns; the y ranges are fixed from the data so the playhead does not rescale.
+uPlot in viser takes aligned columns and no JavaScript callbacks, so the playhead is a series
+of its own: two extra samples at the playhead time (NaN in every other series) joined by a
+vertical line. A gap in a source (lost, underdetermined, ambiguous, not computed yet) is sent
+as ``null`` (numpy NaN becomes JSON-like null on the wire): uPlot breaks the line there instead
+of drawing straight through the gap. Occlusion is a shaded band: a series on its own 0..1 scale,
+1 where the marker is occluded and null elsewhere, filled down to 0.
+
+Plots are decimated to at most ``max_points`` columns; the y ranges are fixed from the data
+(so the playhead does not rescale) and a plot is updated in place (:meth:`PlayheadPlot.update`)
+as results stream in or the estimator changes: never removed and rebuilt.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -24,20 +30,36 @@ if TYPE_CHECKING:
 Array = NDArray[np.float64]
 
 PLAYHEAD_COLOUR = "#d02020"
+#: Fill of the occlusion band.
+OCCLUSION_FILL = "rgba(120,120,120,0.18)"
 
 
 @dataclass(frozen=True)
 class SeriesSpec:
-    """One curve: label, values on the plot grid, colour, points-only or line, scale key."""
+    """One curve: label, values on the plot grid, colour, points-only or line, scale key.
+
+    ``band``: drawn as a filled band on its own 0..1 scale (occlusion), not as a curve.
+    """
 
     label: str
     values: Array
     colour: str
     points_only: bool = False
     scale: str = "y"
+    band: bool = False
+    points: bool = False
 
 
 def _series_config(s: SeriesSpec) -> dict[str, Any]:
+    if s.band:
+        return {
+            "label": s.label,
+            "stroke": "rgba(0,0,0,0)",
+            "fill": s.colour,
+            "scale": "band",
+            "width": 0,
+            "points": {"show": False},
+        }
     if s.points_only:
         return {
             "label": s.label,
@@ -45,7 +67,10 @@ def _series_config(s: SeriesSpec) -> dict[str, Any]:
             "scale": s.scale,
             "points": {"show": True, "size": 4, "stroke": s.colour, "fill": s.colour, "width": 1},
         }
-    return {"label": s.label, "stroke": s.colour, "width": 1.5, "scale": s.scale}
+    cfg: dict[str, Any] = {"label": s.label, "stroke": s.colour, "width": 1.5, "scale": s.scale}
+    if s.points:
+        cfg["points"] = {"show": True, "size": 3, "stroke": s.colour, "fill": s.colour}
+    return cfg
 
 
 def _range(values: list[Array], *, floor: float = 0.0) -> tuple[float, float]:
@@ -57,11 +82,23 @@ def _range(values: list[Array], *, floor: float = 0.0) -> tuple[float, float]:
     lo = min(floor, float(min(np.min(v) for v in finite)))
     if hi - lo < 1e-9:
         hi = lo + 1.0
-    return lo, lo + 1.08 * (hi - lo)
+    pad = 0.08 * (hi - lo)
+    return (lo - pad if lo < floor else lo), hi + pad
+
+
+def _column(v: Array) -> list[float | None]:
+    """A column for uPlot: NaN as None (a gap: uPlot breaks the line at null)."""
+    return [None if not math.isfinite(x) else x for x in np.asarray(v, dtype=float).tolist()]
 
 
 class PlayheadPlot:
-    """A uPlot chart of several series over time with a movable vertical playhead."""
+    """A uPlot chart of several series over time with a movable vertical playhead.
+
+    Args:
+        gui: where to add it (``server.gui`` or a tab's ``client.gui``).
+        x: (N,) times [s]; series: curves on ``x``; x_range: the time axis span (the run's,
+            also while only part of it is computed).
+    """
 
     def __init__(
         self,
@@ -73,58 +110,109 @@ class PlayheadPlot:
         y_label: str,
         second_axis: str | None = None,
         height: int = 150,
+        x_range: tuple[float, float] | None = None,
     ) -> None:
+        self.title = title
+        self.y_label = y_label
+        self.second_axis = second_axis
+        self.x_range = x_range
         self.x = np.asarray(x, dtype=float)
         self.series = series
-        self.ranges: dict[str, tuple[float, float]] = {}
-        for key in {s.scale for s in series}:
-            self.ranges[key] = _range([s.values for s in series if s.scale == key])
-        self._playhead_scale = "y" if any(s.scale == "y" for s in series) else series[0].scale
-        scales: dict[str, Any] = {"x": {"time": False, "range": (float(x[0]), float(x[-1]))}}
-        for key, r in self.ranges.items():
-            scales[key] = {"range": r, "auto": False}
-        axes: list[dict[str, Any]] = [{}, {"label": y_label, "scale": "y", "size": 44}]
-        if second_axis is not None:
-            axes.append({"label": second_axis, "scale": "eps", "side": 1, "size": 44})
+        self.labels = tuple(s.label for s in series)
+        self.playhead_t = float(self.x[0]) if len(self.x) else 0.0
+        self._fit_ranges()
         configs = [{"label": "t [s]"}] + [_series_config(s) for s in series]
         configs.append(
-            {
-                "label": "now",
-                "stroke": PLAYHEAD_COLOUR,
-                "width": 1.5,
-                "scale": self._playhead_scale,
-            }
+            {"label": "now", "stroke": PLAYHEAD_COLOUR, "width": 1.5, "scale": self._head_scale}
         )
-        self.playhead_t = float(x[0])
         self.handle = gui.add_uplot(
-            data=self._data(self.playhead_t),
+            data=tuple(np.zeros(2) for _ in configs),
             series=tuple(configs),  # type: ignore[arg-type]
             title=title,
-            scales=scales,  # type: ignore[arg-type]
-            axes=tuple(axes),  # type: ignore[arg-type]
+            scales=self._scales(),  # type: ignore[arg-type]
+            axes=tuple(self._axes()),  # type: ignore[arg-type]
             legend={"show": True, "live": False},  # type: ignore[typeddict-unknown-key]
             height=height,
             aspect=2.0,
         )
+        self._send(self.playhead_t)
+
+    def _fit_ranges(self) -> None:
+        self.ranges: dict[str, tuple[float, float]] = {}
+        for key in {s.scale for s in self.series if not s.band}:
+            self.ranges[key] = _range([s.values for s in self.series if s.scale == key])
+        if not self.ranges:
+            self.ranges["y"] = (0.0, 1.0)
+        self._head_scale = "y" if "y" in self.ranges else next(iter(self.ranges))
+
+    def _scales(self) -> dict[str, Any]:
+        xr = self.x_range or (
+            (float(self.x[0]), float(self.x[-1])) if len(self.x) > 1 else (0.0, 1.0)
+        )
+        scales: dict[str, Any] = {"x": {"time": False, "range": (float(xr[0]), float(xr[1]))}}
+        for key, r in self.ranges.items():
+            scales[key] = {"range": r, "auto": False}
+        scales["band"] = {"range": (0.0, 1.0), "auto": False}
+        return scales
+
+    def _axes(self) -> list[dict[str, Any]]:
+        axes: list[dict[str, Any]] = [{}, {"label": self.y_label, "scale": "y", "size": 44}]
+        if self.second_axis is not None:
+            axes.append({"label": self.second_axis, "scale": "eps", "side": 1, "size": 44})
+        return axes
 
     def _data(self, t: float) -> tuple[Array, ...]:
+        """The columns with the playhead at ``t``: x, every series, the playhead (NaN: none)."""
         pos = int(np.searchsorted(self.x, t))
         x = np.insert(self.x, pos, [t, t])
         cols = [x]
         for s in self.series:
             cols.append(np.insert(np.asarray(s.values, dtype=float), pos, [np.nan, np.nan]))
-        lo, hi = self.ranges[self._playhead_scale]
+        lo, hi = self.ranges[self._head_scale]
         head = np.full(len(x), np.nan)
         head[pos], head[pos + 1] = lo, hi
         cols.append(head)
         return tuple(cols)
+
+    def _send(self, t: float) -> None:
+        """Send the columns with gaps as null. viser's prop setter casts every column to a
+        float64 array (NaN, which uPlot draws straight through), so the state is stored as
+        arrays (what ``handle.data`` reads, and what a page gets on connecting) and the update
+        goes out with lists (null where NaN)."""
+        cols = self._data(t)
+        self.handle._impl.props.data = cols
+        wire = (cols[0], *(_column(c) for c in cols[1:]))
+        self.handle._queue_update("data", wire)
+
+    def column(self, label: str) -> Array:
+        """The values of the series ``label`` on :attr:`x` (NaN in gaps)."""
+        return np.asarray(self.series[self.labels.index(label)].values, dtype=float)
 
     def set_playhead(self, t: float) -> None:
         """Move the playhead to time ``t`` [s] (resends the columns)."""
         if t == self.playhead_t:
             return
         self.playhead_t = t
-        self.handle.data = self._data(t)
+        self._send(t)
+
+    def update(self, x: Array, series: list[SeriesSpec], *, title: str | None = None) -> None:
+        """New data for the same chart, in place (more results, another estimator): the
+        series keep their places (same labels and count); ranges follow the data."""
+        if tuple(s.label for s in series) != self.labels:
+            raise ValueError(
+                f"plot {self.title!r} has series {self.labels}, "
+                f"got {tuple(s.label for s in series)}"
+            )
+        self.x = np.asarray(x, dtype=float)
+        self.series = series
+        old = (self.ranges, self.x_range)
+        self._fit_ranges()
+        if (self.ranges, self.x_range) != old:
+            self.handle.scales = self._scales()  # type: ignore[assignment]
+        if title is not None and title != self.title:
+            self.title = title
+            self.handle.title = title  # type: ignore[assignment]
+        self._send(self.playhead_t)
 
     def remove(self) -> None:
         self.handle.remove()
@@ -138,33 +226,69 @@ def plot_grid(playback: Playback, *, max_points: int = 500) -> NDArray[np.int64]
     return np.unique(np.linspace(0, S - 1, max_points).round().astype(np.int64))
 
 
+def _cap(v: Array, playback: Playback, idx: NDArray[np.int64]) -> Array:
+    """Values past what is computed are a gap (not the last value held)."""
+    out = np.array(v[idx], dtype=float)
+    out[playback.t[idx] > playback.available_until + 1e-9] = np.nan
+    return out
+
+
+def occlusion_band(playback: Playback, idx: NDArray[np.int64]) -> SeriesSpec | None:
+    """The shaded band where the marker is occluded (visible fraction below the pipeline's
+    threshold, as fig5 shades it), or None without occlusion data."""
+    from ..pipeline import OCCLUDED_BELOW
+
+    vis = playback.visible_fraction[idx]
+    if not np.isfinite(vis).any():
+        return None
+    band = np.where(np.isfinite(vis) & (vis < OCCLUDED_BELOW), 1.0, np.nan)
+    return SeriesSpec("occluded", band, OCCLUSION_FILL, band=True)
+
+
+def angle_series(playback: Playback, idx: NDArray[np.int64]) -> list[SeriesSpec]:
+    """Fig. 5a/b: the angle about the manipulation axis since the initial pose [deg] of every
+    source (truth, every tactile estimator, fused, vision), with the occlusion band."""
+    out: list[SeriesSpec] = []
+    band = occlusion_band(playback, idx)
+    if band is not None:
+        out.append(band)
+    for name, view in playback.tracks.items():
+        out.append(
+            SeriesSpec(
+                name,
+                _cap(view.angle_deg, playback, idx),
+                hex_colour(name),
+                points=name == "vision",
+            )  # fmt: skip
+        )
+    return out
+
+
 def rotation_series(
     playback: Playback, estimator: str, idx: NDArray[np.int64]
 ) -> tuple[str, list[SeriesSpec]]:
-    """Title and curves of the rotation plot (Fig. 5a/b): the chosen estimator, fused, vision.
-
-    With ground truth: the signed error of the angle about the manipulation axis
-    (estimate minus truth) [deg]; without: the angle itself since the initial pose [deg].
-    """
+    """Title and curves of the error plot: the signed error of the angle about the axis
+    (estimate minus truth) [deg] of the chosen estimator, fused and vision (Fig. 5 c/d's
+    companion); without ground truth, the angle itself (the angle plot then says it all)."""
     est = playback.tracks.get(estimator)
-    has_gt = est is not None and bool(np.isfinite(est.axis_err_deg).any())
+    has_gt = "ground_truth" in playback.tracks or (
+        est is not None and bool(np.isfinite(est.axis_err_deg).any())
+    )
     key = "axis_err_deg" if has_gt else "angle_deg"
-    title = "Rotation error about the axis [deg]" if has_gt else "Rotation about the axis [deg]"
+    title = "Error about the axis [deg]" if has_gt else "Rotation about the axis [deg]"
     out: list[SeriesSpec] = []
-    if not has_gt and "ground_truth" in playback.tracks:
-        v = playback.series("ground_truth", key)
-        if v is not None:
-            out.append(SeriesSpec("truth", v[idx], hex_colour("ground_truth")))
-    names = [estimator] + [s for s in ("fused",) if s != estimator and s in playback.tracks]
+    band = occlusion_band(playback, idx)
+    if band is not None:
+        out.append(band)
+    names = ["estimator"] + [s for s in ("fused", "vision") if s in playback.tracks]
     for name in names:
-        v = playback.series(name, key)
-        if v is not None:
-            out.append(
-                SeriesSpec(name, v[idx], hex_colour("fused" if name == "fused" else "tactile"))
-            )
-    v = playback.series("vision", key)
-    if v is not None:
-        out.append(SeriesSpec("vision", v[idx], hex_colour("vision"), points_only=True))
+        src = estimator if name == "estimator" else name
+        v = playback.series(src, key)
+        if v is None:
+            continue
+        out.append(
+            SeriesSpec(name, _cap(v, playback, idx), hex_colour(src), points=name == "vision")
+        )
     return title, out
 
 
@@ -173,9 +297,8 @@ def fit_series(playback: Playback, estimator: str, idx: NDArray[np.int64]) -> li
     out: list[SeriesSpec] = []
     fit = playback.series(estimator, "fitting_error_mm")
     if fit is not None:
-        out.append(SeriesSpec("fit err [mm]", fit[idx], hex_colour("tactile")))
+        out.append(SeriesSpec("fit err [mm]", _cap(fit, playback, idx), hex_colour(estimator)))
     eps = playback.series(estimator, "eps")
     if eps is not None:
-        scale = "eps" if out else "y"
-        out.append(SeriesSpec("eps", eps[idx], "#7a4fbf", scale=scale))
+        out.append(SeriesSpec("eps", _cap(eps, playback, idx), "#7a4fbf", scale="eps"))
     return out
