@@ -36,14 +36,20 @@ def playback(result):
 
 
 @pytest.fixture
-def viewer(playback):
+def replay(playback):
     from workbench.viewer.app import ReplayViewer, make_server
 
     server = make_server(port=0)
-    v = ReplayViewer(server, playback, start_thread=False)
+    v = ReplayViewer(server, playback, start_thread=False, per_tab=False)
     yield v
     v.close()
     server.stop()
+
+
+@pytest.fixture
+def viewer(replay):
+    """The one view of a viewer built without per-tab views (what a tab holds)."""
+    return replay.tab()
 
 
 def _lost_truth(t: np.ndarray) -> np.ndarray:
@@ -143,44 +149,56 @@ def test_step_and_seek(viewer):
 
 def test_scene_places_each_object_at_its_source(viewer, result):
     assert viewer.estimator == "tactile_rigid"  # the workbench's default estimator
+    pb = viewer.viewer.playback
     for k in (0, 23, 61):
         viewer.render_step(k)
-        t = viewer.playback.t[k]
-        for key, source in (("ground_truth", "ground_truth"), ("tactile", viewer.estimator)):
+        t = pb.t[k]
+        for source in ("ground_truth", viewer.estimator, "fused"):
             tr = result.tracks[source]
             T = tr.Ts_palm_object[hold_index(tr.t, np.array([t]))[0]]
-            node = viewer.layers.objects[key]
+            node = viewer.layers.objects[source]
             np.testing.assert_allclose(node.position, T[:3, 3], atol=1e-12)
             q = R_to_quat_wxyz(T[:3, :3])
             assert abs(abs(np.dot(node.wxyz, q)) - 1.0) < 1e-9
-        lost = bool(
-            _lost_truth(
-                result.tracks["vision"].t[hold_index(result.tracks["vision"].t, np.array([t]))]
-            )[0]
-        )
+        vt = result.tracks["vision"].t
+        lost = bool(_lost_truth(vt[hold_index(vt, np.array([t]))])[0])
         assert viewer.layers.objects["vision"].visible == (not lost)
-        assert viewer.layers.objects["vision_lost"].visible == lost
-        assert viewer.layers.badge.visible == lost
-        assert ("vision lost" in viewer.status.content) == lost
+        # a gap is drawn as a gap: the greyed outline at the last pose, its state named
+        assert viewer.layers.gaps["vision"].visible == lost
+        assert viewer.layers.gap_labels["vision"].visible == lost
+        if lost:
+            assert viewer.layers.gap_labels["vision"].text == "vision: lost"
+            vi = hold_index(vt, np.array([t]))[0]
+            last_ok = max(i for i in range(vi + 1) if result.tracks["vision"].status[i] == "ok")
+            T_last = result.tracks["vision"].Ts_palm_object[last_ok]
+            np.testing.assert_allclose(
+                viewer.layers.gaps["vision"].position, T_last[:3, 3], atol=1e-12
+            )
+        # badge and visible fraction are those of the frame on screen
+        assert ("vision lost" in viewer.status.content) == (
+            not pb.frame_detection(viewer._shown_frame).ok
+        )
 
 
 def test_estimator_choice_moves_the_tactile_object(viewer, result):
-    viewer.set_estimator("tactile_rigid")
+    viewer.set_estimator("tactile_paper")
     viewer.render_step(40)
-    T = result.tracks["tactile_rigid"].Ts_palm_object[40]
-    np.testing.assert_allclose(viewer.layers.objects["tactile"].position, T[:3, 3], atol=1e-12)
+    T = result.tracks["tactile_paper"].Ts_palm_object[40]
+    node = viewer.layers.objects["tactile_paper"]
+    np.testing.assert_allclose(node.position, T[:3, 3], atol=1e-12)
+    assert node.visible and not viewer.layers.objects["tactile_rigid"].visible
     with pytest.raises(ValueError, match="estimator must be one of"):
         viewer.set_estimator("tactile_magic")
 
 
 def test_layer_toggles_hide_and_show(viewer):
     viewer.render_step(5)
-    node = viewer.layers.objects["tactile"]
-    viewer.set_layer("tactile", False)
+    node = viewer.layers.objects["tactile_rigid"]
+    viewer.set_layer("tactile_rigid", False)
     assert not node.visible
     viewer.render_step(6)
     assert not node.visible  # stays hidden while playing
-    viewer.set_layer("tactile", True)
+    viewer.set_layer("tactile_rigid", True)
     assert node.visible
     with pytest.raises(ValueError, match="unknown layer"):
         viewer.set_layer("sparkles", True)
@@ -209,12 +227,12 @@ def test_contacts_forces_and_normals_drawn(viewer, result):
 
 def test_plot_playhead_is_a_vertical_line_at_the_time(viewer):
     viewer.seek(1.234)
-    for plot in viewer.plots:
+    for plot in viewer.plots.values():
         cols = plot.handle.data
         head = cols[-1]
         finite = np.flatnonzero(np.isfinite(head))
         assert len(finite) == 2 and finite[1] == finite[0] + 1
-        shown_t = viewer.playback.t[viewer.shown_step]  # the step on screen, at or before t
+        shown_t = viewer.viewer.playback.t[viewer.shown_step]  # the step on screen, at or before t
         assert shown_t <= viewer.t < shown_t + 0.021
         assert cols[0][finite[0]] == cols[0][finite[1]] == shown_t
         assert np.all(np.diff(cols[0]) >= 0)  # x stays sorted for uPlot
@@ -227,23 +245,37 @@ def test_status_shows_numbers_of_every_source(viewer, result):
     html = viewer.status.content
     for name in ("tactile_paper", "tactile_rigid", "fused", "vision"):
         assert name in html
-    err = viewer.playback.tracks["tactile_paper"].rot_err_deg[30]
+    err = viewer.viewer.playback.tracks["tactile_paper"].rot_err_deg[30]
     assert f"{err:.1f}" in html
 
 
-def test_autoplay_starts_on_first_client(playback):
+def test_each_tab_has_its_own_time_and_estimator(playback):
     from workbench.viewer.app import ReplayViewer, make_server
+    from workbench.viewer.bench import _DrainingClient
 
     server = make_server(port=0)
     v = ReplayViewer(server, playback, autoplay=True, start_thread=False)
+    url = f"ws://127.0.0.1:{server.get_port()}"
+    a = b = None
     try:
-        assert not v.playing
-        v._on_connect(None)  # what viser calls when a browser connects
-        assert v.playing and v.t == v.t0
-        v.pause()
-        v._on_connect(None)  # a second tab does not restart playback
-        assert not v.playing
+        a = _DrainingClient(url)  # two websocket clients, as two browser tabs
+        ta = v.wait_tab()
+        b = _DrainingClient(url)
+        assert _wait(lambda: len(v.tabs) == 2)
+        tb = next(t for t in v.tabs.values() if t is not ta)
+        assert ta.playing and tb.playing  # autoplay in every new tab
+        v.pause(ta.client_id)
+        v.tick(0.5)
+        assert ta.t == ta.t0 and tb.t == pytest.approx(0.5)
+        v.set_estimator("tactile_paper", tb.client_id)
+        assert ta.estimator == "tactile_rigid" and tb.estimator == "tactile_paper"
+        a.close()
+        a = None
+        assert _wait(lambda: list(v.tabs) == [tb.client_id])
     finally:
+        for c in (a, b):
+            if c is not None:
+                c.close()
         v.close()
         server.stop()
 
@@ -299,13 +331,13 @@ def test_draw_detection_outlines_the_corners():
 # ----------------------------------------------------------------------------- export
 
 
-def _read_embedded(path: Path) -> dict:
+def _read_embedded(path: Path, estimator: str = "tactile_rigid") -> dict:
     import msgspec
     import zstandard
 
     text = path.read_text()
-    b64 = re.search(r'window.__VISER_EMBED_DATA__="([^"]+)"', text).group(1)
-    raw = base64.b64decode(b64)
+    recs = json.loads(re.search(r"window.__WB_RECS=(\{.*?\});", text).group(1))
+    raw = base64.b64decode(recs[estimator])
     inner = zstandard.ZstdDecompressor().decompress(raw[8:], max_output_size=1 << 30)
     n = int.from_bytes(inner[:8], "little")
     return msgspec.msgpack.decode(inner[8 : 8 + n])
@@ -319,10 +351,11 @@ def test_export_records_the_run(playback, result, tmp_path):
     rec = _read_embedded(out)
     assert rec["durationSeconds"] == pytest.approx(stats.duration_s + 1 / 20.0)
     assert stats.frames == pytest.approx(5.0 * DURATION, abs=2)
+    assert set(stats.estimators) == {"tactile_paper", "tactile_rigid"}
     moves = [
         (t, m["position"])
         for t, m in rec["messages"]
-        if m.get("type") == "SetPositionMessage" and m.get("name") == "/objects/tactile"
+        if m.get("type") == "SetPositionMessage" and m.get("name") == "/objects/tactile_rigid"
     ]
     assert len(moves) > 20
     tr = result.tracks["tactile_rigid"]  # the default estimator is the one exported
@@ -332,6 +365,18 @@ def test_export_records_the_run(playback, result, tmp_path):
         np.testing.assert_allclose(pos, T[:3, 3], atol=1e-9)
     hud = [m for _, m in rec["messages"] if m.get("name") == "/hud" and "updates" in m]
     assert any("VISION LOST" in m["updates"]["text"] for m in hud)
+    # The panel beside the scene: plots' data, the status table's numbers, the switch.
+    text = out.read_text()
+    data = json.loads(re.search(r"var D=(\{.*?\});var est=", text).group(1))
+    view = playback.tracks["tactile_rigid"]
+    k = len(data["t"]) // 3
+    step = playback.step_at(data["t"][k])
+    assert data["sources"]["tactile_rigid"]["angle"][k] == pytest.approx(
+        view.angle_deg[step], abs=1e-3
+    )
+    assert data["estimators"] == ["tactile_paper", "tactile_rigid"]
+    assert any(data["occluded"]) and not all(data["occluded"])
+    assert len(data["frames"]["src"]) == stats.frames
 
 
 def test_export_rejects_bad_arguments(playback, tmp_path):
@@ -355,7 +400,7 @@ def test_cli_export_of_a_session(tmp_path, result):
     assert main(["export", str(session), "--html", str(out), "--quiet", "--fps", "10"]) == 0
     rec = _read_embedded(out)
     names = {m.get("name") for _, m in rec["messages"]}
-    assert {"/objects/tactile", "/objects/ground_truth", "/camera", "/hand"} <= names
+    assert {"/objects/tactile_rigid", "/objects/ground_truth", "/camera", "/hand"} <= names
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):

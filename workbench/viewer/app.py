@@ -240,6 +240,10 @@ class Tab:
 
     # ----------------------------------------------------------------- setup
     @property
+    def playback(self) -> Playback:
+        return self.viewer.playback
+
+    @property
     def t0(self) -> float:
         return float(self.viewer.playback.t[0])
 

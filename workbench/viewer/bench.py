@@ -53,6 +53,9 @@ class _DrainingClient:
             max_size=None,
             subprotocols=["viser-v" + _viser_version()],  # type: ignore[list-item]
         ) as ws:
+            # viser counts a client as connected (and runs on_client_connect, where the
+            # viewer builds the tab's view) once it has reported its camera, as a page does.
+            await ws.send(_camera_message())
             self.connected.set()
             while not self._stop.is_set():
                 try:
@@ -76,6 +79,17 @@ class _DrainingClient:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5.0)
+
+
+def _camera_message() -> bytes:
+    import msgspec
+    from viser._messages import ViewerCameraMessage
+
+    msg = ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.3, -0.3, 0.3), fov=1.0, near=0.01, far=100.0,
+        image_height=480, image_width=640, look_at=(0.0, 0.0, 0.1), up_direction=(0.0, 0.0, 1.0),
+    )  # fmt: skip
+    return msgspec.msgpack.encode(msg.as_serializable_dict())
 
 
 def _viser_version() -> str:
