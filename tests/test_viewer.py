@@ -480,7 +480,8 @@ def test_live_session_tracks_streamed_contacts(result, scheme):
                 if scheme == "udp":
                     time.sleep(0.002)  # no flow control on UDP: don't outrun the receiver
             tx.send_line(format_joints(1.0, {"ff_j1": 0.3}))
-            tx.send_line('{"type": "contacts", "t": 0.0, "contacts": []}\n')  # time goes back
+            # time going back a little: rejected (only a restart from ~0 is a new run)
+            tx.send_line('{"type": "contacts", "t": 1.1, "contacts": []}\n')
             assert _wait(lambda: session.state()["messages"] + session.state()["rejected"] >= n + 2)
         st = session.state()
         assert st["rejected"] == 1 and "time must increase" in st["last_error"]
@@ -491,6 +492,60 @@ def test_live_session_tracks_streamed_contacts(result, scheme):
         np.testing.assert_allclose(src.T_palm_object, ep.Ts_palm_object_gt[n - 1], atol=1e-9)
     finally:
         session.close()
+
+
+def test_a_stream_restarting_from_zero_starts_a_new_run(result):
+    from workbench.live import LiveSession
+
+    ep = result.episode
+    session = LiveSession(ep.surface, ep.T_palm_object_initial, estimators=("rigid",))
+    try:
+        for k in range(60):
+            session.apply_sample(ep.tactile[k])
+        t_end = ep.tactile[59].t
+        assert session.state()["run"] == 1
+        # The bridge restarts: t back to 0, the same motion again from the initial pose.
+        for k in range(10):
+            session.apply_sample(ep.tactile[k])
+        st = session.state()
+        assert st["run"] == 2 and st["rejected"] == 0 and st["messages"] == 70
+        # the trackers restarted at the initial pose: the pose is the truth again, not a jump
+        src = st["sources"]["tactile_rigid"]
+        np.testing.assert_allclose(src.T_palm_object, ep.Ts_palm_object_gt[9], atol=1e-9)
+        # one timeline: the new run is placed after the first, both kept
+        hist = session.histories()["tactile_rigid"]
+        ts = [h[0] for h in hist]
+        assert len(hist) == 70 and all(b > a for a, b in zip(ts, ts[1:], strict=False))
+        assert ts[60] > t_end and st["timeline_t"] == pytest.approx(ts[-1])
+    finally:
+        session.close()
+
+
+def test_a_video_file_is_played_at_its_frame_rate(tmp_path):
+    import cv2
+
+    from workbench.live import paced_video_frames
+
+    path = tmp_path / "clip.avi"
+    fps = 20.0
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
+    for i in range(30):
+        w.write(np.full((48, 64, 3), 8 * i, np.uint8))
+    w.release()
+    clock = [100.0]
+    waits: list[float] = []
+
+    def sleep(dt):  # a fake clock: the pacing is checked exactly, not by wall time
+        waits.append(dt)
+        clock[0] += dt
+
+    frames = list(paced_video_frames(path, clock=lambda: clock[0], sleep=sleep))
+    ts = np.array([t for t, _ in frames])
+    assert len(frames) == 30
+    np.testing.assert_allclose(np.diff(ts), 1 / fps, atol=1e-3)
+    # each frame handed out when its timestamp has passed on the clock, never before
+    assert clock[0] - 100.0 == pytest.approx(ts[-1] - ts[0], abs=1e-6)
+    assert sum(waits) == pytest.approx(29 / fps, abs=1e-3)
 
 
 def test_live_viewer_shows_the_session(result):
@@ -507,18 +562,34 @@ def test_live_viewer_shows_the_session(result):
     server = make_server(port=0)
     viewer = LiveViewer(server, session, urdf=ep.hand_urdf, start_thread=False)
     try:
+        # Before any message: the known initial pose is drawn, the state is "waiting".
+        node = viewer.layers.objects["tactile_rigid"]
+        assert node.visible
+        np.testing.assert_allclose(node.position, ep.T_palm_object_initial[:3, 3], atol=1e-12)
+        assert "waiting for the first message" in viewer.status.content
         for k in range(20):
             session.apply_sample(ep.tactile[k])
         assert _wait(lambda: session.state()["frame_count"] == 3)
         for _ in range(20):
             viewer.tick()
         T = ep.Ts_palm_object_gt[19]
-        np.testing.assert_allclose(viewer.layers.objects["tactile"].position, T[:3, 3], atol=1e-9)
-        # The synthetic frames hold no real ArUco marker: vision reports lost, with the badge.
-        assert viewer.layers.badge.visible
+        np.testing.assert_allclose(node.position, T[:3, 3], atol=1e-9)
+        # The synthetic frames hold no real ArUco marker: vision reports lost, drawn as a gap.
+        assert viewer.layers.gap_labels["vision"].visible
         assert "vision lost" in viewer.status.content
         assert "messages 20" in viewer.status.content
-        assert viewer.plots and viewer.plots[0].handle.data[0][-1] > 0
+        # the stream's own time, not the viewer's clock
+        assert f"t = {ep.tactile[19].t:.2f} s" in viewer.status.content
+        angle = viewer.plots["angle"]
+        handle = angle.handle
+        assert angle.x[-1] == pytest.approx(ep.tactile[19].t)
+        # More messages: the same plot handle, updated in place (never rebuilt).
+        for k in range(20, 40):
+            session.apply_sample(ep.tactile[k])
+        for _ in range(10):
+            viewer.tick()
+        assert viewer.plots["angle"].handle is handle and not handle._impl.removed
+        assert angle.x[-1] == pytest.approx(ep.tactile[39].t)
     finally:
         viewer.close()
         session.close()

@@ -43,6 +43,12 @@ Array = NDArray[np.float64]
 
 #: Largest UDP datagram accepted [bytes].
 MAX_DATAGRAM = 65507
+#: A contacts message whose time goes back to at most this [s] after a later one starts a new
+#: run (the bridge restarted from t = 0): the trackers restart at the initial pose and the
+#: viewer keeps the earlier run in its timeline. A smaller step back is rejected.
+RESTART_BELOW_S = 1.0
+#: The estimators a live session runs by default (the same as ``replay``, ``view``, ``demo``).
+DEFAULT_ESTIMATORS = ("paper", "rigid", "robust")
 
 
 class StreamError(WorkbenchError):
@@ -309,12 +315,68 @@ class ContactReceiver:
         self._thread.join(timeout=2.0)
 
 
+# --------------------------------------------------------------------------- video files
+
+
+def paced_video_frames(
+    path: str | Any,
+    *,
+    fps: float | None = None,
+    speed: float = 1.0,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+) -> Iterable[tuple[float, NDArray[np.uint8]]]:
+    """``(t, rgb)`` frames of a video file at the video's own pace (a recorded experiment
+    played as a live camera): ``t`` [s] is the frame's timestamp in the file
+    (``CAP_PROP_POS_MSEC``; frame index / frame rate where the container gives none), and each
+    frame is handed out when that much wall-clock time (divided by ``speed``) has passed since
+    the first. ``fps`` overrides the container's rate. Raises StreamError for a file OpenCV
+    cannot open.
+    """
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise StreamError(f"{path}: OpenCV cannot open this video file")
+    rate = float(fps) if fps else float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+    if not rate > 0:
+        cap.release()
+        raise StreamError(f"{path}: the video does not state its frame rate; give one")
+    try:
+        start = None
+        i = 0
+        last_t = -np.inf
+        while True:
+            ok, bgr = cap.read()
+            if not ok or bgr is None:
+                return
+            ms = float(cap.get(cv2.CAP_PROP_POS_MSEC) or 0.0)
+            t = ms / 1e3 if fps is None and ms > 0 else i / rate
+            if not t > last_t:  # containers without timestamps repeat 0
+                t = i / rate
+            last_t = t
+            now = clock()
+            if start is None:
+                start = now - t / speed
+            wait = start + t / speed - now
+            if wait > 0:
+                sleep(wait)
+            i += 1
+            yield t, np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), np.uint8)
+    finally:
+        cap.release()
+
+
 # --------------------------------------------------------------------------- the session
 
 
 @dataclass
 class SourceState:
-    """Latest estimate of one source, and its recent history (arrival time, values)."""
+    """Latest estimate of one source, and its recent history.
+
+    ``history`` rows: ``(timeline t [s], T or None, fit [m], eps, status)``; the timeline is the
+    stream's own time, runs after a restart placed after the earlier ones (see ``run``).
+    """
 
     T_palm_object: Array | None = None
     status: str = "none"
@@ -347,17 +409,20 @@ class LiveSession:
         surface: Any,
         T_palm_object_initial: Array,
         *,
-        estimators: Sequence[str] = ("paper", "rigid"),
+        estimators: Sequence[str] = DEFAULT_ESTIMATORS,
         mode: str = "anchored",
         camera: CameraSpec | None = None,
         marker: MarkerSpec | None = None,
         contacts: str | StreamAddress | None = None,
         camera_device: int | str | None = None,
         frame_source: Iterable[tuple[float, NDArray[np.uint8]]] | None = None,
-        frame_width: int = 320,
+        frame_width: int = 640,
     ) -> None:
         from .tactile import Tracker
 
+        self._Tracker = Tracker
+        self._estimators = tuple(estimators)
+        self._mode = mode
         self.surface = surface
         self.T_palm_object_initial = np.asarray(T_palm_object_initial, dtype=float)
         self.camera = camera
@@ -367,9 +432,24 @@ class LiveSession:
             f"tactile_{e}": Tracker(surface, self.T_palm_object_initial, estimator=e, mode=mode)  # type: ignore[arg-type]
             for e in estimators
         }
-        self.sources: dict[str, SourceState] = {name: SourceState() for name in self.trackers}
+        # Before the first message every tracker holds the known initial pose (A5): drawn at once.
+        self.sources: dict[str, SourceState] = {
+            name: SourceState(T_palm_object=self.T_palm_object_initial.copy(), status="waiting")
+            for name in self.trackers
+        }
         self._lock = threading.Lock()
         self._t_start = time.monotonic()
+        #: runs so far (a bridge restarting from t = 0 starts a new one); ``run_offset`` [s]
+        #: places the current run's stream times after the earlier runs on one timeline
+        self.run = 1
+        self.run_offset = 0.0
+        self.runs: list[tuple[int, float]] = [(1, 0.0)]
+        self.stream_t: float | None = None
+        self.frame_t: float | None = None
+        self.frame_arrival: float | None = None
+        self.frame_ended = False
+        #: per contacts message applied: (arrival [monotonic s], messages count)
+        self.arrivals: deque = deque(maxlen=1000)
         self.sample: TactileSample | None = None
         self.joints: dict[str, float] = {}
         self.frame: NDArray[np.uint8] | None = None
@@ -394,14 +474,20 @@ class LiveSession:
         self._camera = None
         self._camera_thread: threading.Thread | None = None
         if frame_source is None and camera_device is not None:
-            from .vision import LiveCamera
+            from pathlib import Path
 
-            try:
-                self._camera = LiveCamera(camera_device)
-            except BaseException:
-                self.close()
-                raise
-            frame_source = iter(self._camera)
+            if isinstance(camera_device, str) and Path(camera_device).is_file():
+                # a recorded video: played at its own pace, not as fast as it decodes
+                frame_source = paced_video_frames(camera_device)
+            else:
+                from .vision import LiveCamera
+
+                try:
+                    self._camera = LiveCamera(camera_device)
+                except BaseException:
+                    self.close()
+                    raise
+                frame_source = iter(self._camera)
         if frame_source is not None:
             self._camera_thread = threading.Thread(
                 target=self._frames, args=(frame_source,), name="live-camera", daemon=True
@@ -414,12 +500,37 @@ class LiveSession:
         return self.receiver.address if self.receiver is not None else None
 
     def now(self) -> float:
-        """Seconds since the session started (the viewer's time axis)."""
+        """Seconds since the session started (wall clock; arrival times)."""
         return time.monotonic() - self._t_start
+
+    def timeline_t(self) -> float:
+        """The stream's own time on the session's timeline [s]: the latest message's ``t``
+        (plus the earlier runs' span after a restart); before any message, 0."""
+        with self._lock:
+            return self.run_offset + (self.stream_t if self.stream_t is not None else 0.0)
+
+    def _restart(self, t_new: float) -> None:
+        """A new run: the trackers start again at the initial pose (lock held)."""
+        assert self._last_t is not None
+        self.run_offset += self._last_t + max(0.0, -t_new) + 0.5
+        self.run += 1
+        self.runs.append((self.run, self.run_offset))
+        self.trackers = {
+            f"tactile_{e}": self._Tracker(
+                self.surface, self.T_palm_object_initial, estimator=e, mode=self._mode
+            )  # type: ignore[arg-type]
+            for e in self._estimators
+        }
+        for name in self.trackers:
+            s = self.sources[name]
+            s.T_palm_object = self.T_palm_object_initial.copy()
+            s.status = "waiting"
+        self._last_t = None
 
     # ----------------------------------------------------------------- input
     def handle_line(self, line: bytes | str) -> None:
         """Parse and apply one stream line (what the receiver calls)."""
+        arrival = time.monotonic()
         try:
             msg = parse_message(line)
             if (
@@ -427,9 +538,14 @@ class LiveSession:
                 and self._last_t is not None
                 and msg.t <= self._last_t
             ):
-                raise StreamError(
-                    f"contacts message time must increase: t={msg.t} after t={self._last_t}"
-                )
+                if msg.t <= RESTART_BELOW_S and self._last_t > RESTART_BELOW_S:
+                    with self._lock:
+                        self._restart(msg.t)
+                else:
+                    raise StreamError(
+                        f"contacts message time must increase: t={msg.t} after "
+                        f"t={self._last_t} (a restart goes back to t <= {RESTART_BELOW_S} s)"
+                    )
         except StreamError as e:
             with self._lock:
                 self.rejected += 1
@@ -440,11 +556,15 @@ class LiveSession:
                 self.joints.update(msg.q)
                 self.messages += 1
             return
-        self.apply_sample(msg)
+        self.apply_sample(msg, arrival=arrival)
 
-    def apply_sample(self, sample: TactileSample) -> None:
-        """Run every tracker on one tactile sample."""
-        now = self.now()
+    def apply_sample(self, sample: TactileSample, *, arrival: float | None = None) -> None:
+        """Run every tracker on one tactile sample (``arrival``: when it was received,
+        monotonic [s], for the latency figures)."""
+        with self._lock:
+            if self._last_t is not None and sample.t <= self._last_t:
+                if sample.t <= RESTART_BELOW_S and self._last_t > RESTART_BELOW_S:
+                    self._restart(sample.t)
         results: dict[str, Any] = {}
         for name, tracker in self.trackers.items():
             try:
@@ -455,12 +575,17 @@ class LiveSession:
                 results[name] = None
         with self._lock:
             self._last_t = sample.t
+            self.stream_t = sample.t
             self.sample = sample
             self.messages += 1
+            self.arrivals.append((time.monotonic() if arrival is None else arrival, self.messages))
+            now = self.run_offset + sample.t
             for name, u in results.items():
                 s = self.sources[name]
                 if u is None:
                     s.status = "underdetermined"
+                    s.T_palm_object = None
+                    s.history.append((now, None, float("nan"), float("nan"), s.status))
                     continue
                 s.status = u.status
                 s.T_palm_object = u.T_palm_object if u.status == "ok" else None
@@ -471,7 +596,7 @@ class LiveSession:
                 s.fitting_error_m = est.fitting_error if est is not None else float("nan")
                 s.correction = est.correction if est is not None else float("nan")
                 s.updates += 1
-                s.history.append((now, s.T_palm_object, s.fitting_error_m, s.correction))
+                s.history.append((now, s.T_palm_object, s.fitting_error_m, s.correction, s.status))
 
     def _frames(self, source: Iterable[tuple[float, NDArray[np.uint8]]]) -> None:
         from .viewer.frames import shrink
@@ -484,6 +609,11 @@ class LiveSession:
         except Exception as e:  # a camera that fails must not stop touch
             with self._lock:
                 self.last_error = f"camera: {type(e).__name__}: {e}"
+        with self._lock:  # no more frames: the last one no longer says "vision ok"
+            self.frame_ended = True
+            if "vision" in self.sources:
+                v = self.sources["vision"]
+                v.status, v.reason, v.T_palm_object = "lost", "camera stream ended", None
 
     def apply_frame(
         self,
@@ -493,11 +623,18 @@ class LiveSession:
         shrink: Callable[[NDArray[np.uint8]], NDArray[np.uint8]] | None = None,
     ) -> None:
         """Run vision on one frame taken at ``t`` [s] and keep it for the viewer."""
-        now = self.now()
         v = self.vision.estimate(rgb, t) if self.vision is not None else None
         small = shrink(rgb) if shrink is not None else rgb
         with self._lock:
+            # On the contacts' timeline: the camera has a clock of its own, so a frame is
+            # placed at the stream time extrapolated from the last contacts message.
+            if self.stream_t is None or not self.arrivals:
+                now = self.run_offset + t
+            else:
+                now = self.run_offset + self.stream_t + (time.monotonic() - self.arrivals[-1][0])
             self.frame = small
+            self.frame_t = t
+            self.frame_arrival = time.monotonic()
             self.frame_count += 1
             self.frame_scale = small.shape[1] / rgb.shape[1]
             if v is not None:
@@ -507,15 +644,24 @@ class LiveSession:
                 s.T_palm_object = v.T_palm_object if v.status == "ok" else None
                 s.latency_s = v.latency_s
                 s.updates += 1
-                s.history.append((now, s.T_palm_object, float("nan"), float("nan")))
+                s.history.append((now, s.T_palm_object, float("nan"), float("nan"), s.status))
                 self.frame_corners = v.corners_px
 
     # ----------------------------------------------------------------- output
     def state(self) -> dict[str, Any]:
         """A consistent copy of the latest state (for the viewer)."""
         with self._lock:
+            mono = time.monotonic()
             return {
                 "now": self.now(),
+                "stream_t": self.stream_t,
+                "timeline_t": self.run_offset + (self.stream_t or 0.0),
+                "run": self.run,
+                "runs": list(self.runs),
+                "frame_t": self.frame_t,
+                "frame_age_s": None if self.frame_arrival is None else mono - self.frame_arrival,
+                "frame_ended": self.frame_ended,
+                "last_arrival": self.arrivals[-1] if self.arrivals else None,
                 "sample": self.sample,
                 "joints": dict(self.joints),
                 "frame": self.frame,
@@ -542,7 +688,8 @@ class LiveSession:
             }
 
     def histories(self, *, since: float = -np.inf) -> dict[str, list[tuple]]:
-        """Per source, samples after ``since`` [s]: ``(arrival [s], T or None, fit [m], eps)``."""
+        """Per source, samples after ``since`` [s] of the timeline:
+        ``(timeline t [s], T or None, fit [m], eps, status)``."""
         with self._lock:
             return {
                 name: [h for h in s.history if h[0] > since] for name, s in self.sources.items()

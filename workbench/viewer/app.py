@@ -232,6 +232,7 @@ class Tab:
             scale=viewer.scale,
             sources=viewer.sources,
             markers=viewer.markers,
+            T_initial=ep.T_palm_object_initial,
         )
         self._apply_default_layers()
         self._aim_camera()

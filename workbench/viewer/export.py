@@ -199,6 +199,7 @@ def export_html(
             server, ep.surface.to_trimesh(), urdf=ep.hand_urdf,
             joint_names=playback.joint_names, camera=ep.camera, scale=max(size, 0.02),
             sources=tuple(playback.tracks), markers=episode_markers(ep),
+            T_initial=ep.T_palm_object_initial,
         )  # fmt: skip
         V = np.asarray(ep.surface.to_trimesh().vertices)
         extent = float(np.max(V.max(axis=0) - V.min(axis=0))) if len(V) else 0.06

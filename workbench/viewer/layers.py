@@ -162,6 +162,8 @@ class SceneLayers:
         scale: a length [m] used to size axes, points and arrows (e.g. the object's size).
         sources: the sources drawn (default: ground truth, tactile, vision); any names.
         markers: MarkerSpecs drawn on the object (textured quads).
+        T_initial: the object's initial pose: where a source never seen yet shows its gap
+            when there is no ground truth.
     """
 
     def __init__(
@@ -175,11 +177,13 @@ class SceneLayers:
         scale: float = 0.06,
         sources: Sequence[str] = ("ground_truth", "tactile_rigid", "vision"),
         markers: Sequence[Any] = (),
+        T_initial: Array | None = None,
     ) -> None:
         self.server = target
+        self.T_initial = None if T_initial is None else np.asarray(T_initial, dtype=float)
         scene = target.scene
         self.scale = scale
-        self.sources = tuple(dict.fromkeys(["ground_truth", *sources]))
+        self.sources = tuple(dict.fromkeys(sources))
         self.layer_names = ("hand", "palm axes", *self.sources, *FIXED_LAYERS[2:])
         self.nodes: dict[str, list[Any]] = {name: [] for name in self.layer_names}
         self.layer_on: dict[str, bool] = dict.fromkeys(self.layer_names, True)
@@ -419,8 +423,10 @@ class SceneLayers:
             has_track = name in m.status
             gap = has_track and T is None
             last = m.last_poses.get(name)
-            # never seen yet: the gap is drawn at the truth, else at the initial estimate
-            where = last if last is not None else T_truth
+            # never seen yet: the gap is drawn at the truth, else at the initial pose
+            where = (
+                last if last is not None else (T_truth if T_truth is not None else self.T_initial)
+            )
             cands = m.candidates.get(name)
             if gap and where is not None:
                 self._place(self.gaps[name], where, off)
