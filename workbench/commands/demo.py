@@ -1,9 +1,12 @@
 """``workbench demo``: the embedded default scene in the browser viewer.
 
 A cylinder turned in the hand; the fingers hide the marker during the turn, so vision is lost
-while touch keeps the pose. Simulates the scene, renders the camera frames, runs the tactile
-estimators, vision and fusion, then serves the viewer and prints its URL; the run plays on
-its own, in a loop, from the moment a browser connects (``--paused`` to start paused).
+while touch keeps the pose. The viewer's URL is printed at once and a browser draws the hand,
+the object at its initial pose, the camera and the panels as soon as it connects; the run
+(simulation, camera frames, the tactile estimators, vision, fusion) streams in as it is
+computed, and plays on its own, in a loop, over what exists (``--paused`` to start paused).
+The finished run is cached (``$XDG_CACHE_HOME/workbench/runs``, keyed by the scene, the
+options and the code version): a second ``workbench demo`` starts from it (``--no-cache``).
 """
 
 from __future__ import annotations
@@ -23,31 +26,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _viewer_args.add_server(p)
     _viewer_args.add_run(p)
     _viewer_args.add_playback(p)
+    _viewer_args.add_cache(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..viewer.runs import default_scene_path, load_episode, run_for_viewer
-    from ..viewer.serve import progress_enabled, serve_replay
+    from ..viewer.runs import default_scene_path
+    from ..viewer.serve import progress_enabled, serve_stream
+    from ..viewer.stream import prepare
 
     scene = default_scene_path()
-
-    def compute():
-        episode = load_episode(scene, noise=args.noise, seed=args.seed)
-        return run_for_viewer(
-            episode,
-            estimators=args.estimators,
-            mode=args.mode,
-            vision=not args.no_vision,
-            fused=not args.no_vision,
-            progress=progress_enabled(args.quiet),
-        )
-
-    serve_replay(
-        compute,
+    first, stream, sources, _ = prepare(
+        scene,
+        estimators=args.estimators,
+        mode=args.mode,
+        vision=not args.no_vision,
+        fused=not args.no_vision,
+        noise=args.noise,
+        seed=args.seed,
+        use_cache=not args.no_cache,
+        progress=progress_enabled(args.quiet),
+    )
+    serve_stream(
+        first,
+        stream,
+        sources=sources,
         host=args.host,
         port=args.port,
-        title=f"the default scene ({scene.stem})",
         autoplay=not args.paused,
         loop=not args.no_loop,
         speed=args.speed,

@@ -1,15 +1,18 @@
 """``workbench view SCENE.toml | SESSION_DIR``: a simulated scene or a recorded session, viewed.
 
-The run is computed first (simulation or session reading, frames, every estimator), then
-served: open the printed URL (several tabs may be open at once; closing one does not stop
-anything). Play/pause, speed, step, a timeline to scrub, the estimator shown, layer toggles,
-plots with a playhead and the current numbers are in the panel.
+The URL is printed at once; a browser draws the scene as soon as it connects and the run
+(simulation or session reading, frames, every estimator) streams in as it is computed (a
+scene's finished run is cached; ``--no-cache`` recomputes). Open the printed URL (each tab
+has its own time and estimator; closing one stops nothing). Play/pause, speed, step, a
+timeline to scrub, the estimator shown, layer toggles, plots with a playhead and the current
+numbers are in the panel.
 
 Live input during an experiment (``--live``): the object, its initial pose, the camera and
 the marker come from SCENE.toml or the session's session.toml; frames from ``--camera``
 (a cv2.VideoCapture device index or URL) and fingertip contacts from a JSON-lines stream on
-``--contacts`` (``udp://127.0.0.1:9870`` by default; format in docs/live-stream.md). Both
-estimators run as the data arrives.
+``--contacts`` (``udp://127.0.0.1:9870`` by default; format in docs/live-stream.md). A
+video file given as ``--camera`` plays at its own frame rate. The estimators run as the data
+arrives (the same ones, and the same one shown first, as in a replay).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _viewer_args.add_server(p)
     _viewer_args.add_run(p)
     _viewer_args.add_playback(p)
+    _viewer_args.add_cache(p)
     g = p.add_argument_group("live input")
     g.add_argument("--live", action="store_true", help="show live input instead of a replay")
     g.add_argument("--camera", default=None, help="cv2.VideoCapture device index or URL")
@@ -43,6 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_live(args: argparse.Namespace) -> int:
+    import sys
     import time
 
     from ..live import LiveSession
@@ -54,6 +59,20 @@ def _run_live(args: argparse.Namespace) -> int:
     device = None
     if args.camera is not None:
         device = int(args.camera) if str(args.camera).isdigit() else args.camera
+        missing = [
+            k
+            for k, v in (("[camera]", template.camera), ("[marker]", template.marker))
+            if v is None
+        ]
+        if missing and not args.no_vision:
+            print(
+                f"workbench view: warning: --camera {args.camera} is ignored: {args.target} has "
+                f"no {' and no '.join(missing)} table, so there is no vision to run on its "
+                "frames (add them to the scene / session.toml)",
+                file=sys.stderr,
+                flush=True,
+            )
+            device = None
     session = LiveSession(
         template.surface,
         template.T_palm_object_initial,
@@ -91,29 +110,29 @@ def run(args: argparse.Namespace) -> int:
         return _run_live(args)
     if args.camera is not None:
         raise ValueError("--camera is for live input: add --live")
-    from ..viewer.runs import load_episode, run_for_viewer
-    from ..viewer.serve import progress_enabled, serve_replay
+    from ..viewer.serve import progress_enabled, serve_stream
+    from ..viewer.stream import prepare
 
     target = args.target
     if not target.exists():
         raise FileNotFoundError(f"no scene file or session folder at {target}")
-
-    def compute():
-        episode = load_episode(target, noise=args.noise, seed=args.seed)
-        return run_for_viewer(
-            episode,
-            estimators=args.estimators,
-            mode=args.mode,
-            vision=not args.no_vision,
-            fused=not args.no_vision,
-            progress=progress_enabled(args.quiet),
-        )
-
-    serve_replay(
-        compute,
+    first, stream, sources, _ = prepare(
+        target,
+        estimators=args.estimators,
+        mode=args.mode,
+        vision=not args.no_vision,
+        fused=not args.no_vision,
+        noise=args.noise,
+        seed=args.seed,
+        use_cache=not args.no_cache,
+        progress=progress_enabled(args.quiet),
+    )
+    serve_stream(
+        first,
+        stream,
+        sources=sources,
         host=args.host,
         port=args.port,
-        title=str(target),
         autoplay=not args.paused,
         loop=not args.no_loop,
         speed=args.speed,

@@ -51,3 +51,12 @@ def add_playback(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-loop", action="store_true", help="stop at the end instead of looping")
     p.add_argument("--estimator", default=None, help="source shown first, e.g. tactile_rigid")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+
+
+def add_cache(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="recompute the run even when an identical one is in the cache "
+        "($XDG_CACHE_HOME/workbench/runs)",
+    )

@@ -186,6 +186,12 @@ class FrameCache:
             except Exception as e:  # a broken frame must not kill playback
                 self.errors.append(f"frame {i}: {type(e).__name__}: {e}")
                 item = None
+            pending = getattr(self.source, "pending", None)
+            if item is None and pending is not None and pending(i):
+                # not made yet (a run still computing): ask again later, keep nothing
+                with self._lock:
+                    self._lock.wait(timeout=0.1)
+                continue
             with self._lock:
                 self._cache[i] = item
                 while len(self._cache) > self.capacity:

@@ -9,14 +9,16 @@ playback shows them without rendering twice.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from ..episode import Episode, RunResult
 from .frames import RecordingFrames
 
-#: Tactile estimators the viewer runs by default (all three, so any can be chosen).
+#: Tactile estimators the viewer runs by default (all three, so any can be chosen); the live
+#: session runs the same (:data:`workbench.live.DEFAULT_ESTIMATORS`).
 DEFAULT_ESTIMATORS = ("paper", "rigid", "robust")
 
 
@@ -74,9 +76,12 @@ def run_for_viewer(
     vision: bool = True,
     fused: bool = True,
     progress: bool = False,
-    frame_width: int = 320,
+    frame_width: int = 640,
+    on_update: Callable[[str, int, float, Any], None] | None = None,
 ) -> RunResult:
-    """Run the pipeline over ``episode``, keeping shrunk copies of the camera frames."""
+    """Run the pipeline over ``episode``, keeping shrunk copies of the camera frames.
+
+    ``on_update``: the pipeline's per-update hook (results streaming to the viewer)."""
     from ..pipeline import run_episode
 
     frames = episode.frames
@@ -99,4 +104,5 @@ def run_for_viewer(
         vision=vision,
         fused=fused,
         progress=progress,
+        **({"on_update": on_update} if on_update is not None else {}),
     )

@@ -1,8 +1,11 @@
-"""Start-to-finish serving for the commands: server up first, run computed, then playback.
+"""Start-to-finish serving for the commands: the scene drawn at once, results streaming in.
 
-The URL is printed before the run is computed (simulation, frame rendering and the
-estimators take a while for a long scene); a browser opened meanwhile shows "preparing" and
-then the run, which plays on its own from the moment a browser is connected (``autoplay``).
+:func:`serve_stream` (``demo``, ``view``): the server is up and the URL printed first; a tab
+that connects is drawn at once from the skeleton (hand, object at its initial pose, camera,
+panels) and the run's results stream in as they are computed (timeline growing, a progress
+bar, playback over what exists), or come from the cache of an earlier identical run.
+:func:`serve_replay`: the older blocking form (compute, then serve), kept for callers that
+already hold a finished run.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from .app import ReplayViewer, make_server, server_url
-from .playback import build_playback
+from .playback import Playback, build_playback
 
 if TYPE_CHECKING:
     from ..episode import RunResult
@@ -67,6 +70,94 @@ def serve_replay(
         f"(prepared in {time.perf_counter() - t0:.1f} s)",
         quiet=quiet,
     )
+    if not block:
+        return server, viewer
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        say("stopping", quiet=quiet)
+    finally:
+        viewer.close()
+        server.stop()
+    return server, viewer
+
+
+def serve_stream(
+    skeleton: Playback,
+    stream: Any,
+    *,
+    sources: tuple[str, ...],
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    autoplay: bool = True,
+    loop: bool = True,
+    speed: float = 1.0,
+    estimator: str | None = None,
+    quiet: bool = False,
+    block: bool = True,
+    poll_s: float = 0.5,
+    on_ready: Callable[[Any], None] | None = None,
+) -> tuple[Any, ReplayViewer]:
+    """Serve ``skeleton`` at once, then what ``stream`` (a RunStream, or None for a finished
+    run already in ``skeleton``) computes, swapped in every ``poll_s`` seconds.
+
+    Returns ``(server, viewer)`` (only reached with ``block=False``; the updater thread runs
+    until the stream is done or the viewer closes).
+    """
+    import threading
+
+    t_launch = time.perf_counter()
+    server = make_server(host, port)
+    url = server_url(server)
+    viewer = ReplayViewer(
+        server, skeleton, autoplay=autoplay, loop=loop, speed=speed, estimator=estimator
+    )
+    say(f"workbench viewer: {url}  (open it in a browser; Ctrl-C stops)", quiet=quiet)
+
+    def update() -> None:
+        seen = -1
+        last_print = 0.0
+        while stream is not None and not viewer._stop.is_set():
+            v = stream.version
+            if v != seen:
+                seen = v
+                pb = stream.playback(sources)
+                if pb is not None:
+                    viewer.set_playback(pb)
+                if not quiet and time.perf_counter() - last_print > 5.0 and not stream.done:
+                    last_print = time.perf_counter()
+                    say(f"computing: {100 * stream.progress:.0f}%", quiet=quiet)
+            if stream.done:
+                if stream.state == "failed":
+                    err = stream.error
+                    say(
+                        f"workbench viewer: the run failed: {type(err).__name__}: {err}",
+                        quiet=False,
+                    )
+                else:
+                    pb = viewer.playback
+                    say(
+                        f"ready: {pb.episode.name}, {pb.n_steps} steps over "
+                        f"{pb.t[-1] - pb.t[0]:.1f} s, sources {', '.join(pb.tracks)} "
+                        f"(computed in {stream.ready_s:.1f} s; results shown as they came)",
+                        quiet=quiet,
+                    )
+                    if on_ready is not None:
+                        on_ready(viewer)
+                return
+            viewer._stop.wait(poll_s)
+
+    if stream is None:
+        pb = skeleton
+        say(
+            f"ready: {pb.episode.name}, {pb.n_steps} steps over {pb.t[-1] - pb.t[0]:.1f} s, "
+            f"sources {', '.join(pb.tracks)} (from the cache, "
+            f"{time.perf_counter() - t_launch:.1f} s)",
+            quiet=quiet,
+        )
+    else:
+        threading.Thread(target=update, name="stream-updater", daemon=True).start()
     if not block:
         return server, viewer
     try:

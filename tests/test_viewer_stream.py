@@ -1,0 +1,128 @@
+"""Results streaming into the viewer, and the cache of a finished run.
+
+A short copy of the embedded demo scene (one +30 deg turn, touch only, so it runs in seconds)
+is computed through :class:`workbench.viewer.stream.RunStream`; what the stream collects from
+the pipeline's ``on_update`` hook is compared with what :func:`workbench.pipeline.run_episode`
+returns for the same episode (an independent path: the pipeline's own arrays).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def _short_scene(tmp_path: Path) -> Path:
+    from workbench.viewer.runs import default_scene_path
+
+    src = default_scene_path()
+    text = src.read_text()
+    text = re.sub(r"angles_deg = \[[^\]]*\]", "angles_deg = [30.0]", text)
+    text = re.sub(r"move_time = [0-9.]+", "move_time = 0.6", text)
+    text = re.sub(r"(?m)^pause = [0-9.]+", "pause = 0.2", text)
+    text = re.sub(r"start_pause = [0-9.]+", "start_pause = 0.1", text)
+    text = text.replace('urdf = "../hands/', f'urdf = "{src.parent.parent}/hands/')
+    out = tmp_path / "short.toml"
+    out.write_text(text)
+    return out
+
+
+def test_pipeline_on_update_is_called_for_every_update(tmp_path):
+    from workbench.pipeline import run_episode
+    from workbench.viewer.runs import load_episode
+
+    ep = load_episode(_short_scene(tmp_path))
+    calls: list[tuple[str, int, float]] = []
+    r = run_episode(
+        ep,
+        estimators=("rigid",),
+        vision=False,
+        on_update=lambda s, i, t, u: calls.append((s, i, t)),
+    )
+    tr = r.tracks["tactile_rigid"]
+    got = [(i, t) for s, i, t in calls if s == "tactile_rigid"]
+    assert [i for i, _ in got] == list(range(len(tr.t)))
+    np.testing.assert_array_equal([t for _, t in got], tr.t)
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    d = tmp_path / "cache"
+    monkeypatch.setenv("WORKBENCH_CACHE_DIR", str(d))
+    return d
+
+
+def test_stream_grows_to_the_pipeline_result_and_the_second_start_is_cached(tmp_path, cache):
+    from workbench.pipeline import run_episode
+    from workbench.viewer.runs import load_episode
+    from workbench.viewer.stream import prepare
+
+    scene = _short_scene(tmp_path)
+    first, stream, sources, how = prepare(scene, estimators=("paper", "rigid"), vision=False)
+    assert how == "computing" and stream is not None
+    # The skeleton: the object at its initial pose, every source listed, nothing computed.
+    assert first.progress == 0.0 and set(first.estimators) == {"tactile_paper", "tactile_rigid"}
+    m0 = first.moment(0)
+    assert m0.poses["tactile_rigid"] is None and m0.poses["ground_truth"] is not None
+    partials = []
+    deadline = time.time() + 120
+    seen = -1
+    while not stream.done and time.time() < deadline:
+        if stream.version != seen:
+            seen = stream.version
+            pb = stream.playback(sources)
+            if pb is not None and 0 < pb.progress < 1:
+                partials.append(pb)
+        time.sleep(0.05)
+    assert stream.state == "done", stream.error
+    final = stream.playback(sources)
+    assert final.complete and final.available_until == final.t[-1]
+    assert partials, "no partial playback was seen while the run computed"
+    # An independent run of the same episode: the streamed tracks are the pipeline's.
+    ref = run_episode(load_episode(scene), estimators=("paper", "rigid"), vision=False)
+    for name in ("tactile_paper", "tactile_rigid"):
+        a, b = ref.tracks[name], stream.result.tracks[name]
+        np.testing.assert_allclose(a.Ts_palm_object, b.Ts_palm_object, atol=1e-12, equal_nan=True)
+        # a partial shows exactly the samples computed so far, and nothing after them
+        p = partials[len(partials) // 2]
+        view = p.tracks[name]
+        k = p.last_step
+        assert p.available_until < final.t[-1]
+        np.testing.assert_allclose(
+            view.Ts_palm_object[: k + 1][view.ok[: k + 1]],
+            final.tracks[name].Ts_palm_object[: k + 1][view.ok[: k + 1]],
+            atol=1e-12,
+        )
+        assert not view.ok[k + 1 :].any()
+    # The second start: from the cache, complete, the same numbers.
+    assert any(cache.glob("*.pkl"))
+    t0 = time.perf_counter()
+    again, stream2, _, how2 = prepare(scene, estimators=("paper", "rigid"), vision=False)
+    print(f"second start from the cache: {time.perf_counter() - t0:.2f} s")
+    assert how2 == "cache" and stream2 is None and again.complete
+    np.testing.assert_allclose(
+        again.tracks["tactile_rigid"].Ts_palm_object,
+        final.tracks["tactile_rigid"].Ts_palm_object,
+        equal_nan=True,
+    )
+    # --no-cache recomputes
+    _, stream3, _, how3 = prepare(
+        scene, estimators=("paper", "rigid"), vision=False, use_cache=False
+    )
+    assert how3 == "computing"
+    stream3.join(120)
+
+
+def test_cache_key_follows_the_scene_and_the_options(tmp_path):
+    from workbench.viewer.stream import cache_key
+
+    scene = _short_scene(tmp_path)
+    a = cache_key(scene, {"estimators": ("rigid",)})
+    assert a == cache_key(scene, {"estimators": ("rigid",)})
+    assert a != cache_key(scene, {"estimators": ("paper",)})
+    scene.write_text(scene.read_text().replace("pause = 0.2", "pause = 0.3"))
+    assert a != cache_key(scene, {"estimators": ("rigid",)})
