@@ -643,7 +643,34 @@ def test_serve_replay_prints_the_url_before_computing(result, capsys):
         url = f"http://127.0.0.1:{server.get_port()}"
         assert url in printed_before[0]
         assert "ready: synthetic" in capsys.readouterr().out
-        assert viewer.autoplay and viewer.loop and not viewer.playing
+        assert viewer.autoplay and viewer.loop and not viewer.tabs  # no tab connected yet
     finally:
         viewer.close()
+        server.stop()
+
+
+def test_joint_writer_matches_yourdfpy_forward_kinematics(rng):
+    """The viewer's own joint placement against viser's ViserUrdf.update_cfg (yourdfpy)."""
+    from importlib import resources
+
+    from viser.extras import ViserUrdf
+
+    from workbench.viewer.app import make_server
+    from workbench.viewer.layers import _JointWriter
+
+    urdf = Path(str(resources.files("workbench") / "data" / "hands" / "shadow_like.urdf"))
+    server = make_server(port=0)
+    try:
+        ref = ViserUrdf(server, urdf, root_node_name="/ref")
+        mine = ViserUrdf(server, urdf, root_node_name="/mine")
+        writer = _JointWriter(mine)
+        lo, hi = np.array(list(ref.get_actuated_joint_limits().values()), dtype=float).T
+        for _ in range(5):
+            q = rng.uniform(lo, hi)
+            ref.update_cfg(q)
+            writer.write(q)
+            for a, b in zip(ref._joint_frames, mine._joint_frames, strict=True):
+                np.testing.assert_allclose(a.position, b.position, atol=1e-9)
+                assert abs(abs(np.dot(a.wxyz, b.wxyz)) - 1.0) < 1e-9
+    finally:
         server.stop()

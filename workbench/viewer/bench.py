@@ -98,36 +98,34 @@ def _viser_version() -> str:
     return viser.__version__
 
 
-def _rate(viewer: Any, client: _DrainingClient, steps: int, *, full: bool) -> float:
+def _rate(tab: Any, client: _DrainingClient, steps: int, *, full: bool) -> float:
     """Updates per second, each pushed, flushed and waited for until the client has it."""
-    pb = viewer.playback
-    n = pb.n_steps
-    layers = viewer.layers
+    viewer = tab.viewer
+    n = viewer.playback.n_steps
+    layers = tab.layers
     t0 = time.perf_counter()
     for _ in range(steps):
-        k = (viewer.shown_step + 1) % n
-        if full:
-            viewer._shown_frame = -2  # a new camera frame on every update (worst case)
-            layers._last_frame = -2
-            layers._last_joints = None
-            viewer.render_step(k, force_plots=True)
-        else:
-            m = pb.moment(k, estimator=viewer.estimator)
-            with viewer.server.atomic():
-                for key, source in (
-                    ("ground_truth", "ground_truth"),
-                    ("tactile", viewer.estimator),
-                    ("vision", "vision"),
-                ):
-                    T = m.poses.get(source)
-                    if T is not None:
-                        layers._place(layers.objects[key], T)
-                viewer.status.content = f'<div data-step="{k}"></div>'
-            viewer.shown_step = k
+        with viewer._lock:
+            pb = viewer.playback
+            k = (tab.shown_step + 1) % max(1, pb.last_step + 1) if pb.n_steps else 0
+            if full:
+                tab._shown_frame = -2  # a new camera frame on every update (worst case)
+                layers._last_frame = -2
+                layers._last_joints = None
+                tab.render_step(k, force_plots=True)
+            else:
+                m = pb.moment(k, estimator=tab.estimator)
+                with tab.target.atomic():
+                    for source in ("ground_truth", tab.estimator, "vision"):
+                        T = m.poses.get(source)
+                        if T is not None and source in layers.objects:
+                            layers._place(layers.objects[source], T)
+                    tab.status.content = f'<div data-step="{k}"></div>'
+                tab.shown_step = k
         viewer.server.flush()
         token = f'data-step="{k}"'.encode()
         if not client.wait_for(token):
-            raise RuntimeError(f"benchmark client never received step {k}")
+            raise RuntimeError(f"benchmark client never received step {k} (of {n})")
     return steps / (time.perf_counter() - t0)
 
 
@@ -153,8 +151,42 @@ def _with_shadow_hand(result: Any) -> Any:
     return dataclasses.replace(result, episode=ep)
 
 
+def _streaming(result: Any, viewer: Any, stop: threading.Event, period: float) -> None:
+    """Feed ``viewer`` growing partial playbacks of ``result`` (what a RunStream does while a
+    run computes) every ``period`` seconds until ``stop``."""
+    import dataclasses
+
+    import numpy as np
+
+    from .playback import build_playback
+
+    ep = result.episode
+    t = np.array([s.t for s in ep.tactile])
+    k = 10
+    while not stop.is_set():
+        until = float(t[min(k, len(t) - 1)])
+        tracks = {
+            name: dataclasses.replace(
+                tr,
+                t=tr.t[tr.t <= until],
+                Ts_palm_object=tr.Ts_palm_object[tr.t <= until],
+                status=tuple(s for s, x in zip(tr.status, tr.t, strict=True) if x <= until),
+                fitting_error=None if tr.fitting_error is None else tr.fitting_error[tr.t <= until],
+                correction=None if tr.correction is None else tr.correction[tr.t <= until],
+                latency_s=None if tr.latency_s is None else tr.latency_s[tr.t <= until],
+                extra={n: v[tr.t <= until] for n, v in tr.extra.items()},
+            )
+            for name, tr in result.tracks.items()
+        }
+        partial = dataclasses.replace(result, tracks=tracks)
+        viewer.set_playback(build_playback(partial, until=until, progress=k / len(t)))
+        k = k + 10 if k + 10 < len(t) else 10
+        stop.wait(period)
+
+
 def bench_viewer(*, steps: int = 150, quick: bool = False) -> list[dict[str, Any]]:
-    """Scene updates per second, full scene vs poses only; see the module docstring.
+    """Scene updates per second, full scene vs poses only, and full scene while results
+    stream in (a new partial playback swapped in every 0.5 s); see the module docstring.
 
     ``quick`` (from ``workbench bench --quick``): a third of the steps.
 
@@ -170,16 +202,27 @@ def bench_viewer(*, steps: int = 150, quick: bool = False) -> list[dict[str, Any
     playback = build_playback(result)
     server = make_server(port=0)
     viewer = ReplayViewer(server, playback, start_thread=False)
+    t_connect = time.perf_counter()
     client = _DrainingClient(f"ws://127.0.0.1:{server.get_port()}")
+    stop = threading.Event()
     try:
+        tab = viewer.wait_tab()
+        client.wait_for(b'data-step="0"', timeout=10.0)
+        tab_s = time.perf_counter() - t_connect
         # Frames are drawn lazily by the cache's worker: fetch them all before timing.
         if viewer.frames is not None:
             for i in range(len(viewer.frames)):
                 viewer.frames.get(i)
-        _rate(viewer, client, 20, full=True)  # warm-up
-        full = _rate(viewer, client, steps, full=True)
-        poses = _rate(viewer, client, steps, full=False)
+        _rate(tab, client, 20, full=True)  # warm-up
+        full = _rate(tab, client, steps, full=True)
+        poses = _rate(tab, client, steps, full=False)
+        feeder = threading.Thread(target=_streaming, args=(result, viewer, stop, 0.5), daemon=True)
+        feeder.start()
+        streaming = _rate(tab, client, steps, full=True)
+        stop.set()
+        feeder.join(5.0)
     finally:
+        stop.set()
         client.close()
         viewer.close()
         server.stop()
@@ -199,11 +242,105 @@ def bench_viewer(*, steps: int = 150, quick: bool = False) -> list[dict[str, Any
             "baseline_name": "object poses only, same run",
             "baseline_value": round(poses, 1),
         },
+        {
+            "name": "viewer scene updates while results stream in (full scene)",
+            "value": round(streaming, 1),
+            "unit": "updates/s",
+            "baseline_name": "full scene, complete run, same run",
+            "baseline_value": round(full, 1),
+            "target": f">= {TARGET_UPDATES_PER_S:.0f} updates/s",
+        },
+        {
+            "name": "tab connect -> its scene and first status received (synthetic scene)",
+            "value": round(tab_s, 3),
+            "unit": "s",
+            "baseline_name": "target (issue 12)",
+            "baseline_value": 2.0,
+        },
+    ]
+
+
+def bench_live_latency(
+    *, messages: int = 200, rate_hz: float = 100.0, quick: bool = False
+) -> list[dict[str, Any]]:
+    """Live latency: a contacts message sent over UDP -> the live viewer's scene update that
+    shows it received by a websocket client (as a browser tab). Messages are sent at
+    ``rate_hz`` (the demo's tactile rate); each send time is matched with the first update
+    whose status counts that many messages. Reports the median and the 95th percentile."""
+    import numpy as np
+
+    from ..live import LiveSession, StreamSender
+    from .app import make_server
+    from .live_app import LiveViewer
+    from .synthetic import synthetic_result
+
+    if quick:
+        messages = min(messages, 100)
+    result = synthetic_result(duration=max(2.0, messages / 50.0), rate=50.0, fps=15.0)
+    ep = result.episode
+    session = LiveSession(ep.surface, ep.T_palm_object_initial, contacts="udp://127.0.0.1:0")
+    server = make_server(port=0)
+    viewer = LiveViewer(server, session, urdf=ep.hand_urdf)
+    client = _DrainingClient(f"ws://127.0.0.1:{server.get_port()}")
+    seen: dict[int, float] = {}
+    lat: list[float] = []
+    try:
+        time.sleep(1.0)
+        sent: list[float] = []
+        with StreamSender(session.contacts_address) as tx:
+            for k in range(min(messages, len(ep.tactile))):
+                sent.append(time.perf_counter())
+                tx.send(ep.tactile[k])
+                time.sleep(1.0 / rate_hz)
+        deadline = time.time() + 5.0
+        n = len(sent)
+        pat = __import__("re").compile(rb'data-messages="(\d+)"')
+        while time.time() < deadline and (not seen or max(seen) < n):
+            with client.seen:
+                recent = list(client.recent)
+            now = time.perf_counter()
+            for meta in recent:
+                for mm in pat.finditer(meta):
+                    c = int(mm.group(1))
+                    seen.setdefault(c, now)
+            time.sleep(0.002)
+        for c, t_recv in seen.items():
+            if 1 <= c <= n:
+                lat.append(t_recv - sent[c - 1])
+    finally:
+        client.close()
+        viewer.close()
+        session.close()
+        server.stop()
+    server_side = np.array(viewer.latencies) if viewer.latencies else np.array([np.nan])
+    a = np.array(lat) if lat else np.array([np.nan])
+    return [
+        {
+            "name": "live latency, message -> drawn update received (median)",
+            "value": round(1e3 * float(np.median(a)), 1),
+            "unit": "ms",
+            "baseline_name": "one tick of the 30 Hz viewer",
+            "baseline_value": round(1e3 / 30.0, 1),
+        },
+        {
+            "name": "live latency, message -> drawn update received (95th percentile)",
+            "value": round(1e3 * float(np.percentile(a, 95)), 1),
+            "unit": "ms",
+            "baseline_name": "issue 13: backlog observed before",
+            "baseline_value": "150-280",
+        },
+        {
+            "name": "live latency, message -> update pushed by the server (median)",
+            "value": round(1e3 * float(np.nanmedian(server_side)), 1),
+            "unit": "ms",
+            "baseline_name": "updates matched",
+            "baseline_value": len(lat),
+        },
     ]
 
 
 def main() -> None:
-    for row in bench_viewer():
+    for row in bench_viewer() + bench_live_latency():
         print(
             f"{row['name']}: {row['value']} {row['unit']} "
             f"({row['baseline_name']}: {row['baseline_value']})"

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..episode import CameraSpec
-from ..geometry import R_to_quat_wxyz
+from ..geometry import R_to_quat_wxyz, quat_wxyz_to_R
 from .playback import Moment
 
 if TYPE_CHECKING:
@@ -150,6 +150,93 @@ def _scale_T(T: Array, centre: Array, s: float, lift: float) -> Array:
     return out
 
 
+def _quat_axis_angle(axis: Array, q: Array) -> Array:
+    """wxyz (N, 4) of rotations by angles q (N,) [rad] about unit axes (N, 3)."""
+    h = 0.5 * q
+    return np.concatenate([np.cos(h)[:, None], np.sin(h)[:, None] * axis], axis=1)
+
+
+def _quat_mul(a: Array, b: Array) -> Array:
+    """Hamilton products of wxyz quaternions, row by row (N, 4)."""
+    w1, x1, y1, z1 = a.T
+    w2, x2, y2, z2 = b.T
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        axis=1,
+    )
+
+
+class _JointWriter:
+    """Places a ViserUrdf's joint frames for a configuration, without yourdfpy's forward
+    kinematics of the whole scene graph (ViserUrdf.update_cfg: ~0.1 s per update for a
+    22-joint hand, the viewer's bottleneck). Each joint frame is the joint's parent-to-child
+    transform, ``origin @ motion(q)`` (a rotation about the axis, or a translation along it),
+    with mimic joints following their leader; the same transform yourdfpy computes."""
+
+    def __init__(self, viser_urdf: Any) -> None:
+        urdf = viser_urdf._urdf
+        self.frames = list(viser_urdf._joint_frames)
+        joints = list(viser_urdf._joint_map_values)
+        if len(joints) != len(self.frames):
+            raise ValueError("ViserUrdf joint frames and joints do not pair up")
+        names = list(urdf.actuated_joint_names)
+        index = {n: i for i, n in enumerate(names)}
+        J = len(joints)
+        self.origin_q = np.zeros((J, 4))
+        self.origin_p = np.zeros((J, 3))
+        self.axis = np.zeros((J, 3))
+        self.kind = np.zeros(J, dtype=np.int64)  # 0 fixed, 1 rotation, 2 translation
+        self.src = np.full(J, -1, dtype=np.int64)
+        self.mult = np.ones(J)
+        self.offset = np.zeros(J)
+        self.scale = float(viser_urdf._scale)
+        for j, joint in enumerate(joints):
+            T = np.eye(4) if joint.origin is None else np.asarray(joint.origin, dtype=float)
+            self.origin_q[j] = R_to_quat_wxyz(T[:3, :3])
+            self.origin_p[j] = T[:3, 3]
+            axis = np.array([1.0, 0.0, 0.0]) if joint.axis is None else np.asarray(joint.axis)
+            self.axis[j] = axis / np.linalg.norm(axis)
+            if joint.type in ("revolute", "continuous"):
+                self.kind[j] = 1
+            elif joint.type == "prismatic":
+                self.kind[j] = 2
+            elif joint.type != "fixed":
+                raise ValueError(f"joint type {joint.type!r} is not handled")
+            name = joint.name
+            if joint.mimic is not None:
+                name = joint.mimic.joint
+                self.mult[j] = float(joint.mimic.multiplier or 1.0)
+                self.offset[j] = float(joint.mimic.offset or 0.0)
+            if self.kind[j] and name in index:
+                self.src[j] = index[name]
+        self._written = False
+
+    def write(self, cfg: Array) -> None:
+        q = np.where(self.src >= 0, np.asarray(cfg, dtype=float)[np.maximum(self.src, 0)], 0.0)
+        q = self.mult * q + self.offset
+        rot = self.kind == 1
+        quat = self.origin_q.copy()
+        pos = self.origin_p.copy()
+        if rot.any():
+            quat[rot] = _quat_mul(self.origin_q[rot], _quat_axis_angle(self.axis[rot], q[rot]))
+        tr = self.kind == 2
+        if tr.any():
+            R = np.stack([quat_wxyz_to_R(w) for w in self.origin_q[tr]])
+            pos[tr] = self.origin_p[tr] + np.einsum("nij,nj->ni", R, self.axis[tr] * q[tr, None])
+        for j, frame in enumerate(self.frames):
+            kind = self.kind[j]
+            if kind == 1 or not self._written:
+                frame.wxyz = quat[j]
+            if kind == 2 or not self._written:
+                frame.position = pos[j] * self.scale
+        self._written = True
+
+
 class SceneLayers:
     """Builds the scene nodes once and places them for each :class:`Moment`.
 
@@ -223,7 +310,12 @@ class SceneLayers:
                     for lo, hi in limits.values()
                 ]
             )
-            self.urdf.update_cfg(self._joint_rest)
+            try:
+                self._joints_out: Any = _JointWriter(self.urdf)
+                self._joints_out.write(self._joint_rest)
+            except (ValueError, AttributeError, TypeError):  # an unusual URDF: viser's way
+                self._joints_out = None
+                self.urdf.update_cfg(self._joint_rest)
 
         outline = outline_segments(mesh)
         self.markers = tuple(markers)
@@ -482,7 +574,10 @@ class SceneLayers:
             )
             q = np.where(np.isfinite(q), q, self._joint_rest)  # a joint not reported yet
             if self._last_joints is None or not np.array_equal(q, self._last_joints):
-                self.urdf.update_cfg(q)
+                if self._joints_out is not None:
+                    self._joints_out.write(q)
+                else:
+                    self.urdf.update_cfg(q)
                 self._last_joints = q
 
         if self.frustum is not None and frame is not None and frame_index != self._last_frame:
