@@ -626,7 +626,7 @@ def test_bench_viewer_reports_rates():
         assert {"baseline_name", "baseline_value", "name", "unit", "value"} <= set(r)
     assert rows[0]["target"] == f">= {TARGET_UPDATES_PER_S:.0f} updates/s"
     assert rows[0]["baseline_value"] == TARGET_UPDATES_PER_S
-    assert all(r["value"] > 0 and r["unit"] == "updates/s" for r in rows)
+    assert all(r["value"] > 0 and r["unit"] in ("updates/s", "s") for r in rows)
 
 
 def test_serve_replay_prints_the_url_before_computing(result, capsys):

@@ -4,8 +4,8 @@ Skips cleanly, with the reason, when ``/usr/bin/chromium`` or the ``playwright``
 missing (install with ``apt-get install -y chromium``; never ``playwright install``). CI
 installs both, so these tests run there.
 
-Screenshots are kept under ``artifacts/browser/`` at the repository root (gitignored; the
-``WORKBENCH_ARTIFACTS`` environment variable moves it), and each test prints where.
+Screenshots are kept under ``web/artifacts/`` (gitignored; the ``WORKBENCH_ARTIFACTS``
+environment variable moves it), and each test prints where.
 """
 
 from __future__ import annotations
@@ -68,14 +68,14 @@ def browser():
 def page(browser):
     context = browser.new_context(viewport={"width": 1000, "height": 700})
     pg = context.new_page()
+    pg.set_default_timeout(60_000)
     yield pg
     context.close()
 
 
 @pytest.fixture(scope="session")
 def artifacts() -> Path:
-    root = Path(os.environ.get("WORKBENCH_ARTIFACTS", Path(__file__).parents[2] / "artifacts"))
-    d = root / "browser"
+    d = Path(os.environ.get("WORKBENCH_ARTIFACTS", Path(__file__).parents[1] / "artifacts"))
     if d.exists():
         shutil.rmtree(d)
     d.mkdir(parents=True)

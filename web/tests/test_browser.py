@@ -1,11 +1,13 @@
 """The viewer in a real browser: headless Chromium (SwiftShader WebGL) driven by Playwright.
 
-Each test starts the viewer on a free localhost port with a short synthetic scene (2 s: a
-cylinder turning, vision lost during the turn), loads the page, and checks both sides: the
-server's playback state (the timeline advances after pressing Play, steps, scrubs, survives a
-closed tab) and what the browser drew (the tactile estimate's orange in a screenshot of the
-canvas and in ``client.get_render``). The exported standalone HTML is checked the same way,
-served from a local HTTP server. Screenshots are kept (see conftest.py).
+The viewer runs on a free localhost port with a short synthetic scene (2 s: a cylinder turning
++-25 deg about its axis, vision lost while the turn exceeds 15 deg), one tab is loaded and
+shared by the tests below, and each check reads the page: viser's scene tree as the page holds
+it (``window.__viserSceneTree``), the uPlot charts it drew (``window.__viserTestpoints``), the
+status and legend HTML, and screenshots. Expected values come from the synthetic scene's
+construction (the turn is 25 sin(2 pi t / 2 s) deg; vision is lost where it exceeds 15 deg),
+not from the viewer. The exported standalone HTML, the live viewer and a run still computing
+are checked the same way. Screenshots go to ``web/artifacts/`` (see conftest.py).
 """
 
 from __future__ import annotations
@@ -21,6 +23,11 @@ import pytest
 from workbench.viewer.layers import COLOURS
 
 DURATION = 2.0
+
+
+def turn_deg(t):
+    """The synthetic scene's turn about the cylinder axis [deg] (its construction)."""
+    return 25.0 * np.sin(2 * np.pi * np.asarray(t) / DURATION)
 
 
 def orange_pixels(rgb: np.ndarray) -> int:
@@ -52,6 +59,37 @@ def wait_until(pred, timeout: float = 15.0, interval: float = 0.05) -> bool:
     return pred()
 
 
+# The page's own state, read in the page.
+SCENE_NODE = """name => {
+  const st = window.__viserSceneTree && window.__viserSceneTree.getState();
+  if (!st || !st[name]) return null;
+  const n = st[name];
+  return {type: n.message.type, wxyz: n.wxyz || null, position: n.position || null,
+          visible: n.effectiveVisibility !== undefined ? n.effectiveVisibility : n.visibility};
+}"""
+CHART = """title => {
+  const reg = (window.__viserTestpoints || {}).uplots || {};
+  for (const [uuid, tp] of Object.entries(reg)) {
+    const c = tp.chart;
+    const t = (c.root.querySelector('.u-title') || {}).textContent || '';
+    if (t.includes(title)) return {
+      uuid, title: t, creates: tp.createCount,
+      labels: c.series.map(s => s.label),
+      data: c.data.map(col => Array.from(col, v => (v === null ? null : (Number.isNaN(v) ? 'NaN' : v)))),
+    };
+  }
+  return null;
+}"""
+STATUS = """() => {
+  const e = [...document.querySelectorAll('[data-step]')].pop();
+  if (!e) return null;
+  const rows = {};
+  for (const r of e.querySelectorAll('tr[data-source]')) rows[r.dataset.source] = r.dataset.state;
+  return {t: parseFloat(e.dataset.t), step: +e.dataset.step, text: e.textContent, rows};
+}"""
+LEGEND = """() => [...document.querySelectorAll('[data-legend]')].map(e => e.dataset.legend)"""
+
+
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     from workbench.viewer.synthetic import synthetic_result
@@ -78,118 +116,204 @@ def open_viewer(page, url: str) -> None:
     page.get_by_text("Connected").first.wait_for(timeout=30_000)
 
 
+def new_tab(viewer, page):
+    """Load the viewer in ``page`` and return the Tab the viewer made for it."""
+    before = set(viewer.tabs)
+    open_viewer(page, viewer.url)
+    assert wait_until(lambda: set(viewer.tabs) - before)
+    (cid,) = set(viewer.tabs) - before
+    tab = viewer.tab(cid)
+    page.wait_for_function("() => document.querySelector('[data-step]') !== null")
+    return tab
+
+
 @pytest.fixture(scope="module")
 def viewer_page(browser, viewer):
     """One tab on the viewer, shared by the tests below (a page load costs seconds in
-    software WebGL); each test leaves the viewer paused."""
-    context = browser.new_context(viewport={"width": 1000, "height": 700})
+    software WebGL); each test leaves its tab paused."""
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
     page = context.new_page()
-    open_viewer(page, viewer.url)
-    yield page
+    page.set_default_timeout(60_000)
+    tab = new_tab(viewer, page)
+    with viewer._lock:
+        tab.pause()
+    # The first frame compiles every shader (tens of seconds in SwiftShader on a loaded
+    # machine): pay it once here.
+    page.screenshot(timeout=180_000)
+    yield page, tab
     context.close()
+
+
+def seek(viewer, tab, page, t: float) -> None:
+    with viewer._lock:
+        tab.pause()
+        tab.seek(t)
+    k = viewer.playback.step_at(t)
+    page.wait_for_function(
+        "k => [...document.querySelectorAll('[data-step]')].some(e => +e.dataset.step === k)",
+        arg=k,
+        timeout=15_000,
+    )
 
 
 def test_orange_detector_matches_the_tactile_colour():
     patch = np.zeros((4, 4, 3), np.uint8)
-    patch[:2] = COLOURS["tactile"]
+    patch[:2] = COLOURS["tactile_rigid"]
     patch[2:] = COLOURS["hand"]
     assert orange_pixels(patch) == 8
 
 
-def test_play_advances_the_timeline_and_the_scene_is_drawn(result, viewer, viewer_page, artifacts):
-    page = viewer_page
-    assert wait_until(lambda: len(viewer.server.get_clients()) == 1)
-    assert not viewer.snapshot()["playing"]
-    t_before = viewer.snapshot()["t"]
+def test_play_advances_this_tabs_time_and_the_scene_is_drawn(viewer, viewer_page, artifacts):
+    page, tab = viewer_page
+    t_before = tab.t
     page.get_by_role("button", name="Play").click()
-    assert wait_until(lambda: viewer.snapshot()["playing"])
-    assert wait_until(lambda: viewer.snapshot()["t"] > t_before + 0.3)
-    updates = viewer.snapshot()["updates"]
-    assert wait_until(lambda: viewer.snapshot()["updates"] > updates + 5)
+    assert wait_until(lambda: tab.playing)
+    assert wait_until(lambda: tab.t > t_before + 0.3)
     page.get_by_role("button", name="Pause").wait_for(timeout=10_000)
-
-    time.sleep(1.0)  # let SwiftShader draw a few frames
-    shot = png_to_rgb(page.screenshot())
-    save_rgb(artifacts / "viewer.png", shot)
-    box = page.locator("canvas").first.bounding_box()
-    x0, y0 = int(box["x"]), int(box["y"])
-    scene = shot[y0 : y0 + int(box["height"]), x0 : x0 + int(box["width"]) - 450]  # not the panel
-    assert orange_pixels(scene) > 300, "the tactile object is not on screen"
-
-    client = next(iter(viewer.server.get_clients().values()))
-    # get_render draws from the client's camera at the requested size: bring it close enough
-    # that the object is more than its ground-truth wireframe at this resolution
-    target = np.asarray(result.episode.T_palm_object_initial)[:3, 3]
-    client.camera.look_at = target
-    client.camera.position = target + np.array([0.08, -0.10, 0.05])
-    time.sleep(0.5)
-    render = client.get_render(480, 640, timeout=30.0)
-    save_rgb(artifacts / "viewer_get_render.png", render)
-    assert orange_pixels(render) > 100
     page.get_by_role("button", name="Pause").click()
-    assert wait_until(lambda: not viewer.snapshot()["playing"])
+    assert wait_until(lambda: not tab.playing)
+    shot = png_to_rgb(page.screenshot(timeout=180_000))
+    assert orange_pixels(shot) > 300, "the tactile object is not on screen"
 
 
-def test_step_buttons_and_timeline_scrub(viewer, viewer_page, artifacts):
-    page = viewer_page
-    viewer.pause()
-    viewer.seek(0.5)
-    k = viewer.snapshot()["step"]
-    page.get_by_role("button", name="forward ▶").click()
-    assert wait_until(lambda: viewer.snapshot()["step"] == k + 1)
-    page.get_by_role("button", name="◀ back").click()
-    page.get_by_role("button", name="◀ back").click()
-    assert wait_until(lambda: viewer.snapshot()["step"] == k - 1)
-    assert not viewer.snapshot()["playing"]
+def test_marker_is_drawn_on_the_object_and_turns_with_it(viewer, viewer_page, artifacts):
+    """The marker (its black modules and white quiet zone, from the marker definition) is
+    drawn under each source's object (the page's scene tree), and the object carrying it
+    turns by the scene's angle: at rest, mid-turn, under occlusion."""
+    page, tab = viewer_page
+    for part in ("white", "black"):
+        node = page.evaluate(SCENE_NODE, f"/objects/tactile_rigid/marker0/{part}")
+        assert node is not None and "Mesh" in node["type"], node
+    assert page.evaluate(SCENE_NODE, "/objects/ground_truth/marker0") is not None  # its outline
+    quats = {}
+    shots = {}
+    for name, t in (("rest", 0.0), ("mid_turn", 0.25), ("occluded", 0.5)):
+        seek(viewer, tab, page, t)
+        time.sleep(0.6)  # let SwiftShader draw
+        node = page.evaluate(SCENE_NODE, "/objects/ground_truth")
+        quats[name] = np.array(node["wxyz"])
+        shots[name] = png_to_rgb(page.screenshot(timeout=180_000))
+        save_rgb(artifacts / f"viewer_{name}.png", shots[name])
+    # the page's object turned about its axis by the scene's angle between rest and t
+    for name, t in (("mid_turn", 0.25), ("occluded", 0.5)):
+        d = abs(np.dot(quats["rest"], quats[name]))
+        angle = np.degrees(2 * np.arccos(min(1.0, d)))
+        assert angle == pytest.approx(abs(turn_deg(t)), abs=0.5)
+    # and what is drawn changes where the marker is: the dark (marker) pixels move
+    dark = {k: np.all(v < 50, axis=2) for k, v in shots.items()}
+    moved = np.count_nonzero(dark["rest"] ^ dark["occluded"])
+    assert moved > 50, "the marker's pixels did not change during the turn"
 
-    # The timeline's number box: type a time, the server jumps there.
-    time_box = page.locator(
-        "xpath=//label[text()='Time [s]']/ancestor::div[contains(@class, 'mantine-Flex-root')][1]"
-        "//input[contains(@class, 'NumberInput-input')]"
+
+def test_legend_names_every_source_shown(viewer, viewer_page):
+    page, tab = viewer_page
+    names = page.evaluate(LEGEND)
+    for source in viewer.playback.tracks:
+        assert source in names, f"{source} missing from the legend {names}"
+
+
+def test_a_gap_is_drawn_as_a_gap_and_named(viewer, viewer_page, result, artifacts):
+    page, tab = viewer_page
+    t_lost = 0.5  # |turn| = 25 deg > 15: vision lost (the scene's construction)
+    seek(viewer, tab, page, t_lost)
+    st = page.evaluate(STATUS)
+    assert st["rows"]["vision"] == "lost" and "vision lost" in st["text"]
+    # the lost source is drawn greyed at its last pose (the page's scene tree), not hidden
+    gap = page.evaluate(SCENE_NODE, "/gaps/vision")
+    assert gap is not None and gap["visible"]
+    vt = result.tracks["vision"]
+    last_ok = max(i for i, s in enumerate(vt.status) if s == "ok" and vt.t[i] <= t_lost)
+    np.testing.assert_allclose(gap["position"], vt.Ts_palm_object[last_ok][:3, 3], atol=1e-6)
+    assert not page.evaluate(SCENE_NODE, "/objects/vision")["visible"]
+    # in the plots the gap is null (uPlot breaks the line there), not a line through it
+    chart = page.evaluate(CHART, "Angle about the manipulation axis")
+    x = np.array(chart["data"][0], dtype=float)
+    col = chart["data"][chart["labels"].index("vision")]
+    lost = np.abs(turn_deg(x)) > 16.0
+    assert lost.any()
+    assert all(col[i] is None for i in np.flatnonzero(lost)), "vision not a gap where lost"
+    assert "NaN" not in col
+    seek(viewer, tab, page, 0.0)
+    assert page.evaluate(STATUS)["rows"]["vision"] == "ok"
+    assert not page.evaluate(SCENE_NODE, "/gaps/vision")["visible"]
+
+
+def test_angle_plot_follows_ground_truth(viewer, viewer_page):
+    page, tab = viewer_page
+    chart = page.evaluate(CHART, "Angle about the manipulation axis")
+    assert chart is not None
+    for source in viewer.playback.tracks:
+        assert source in chart["labels"]
+    assert "occluded" in chart["labels"]
+    x = np.array(chart["data"][0], dtype=float)
+    gt = np.array(
+        [np.nan if v is None else v for v in chart["data"][chart["labels"].index("ground_truth")]]
     )
-    time_box.fill("1.5")
-    time_box.press("Enter")
-    assert wait_until(lambda: abs(viewer.snapshot()["t"] - 1.5) < 0.05), viewer.snapshot()
-    # The slider itself, from the keyboard: Home scrubs to the start, then one step right.
-    thumb = page.locator(
-        "xpath=//label[text()='Time [s]']/ancestor::div[contains(@class, 'mantine-Flex-root')][1]"
-        "//div[@role='slider']"
+    rigid = np.array(
+        [np.nan if v is None else v for v in chart["data"][chart["labels"].index("tactile_rigid")]]
     )
-    thumb.focus()
-    thumb.press("Home")
-    assert wait_until(lambda: viewer.snapshot()["t"] == viewer.t0), viewer.snapshot()
-    thumb.press("ArrowRight")
-    assert wait_until(lambda: viewer.snapshot()["t"] > viewer.t0), viewer.snapshot()
-    save_rgb(artifacts / "viewer_scrubbed.png", png_to_rgb(page.screenshot()))
+    ok = np.isfinite(gt)
+    assert ok.sum() > 50
+    np.testing.assert_allclose(gt[ok], turn_deg(x[ok]), atol=1e-2)  # the truth is the turn
+    both = ok & np.isfinite(rigid)
+    assert np.max(np.abs(rigid[both] - gt[both])) < 5.0  # the estimate follows it
+    # occlusion shading where the marker is hidden
+    band = chart["data"][chart["labels"].index("occluded")]
+    assert any(v is not None for v in band) and any(v is None for v in band)
 
 
-def test_several_tabs_and_closing_one_does_not_stop_the_run(
-    viewer, viewer_page, browser, artifacts
-):
-    ctx = browser.new_context(viewport={"width": 800, "height": 560})
+def test_estimator_switch_updates_the_plots_in_place(viewer, viewer_page):
+    page, tab = viewer_page
+    before = page.evaluate(CHART, "Fitting error")
+    dd = page.locator(
+        "xpath=//label[text()='Estimator']/ancestor::div[contains(@class, 'mantine-Flex-root')][1]"
+        "//input"
+    ).first
+    dd.click()
+    page.get_by_role("option", name="tactile_paper").click()
+    assert wait_until(lambda: tab.estimator == "tactile_paper")
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('.u-title')].some(e => e.textContent.includes("
+        "'tactile_paper'))",
+        timeout=15_000,
+    )
+    after = page.evaluate(CHART, "Fitting error")
+    assert after["uuid"] == before["uuid"] and after["creates"] == before["creates"] == 1
+    with viewer._lock:
+        tab.set_estimator("tactile_rigid")
+
+
+def test_two_tabs_hold_different_times(viewer, viewer_page, browser, artifacts):
+    page_a, tab_a = viewer_page
+    ctx = browser.new_context(viewport={"width": 1000, "height": 700})
     try:
-        a, b = ctx.new_page(), ctx.new_page()
-        for tab in (a, b):
-            tab.goto(viewer.url)
-        for tab in (a, b):
-            tab.get_by_text("Connected").first.wait_for(timeout=30_000)
-        assert wait_until(lambda: len(viewer.server.get_clients()) == 3)
-        viewer.play()
-        a.close()
-        assert wait_until(lambda: len(viewer.server.get_clients()) == 2)
-        t = viewer.snapshot()["t"]
-        assert wait_until(lambda: viewer.snapshot()["t"] != t)
-        assert viewer.snapshot()["playing"]
-        # A tab that stayed sees the run: its status panel follows the server's steps.
-        step = viewer.snapshot()["step"]
-        b.wait_for_function(
-            "s => [...document.querySelectorAll('[data-step]')].some(e => +e.dataset.step !== s)",
-            arg=step,
+        page_b = ctx.new_page()
+        page_b.set_default_timeout(60_000)
+        tab_b = new_tab(viewer, page_b)
+        seek(viewer, tab_a, page_a, 0.5)
+        # tab B: its own time, set from its own page's timeline box
+        with viewer._lock:
+            tab_b.pause()
+        box = page_b.locator(
+            "xpath=//label[text()='Time [s]']/ancestor::div[contains(@class,"
+            " 'mantine-Flex-root')][1]//input[contains(@class, 'NumberInput-input')]"
+        )
+        box.fill("1.5")
+        box.press("Enter")
+        assert wait_until(lambda: abs(tab_b.t - 1.5) < 0.05), tab_b.snapshot()
+        page_b.wait_for_function(
+            "() => Math.abs(parseFloat([...document.querySelectorAll('[data-t]')].pop()"
+            ".dataset.t) - 1.5) < 0.05",
             timeout=15_000,
         )
-        save_rgb(artifacts / "second_tab.png", png_to_rgb(b.screenshot()))
+        ta, tb = page_a.evaluate(STATUS)["t"], page_b.evaluate(STATUS)["t"]
+        assert ta == pytest.approx(0.5, abs=0.03) and tb == pytest.approx(1.5, abs=0.03)
+        assert tab_a.t == pytest.approx(0.5, abs=0.03)  # A did not follow B
+        # closing B leaves A as it was
+        page_b.close()
+        assert wait_until(lambda: tab_b.client_id not in viewer.tabs)
+        assert tab_a.t == pytest.approx(0.5, abs=0.03)
     finally:
-        viewer.pause()
         ctx.close()
 
 
@@ -198,7 +322,8 @@ def exported(result, tmp_path):
     from workbench.viewer.export import export_html
     from workbench.viewer.playback import build_playback
 
-    export_html(build_playback(result), tmp_path / "replay.html", fps=20.0, frame_rate=5.0)
+    stats = export_html(build_playback(result), tmp_path / "replay.html", fps=20.0, frame_rate=5.0)
+    print(f"export: {stats.bytes / 1e6:.2f} MB")
     handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(tmp_path))
     httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     thread = threading.Thread(target=httpd.serve_forever, daemon=True)
@@ -208,23 +333,51 @@ def exported(result, tmp_path):
     httpd.server_close()
 
 
-def test_exported_html_plays_without_a_server(exported, page, artifacts):
+def test_exported_html_plays_with_its_plots_table_and_switch(exported, page, artifacts):
     page.goto(exported)
     page.wait_for_selector("canvas", timeout=30_000)
-    # The player fades the scene in: poll until the tactile object shows.
     shot = None
     deadline = time.time() + 30.0
     while time.time() < deadline:
-        shot = png_to_rgb(page.screenshot())
+        shot = png_to_rgb(page.screenshot(timeout=180_000))
         if orange_pixels(shot) > 300:
             break
         time.sleep(0.5)
     save_rgb(artifacts / "export.png", shot)
     assert orange_pixels(shot) > 300, "the exported replay did not draw the tactile object"
-    # The player's timeline moves by itself.
+    # the panel: plots with a line per source, the status table, the estimator switch
+    n_lines = page.evaluate(
+        "() => document.querySelectorAll('svg[data-plot=angle] polyline').length"
+    )
+    assert n_lines >= 4
+    sources = page.evaluate(
+        "() => [...new Set([...document.querySelectorAll('svg[data-plot=angle] [data-source]')]"
+        ".map(e => e.dataset.source))]"
+    )
+    assert {"ground_truth", "tactile_rigid", "vision", "fused"} <= set(sources)
+    assert page.evaluate("() => document.querySelectorAll('svg .wb-occluded').length") > 0
+    options = page.evaluate(
+        "() => [...document.querySelectorAll('#wb-estimator option')].map(o => o.value)"
+    )
+    assert options == ["tactile_paper", "tactile_rigid"]
+    # the status follows the player's time
     t1 = page.evaluate(PLAYER_TIME)
     assert t1 is not None, "no time readout in the player"
+    first = page.evaluate("() => document.querySelector('#wb-status [data-t]').dataset.t")
     assert wait_until(lambda: page.evaluate(PLAYER_TIME) != t1, timeout=15.0)
+    assert wait_until(
+        lambda: (
+            page.evaluate("() => document.querySelector('#wb-status [data-t]').dataset.t") != first
+        ),
+        timeout=15.0,
+    )
+    rows = page.evaluate(
+        "() => [...document.querySelectorAll('#wb-status tr[data-source]')].map(r => r.dataset.source)"
+    )
+    assert {"tactile_rigid", "vision", "fused"} <= set(rows)
+    # the switch reloads with the other estimator's scene
+    page.select_option("#wb-estimator", "tactile_paper")
+    page.wait_for_function("() => window.__WB_ESTIMATOR === 'tactile_paper'", timeout=30_000)
 
 
 # The embedded player's time readout: the first input whose value parses as a number.
@@ -235,3 +388,137 @@ PLAYER_TIME = """() => {
   }
   return null;
 }"""
+
+
+def _video(path, n: int, fps: float) -> None:
+    import cv2
+
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (320, 240))
+    for i in range(n):
+        w.write(np.full((240, 320, 3), (7 * i) % 255, np.uint8))
+    w.release()
+
+
+def test_live_viewer_draws_before_its_first_message_and_paces_a_video(
+    result, browser, tmp_path, artifacts
+):
+    from workbench.live import LiveSession, StreamSender
+    from workbench.viewer.app import make_server, server_url
+    from workbench.viewer.live_app import LiveViewer
+
+    ep = result.episode
+    fps, n = 10.0, 40  # a 4 s video
+    video = tmp_path / "clip.avi"
+    _video(video, n, fps)
+    session = LiveSession(
+        ep.surface, ep.T_palm_object_initial, camera=ep.camera, marker=ep.marker,
+        contacts="udp://127.0.0.1:0", camera_device=str(video),
+    )  # fmt: skip
+    t_start = time.monotonic()
+    server = make_server(port=0)
+    viewer = LiveViewer(server, session, urdf=ep.hand_urdf)
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    try:
+        page = ctx.new_page()
+        page.set_default_timeout(60_000)
+        open_viewer(page, server_url(server))
+        page.get_by_text("waiting for the first message").first.wait_for(timeout=15_000)
+        assert session.state()["messages"] == 0
+        node = page.evaluate(SCENE_NODE, "/objects/tactile_rigid")
+        assert node is not None and node["visible"]
+        np.testing.assert_allclose(node["position"], ep.T_palm_object_initial[:3, 3], atol=1e-6)
+        time.sleep(0.5)
+        shot = png_to_rgb(page.screenshot(timeout=180_000))
+        save_rgb(artifacts / "live_before_first_message.png", shot)
+        assert orange_pixels(shot) > 300, "the initial pose is not drawn before any message"
+        # the video plays at its frame rate, not as fast as it decodes
+        time.sleep(1.5)
+        elapsed = time.monotonic() - t_start
+        frames = session.state()["frame_count"]
+        assert frames < n, "the whole video was consumed at once"
+        assert abs(frames - fps * elapsed) <= 0.35 * fps * elapsed + 3, (frames, elapsed)
+        page.wait_for_function(
+            "() => document.querySelector('[data-frame-age]') !== null", timeout=10_000
+        )
+        with StreamSender(session.contacts_address) as tx:
+            for k in range(10):
+                tx.send(ep.tactile[k])
+                time.sleep(0.01)
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('[data-messages]')].some(e => +e.dataset.messages >= 10)",
+            timeout=15_000,
+        )
+        assert f"t = {ep.tactile[9].t:.2f} s" in page.evaluate(
+            "() => [...document.querySelectorAll('[data-messages]')].pop().textContent"
+        )
+        # after the video ends the vision state says so (no stale "vision ok")
+        assert wait_until(lambda: session.state()["frame_ended"], timeout=10.0)
+        page.get_by_text("camera stream ended").first.wait_for(timeout=10_000)
+    finally:
+        ctx.close()
+        viewer.close()
+        session.close()
+        server.stop()
+
+
+def test_a_run_still_computing_is_drawn_and_grows(result, browser, artifacts):
+    """The scene is drawn before the run finishes: a stream held at 30 % of the run."""
+    from workbench.viewer.serve import serve_stream
+    from workbench.viewer.stream import RunStream, skeleton_playback
+
+    ep = result.episode
+    gate = threading.Event()
+    sources = tuple(result.tracks)
+
+    def run(episode, *, on_update):
+        vt = result.tracks["vision"]
+        events = sorted(
+            [(float(t), 1, k) for k, t in enumerate(ep.gt_t)]
+            + [(float(t), 0, i) for i, t in enumerate(vt.t)]
+        )
+        for n, (t, kind, i) in enumerate(events):
+            if n == int(0.3 * len(events)):
+                gate.wait(60)
+            if kind == 0:
+                on_update(
+                    "vision", i, t, {"T_palm_object": vt.Ts_palm_object[i], "status": vt.status[i]}
+                )
+                continue
+            for name in ("tactile_paper", "tactile_rigid", "fused"):
+                tr = result.tracks[name]
+                on_update(
+                    name, i, t, {"T_palm_object": tr.Ts_palm_object[i], "status": tr.status[i]}
+                )
+        return result
+
+    stream = RunStream(lambda: ep, run).start()
+    skel = skeleton_playback(ep, sources)
+    server, viewer = serve_stream(
+        skel, stream, sources=sources, port=0, quiet=True, block=False, poll_s=0.2
+    )
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    try:
+        assert wait_until(lambda: 0.2 < stream.progress < 0.4, timeout=15.0)
+        page = ctx.new_page()
+        page.set_default_timeout(60_000)
+        tab = new_tab(viewer, page)
+        page.get_by_text("computing").first.wait_for(timeout=15_000)
+        assert not stream.done
+        time.sleep(0.6)
+        shot = png_to_rgb(page.screenshot(timeout=180_000))
+        save_rgb(artifacts / "viewer_computing.png", shot)
+        assert orange_pixels(shot) > 300, "nothing drawn while the run computes"
+        assert tab.t1 < 0.5 * DURATION  # playback only over what exists
+        gate.set()
+        assert wait_until(lambda: stream.done, timeout=30.0)
+        assert wait_until(lambda: viewer.playback.complete, timeout=10.0)
+        page.wait_for_function(
+            "() => ![...document.querySelectorAll('[data-step]')].pop().textContent.includes('computing')",
+            timeout=15_000,
+        )
+        assert tab.t1 == pytest.approx(float(ep.gt_t[-1]))
+    finally:
+        gate.set()
+        ctx.close()
+        viewer.close()
+        server.stop()

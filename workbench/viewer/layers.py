@@ -138,6 +138,33 @@ def marker_texture(marker: Any) -> NDArray[np.uint8]:
     return np.ascontiguousarray(np.repeat(img[:, :, None], 3, axis=2))
 
 
+def marker_meshes(marker: Any, *, margin_modules: float = 1.0) -> tuple[Any, Any, Any, Any]:
+    """The marker as two flat meshes in its own frame (ArUco axes, z out of the face):
+    ``(V_white, F_white, V_black, F_black)``, a white square with the quiet zone and one quad
+    per black module of the marker's bit pattern (the marker definition's image, one pixel
+    per module). Geometry, not a texture: WebGL software renderers draw it at once."""
+    from ..markers import marker_image
+
+    bits = marker_image(marker.dictionary, int(marker.id), module_px=1, margin_modules=0.0)
+    n = bits.shape[0]  # modules across the black square (bits + 2)
+    m = float(marker.size) / n
+    h = 0.5 * float(marker.size) + margin_modules * m
+    Vw = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], dtype=np.float32)
+    Fw = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.uint32)
+    quads = []
+    for r in range(n):
+        for c in range(n):
+            if bits[r, c] < 128:  # black module; row 0 is the top (+y)
+                x0 = -0.5 * marker.size + c * m
+                y1 = 0.5 * marker.size - r * m
+                quads.append([[x0, y1 - m], [x0 + m, y1 - m], [x0 + m, y1], [x0, y1]])
+    q = np.asarray(quads, dtype=np.float32).reshape(-1, 4, 2)
+    Vb = np.concatenate([q, np.zeros((len(q), 4, 1), np.float32)], axis=2).reshape(-1, 3)
+    base = 4 * np.arange(len(q), dtype=np.uint32)[:, None]
+    Fb = np.concatenate([base + [0, 1, 2], base + [0, 2, 3]]).astype(np.uint32)
+    return Vw, Fw, Vb, Fb
+
+
 def _shell(V: NDArray[np.float32], centre: NDArray[np.float32], s: float) -> NDArray[np.float32]:
     return (centre + s * (V - centre)).astype(np.float32)
 
@@ -319,7 +346,7 @@ class SceneLayers:
 
         outline = outline_segments(mesh)
         self.markers = tuple(markers)
-        textures = [marker_texture(mk) for mk in self.markers]
+        marker_geometry = [marker_meshes(mk) for mk in self.markers]
         axes = dict(axes_length=0.75 * extent, axes_radius=0.012 * scale)
         self.objects: dict[str, Any] = {}
         self.truth_copies: dict[str, Any] = {}
@@ -356,13 +383,24 @@ class SceneLayers:
                     f"/objects/{name}/mesh", _shell(V, self._centre, s), F, color=colour,
                     side="double", opacity=opacity,
                 )  # fmt: skip
-                for j, (mk, tex) in enumerate(zip(self.markers, textures, strict=True)):
+                for j, (mk, (Vw, Fw, Vb, Fb)) in enumerate(
+                    zip(self.markers, marker_geometry, strict=True)
+                ):
                     T = _scale_T(mk.T_object_marker, self._centre, s, MARKER_LIFT)
-                    scene.add_image(
-                        f"/objects/{name}/marker{j}", tex, float(mk.size), float(mk.size),
+                    node = scene.add_frame(
+                        f"/objects/{name}/marker{j}", show_axes=False,
                         wxyz=R_to_quat_wxyz(T[:3, :3]), position=T[:3, 3],
-                        cast_shadow=False, receive_shadow=False,
                     )  # fmt: skip
+                    scene.add_mesh_simple(
+                        f"/objects/{name}/marker{j}/white", Vw, Fw, color=(255, 255, 255),
+                        side="double", cast_shadow=False, receive_shadow=False,
+                    )  # fmt: skip
+                    scene.add_mesh_simple(
+                        f"/objects/{name}/marker{j}/black", Vb + [0, 0, 0.5 * MARKER_LIFT], Fb,
+                        color=(15, 15, 15), side="double", cast_shadow=False,
+                        receive_shadow=False,
+                    )  # fmt: skip
+                    del node
                 # the truth's outline beside this source, shown with the ghost offset only
                 self.truth_copies[name] = scene.add_line_segments(
                     f"/objects/{name}_truth", outline, colors=COLOURS["ground_truth"],
