@@ -36,14 +36,20 @@ def playback(result):
 
 
 @pytest.fixture
-def viewer(playback):
+def replay(playback):
     from workbench.viewer.app import ReplayViewer, make_server
 
     server = make_server(port=0)
-    v = ReplayViewer(server, playback, start_thread=False)
+    v = ReplayViewer(server, playback, start_thread=False, per_tab=False)
     yield v
     v.close()
     server.stop()
+
+
+@pytest.fixture
+def viewer(replay):
+    """The one view of a viewer built without per-tab views (what a tab holds)."""
+    return replay.tab()
 
 
 def _lost_truth(t: np.ndarray) -> np.ndarray:
@@ -143,44 +149,56 @@ def test_step_and_seek(viewer):
 
 def test_scene_places_each_object_at_its_source(viewer, result):
     assert viewer.estimator == "tactile_rigid"  # the workbench's default estimator
+    pb = viewer.viewer.playback
     for k in (0, 23, 61):
         viewer.render_step(k)
-        t = viewer.playback.t[k]
-        for key, source in (("ground_truth", "ground_truth"), ("tactile", viewer.estimator)):
+        t = pb.t[k]
+        for source in ("ground_truth", viewer.estimator, "fused"):
             tr = result.tracks[source]
             T = tr.Ts_palm_object[hold_index(tr.t, np.array([t]))[0]]
-            node = viewer.layers.objects[key]
+            node = viewer.layers.objects[source]
             np.testing.assert_allclose(node.position, T[:3, 3], atol=1e-12)
             q = R_to_quat_wxyz(T[:3, :3])
             assert abs(abs(np.dot(node.wxyz, q)) - 1.0) < 1e-9
-        lost = bool(
-            _lost_truth(
-                result.tracks["vision"].t[hold_index(result.tracks["vision"].t, np.array([t]))]
-            )[0]
-        )
+        vt = result.tracks["vision"].t
+        lost = bool(_lost_truth(vt[hold_index(vt, np.array([t]))])[0])
         assert viewer.layers.objects["vision"].visible == (not lost)
-        assert viewer.layers.objects["vision_lost"].visible == lost
-        assert viewer.layers.badge.visible == lost
-        assert ("vision lost" in viewer.status.content) == lost
+        # a gap is drawn as a gap: the greyed outline at the last pose, its state named
+        assert viewer.layers.gaps["vision"].visible == lost
+        assert viewer.layers.gap_labels["vision"].visible == lost
+        if lost:
+            assert viewer.layers.gap_labels["vision"].text == "vision: lost"
+            vi = hold_index(vt, np.array([t]))[0]
+            last_ok = max(i for i in range(vi + 1) if result.tracks["vision"].status[i] == "ok")
+            T_last = result.tracks["vision"].Ts_palm_object[last_ok]
+            np.testing.assert_allclose(
+                viewer.layers.gaps["vision"].position, T_last[:3, 3], atol=1e-12
+            )
+        # badge and visible fraction are those of the frame on screen
+        assert ("vision lost" in viewer.status.content) == (
+            not pb.frame_detection(viewer._shown_frame).ok
+        )
 
 
 def test_estimator_choice_moves_the_tactile_object(viewer, result):
-    viewer.set_estimator("tactile_rigid")
+    viewer.set_estimator("tactile_paper")
     viewer.render_step(40)
-    T = result.tracks["tactile_rigid"].Ts_palm_object[40]
-    np.testing.assert_allclose(viewer.layers.objects["tactile"].position, T[:3, 3], atol=1e-12)
+    T = result.tracks["tactile_paper"].Ts_palm_object[40]
+    node = viewer.layers.objects["tactile_paper"]
+    np.testing.assert_allclose(node.position, T[:3, 3], atol=1e-12)
+    assert node.visible and not viewer.layers.objects["tactile_rigid"].visible
     with pytest.raises(ValueError, match="estimator must be one of"):
         viewer.set_estimator("tactile_magic")
 
 
 def test_layer_toggles_hide_and_show(viewer):
     viewer.render_step(5)
-    node = viewer.layers.objects["tactile"]
-    viewer.set_layer("tactile", False)
+    node = viewer.layers.objects["tactile_rigid"]
+    viewer.set_layer("tactile_rigid", False)
     assert not node.visible
     viewer.render_step(6)
     assert not node.visible  # stays hidden while playing
-    viewer.set_layer("tactile", True)
+    viewer.set_layer("tactile_rigid", True)
     assert node.visible
     with pytest.raises(ValueError, match="unknown layer"):
         viewer.set_layer("sparkles", True)
@@ -209,12 +227,12 @@ def test_contacts_forces_and_normals_drawn(viewer, result):
 
 def test_plot_playhead_is_a_vertical_line_at_the_time(viewer):
     viewer.seek(1.234)
-    for plot in viewer.plots:
+    for plot in viewer.plots.values():
         cols = plot.handle.data
         head = cols[-1]
         finite = np.flatnonzero(np.isfinite(head))
         assert len(finite) == 2 and finite[1] == finite[0] + 1
-        shown_t = viewer.playback.t[viewer.shown_step]  # the step on screen, at or before t
+        shown_t = viewer.viewer.playback.t[viewer.shown_step]  # the step on screen, at or before t
         assert shown_t <= viewer.t < shown_t + 0.021
         assert cols[0][finite[0]] == cols[0][finite[1]] == shown_t
         assert np.all(np.diff(cols[0]) >= 0)  # x stays sorted for uPlot
@@ -227,23 +245,37 @@ def test_status_shows_numbers_of_every_source(viewer, result):
     html = viewer.status.content
     for name in ("tactile_paper", "tactile_rigid", "fused", "vision"):
         assert name in html
-    err = viewer.playback.tracks["tactile_paper"].rot_err_deg[30]
+    err = viewer.viewer.playback.tracks["tactile_paper"].rot_err_deg[30]
     assert f"{err:.1f}" in html
 
 
-def test_autoplay_starts_on_first_client(playback):
+def test_each_tab_has_its_own_time_and_estimator(playback):
     from workbench.viewer.app import ReplayViewer, make_server
+    from workbench.viewer.bench import _DrainingClient
 
     server = make_server(port=0)
     v = ReplayViewer(server, playback, autoplay=True, start_thread=False)
+    url = f"ws://127.0.0.1:{server.get_port()}"
+    a = b = None
     try:
-        assert not v.playing
-        v._on_connect(None)  # what viser calls when a browser connects
-        assert v.playing and v.t == v.t0
-        v.pause()
-        v._on_connect(None)  # a second tab does not restart playback
-        assert not v.playing
+        a = _DrainingClient(url)  # two websocket clients, as two browser tabs
+        ta = v.wait_tab()
+        b = _DrainingClient(url)
+        assert _wait(lambda: len(v.tabs) == 2)
+        tb = next(t for t in v.tabs.values() if t is not ta)
+        assert ta.playing and tb.playing  # autoplay in every new tab
+        v.pause(ta.client_id)
+        v.tick(0.5)
+        assert ta.t == ta.t0 and tb.t == pytest.approx(0.5)
+        v.set_estimator("tactile_paper", tb.client_id)
+        assert ta.estimator == "tactile_rigid" and tb.estimator == "tactile_paper"
+        a.close()
+        a = None
+        assert _wait(lambda: list(v.tabs) == [tb.client_id])
     finally:
+        for c in (a, b):
+            if c is not None:
+                c.close()
         v.close()
         server.stop()
 
@@ -299,13 +331,13 @@ def test_draw_detection_outlines_the_corners():
 # ----------------------------------------------------------------------------- export
 
 
-def _read_embedded(path: Path) -> dict:
+def _read_embedded(path: Path, estimator: str = "tactile_rigid") -> dict:
     import msgspec
     import zstandard
 
     text = path.read_text()
-    b64 = re.search(r'window.__VISER_EMBED_DATA__="([^"]+)"', text).group(1)
-    raw = base64.b64decode(b64)
+    recs = json.loads(re.search(r"window.__WB_RECS=(\{.*?\});", text).group(1))
+    raw = base64.b64decode(recs[estimator])
     inner = zstandard.ZstdDecompressor().decompress(raw[8:], max_output_size=1 << 30)
     n = int.from_bytes(inner[:8], "little")
     return msgspec.msgpack.decode(inner[8 : 8 + n])
@@ -319,10 +351,11 @@ def test_export_records_the_run(playback, result, tmp_path):
     rec = _read_embedded(out)
     assert rec["durationSeconds"] == pytest.approx(stats.duration_s + 1 / 20.0)
     assert stats.frames == pytest.approx(5.0 * DURATION, abs=2)
+    assert set(stats.estimators) == {"tactile_paper", "tactile_rigid"}
     moves = [
         (t, m["position"])
         for t, m in rec["messages"]
-        if m.get("type") == "SetPositionMessage" and m.get("name") == "/objects/tactile"
+        if m.get("type") == "SetPositionMessage" and m.get("name") == "/objects/tactile_rigid"
     ]
     assert len(moves) > 20
     tr = result.tracks["tactile_rigid"]  # the default estimator is the one exported
@@ -332,6 +365,18 @@ def test_export_records_the_run(playback, result, tmp_path):
         np.testing.assert_allclose(pos, T[:3, 3], atol=1e-9)
     hud = [m for _, m in rec["messages"] if m.get("name") == "/hud" and "updates" in m]
     assert any("VISION LOST" in m["updates"]["text"] for m in hud)
+    # The panel beside the scene: plots' data, the status table's numbers, the switch.
+    text = out.read_text()
+    data = json.loads(re.search(r"var D=(\{.*?\});var est=", text).group(1))
+    view = playback.tracks["tactile_rigid"]
+    k = len(data["t"]) // 3
+    step = playback.step_at(data["t"][k])
+    assert data["sources"]["tactile_rigid"]["angle"][k] == pytest.approx(
+        view.angle_deg[step], abs=1e-3
+    )
+    assert data["estimators"] == ["tactile_paper", "tactile_rigid"]
+    assert any(data["occluded"]) and not all(data["occluded"])
+    assert len(data["frames"]["src"]) == stats.frames
 
 
 def test_export_rejects_bad_arguments(playback, tmp_path):
@@ -355,7 +400,7 @@ def test_cli_export_of_a_session(tmp_path, result):
     assert main(["export", str(session), "--html", str(out), "--quiet", "--fps", "10"]) == 0
     rec = _read_embedded(out)
     names = {m.get("name") for _, m in rec["messages"]}
-    assert {"/objects/tactile", "/objects/ground_truth", "/camera", "/hand"} <= names
+    assert {"/objects/tactile_rigid", "/objects/ground_truth", "/camera", "/hand"} <= names
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
@@ -435,7 +480,8 @@ def test_live_session_tracks_streamed_contacts(result, scheme):
                 if scheme == "udp":
                     time.sleep(0.002)  # no flow control on UDP: don't outrun the receiver
             tx.send_line(format_joints(1.0, {"ff_j1": 0.3}))
-            tx.send_line('{"type": "contacts", "t": 0.0, "contacts": []}\n')  # time goes back
+            # time going back a little: rejected (only a restart from ~0 is a new run)
+            tx.send_line('{"type": "contacts", "t": 1.1, "contacts": []}\n')
             assert _wait(lambda: session.state()["messages"] + session.state()["rejected"] >= n + 2)
         st = session.state()
         assert st["rejected"] == 1 and "time must increase" in st["last_error"]
@@ -446,6 +492,60 @@ def test_live_session_tracks_streamed_contacts(result, scheme):
         np.testing.assert_allclose(src.T_palm_object, ep.Ts_palm_object_gt[n - 1], atol=1e-9)
     finally:
         session.close()
+
+
+def test_a_stream_restarting_from_zero_starts_a_new_run(result):
+    from workbench.live import LiveSession
+
+    ep = result.episode
+    session = LiveSession(ep.surface, ep.T_palm_object_initial, estimators=("rigid",))
+    try:
+        for k in range(60):
+            session.apply_sample(ep.tactile[k])
+        t_end = ep.tactile[59].t
+        assert session.state()["run"] == 1
+        # The bridge restarts: t back to 0, the same motion again from the initial pose.
+        for k in range(10):
+            session.apply_sample(ep.tactile[k])
+        st = session.state()
+        assert st["run"] == 2 and st["rejected"] == 0 and st["messages"] == 70
+        # the trackers restarted at the initial pose: the pose is the truth again, not a jump
+        src = st["sources"]["tactile_rigid"]
+        np.testing.assert_allclose(src.T_palm_object, ep.Ts_palm_object_gt[9], atol=1e-9)
+        # one timeline: the new run is placed after the first, both kept
+        hist = session.histories()["tactile_rigid"]
+        ts = [h[0] for h in hist]
+        assert len(hist) == 70 and all(b > a for a, b in zip(ts, ts[1:], strict=False))
+        assert ts[60] > t_end and st["timeline_t"] == pytest.approx(ts[-1])
+    finally:
+        session.close()
+
+
+def test_a_video_file_is_played_at_its_frame_rate(tmp_path):
+    import cv2
+
+    from workbench.live import paced_video_frames
+
+    path = tmp_path / "clip.avi"
+    fps = 20.0
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
+    for i in range(30):
+        w.write(np.full((48, 64, 3), 8 * i, np.uint8))
+    w.release()
+    clock = [100.0]
+    waits: list[float] = []
+
+    def sleep(dt):  # a fake clock: the pacing is checked exactly, not by wall time
+        waits.append(dt)
+        clock[0] += dt
+
+    frames = list(paced_video_frames(path, clock=lambda: clock[0], sleep=sleep))
+    ts = np.array([t for t, _ in frames])
+    assert len(frames) == 30
+    np.testing.assert_allclose(np.diff(ts), 1 / fps, atol=1e-3)
+    # each frame handed out when its timestamp has passed on the clock, never before
+    assert clock[0] - 100.0 == pytest.approx(ts[-1] - ts[0], abs=1e-6)
+    assert sum(waits) == pytest.approx(29 / fps, abs=1e-3)
 
 
 def test_live_viewer_shows_the_session(result):
@@ -462,18 +562,34 @@ def test_live_viewer_shows_the_session(result):
     server = make_server(port=0)
     viewer = LiveViewer(server, session, urdf=ep.hand_urdf, start_thread=False)
     try:
+        # Before any message: the known initial pose is drawn, the state is "waiting".
+        node = viewer.layers.objects["tactile_rigid"]
+        assert node.visible
+        np.testing.assert_allclose(node.position, ep.T_palm_object_initial[:3, 3], atol=1e-12)
+        assert "waiting for the first message" in viewer.status.content
         for k in range(20):
             session.apply_sample(ep.tactile[k])
         assert _wait(lambda: session.state()["frame_count"] == 3)
         for _ in range(20):
             viewer.tick()
         T = ep.Ts_palm_object_gt[19]
-        np.testing.assert_allclose(viewer.layers.objects["tactile"].position, T[:3, 3], atol=1e-9)
-        # The synthetic frames hold no real ArUco marker: vision reports lost, with the badge.
-        assert viewer.layers.badge.visible
+        np.testing.assert_allclose(node.position, T[:3, 3], atol=1e-9)
+        # The synthetic frames hold no real ArUco marker: vision reports lost, drawn as a gap.
+        assert viewer.layers.gap_labels["vision"].visible
         assert "vision lost" in viewer.status.content
         assert "messages 20" in viewer.status.content
-        assert viewer.plots and viewer.plots[0].handle.data[0][-1] > 0
+        # the stream's own time, not the viewer's clock
+        assert f"t = {ep.tactile[19].t:.2f} s" in viewer.status.content
+        angle = viewer.plots["angle"]
+        handle = angle.handle
+        assert angle.x[-1] == pytest.approx(ep.tactile[19].t)
+        # More messages: the same plot handle, updated in place (never rebuilt).
+        for k in range(20, 40):
+            session.apply_sample(ep.tactile[k])
+        for _ in range(10):
+            viewer.tick()
+        assert viewer.plots["angle"].handle is handle and not handle._impl.removed
+        assert angle.x[-1] == pytest.approx(ep.tactile[39].t)
     finally:
         viewer.close()
         session.close()
@@ -510,7 +626,7 @@ def test_bench_viewer_reports_rates():
         assert {"baseline_name", "baseline_value", "name", "unit", "value"} <= set(r)
     assert rows[0]["target"] == f">= {TARGET_UPDATES_PER_S:.0f} updates/s"
     assert rows[0]["baseline_value"] == TARGET_UPDATES_PER_S
-    assert all(r["value"] > 0 and r["unit"] == "updates/s" for r in rows)
+    assert all(r["value"] > 0 and r["unit"] in ("updates/s", "s") for r in rows)
 
 
 def test_serve_replay_prints_the_url_before_computing(result, capsys):
@@ -527,7 +643,34 @@ def test_serve_replay_prints_the_url_before_computing(result, capsys):
         url = f"http://127.0.0.1:{server.get_port()}"
         assert url in printed_before[0]
         assert "ready: synthetic" in capsys.readouterr().out
-        assert viewer.autoplay and viewer.loop and not viewer.playing
+        assert viewer.autoplay and viewer.loop and not viewer.tabs  # no tab connected yet
     finally:
         viewer.close()
+        server.stop()
+
+
+def test_joint_writer_matches_yourdfpy_forward_kinematics(rng):
+    """The viewer's own joint placement against viser's ViserUrdf.update_cfg (yourdfpy)."""
+    from importlib import resources
+
+    from viser.extras import ViserUrdf
+
+    from workbench.viewer.app import make_server
+    from workbench.viewer.layers import _JointWriter
+
+    urdf = Path(str(resources.files("workbench") / "data" / "hands" / "shadow_like.urdf"))
+    server = make_server(port=0)
+    try:
+        ref = ViserUrdf(server, urdf, root_node_name="/ref")
+        mine = ViserUrdf(server, urdf, root_node_name="/mine")
+        writer = _JointWriter(mine)
+        lo, hi = np.array(list(ref.get_actuated_joint_limits().values()), dtype=float).T
+        for _ in range(5):
+            q = rng.uniform(lo, hi)
+            ref.update_cfg(q)
+            writer.write(q)
+            for a, b in zip(ref._joint_frames, mine._joint_frames, strict=True):
+                np.testing.assert_allclose(a.position, b.position, atol=1e-9)
+                assert abs(abs(np.dot(a.wxyz, b.wxyz)) - 1.0) < 1e-9
+    finally:
         server.stop()

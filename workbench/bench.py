@@ -24,6 +24,7 @@ SECTIONS: tuple[tuple[str, str, str], ...] = (
     ("vision", "workbench.vision.bench", "bench_vision"),
     ("viewer", "workbench.viewer.bench", "bench_viewer"),
     ("run", "workbench.run_bench", "bench_run"),
+    ("live", "workbench.viewer.bench", "bench_live_latency"),
 )
 
 
