@@ -1,46 +1,54 @@
 """ArUco marker pose: the vision baseline the paper compares touch with (Garrido-Jurado 2014).
 
-:class:`ArucoEstimator` turns one camera image into ``T_palm_object`` or a "lost" state:
+:class:`ArucoEstimator` turns one camera image into ``T_palm_object``, "lost" or "ambiguous":
 
-1. detection: ``cv2.aruco.ArucoDetector`` once on the image; only the scene's marker id counts
-   (dictionary, id and size come from the :class:`workbench.episode.MarkerSpec`, never from a
-   constant). Corner refinement (``refine``): ``"edges"`` (default) fits a straight line to
-   each of the black square's four edges, through sub-pixel edge points (the gradient centroid
-   of 12 intensity profiles across the edge, bilinear samples over +-0.6 module) and intersects
-   neighbouring lines. OpenCV's ``CORNER_REFINE_SUBPIX`` assumes a right-angled corner and is
-   off by 0.5-1.5 px on a marker seen obliquely (measured here on rendered and on exactly warped
-   images), which at 25 px per side is several degrees; the line fit is within ~0.1 px.
-   ``"subpix"`` and ``"none"`` select OpenCV's own;
-2. pose: ``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)`` returns both solutions of the
-   planar pose problem with their reprojection errors ``e1 <= e2``. When ``e2 / e1`` exceeds
-   ``ambiguity_ratio`` the first is taken; otherwise the marker is seen nearly head-on and the
-   two are ambiguous, and the one nearer (geodesic angle) the previous trusted pose is taken, or
-   the ``prior`` (the episode's known initial pose, the paper's A5) before there is one;
-3. ``T_palm_object = T_palm_camera T_camera_marker inv(T_object_marker)``;
-4. trust: a marker partly under a finger can still be "found" with a corner pulled onto the
-   finger's outline. Such a pose is rejected ("lost", no pose) when
-   - the RMS reprojection error of the chosen solution exceeds ``max_reprojection_rel`` times
-     the marker's mean side in pixels (1.5 %: a 40 px marker allows 0.6 px), clamped to
-     [``min_reprojection_px``, ``max_reprojection_px``] (four points give 8 equations for 6
-     unknowns: a quad that is no calibrated square leaves a residual, and the pose error a
-     residual implies grows as it over the side), or
-   - an edge is not straight: the RMS distance of its edge points from the fitted line exceeds
-     ``max_edge_residual_px`` (a finger on the quiet zone bends the dark-to-light transition), or
-   - the corners are inconsistent with the marker's own border: across every edge the image
-     must go from the black border to the white quiet zone; a profile (with ``"edges"``: the
-     48 fitting profiles' ends, +-0.6 module; else samples half a module either side, mapped
-     through the corners' homography, plus one pair on each corner's diagonal) whose contrast
-     is below ``min_edge_contrast`` of the median one means something else lies there, or
-   - a corner touches the image border, or
-   - the pose jumps from the last trusted one by more than ``max_jump_deg`` / ``max_jump_m``
-     plus ``max_speed_deg_s`` / ``max_speed_m_s`` times the elapsed time (checked while the last
-     trusted pose is at most ``jump_window_s`` old).
+1. detection (:func:`detect_markers`): ``cv2.aruco.ArucoDetector`` once on the image; only
+   the scene's marker id counts (dictionary, id and size come from the
+   :class:`workbench.episode.MarkerSpec`, never from a constant);
+2. corners (:class:`EdgeFitter`, ``refine="edges"``, default): a straight line is fitted to each
+   of the black square's four edges, through sub-pixel edge points (the gradient centroid of 12
+   intensity profiles across the edge, bilinear samples over +-0.6 module), and neighbouring
+   lines are intersected. All of it happens in **undistorted** pixel coordinates
+   (:class:`Lens`): the profiles are laid out along the straight edges of the ideal pinhole
+   image and mapped through the camera's distortion (``dist``) to sample the real image, so a
+   lens that bends the edges (phone and webcam lenses) does not bend the fit. OpenCV's
+   ``CORNER_REFINE_SUBPIX`` assumes a right-angled corner and is off by 0.5-1.5 px on a marker
+   seen obliquely; the line fit is within ~0.1 px. ``"subpix"`` and ``"none"`` select OpenCV's;
+3. trust (:func:`check_marker`): a marker partly under a finger can still be "found" with a
+   corner pulled onto the finger's outline. Such a detection is rejected ("lost") when an edge
+   is not straight, or the border profile across an edge lacks the marker's own black-to-white
+   step (contrast below ``min_edge_contrast`` of the median profile). The straightness limit
+   scales with the image: the image noise ``sigma`` [grey levels] is measured on the marker's
+   window (Immerkaer 1996) and the edge width ``w`` [px] (blur) on the profiles, and the
+   allowed RMS residual is ``hypot(max_edge_residual_px, edge_noise_k * 0.33 * m * sigma / C)
+   + edge_blur_k * max(0, w - 0.5) * w / m`` with ``m`` the module across the edge [px] and ``C``
+   the median edge contrast (0.33 m sigma / C is the RMS line residual of the gradient-centroid
+   edge points measured on anti-aliased synthetic views with Gaussian noise of 0-10 grey levels
+   at 4-7 px modules; the blur term allows for neighbouring bits bleeding into a blurred
+   profile). A corner near the image border, or a reprojection error above
+   ``max_reprojection_rel`` of the side (clamped to [``min_reprojection_px``,
+   ``max_reprojection_px``], and never below 3 corner standard deviations) also reject;
+4. pose (:func:`ippe_candidates`, :func:`choose_candidate`):
+   ``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)`` on the undistorted corners gives both
+   solutions of the planar pose problem with their reprojection errors ``e1 <= e2``. They are
+   *near-equally good* when ``e2 < ambiguity_ratio * max(e1, corner sigma)``. Then, if the two
+   differ by more than ``ambiguity_sep_deg``, a reference decides (the last trusted pose, or the
+   ``prior``, e.g. the episode's known initial pose, the paper's A5) when one solution is
+   within ``ambiguity_reference_deg`` of it and nearer by more than ``ambiguity_margin_deg``
+   and a quarter of the two's separation;
+   else the status is ``"ambiguous"``: no pose, both candidates in
+   ``VisionEstimate.Ts_palm_object_candidates`` (fusion takes the one consistent with touch);
+5. ``T_palm_object = T_palm_camera T_camera_marker inv(T_object_marker)``; a pose that jumps
+   from the last trusted one by more than ``max_jump_deg`` / ``max_jump_m`` plus
+   ``max_speed_deg_s`` / ``max_speed_m_s`` times the elapsed time (while the last trusted pose
+   is at most ``jump_window_s`` old) is rejected ("jump").
 
-The refinement and checks cost one ``cv2.remap`` of ~600 points and one 4-point PnP (about
-0.2 ms). While the marker is tracked (``roi``, default), detection runs on a view of the image
-around the last corners (one marker side of margin), and on the whole image only when the
-marker is not there: ``workbench.vision.bench`` times the whole estimate against the bare
-``detectMarkers`` on the same frames.
+The per-marker steps are functions (:func:`detect_markers`, :class:`EdgeFitter`,
+:func:`check_marker`, :func:`ippe_candidates`, :func:`choose_candidate`) so that multi-marker
+estimators call them for each marker. While the marker is tracked (``roi``, default), detection
+runs on a view of the image around the last corners (one marker side of margin), and on the
+whole image only when the marker is not there: ``workbench.vision.bench`` times the whole
+estimate against the bare ``detectMarkers`` on the same frames.
 """
 
 from __future__ import annotations
@@ -60,29 +68,49 @@ from ..markers import aruco_dictionary, marker_corners_marker
 
 Array = NDArray[np.float64]
 
-__all__ = ["ArucoEstimator", "VisionEstimate", "make_detector"]
+__all__ = [
+    "ArucoEstimator",
+    "EdgeFit",
+    "EdgeFitter",
+    "Lens",
+    "TrustThresholds",
+    "VisionEstimate",
+    "bare_opencv_pose",
+    "check_marker",
+    "choose_candidate",
+    "detect_markers",
+    "estimate_noise",
+    "ippe_candidates",
+    "make_detector",
+]
 
-Reason = Literal["ok", "not_found", "reprojection", "edges", "border", "jump", "duplicate"]
+Reason = Literal[
+    "ok", "not_found", "reprojection", "edges", "border", "jump", "duplicate", "ambiguous"
+]
 
 
 @dataclass(frozen=True)
 class VisionEstimate:
     """One frame's vision result.
 
-    ``status`` "ok" (``T_palm_object`` (4, 4) given) or "lost" (``T_palm_object`` None;
-    ``reason`` says why: not_found, reprojection, edges, border, jump, duplicate).
-    ``corners_px`` (4, 2) the detected corners when the marker was found (also when rejected);
-    ``T_camera_marker`` (4, 4) the chosen PnP solution when there was one;
-    ``reprojection_error_px`` RMS [px] of the chosen solution; ``ambiguity_ratio`` e2/e1 of the
-    two IPPE solutions (inf when only one); ``ambiguous`` whether the prior decided;
-    ``edge_contrast`` the worst edge sample's contrast over the median; ``latency_s`` [s];
-    ``view_angle_deg`` the angle between the marker's normal and the line of sight to it [deg]
-    (0: seen head-on, where the marker's tilt is least determined: the foreshortening a tilt
-    causes changes with ``sin`` of this angle).
+    ``status`` "ok" (``T_palm_object`` (4, 4) given), "lost" (``T_palm_object`` None; ``reason``
+    says why: not_found, reprojection, edges, border, jump, duplicate) or "ambiguous" (the two
+    IPPE solutions are near-equally good and no reference decided: no pose, both in
+    ``Ts_palm_object_candidates`` (2, 4, 4), lowest reprojection error first).
+    ``corners_px`` (4, 2) the detected corners (image pixels) when the marker was found (also
+    when rejected); ``T_camera_marker`` (4, 4) the chosen PnP solution when there was one;
+    ``reprojection_error_px`` RMS [px] of the chosen (or best) solution; ``ambiguity_ratio``
+    e2/e1 of the two IPPE solutions (inf when only one); ``ambiguous`` whether the errors were
+    near-equal (then a reference decided, or the status is "ambiguous"); ``edge_contrast`` the
+    worst edge profile's contrast over the median; ``edge_residual_px`` the worst edge's RMS
+    line residual [px] and ``edge_limit_px`` its allowed value on this image; ``noise_levels``
+    the measured image noise [grey levels]; ``edge_width_px`` the measured edge width (blur)
+    [px]; ``latency_s`` [s]; ``view_angle_deg`` the angle between the marker's normal and the
+    line of sight to it [deg] (0: seen head-on, where the tilt is least determined).
     """
 
     t: float
-    status: Literal["ok", "lost"]
+    status: Literal["ok", "lost", "ambiguous"]
     reason: str
     T_palm_object: Array | None = None
     T_camera_marker: Array | None = None
@@ -93,6 +121,11 @@ class VisionEstimate:
     edge_contrast: float = math.nan
     latency_s: float = math.nan
     view_angle_deg: float = math.nan
+    edge_residual_px: float = math.nan
+    edge_limit_px: float = math.nan
+    noise_levels: float = math.nan
+    edge_width_px: float = math.nan
+    Ts_palm_object_candidates: Array | None = None
 
 
 def make_detector(dictionary: str, *, refine: bool | str = True) -> Any:
@@ -117,13 +150,433 @@ def _angle_between(Ra: Array, Rb: Array) -> float:
     return math.acos(min(1.0, max(-1.0, c)))
 
 
-class ArucoEstimator:
-    """Per-frame ArUco pose of the object, with ambiguity resolution and trust checks.
+# --------------------------------------------------------------------------- lens
 
-    ``camera``: intrinsics and ``T_palm_camera`` (OpenCV axes); ``marker``: dictionary, id, size
-    [m] and ``T_object_marker``. ``prior``: a T_palm_object (4, 4) used to pick between
-    ambiguous solutions before any pose was trusted (e.g. the known initial pose). Thresholds are
-    described in the module docstring; units px, deg, m, s.
+
+class Lens:
+    """Pinhole ``K`` (3, 3) with OpenCV distortion ``dist`` (4, 5, 8, 12 or 14 coefficients).
+
+    :meth:`undistort` maps image pixels to ideal (undistorted) pixels of the same ``K``;
+    :meth:`distort` maps ideal pixels to image pixels. Both are the identity for ``dist`` all
+    zero (no work done).
+    """
+
+    def __init__(self, K: Array, dist: Array | None = None) -> None:
+        import cv2
+
+        self.K = np.ascontiguousarray(K, dtype=np.float64)
+        d = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+        self.dist = d
+        self.ideal = not bool(np.any(d != 0.0))
+        self._fx, self._fy = float(self.K[0, 0]), float(self.K[1, 1])
+        self._cx, self._cy = float(self.K[0, 2]), float(self.K[1, 2])
+        self._skew = float(self.K[0, 1])
+        k = np.zeros(5)
+        k[: min(5, len(d))] = d[:5]
+        self._simple = len(d) <= 5 and self._skew == 0.0
+        self._k = k
+        self._cv2 = cv2
+
+    def undistort(self, px: Array) -> Array:
+        """Ideal pixels (N, 2) of image pixels ``px`` (N, 2)."""
+        p = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+        if self.ideal:
+            return p.copy()
+        cv2 = self._cv2
+        out = cv2.undistortPoints(
+            p.reshape(-1, 1, 2),
+            self.K,
+            self.dist,
+            R=None,
+            P=self.K,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6),
+        )
+        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+    def distort(self, px: Array) -> Array:
+        """Image pixels of ideal pixels ``px`` (..., 2) (same shape)."""
+        p = np.asarray(px, dtype=np.float64)
+        if self.ideal:
+            return p
+        shape = p.shape
+        p = p.reshape(-1, 2)
+        if not self._simple:
+            x = (p[:, 0] - self._cx) / self._fx
+            y = (p[:, 1] - self._cy) / self._fy
+            pts = np.column_stack([x, y, np.ones_like(x)])
+            out, _ = self._cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.K, self.dist)
+            return np.asarray(out, dtype=np.float64).reshape(shape)
+        k1, k2, p1, p2, k3 = self._k
+        x = (p[:, 0] - self._cx) / self._fx
+        y = (p[:, 1] - self._cy) / self._fy
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        out = np.empty_like(p)
+        out[:, 0] = xd * self._fx + self._cx
+        out[:, 1] = yd * self._fy + self._cy
+        return out.reshape(shape)
+
+
+# --------------------------------------------------------------------------- detection
+
+
+def detect_markers(
+    detector: Any, image: NDArray[np.uint8], box: tuple[int, int, int, int] | None = None
+) -> tuple[NDArray[np.int64], Array]:
+    """All markers ``detector.detectMarkers`` finds: ids (N,) and corners (N, 4, 2) in
+    full-image pixels (ArUco order). ``box`` (x0, y0, x1, y1): detect in that window only.
+
+    OpenCV 5 may give ids that are not None while corners is empty: that is no marker.
+    """
+    if box is None:
+        view, dx, dy = image, 0, 0
+    else:
+        x0, y0, x1, y1 = box
+        view, dx, dy = image[y0:y1, x0:x1], x0, y0
+    corners, ids, _ = detector.detectMarkers(view)
+    if ids is None or len(corners) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 4, 2))
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    if dx or dy:
+        c += (dx, dy)
+    return np.asarray(ids, dtype=np.int64).ravel()[: len(c)], c
+
+
+def estimate_noise(image: NDArray[np.uint8], box: tuple[int, int, int, int]) -> float:
+    """Standard deviation [grey levels] of the image noise in ``box`` (x0, y0, x1, y1).
+
+    Immerkaer (1996), "Fast noise variance estimation": the mean absolute response to the
+    difference of two Laplacians (which cancels locally linear intensity), times
+    ``sqrt(pi / 2) / 6``. Edges add a little, so this errs on the noisy side.
+    """
+    import cv2
+
+    x0, y0, x1, y1 = box
+    patch = image[y0:y1, x0:x1]
+    if patch.ndim == 3:
+        patch = cv2.cvtColor(np.ascontiguousarray(patch), cv2.COLOR_RGB2GRAY)
+    if patch.shape[0] < 3 or patch.shape[1] < 3:
+        return 0.0
+    p = patch.astype(np.float32)
+    resp = (
+        p[:-2, :-2]
+        + p[:-2, 2:]
+        + p[2:, :-2]
+        + p[2:, 2:]
+        - 2.0 * (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:])
+        + 4.0 * p[1:-1, 1:-1]
+    )
+    return float(np.abs(resp).mean() * (math.sqrt(math.pi / 2.0) / 6.0))
+
+
+# --------------------------------------------------------------------------- edge fit
+
+
+@dataclass(frozen=True)
+class EdgeFit:
+    """The edge-line fit of one marker.
+
+    ``corners_px`` (4, 2) image pixels; ``corners_ideal`` (4, 2) the same in undistorted pixels
+    (what PnP takes with ``dist`` zero); ``residual_px`` the worst edge's RMS distance of its
+    edge points from the fitted line [px]; ``mean_residual_px`` the mean over the four edges;
+    ``contrast`` the worst profile's contrast over the median; ``contrast_levels`` the median
+    contrast [grey levels]; ``module_px`` the smallest module across an edge [px];
+    ``width_px`` the median edge width (gradient spread, blur) [px].
+    """
+
+    corners_px: Array
+    corners_ideal: Array
+    residual_px: float
+    mean_residual_px: float
+    contrast: float
+    contrast_levels: float
+    module_px: float
+    width_px: float
+
+
+class EdgeFitter:
+    """Edge-line corners of an ArUco marker with ``bits`` bits a side (see the module docstring),
+    in the undistorted coordinates of ``lens``. ``min_contrast_levels``: a median edge contrast
+    below this [grey levels] is no marker border."""
+
+    def __init__(self, bits: int, lens: Lens, *, min_contrast_levels: float = 20.0) -> None:
+        import cv2
+
+        self._cv2 = cv2
+        self.bits = int(bits)
+        self.lens = lens
+        self.min_contrast_levels = float(min_contrast_levels)
+        self._line_s = np.linspace(0.15, 0.85, 12)
+        self._line_offs = np.linspace(-0.6, 0.6, 13)
+        self._line_mid = 0.5 * (self._line_offs[1:] + self._line_offs[:-1])
+        self._next = np.array([1, 2, 3, 0])
+        self._prev = np.array([3, 0, 1, 2])
+        self._next2 = np.array([2, 3, 0, 1])
+        self._flip = np.array([1.0, -1.0])
+        self._gray_weights = np.array([0.299, 0.587, 0.114])
+
+    def fit(self, image: NDArray[np.uint8], corners_px: Array) -> EdgeFit | None:
+        """Fit the four edges around detected corners (4, 2) [image px]; None when an edge
+        shows no dark-to-light transition or the fit wanders from the detected square."""
+        lens = self.lens
+        c = lens.undistort(corners_px)
+        d = c[self._next] - c
+        L = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+        if L.min() < 4.0:
+            return None
+        d /= L[:, None]
+        nrm = d[:, ::-1] * self._flip  # (dy, -dx): outward (corners run clockwise, y down)
+        n_mod = 1.0 / (self.bits + 2)
+        module = L * n_mod
+        # the module across each edge: the two neighbouring edges' extents along its normal
+        e_prev = c - c[self._prev]
+        e_next = c[self._next2] - c[self._next]
+        across = (
+            0.5
+            * (np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1)))
+            * n_mod
+        )
+        if across.min() < 0.5:
+            return None
+        ns, npf = len(self._line_s), len(self._line_offs)
+        pts = c[:, None, :] + (self._line_s[None, :, None] * L[:, None, None]) * d[:, None, :]
+        off = self._line_offs[None, :] * across[:, None]  # (4, P) px
+        grid = pts[:, :, None, :] + off[:, None, :, None] * nrm[:, None, None, :]
+        grid_img = lens.distort(grid)
+        prof = self._cv2.remap(
+            image,
+            grid_img.reshape(4 * ns, npf, 2).astype(np.float32),
+            None,
+            self._cv2.INTER_LINEAR,
+        )
+        prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
+        # contrast of each profile: quiet zone (outer end) minus black border (inner end)
+        contrast = np.sort(prof[:, -1] - prof[:, 0])
+        med = 0.5 * (contrast[(len(contrast) - 1) // 2] + contrast[len(contrast) // 2])
+        if med < self.min_contrast_levels:
+            return None
+        g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
+        np.maximum(g, 0.0, out=g)
+        wsum = np.maximum(g.sum(axis=1), 1e-9)
+        loc = (g @ self._line_mid) / wsum  # in module units
+        spread = (g @ (self._line_mid**2)) / wsum - loc**2
+        width = float(np.median(np.sqrt(np.maximum(spread, 0.0)).reshape(4, ns) * across[:, None]))
+        loc = loc.reshape(4, ns) * across[:, None]
+        p = pts + loc[:, :, None] * nrm[:, None, :]  # (4, ns, 2) edge points, ideal px
+        cen = p.mean(axis=1)
+        q = p - cen[:, None, :]
+        qx, qy = q[..., 0], q[..., 1]
+        sxx = (qx * qx).sum(axis=1)
+        syy = (qy * qy).sum(axis=1)
+        sxy = (qx * qy).sum(axis=1)
+        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal direction of each edge
+        ux, uy = np.cos(ang), np.sin(ang)
+        resid = qy * ux[:, None] - qx * uy[:, None]
+        per_edge = np.sqrt((resid * resid).mean(axis=1))
+        # corner k is where edge k-1 (ending at it) meets edge k (starting at it)
+        pv = self._prev
+        cross = ux[pv] * uy - uy[pv] * ux
+        if np.abs(cross).min() < 1e-3:
+            return None
+        w = cen - cen[pv]
+        s1 = (w[:, 0] * uy - w[:, 1] * ux) / cross
+        out = np.empty((4, 2))
+        out[:, 0] = cen[pv, 0] + s1 * ux[pv]
+        out[:, 1] = cen[pv, 1] + s1 * uy[pv]
+        if np.abs(out - c).max() > 0.5 * float(module.min()) + 2.0:
+            return None  # the fit wandered: not the square the detector found
+        return EdgeFit(
+            corners_px=lens.distort(out),
+            corners_ideal=out,
+            residual_px=float(per_edge.max()),
+            mean_residual_px=float(per_edge.mean()),
+            contrast=float(contrast[0] / med),
+            contrast_levels=float(med),
+            module_px=float(across.min()),
+            width_px=width,
+        )
+
+
+# --------------------------------------------------------------------------- trust checks
+
+
+@dataclass(frozen=True)
+class TrustThresholds:
+    """Limits of :func:`check_marker` (see the module docstring). Units px, grey levels.
+
+    Chosen from the false-rejection / false-acceptance rates that ``workbench sweep
+    scenes/vision_sweep.toml`` measures over every degradation of the real-camera model.
+    """
+
+    max_edge_residual_px: float = 0.25
+    edge_noise_k: float = 3.0
+    edge_blur_k: float = 0.5
+    min_edge_contrast: float = 0.5
+    max_reprojection_px: float = 1.0
+    max_reprojection_rel: float = 0.015
+    min_reprojection_px: float = 0.3
+    border_px: float = 2.0
+
+    def edge_limit_px(self, fit: EdgeFit, noise_levels: float) -> float:
+        """The allowed worst-edge RMS residual [px] for this fit on an image with this noise."""
+        m = max(fit.module_px, 1e-6)
+        sigma_loc = 0.33 * m * max(noise_levels, 0.0) / max(fit.contrast_levels, 1e-6)
+        blur = self.edge_blur_k * max(0.0, fit.width_px - 0.5) * fit.width_px / m
+        return math.hypot(self.max_edge_residual_px, self.edge_noise_k * sigma_loc) + blur
+
+    def reprojection_limit_px(self, side_px: float, corner_sigma_px: float) -> float:
+        """The allowed RMS reprojection error [px] of a marker ``side_px`` a side whose corners
+        have standard deviation ``corner_sigma_px``."""
+        lim = min(
+            self.max_reprojection_px,
+            max(self.min_reprojection_px, self.max_reprojection_rel * side_px),
+        )
+        return max(lim, 3.0 * corner_sigma_px)
+
+
+def corner_sigma_px(fit: EdgeFit) -> float:
+    """Standard deviation [px] of an edge-line corner: two lines through 12 points each, every
+    point off by the mean edge residual (line offset sigma r / sqrt(12), two lines)."""
+    return fit.mean_residual_px * math.sqrt(2.0 / 12.0)
+
+
+def check_marker(
+    fit: EdgeFit,
+    image_shape: tuple[int, ...],
+    *,
+    noise_levels: float,
+    thresholds: TrustThresholds | None = None,
+) -> tuple[str, float]:
+    """Trust checks of one marker's edge fit: ``(reason, edge_limit_px)``, reason "ok",
+    "edges" (an edge not straight within the image's noise and blur, or a border profile
+    without the marker's black-to-white step) or "border" (a corner at the image border)."""
+    th = thresholds or TrustThresholds()
+    limit = th.edge_limit_px(fit, noise_levels)
+    if fit.residual_px > limit or not fit.contrast >= th.min_edge_contrast:
+        return "edges", limit
+    H, W = image_shape[:2]
+    b = th.border_px
+    c = fit.corners_px
+    lo = c.min(axis=0)
+    hi = c.max(axis=0)
+    if lo[0] < b or lo[1] < b or hi[0] > W - 1 - b or hi[1] > H - 1 - b:
+        return "border", limit
+    return "ok", limit
+
+
+# --------------------------------------------------------------------------- pose
+
+
+def ippe_candidates(
+    obj_points: Array, corners_ideal: Array, K: Array, dist: Array | None = None
+) -> tuple[Array, Array]:
+    """Both IPPE solutions for a square marker: ``Ts_camera_marker`` (n, 4, 4) and their RMS
+    reprojection errors (n,) [px], lowest error first (n is 1 or 2; 0 when PnP fails).
+
+    ``obj_points`` (4, 3) the marker corners in the marker frame
+    (:func:`workbench.markers.marker_corners_marker`); ``corners_ideal`` (4, 2) their pixels,
+    undistorted unless ``dist`` is given.
+    """
+    import cv2
+
+    n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
+        obj_points,
+        np.ascontiguousarray(corners_ideal, dtype=np.float64),
+        K,
+        dist,
+        flags=cv2.SOLVEPNP_IPPE_SQUARE,
+    )
+    if n < 1:
+        return np.zeros((0, 4, 4)), np.zeros(0)
+    e = np.asarray(errs, dtype=float).ravel()[:n]
+    order = np.argsort(e, kind="stable")
+    Ts = np.tile(np.eye(4), (n, 1, 1))
+    for j, k in enumerate(order):
+        Ts[j, :3, :3] = cv2.Rodrigues(rvecs[k])[0]
+        Ts[j, :3, 3] = np.asarray(tvecs[k]).ravel()
+    return Ts, e[order]
+
+
+def choose_candidate(
+    Rs_camera_marker: Array,
+    errors_px: Array,
+    *,
+    R_reference: Array | None,
+    corner_sigma_px: float = 0.0,
+    ambiguity_ratio: float = 3.0,
+    sep_deg: float = 10.0,
+    margin_deg: float = 2.0,
+    reference_deg: float = 45.0,
+) -> tuple[int | None, bool, float]:
+    """Which IPPE solution to take: ``(index or None when ambiguous, near_equal, ratio)``.
+
+    ``Rs_camera_marker`` (n, 3, 3) lowest error first, ``errors_px`` (n,); ``R_reference`` the
+    marker orientation in the camera frame a reference pose predicts (None: none). The errors
+    are near-equal when ``e2 < ambiguity_ratio * max(e1, corner_sigma_px)``; then two solutions
+    less than ``sep_deg`` apart are no flip (the best one is taken, or the reference's nearer);
+    otherwise the reference decides when one solution is within ``reference_deg`` of it and
+    nearer by more than ``margin_deg`` and a quarter of the two's separation; else None
+    (ambiguous).
+    """
+    n = len(errors_px)
+    if n < 2:
+        return 0, False, math.inf
+    e1, e2 = float(errors_px[0]), float(errors_px[1])
+    ratio = e2 / max(e1, 1e-9)
+    if e2 >= ambiguity_ratio * max(e1, corner_sigma_px, 1e-9):
+        return 0, False, ratio
+    d = None
+    if R_reference is not None:
+        d = [_angle_between(R_reference, Rs_camera_marker[k]) for k in range(2)]
+    sep = math.degrees(_angle_between(Rs_camera_marker[0], Rs_camera_marker[1]))
+    if sep < sep_deg:
+        return (0 if d is None or d[0] <= d[1] else 1), True, ratio
+    if d is not None:
+        k = 0 if d[0] <= d[1] else 1
+        near, far = math.degrees(d[k]), math.degrees(d[1 - k])
+        if near <= reference_deg and far - near > max(margin_deg, 0.25 * sep):
+            return k, True, ratio
+    return None, True, ratio
+
+
+def bare_opencv_pose(
+    detector: Any, image: NDArray[np.uint8], marker: MarkerSpec, camera: CameraSpec
+) -> tuple[Array | None, Array | None]:
+    """The bare OpenCV baseline: ``detectMarkers`` with ``detector`` (as given, e.g. default
+    parameters) and ``cv2.solvePnP(..., SOLVEPNP_IPPE_SQUARE)`` with the camera's distortion:
+    ``(corners (4, 2), T_camera_marker (4, 4))``, Nones when the marker is not found (or found
+    more than once)."""
+    import cv2
+
+    ids, corners = detect_markers(detector, image)
+    where = np.flatnonzero(ids == marker.id)
+    if len(where) != 1:
+        return None, None
+    c = corners[int(where[0])]
+    ok, rvec, tvec = cv2.solvePnP(
+        marker_corners_marker(marker.size), c, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
+    )
+    if not ok:
+        return c, None
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T[:3, 3] = np.asarray(tvec).ravel()
+    return c, T
+
+
+# --------------------------------------------------------------------------- estimator
+
+
+class ArucoEstimator:
+    """Per-frame ArUco pose of the object, with ambiguity handling and trust checks.
+
+    ``camera``: intrinsics, distortion and ``T_palm_camera`` (OpenCV axes); ``marker``:
+    dictionary, id, size [m] and ``T_object_marker``. ``prior``: a T_palm_object (4, 4) that
+    decides between near-equally good solutions before any pose was trusted (e.g. the known
+    initial pose). Thresholds are described in the module docstring (and
+    :class:`TrustThresholds`); units px, deg, m, s.
     """
 
     def __init__(
@@ -134,10 +587,15 @@ class ArucoEstimator:
         prior: Array | None = None,
         refine: Literal["edges", "subpix", "none"] = "edges",
         max_edge_residual_px: float = 0.25,
+        edge_noise_k: float = 3.0,
+        edge_blur_k: float = 0.5,
         max_reprojection_px: float = 1.0,
         max_reprojection_rel: float = 0.015,
         min_reprojection_px: float = 0.3,
         ambiguity_ratio: float = 3.0,
+        ambiguity_sep_deg: float = 10.0,
+        ambiguity_margin_deg: float = 2.0,
+        ambiguity_reference_deg: float = 45.0,
         min_edge_contrast: float = 0.5,
         min_contrast_levels: float = 20.0,
         border_px: float = 2.0,
@@ -157,22 +615,32 @@ class ArucoEstimator:
         self.marker = marker
         self.refine = refine
         self.detector = make_detector(marker.dictionary, refine=refine)
-        self.max_edge_residual_px = float(max_edge_residual_px)
         self._bits = int(aruco_dictionary(marker.dictionary).markerSize)
         self._obj = marker_corners_marker(marker.size)
         self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
         self._dist = np.ascontiguousarray(camera.dist, dtype=np.float64)
+        self.lens = Lens(self._K, self._dist)
+        self.fitter = EdgeFitter(self._bits, self.lens, min_contrast_levels=min_contrast_levels)
+        self.thresholds = TrustThresholds(
+            max_edge_residual_px=float(max_edge_residual_px),
+            edge_noise_k=float(edge_noise_k),
+            edge_blur_k=float(edge_blur_k),
+            min_edge_contrast=float(min_edge_contrast),
+            max_reprojection_px=float(max_reprojection_px),
+            max_reprojection_rel=float(max_reprojection_rel),
+            min_reprojection_px=float(min_reprojection_px),
+            border_px=float(border_px),
+        )
         self._T_palm_camera = camera.T_palm_camera
         self._T_marker_object = inv_T(marker.T_object_marker)
         self._R_camera_palm = camera.T_palm_camera[:3, :3].T.copy()
         self._R_object_marker = marker.T_object_marker[:3, :3].copy()
-        self.max_reprojection_px = float(max_reprojection_px)
-        self.max_reprojection_rel = float(max_reprojection_rel)
-        self.min_reprojection_px = float(min_reprojection_px)
         self.ambiguity_ratio = float(ambiguity_ratio)
+        self.ambiguity_sep_deg = float(ambiguity_sep_deg)
+        self.ambiguity_margin_deg = float(ambiguity_margin_deg)
+        self.ambiguity_reference_deg = float(ambiguity_reference_deg)
         self.min_edge_contrast = float(min_edge_contrast)
         self.min_contrast_levels = float(min_contrast_levels)
-        self.border_px = float(border_px)
         self.max_jump_rad = math.radians(max_jump_deg)
         self.max_jump_m = float(max_jump_m)
         self.max_speed_rad_s = math.radians(max_speed_deg_s)
@@ -186,8 +654,9 @@ class ArucoEstimator:
         self._cv2 = cv2
         self.roi = bool(roi)
         self.roi_margin = float(roi_margin)
-        # Edge samples in marker-plane module units (square from (0, 0) to (n, n), y down as in
-        # the image, ArUco corner order): 7 per edge, inside (first half) then outside.
+        # Border samples for refine != "edges", in marker-plane module units (square from
+        # (0, 0) to (n, n), y down as in the image, ArUco corner order): 7 per edge, inside
+        # (first half) then outside, and one pair on each corner's diagonal.
         n = self._bits + 2
         self._square = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32)
         f = np.linspace(0.1, 0.9, 7) * n
@@ -198,7 +667,6 @@ class ArucoEstimator:
             (np.stack([f[::-1], o], 1), (0.0, 1.0)),
             (np.stack([z, f[::-1]], 1), (-1.0, 0.0)),
         ]
-        # and one pair on each corner's diagonal, where a finger touching the corner sits
         corner_pts = self._square.astype(float)
         diag = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * 0.5
         inside = np.concatenate([pts - 0.5 * np.array(d) for pts, d in edges] + [corner_pts - diag])
@@ -207,20 +675,16 @@ class ArucoEstimator:
         )
         both = np.concatenate([inside, outside])
         self._edge_samples = np.column_stack([both, np.ones(len(both))])
-        self._gray_weights = np.array([0.299, 0.587, 0.114])  # RGB -> luma
-        # Edge-line refinement: 12 profiles per edge (15..85 % of its length, away from the
-        # corners), each 13 samples across it over +-0.6 module [module units].
-        self._line_s = np.linspace(0.15, 0.85, 12)
-        self._line_offs = np.linspace(-0.6, 0.6, 13)
-        self._line_mid = 0.5 * (self._line_offs[1:] + self._line_offs[:-1])
-        self._next = np.array([1, 2, 3, 0])
-        self._prev = np.array([3, 0, 1, 2])
-        self._next2 = np.array([2, 3, 0, 1])
-        self._flip = np.array([1.0, -1.0])
+        self._gray_weights = np.array([0.299, 0.587, 0.114])
+
+    @property
+    def max_edge_residual_px(self) -> float:
+        return self.thresholds.max_edge_residual_px
 
     @property
     def state(self) -> str:
-        """ "ok" after a trusted pose, "lost" before any or after a rejected/missing frame."""
+        """ "ok" after a trusted pose, "lost" before any or after a rejected/missing frame,
+        "ambiguous" after an ambiguous one."""
         return self._state
 
     def reset(self, prior: Array | None = None) -> None:
@@ -231,6 +695,13 @@ class ArucoEstimator:
         self._state = "lost"
         if prior is not None:
             self._prior = check_transform(prior, name="prior")
+
+    def set_reference(self, T_palm_object: Array, t: float) -> None:
+        """Take ``T_palm_object`` (e.g. fusion's choice between ambiguous candidates) as the
+        last trusted pose at ``t`` [s], for later ambiguity decisions and jump checks."""
+        self._last_T = check_transform(T_palm_object, name="T_palm_object")
+        if math.isfinite(t):
+            self._last_t = t
 
     # ------------------------------------------------------------------ main entry
     def estimate(self, image: NDArray[np.uint8], t: float = math.nan) -> VisionEstimate:
@@ -248,7 +719,7 @@ class ArucoEstimator:
             )
         found = None
         if self.roi and self._last_corners is not None:
-            found = self._detect(image, self._roi_box(image.shape, self._last_corners))
+            found = self._detect(image, self._roi_box(image.shape, self._last_corners, 1.0))
         if found is None:
             found = self._detect(image, None)
         self._last_corners = None
@@ -256,20 +727,38 @@ class ArucoEstimator:
             return self._lost(t, found, t0)
         c = found
         contrast = math.nan
+        extra: dict[str, Any] = {}
+        corner_sigma = 0.0
+        c_ideal = self.lens.undistort(c)
         if self.refine == "edges":
-            refined = self._refine_edges(image, c)
-            if refined is None:
+            fit = self.fitter.fit(image, c)
+            if fit is None:
                 return self._lost(t, "edges", t0, corners_px=c)
-            c, residual, contrast = refined
-            if residual > self.max_edge_residual_px or not contrast >= self.min_edge_contrast:
-                return self._lost(t, "edges", t0, corners_px=c, edge_contrast=contrast)
-        return self._from_corners(image, c, t, t0, contrast)
+            noise = estimate_noise(image, self._roi_box(image.shape, fit.corners_px, 0.25))
+            reason, limit = check_marker(
+                fit, image.shape, noise_levels=noise, thresholds=self.thresholds
+            )
+            c, c_ideal, contrast = fit.corners_px, fit.corners_ideal, fit.contrast
+            extra = {
+                "edge_residual_px": fit.residual_px,
+                "edge_limit_px": limit,
+                "noise_levels": noise,
+                "edge_width_px": fit.width_px,
+                "edge_contrast": contrast,
+            }
+            if reason != "ok":
+                return self._lost(t, reason, t0, corners_px=c, **extra)
+            corner_sigma = corner_sigma_px(fit)
+        return self._from_corners(image, c, c_ideal, t, t0, contrast, corner_sigma, extra)
 
-    def _roi_box(self, shape: tuple[int, ...], c: Array) -> tuple[int, int, int, int]:
-        """Pixel box (x0, y0, x1, y1) around corners ``c``, grown by ``roi_margin`` sides."""
+    def _roi_box(
+        self, shape: tuple[int, ...], c: Array, margin: float
+    ) -> tuple[int, int, int, int]:
+        """Pixel box (x0, y0, x1, y1) around corners ``c``, grown by ``margin`` x
+        ``roi_margin`` sides (+ 8 px)."""
         lo = c.min(axis=0)
         hi = c.max(axis=0)
-        m = self.roi_margin * float(np.max(hi - lo)) + 8.0
+        m = margin * self.roi_margin * float(np.max(hi - lo)) + 8.0
         x0 = max(int(lo[0] - m), 0)
         y0 = max(int(lo[1] - m), 0)
         x1 = min(int(hi[0] + m) + 1, shape[1])
@@ -279,24 +768,13 @@ class ArucoEstimator:
     def _detect(self, image: NDArray[np.uint8], box: tuple[int, int, int, int] | None) -> Any:
         """The marker's corners (4, 2) in full-image pixels, None when ``box`` was given and it
         is not in it, or the reason it is lost ("not_found", "duplicate")."""
-        if box is None:
-            view, dx, dy = image, 0, 0
-        else:
-            x0, y0, x1, y1 = box
-            view, dx, dy = image[y0:y1, x0:x1], x0, y0
-        corners, ids, _ = self.detector.detectMarkers(view)
-        # OpenCV 5 may give ids that are not None while corners is empty: test both.
-        where = np.zeros(0, dtype=np.intp)
-        if ids is not None and len(corners) > 0:
-            where = np.flatnonzero(ids.ravel() == self.marker.id)
+        ids, corners = detect_markers(self.detector, image, box)
+        where = np.flatnonzero(ids == self.marker.id)
         if len(where) > 1:
             return "duplicate"
         if len(where) == 0:
             return None if box is not None else "not_found"
-        c = corners[int(where[0])].reshape(4, 2).astype(np.float64)
-        if dx or dy:
-            c += (dx, dy)
-        return c
+        return corners[int(where[0])]
 
     def _lost(self, t: float, reason: str, t0: float, **kw: Any) -> VisionEstimate:
         self._state = "lost"
@@ -304,37 +782,44 @@ class ArucoEstimator:
             t=t, status="lost", reason=reason, latency_s=time.perf_counter() - t0, **kw
         )
 
+    def _reference_R(self) -> Array | None:
+        reference = self._last_T if self._last_T is not None else self._prior
+        if reference is None:
+            return None
+        return self._R_camera_palm @ reference[:3, :3] @ self._R_object_marker
+
     def _from_corners(
-        self, image: NDArray[np.uint8], c: Array, t: float, t0: float, contrast: float
+        self,
+        image: NDArray[np.uint8],
+        c: Array,
+        c_ideal: Array,
+        t: float,
+        t0: float,
+        contrast: float,
+        corner_sigma: float,
+        extra: dict[str, Any],
     ) -> VisionEstimate:
-        cv2 = self._cv2
         H, W = image.shape[:2]
-        b = self.border_px
+        b = self.thresholds.border_px
         lo = c.min(axis=0)
         hi = c.max(axis=0)
         if lo[0] < b or lo[1] < b or hi[0] > W - 1 - b or hi[1] > H - 1 - b:
-            return self._lost(t, "border", t0, corners_px=c)
-        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
-            self._obj, c, self._K, self._dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
+            return self._lost(t, "border", t0, corners_px=c, **extra)
+        Ts, errs = ippe_candidates(self._obj, c_ideal, self._K, None)
+        if len(errs) < 1:
+            return self._lost(t, "reprojection", t0, corners_px=c, **extra)
+        k, near_equal, ratio = choose_candidate(
+            Ts[:, :3, :3],
+            errs,
+            R_reference=self._reference_R(),
+            corner_sigma_px=corner_sigma,
+            ambiguity_ratio=self.ambiguity_ratio,
+            sep_deg=self.ambiguity_sep_deg,
+            margin_deg=self.ambiguity_margin_deg,
+            reference_deg=self.ambiguity_reference_deg,
         )
-        if n < 1:
-            return self._lost(t, "reprojection", t0, corners_px=c)
-        errs = np.asarray(errs, dtype=float).ravel()
-        k = 0 if n == 1 or errs[0] <= errs[1] else 1
-        ratio = float(errs[1 - k] / max(errs[k], 1e-9)) if n > 1 else math.inf
-        ambiguous = n > 1 and ratio < self.ambiguity_ratio
-        Rs = [cv2.Rodrigues(rvecs[j])[0] for j in range(n)]
-        reference = self._last_T if self._last_T is not None else self._prior
-        if ambiguous and reference is not None:
-            # the reference marker orientation in the camera frame
-            R_ref = self._R_camera_palm @ reference[:3, :3] @ self._R_object_marker
-            d = [_angle_between(R_ref, R) for R in Rs]
-            k = 0 if d[0] <= d[1] else 1
-        T_cm = np.eye(4)
-        T_cm[:3, :3] = Rs[k]
-        T_cm[:3, 3] = tvecs[k].ravel()
-        rms = float(errs[k])
-        T_po = self._T_palm_camera @ T_cm @ self._T_marker_object
+        T_cm = Ts[0 if k is None else k]
+        rms = float(errs[0 if k is None else k])
         tv = T_cm[:3, 3]
         dist = math.sqrt(float(tv @ tv))
         cos_view = abs(float(T_cm[:3, 2] @ tv)) / dist if dist > 0.0 else 1.0
@@ -343,22 +828,33 @@ class ArucoEstimator:
             "T_camera_marker": T_cm,
             "reprojection_error_px": rms,
             "ambiguity_ratio": ratio,
-            "ambiguous": bool(ambiguous),
+            "ambiguous": bool(near_equal),
             "view_angle_deg": math.degrees(math.acos(min(1.0, cos_view))),
+            **extra,
         }
-        side = 0.25 * float(np.sum(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
-        limit = min(
-            self.max_reprojection_px,
-            max(self.min_reprojection_px, self.max_reprojection_rel * side),
-        )
-        if rms > limit:
+        side = 0.25 * float(np.sum(np.linalg.norm(c_ideal - np.roll(c_ideal, 1, axis=0), axis=1)))
+        if rms > self.thresholds.reprojection_limit_px(side, corner_sigma):
             return self._lost(t, "reprojection", t0, **common)
         if self.refine != "edges":
-            contrast = self._edge_contrast(image, c)
+            contrast = self._edge_contrast(image, c_ideal)
+            common["edge_contrast"] = contrast
             if not contrast >= self.min_edge_contrast:
-                common["edge_contrast"] = contrast
                 return self._lost(t, "edges", t0, **common)
         common["edge_contrast"] = contrast
+        if k is None:
+            cands = np.array([self._T_palm_camera @ T @ self._T_marker_object for T in Ts[:2]])
+            self._state = "ambiguous"
+            self._last_corners = c
+            common["T_camera_marker"] = None
+            return VisionEstimate(
+                t=t,
+                status="ambiguous",
+                reason="ambiguous",
+                Ts_palm_object_candidates=cands,
+                latency_s=time.perf_counter() - t0,
+                **common,
+            )
+        T_po = self._T_palm_camera @ T_cm @ self._T_marker_object
         if self._jumped(T_po, t):
             return self._lost(t, "jump", t0, **common)
         self._last_T = T_po
@@ -373,74 +869,6 @@ class ArucoEstimator:
             latency_s=time.perf_counter() - t0,
             **common,
         )
-
-    # ------------------------------------------------------------------ refinement
-    def _refine_edges(
-        self, image: NDArray[np.uint8], c: Array
-    ) -> tuple[Array, float, float] | None:
-        """Corners (4, 2) from straight lines fitted to the square's edges, the worst edge's
-        RMS line residual [px] and the worst profile's contrast over the median one; None when
-        an edge shows no dark-to-light transition."""
-        d = c[self._next] - c
-        L = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
-        if L.min() < 4.0:
-            return None
-        d /= L[:, None]
-        nrm = d[:, ::-1] * self._flip  # (dy, -dx): outward (corners run clockwise, y down)
-        module = L * (1.0 / (self._bits + 2))
-        # the module across each edge (foreshortened differently from the one along it): the
-        # two neighbouring edges' extents along this edge's normal
-        e_prev = c - c[self._prev]
-        e_next = c[self._next2] - c[self._next]
-        across = (
-            0.5
-            * (np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1)))
-            * (1.0 / (self._bits + 2))
-        )
-        if across.min() < 0.5:
-            return None
-        ns, npf = len(self._line_s), len(self._line_offs)
-        pts = c[:, None, :] + (self._line_s[None, :, None] * L[:, None, None]) * d[:, None, :]
-        off = self._line_offs[None, :] * across[:, None]  # (4, P) px
-        grid = pts[:, :, None, :] + off[:, None, :, None] * nrm[:, None, None, :]
-        prof = self._cv2.remap(
-            image, grid.reshape(4 * ns, npf, 2).astype(np.float32), None, self._cv2.INTER_LINEAR
-        )
-        prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-        # contrast of each profile: quiet zone (outer end) minus black border (inner end)
-        contrast = np.sort(prof[:, -1] - prof[:, 0])
-        med = 0.5 * (contrast[(len(contrast) - 1) // 2] + contrast[len(contrast) // 2])
-        if med < self.min_contrast_levels:
-            return None
-        g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
-        np.maximum(g, 0.0, out=g)
-        wsum = g.sum(axis=1)
-        loc = (g @ self._line_mid) / np.maximum(wsum, 1e-9)  # in module units
-        loc = loc.reshape(4, ns) * across[:, None]
-        p = pts + loc[:, :, None] * nrm[:, None, :]  # (4, ns, 2) edge points
-        cen = p.mean(axis=1)
-        q = p - cen[:, None, :]
-        qx, qy = q[..., 0], q[..., 1]
-        sxx = (qx * qx).sum(axis=1)
-        syy = (qy * qy).sum(axis=1)
-        sxy = (qx * qy).sum(axis=1)
-        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal direction of each edge
-        ux, uy = np.cos(ang), np.sin(ang)
-        resid = qy * ux[:, None] - qx * uy[:, None]
-        worst = math.sqrt(float((resid * resid).mean(axis=1).max()))
-        # corner k is where edge k-1 (ending at it) meets edge k (starting at it)
-        pv = self._prev
-        cross = ux[pv] * uy - uy[pv] * ux
-        if np.abs(cross).min() < 1e-3:
-            return None
-        w = cen - cen[pv]
-        s1 = (w[:, 0] * uy - w[:, 1] * ux) / cross
-        out = np.empty((4, 2))
-        out[:, 0] = cen[pv, 0] + s1 * ux[pv]
-        out[:, 1] = cen[pv, 1] + s1 * uy[pv]
-        if np.abs(out - c).max() > 0.5 * float(module.min()) + 2.0:
-            return None  # the fit wandered: not the square the detector found
-        return out, worst, float(contrast[0] / med)
 
     # ------------------------------------------------------------------ checks
     def _jumped(self, T_po: Array, t: float) -> bool:
@@ -457,23 +885,23 @@ class ArucoEstimator:
             or dist > self.max_jump_m + self.max_speed_m_s * dt
         )
 
-    def _edge_contrast(self, image: NDArray[np.uint8], c: Array) -> float:
+    def _edge_contrast(self, image: NDArray[np.uint8], c_ideal: Array) -> float:
         """Worst edge-sample contrast (white outside minus black inside) over the median one.
 
         The samples are placed in the marker's own plane, half a module inside and outside each
-        edge at 7 points along it and on each corner's diagonal, and mapped to the image by the
-        homography of the detected corners, so they stay in the black border and the quiet zone
-        under any perspective. A corner pulled onto a finger bends that homography and puts the
-        samples near it on the finger. Returns 0 when the median contrast is below
-        ``min_contrast_levels`` grey levels.
+        edge at 7 points along it and on each corner's diagonal, mapped to ideal pixels by the
+        homography of the (undistorted) corners and through the lens to the image, so they stay
+        in the black border and the quiet zone under any perspective. A corner pulled onto a
+        finger bends that homography and puts the samples near it on the finger. Returns 0 when
+        the median contrast is below ``min_contrast_levels`` grey levels.
         """
         H, W = image.shape[:2]
-        Hm = self._cv2.getPerspectiveTransform(self._square, c.astype(np.float32))
+        Hm = self._cv2.getPerspectiveTransform(self._square, c_ideal.astype(np.float32))
         p = self._edge_samples @ Hm.T  # (2 * 32, 3) homogeneous
         w = p[:, 2]
         if not np.all(w > 1e-9):
             return 0.0
-        ij = np.rint(p[:, :2] / w[:, None]).astype(np.intp)
+        ij = np.rint(self.lens.distort(p[:, :2] / w[:, None])).astype(np.intp)
         if ij.min() < 0 or ij[:, 0].max() >= W or ij[:, 1].max() >= H:
             np.clip(ij[:, 0], 0, W - 1, out=ij[:, 0])
             np.clip(ij[:, 1], 0, H - 1, out=ij[:, 1])
