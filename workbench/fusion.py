@@ -235,3 +235,31 @@ class FusedEstimator:
         self._P_t *= 1.0 - K_t
         self.accepted += 1
         return FusionUpdate(t, True, K_r, K_t, math.degrees(ang), dist)
+
+    def vision_candidates(
+        self,
+        t: float,
+        Ts_palm_object_candidates: ArrayLike,
+        *,
+        view_angle_deg: float = math.nan,
+        margin_deg: float = 5.0,
+    ) -> tuple[FusionUpdate, int | None]:
+        """An *ambiguous* vision frame (two near-equally good IPPE poses (n, 4, 4)): take the
+        candidate consistent with touch, i.e. nearest (geodesic angle) the fused pose, when it
+        is nearer than the other by more than ``margin_deg`` [deg], and fold it in as
+        :meth:`vision` does (same gate). Returns the update and the index taken (None: none,
+        the update then not accepted)."""
+        Ts = np.asarray(Ts_palm_object_candidates, dtype=float).reshape(-1, 4, 4)
+        Ts = Ts[np.all(np.isfinite(Ts.reshape(len(Ts), -1)), axis=1)]
+        R_f = self.T_palm_object[:3, :3]
+        d = [math.degrees(float(rotation_angle(R_f.T @ T[:3, :3]))) for T in Ts]
+        if not d:
+            return FusionUpdate(t, False, 0.0, 0.0, math.nan, math.nan), None
+        k = int(np.argmin(d))
+        if len(d) > 1 and sorted(d)[1] - d[k] <= margin_deg:
+            self._predict(t)
+            return FusionUpdate(t, False, 0.0, 0.0, d[k], math.nan), None
+        # the candidates' errors were near-equal: weigh it as a maximally ambiguous view
+        # (ratio 1: the rotation variance inflated by ambiguity_ref^2)
+        up = self.vision(t, Ts[k], ambiguity_ratio=1.0, view_angle_deg=view_angle_deg)
+        return up, (k if up.accepted else None)

@@ -13,7 +13,9 @@ touch-only session) run the tactile sources alone.
 :func:`write_outputs` writes, for ``workbench run`` and ``workbench replay`` alike:
 
 - ``estimates.csv``: ``t,source,x,y,z,qw,qx,qy,qz,status`` (T_palm_object, metres,
-  quaternion wxyz; pose columns empty when the status is not ``ok``);
+  quaternion wxyz; pose columns empty when the status is not ``ok``; vision's status is
+  ``ok``, ``lost`` or ``ambiguous``: the two IPPE poses near-equally good and no prior decided,
+  both kept in the vision track's ``extra["T_candidates"]`` (F, 2, 4, 4), NaN where none);
 - ``occlusion.csv``: ``t,marker_visible_fraction`` per camera frame (empty when unknown);
 - ``metrics.json``: :func:`compute_metrics`;
 - ``fig5.png``: the paper's Fig. 5 (:func:`workbench.figures.fig5`);
@@ -227,6 +229,7 @@ def run_episode(
         "contrast": np.full(F, np.nan),
         "lat": np.full(F, np.nan),
         "corners": np.full((F, 4, 2), np.nan),
+        "cands": np.full((F, 2, 4, 4), np.nan),
         "missing": 0,
     }
     src_fused = None
@@ -306,6 +309,16 @@ def run_episode(
                             fus_gain[idx] = fu.gain_rotation if fu.accepted else 0.0
                             if fu.accepted:
                                 last_vision_ok_t = t
+                    elif v.status == "ambiguous" and v.Ts_palm_object_candidates is not None:
+                        cands = v.Ts_palm_object_candidates[:2]
+                        vis["cands"][idx, : len(cands)] = cands
+                        if src_fused is not None:
+                            fu, _ = fusion.vision_candidates(
+                                t, cands, view_angle_deg=v.view_angle_deg
+                            )
+                            fus_gain[idx] = fu.gain_rotation if fu.accepted else 0.0
+                            if fu.accepted:
+                                last_vision_ok_t = t
             bar.update(1)
     finally:
         bar.close()
@@ -336,6 +349,7 @@ def run_episode(
                 "edge_contrast": vis["contrast"],
                 "corners_px": vis["corners"],
                 "reason": np.array(vis["reason"], dtype=object),
+                "T_candidates": vis["cands"],
             },
         )
         notes["frames_missing"] = vis["missing"]

@@ -346,6 +346,7 @@ class Scene:
     sweep: SweepSpec | None = None
     camera_noise_std: float = 0.0
     camera_blur_sigma: float = 0.0
+    camera_realcam: Any = None  # workbench.render.realcam.RealCameraModel ([camera.realcam])
 
     @property
     def manipulation_axis_object(self) -> Array:
@@ -582,8 +583,9 @@ def scene_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
     noise = _noise(top.table("noise"), hand) if top.has("noise") else NoiseSpec()
     camera = None
     cam_noise = cam_blur = 0.0
+    realcam = None
     if top.has("camera"):
-        camera, cam_noise, cam_blur = _camera(top.table("camera"), motion)
+        camera, cam_noise, cam_blur, realcam = _camera(top.table("camera"), motion)
     marker = None
     if top.has("marker"):
         marker = _marker(top.raw("marker"), surface, base, file)
@@ -606,6 +608,7 @@ def scene_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
         sweep=sweep,
         camera_noise_std=cam_noise,
         camera_blur_sigma=cam_blur,
+        camera_realcam=realcam,
     )
 
 
@@ -934,7 +937,7 @@ def _look_at(eye: Array, target: Array, up: Array, t: _Table) -> Array:
     return make_T(np.column_stack([x, y, z]), eye)
 
 
-def _camera(t: _Table, motion: MotionSpec) -> tuple[CameraSpec, float, float]:
+def _camera(t: _Table, motion: MotionSpec) -> tuple[CameraSpec, float, float, Any]:
     width = t.integer("width", 640, lo=1)
     height = t.integer("height", 480, lo=1)
     if t.has("K"):
@@ -972,12 +975,38 @@ def _camera(t: _Table, motion: MotionSpec) -> tuple[CameraSpec, float, float]:
             )
     noise_std = t.number("noise_std", 0.0, lo=0.0, hi=255.0, unit="grey levels")
     blur = t.number("blur_sigma", 0.0, lo=0.0, hi=50.0, unit="px")
+    realcam = _realcam(t.table("realcam")) if t.has("realcam") else None
     t.finish()
     try:
         cam = CameraSpec(width=width, height=height, K=K, T_palm_camera=T, dist=dist, fps=fps)
     except ValueError as e:
         raise SceneError(f"{t.file}: [camera]: {e}") from None
-    return cam, noise_std, blur
+    return cam, noise_std, blur, realcam
+
+
+def _realcam(t: _Table) -> Any:
+    """``[camera.realcam]``: the real-camera model (:mod:`workbench.render.realcam`)."""
+    from .render.realcam import RealCameraModel
+
+    kw: dict[str, Any] = {
+        "jpeg_quality": t.integer("jpeg_quality", 0, lo=0),
+        "full_well": t.number("full_well", 0.0, lo=0.0, hi=1e7, unit="electrons"),
+        "read_noise": t.number("read_noise", 0.0, lo=0.0, hi=100.0, unit="grey levels"),
+        "exposure_time": t.number("exposure_time", 0.0, lo=0.0, hi=1.0, unit="s"),
+        "defocus_px": t.number("defocus_px", 0.0, lo=0.0, hi=50.0, unit="px"),
+        "vignetting": t.number("vignetting", 0.0, lo=0.0, hi=0.9),
+        "exposure_amplitude": t.number("exposure_amplitude", 0.0, lo=0.0, hi=3.0),
+        "exposure_period": t.number("exposure_period", 4.0, lo=0.0, lo_open=True, unit="s"),
+        "exposure_jitter": t.number("exposure_jitter", 0.0, lo=0.0, hi=3.0),
+        "distortion": t.boolean("distortion", True),
+    }
+    if kw["jpeg_quality"] > 100:
+        t.fail("jpeg_quality", f"an integer in 0..100 (0: off), got {kw['jpeg_quality']}")
+    t.finish()
+    try:
+        return RealCameraModel(**kw)
+    except ValueError as e:
+        raise SceneError(f"{t.file}: [camera.realcam]: {e}") from None
 
 
 def _marker(raw: Any, surface: Surface, base: Path, file: str) -> MarkerSpec:

@@ -32,7 +32,8 @@ Ground-truth extras in ``episode.meta`` (documented keys):
   fingertip poses, IK residuals);
 - ``"ik_residual_max"`` [m]; ``"hand"``: the :class:`workbench.hand.Hand`; ``"camera_times"``
   (F,) [s]; ``"seed"``, ``"noise_percent"``, ``"noise_reading"``, ``"contact_model"``,
-  ``"scene"`` (path), ``"camera_noise_std"``, ``"camera_blur_sigma"``.
+  ``"scene"`` (path), ``"camera_noise_std"``, ``"camera_blur_sigma"``, ``"camera_realcam"``
+  (a :class:`workbench.render.realcam.RealCameraModel` or None).
 """
 
 from __future__ import annotations
@@ -325,6 +326,7 @@ def simulate(
         "scene": str(scene.path) if scene.path is not None else None,
         "camera_noise_std": scene.camera_noise_std,
         "camera_blur_sigma": scene.camera_blur_sigma,
+        "camera_realcam": scene.camera_realcam,
     }
     joints = None
     if hand is not None:

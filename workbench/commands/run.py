@@ -107,13 +107,14 @@ def _run_stream(args: argparse.Namespace) -> int:
         ImageFolderSource,
         LiveCamera,
         VideoFileSource,
-        load_camera,
+        frame_size,
+        read_calibration,
         track_stream,
     )
 
     if args.camera is None:
         raise VisionError("--frames/--live need --camera (intrinsics, and a [marker] table)")
-    camera = load_camera(args.camera)
+    calibration = read_calibration(args.camera)
     marker = None
     if args.camera.suffix.lower() == ".toml":
         import tomllib
@@ -137,10 +138,15 @@ def _run_stream(args: argparse.Namespace) -> int:
     if args.live is not None:
         device = int(args.live) if str(args.live).isdigit() else args.live
         source = LiveCamera(device)
+        size = source.size
     elif args.frames.is_dir():
-        source = ImageFolderSource(args.frames, fps=args.fps or camera.fps)
+        source = ImageFolderSource(args.frames, fps=args.fps or calibration.fps or 30.0)
+        size = frame_size(source)
     else:
         source = VideoFileSource(args.frames, fps=args.fps)
+        size = frame_size(source)
+    # the image size from the frames when the file has none (checked when it has)
+    camera = calibration.camera(image_size=size)
     est = ArucoEstimator(camera, marker)
     from ..geometry import T_to_pos_quat
 

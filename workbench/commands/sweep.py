@@ -1,5 +1,10 @@
-"""``workbench sweep SCENE.toml --out DIR``: the noise study of the paper's Fig. 3.
+"""``workbench sweep SCENE.toml --out DIR``: a study chosen by the file's ``[sweep] kind``.
 
+Kinds (:data:`KINDS`): ``"noise"`` (the default) the noise study of the paper's Fig. 3, below;
+``"vision"`` the vision sweep over real-camera degradations (:mod:`workbench.vision.sweep`:
+``DIR/vision_sweep.csv`` and ``.png``).
+
+The noise study:
 Writes ``DIR/sweep.csv`` (columns ``estimator,noise_percent,rot_err_mean_deg,rot_err_lo_deg,
 rot_err_hi_deg,trans_err_mean_cm,trans_err_lo_cm,trans_err_hi_cm``; lo/hi: the 95 % range over
 all samples), ``DIR/sweep.png`` (Fig. 3: orientation and translation panels, mean line and band
@@ -37,7 +42,39 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
+def _sweep_kind(path: Path) -> str:
+    """The file's ``[sweep] kind`` ("noise" when absent or unreadable: load_scene reports)."""
+    import tomllib
+
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return "noise"
+    sweep = data.get("sweep")
+    kind = sweep.get("kind", "noise") if isinstance(sweep, dict) else "noise"
+    return kind if isinstance(kind, str) else repr(kind)
+
+
+def _run_vision(args: argparse.Namespace) -> int:
+    from ..vision.sweep import run_cli
+
+    return run_cli(args.scene, args.out, quiet=args.quiet)
+
+
+#: ``[sweep] kind`` -> the function that runs it.
+KINDS = {"noise": lambda args: _run_noise(args), "vision": _run_vision}
+
+
 def run(args: argparse.Namespace) -> int:
+    from ..errors import SceneError
+
+    kind = _sweep_kind(args.scene)
+    if kind not in KINDS:
+        raise SceneError(f"{args.scene}: [sweep] kind: expected one of {sorted(KINDS)}, got {kind!r}")
+    return KINDS[kind](args)
+
+
+def _run_noise(args: argparse.Namespace) -> int:
     from ..scene import load_scene
     from ..study import READINGS, format_table, plot_sweep, run_sweep, write_sweep_csv
 

@@ -26,6 +26,7 @@ camera sees, against the same frame without the hand.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
@@ -460,6 +461,11 @@ class RenderedFrameSource:
     occlusion of every rendered frame is kept: ``visible_fraction[i]`` (NaN until rendered) and
     ``corners_px[i]`` (4, 2). ``renderer_options`` go to :class:`SceneRenderer`; by default
     the episode's ``meta["camera_noise_std"]`` / ``meta["camera_blur_sigma"]`` when present.
+    ``realcam`` (default ``meta["camera_realcam"]``): a
+    :class:`workbench.render.realcam.RealCameraModel` applied to every rendered frame (motion
+    blur from the marker centre's image motion over the exposure, from the ground truth). A
+    camera with non-zero ``dist`` is rendered ideal and then remapped through its distortion
+    (``corners_px`` are then the distorted corners).
     Frame ``i``'s noise is drawn from ``seed`` and ``i`` alone, so rendering it again (e.g. to
     save it after a run) gives the same image.
     Needs ``episode.camera``, ``episode.marker`` and ground truth; the hand is drawn when the
@@ -500,6 +506,15 @@ class RenderedFrameSource:
             "blur_sigma": float(episode.meta.get("camera_blur_sigma", 0.0)),
         }
         opts.update(renderer_options)
+        realcam = opts.pop("realcam", episode.meta.get("camera_realcam"))
+        if realcam is None and np.any(cam.dist != 0):
+            from .realcam import RealCameraModel
+
+            realcam = RealCameraModel()  # the lens distortion alone
+        self.realcam = realcam
+        self._render_camera = (
+            dataclasses.replace(cam, dist=np.zeros(5)) if realcam is not None else cam
+        )
         seed = opts.pop("seed", episode.meta.get("seed", 0))
         self._seed = int(seed) if seed is not None else 0
         self._options = opts
@@ -518,7 +533,7 @@ class RenderedFrameSource:
             if self.hand is not None:
                 links = [(name, mesh) for name, mesh, _ in self.hand.link_meshes()]
             self._renderer = SceneRenderer(
-                self.episode.camera,  # type: ignore[arg-type]
+                self._render_camera,
                 self.episode.surface,
                 self.episode.marker,
                 hand_links=links,
@@ -539,11 +554,45 @@ class RenderedFrameSource:
         if self.hand is not None and self.episode.joints is not None:
             link_poses = self.hand.link_transforms(self.episode.joints.at(t))
         f = r.render(T, link_poses=link_poses, noise_seed=(self._seed, i))
+        if self.realcam is not None:
+            f = self._real(f, t, i)
         self.visible_fraction[i] = f.visible_fraction
         self.marker_pixels[i] = f.marker_pixels
         self.corners_px[i] = f.corners_px
         self._last = (i, f.rgb)
         return f
+
+    def _real(self, f: RenderedFrame, t: float, i: int) -> RenderedFrame:
+        """Frame ``f`` through the real-camera model (distorted corners, degraded image)."""
+        from .realcam import distort_points
+
+        cam = self.episode.camera
+        assert cam is not None and self.realcam is not None
+        blur = None
+        exposure = float(self.realcam.exposure_time)
+        mk = self.episode.marker
+        gt_t = self.episode.gt_t
+        if exposure > 0 and mk is not None and gt_t is not None and len(gt_t) > 1:
+            # image velocity of the marker centre from the ground truth around t (central
+            # difference over >= 20 ms), times the exposure
+            dt = max(0.02, exposure)
+            ka = int(np.clip(np.searchsorted(gt_t, t - dt), 0, len(gt_t) - 1))
+            kb = int(np.clip(np.searchsorted(gt_t, t + dt), 0, len(gt_t) - 1))
+            if kb > ka:
+                ends = []
+                for k in (ka, kb):
+                    T_cm = inv_T(cam.T_palm_camera) @ self.episode.Ts_palm_object_gt[k]  # type: ignore[index]
+                    p = cam.K @ (T_cm @ mk.T_object_marker)[:3, 3]
+                    ends.append(p[:2] / p[2] if p[2] > 1e-6 else np.full(2, np.nan))
+                v = (ends[1] - ends[0]) / float(gt_t[kb] - gt_t[ka])
+                if np.all(np.isfinite(v)):
+                    blur = v * exposure
+        rng = np.random.default_rng((self._seed, i, 7))
+        rgb = self.realcam.apply(f.rgb, cam, rng=rng, t=t, blur_px=blur)
+        corners = f.corners_px
+        if np.all(np.isfinite(corners)):
+            corners = distort_points(cam, corners)
+        return dataclasses.replace(f, rgb=rgb, corners_px=corners)
 
     def get(self, i: int) -> NDArray[np.uint8]:
         """RGB uint8 (H, W, 3) of frame ``i`` (rendered on demand; the last one is cached)."""

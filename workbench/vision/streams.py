@@ -4,10 +4,12 @@
   times from a ``frames.csv`` (``t,file``) in the folder or from a frame rate;
 - :class:`VideoFileSource`: a video file (anything OpenCV's ``VideoCapture`` opens);
 - :class:`LiveCamera`: a live ``cv2.VideoCapture`` device or URL, for use during experiments;
-- :func:`load_camera`: a :class:`~workbench.episode.CameraSpec` from a TOML file (``[camera]``
-  as in a session: ``width``, ``height``, ``K``, ``dist``, ``T_palm_camera``, ``fps``) or from an
-  OpenCV calibration file (YAML/XML/JSON with ``camera_matrix``, ``distortion_coefficients``,
-  ``image_width``, ``image_height``);
+- :func:`read_calibration` / :func:`load_camera`: intrinsics from a TOML file (``[camera]``
+  as in a session: ``width``, ``height``, ``K``, ``dist``, ``T_palm_camera``, ``fps``), an
+  OpenCV calibration file (YAML/XML/JSON with ``camera_matrix``, ``distortion_coefficients``
+  and, when present, ``image_width``, ``image_height``) or a ROS ``camera_info`` YAML; a file
+  without the image size takes it from the frames (:func:`frame_size`), and a file with one
+  must match them;
 - :func:`track_stream`: run an :class:`~workbench.vision.ArucoEstimator` over any of them.
 
 The first two are :class:`~workbench.episode.FrameSource` objects (``times``, ``len``, ``get``),
@@ -22,6 +24,7 @@ import math
 import time
 import tomllib
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,8 +35,13 @@ from ..episode import CameraSpec
 from ..errors import VisionError
 from .aruco import ArucoEstimator, VisionEstimate
 
+Array = NDArray[np.float64]
+
 __all__ = [
     "IMAGE_SUFFIXES",
+    "Calibration",
+    "frame_size",
+    "read_calibration",
     "ImageFolderSource",
     "LiveCamera",
     "VideoFileSource",
@@ -193,6 +201,13 @@ class LiveCamera:
         self.device = device
         self._t0: float | None = None
 
+    @property
+    def size(self) -> tuple[int, int] | None:
+        """(W, H) the driver reports (None when it reports none)."""
+        w = int(self._cap.get(self._cv2.CAP_PROP_FRAME_WIDTH) or 0)
+        h = int(self._cap.get(self._cv2.CAP_PROP_FRAME_HEIGHT) or 0)
+        return (w, h) if w > 0 and h > 0 else None
+
     def read(self) -> tuple[float, NDArray[np.uint8]] | None:
         """The next frame as ``(t, rgb)``, or None when the device gives none."""
         ok, img = self._cap.read()
@@ -222,63 +237,226 @@ class LiveCamera:
         self.close()
 
 
-def _camera_from_mapping(c: dict[str, Any], where: str) -> CameraSpec:
-    missing = {"width", "height", "K"} - set(c)
-    if missing:
-        raise VisionError(f"{where}: missing keys {sorted(missing)}")
+@dataclass(frozen=True)
+class Calibration:
+    """Camera intrinsics as read from a calibration file.
+
+    ``K`` (3, 3) [px]; ``dist`` OpenCV distortion coefficients; ``width`` / ``height`` [px]
+    the image size the file states (None when it does not); ``path`` the file; ``format``
+    "toml", "opencv" (YAML/XML/JSON written by ``cv::FileStorage``) or "ros" (a ROS
+    ``camera_info`` YAML); ``fps`` and ``T_palm_camera`` when the file has them (TOML).
+    """
+
+    K: Array
+    dist: Array
+    width: int | None
+    height: int | None
+    path: str
+    format: str
+    fps: float | None = None
+    T_palm_camera: Array | None = None
+
+    def camera(
+        self, *, image_size: tuple[int, int] | None = None, T_palm_camera: Any = None
+    ) -> CameraSpec:
+        """The :class:`CameraSpec`: size from the file, or ``image_size`` (W, H) (e.g. the
+        frames'); both given must agree. ``T_palm_camera`` overrides the file's (identity
+        without either)."""
+        w, h = self.width, self.height
+        if image_size is not None:
+            W, H = int(image_size[0]), int(image_size[1])
+            if w is not None and h is not None and (w, h) != (W, H):
+                raise VisionError(
+                    f"{self.path}: image_width x image_height: the file says {w}x{h}, "
+                    f"the frames are {W}x{H}; expected the calibration of this camera mode"
+                )
+            w, h = W, H
+        if w is None or h is None:
+            raise VisionError(
+                f"{self.path}: image_width/image_height: not in the file and no frames to take "
+                "the size from; expected them in the file or image_size=(W, H)"
+            )
+        T = T_palm_camera if T_palm_camera is not None else self.T_palm_camera
+        try:
+            return CameraSpec(
+                width=w,
+                height=h,
+                K=self.K,
+                T_palm_camera=np.eye(4) if T is None else np.asarray(T, dtype=float),
+                dist=self.dist,
+                fps=float(self.fps) if self.fps else 30.0,
+            )
+        except ValueError as e:
+            raise VisionError(f"{self.path}: {e}") from None
+
+
+def _matrix(path: Path, field_name: str, value: Any, shape: tuple[int, int] | None) -> Array:
+    """A matrix from a ROS-style ``{rows, cols, data}`` mapping or a nested list."""
     try:
-        return CameraSpec(
-            width=int(c["width"]),
-            height=int(c["height"]),
-            K=np.asarray(c["K"], dtype=float),
-            T_palm_camera=np.asarray(c.get("T_palm_camera", np.eye(4)), dtype=float),
-            dist=np.asarray(c.get("dist", np.zeros(5)), dtype=float),
-            fps=float(c.get("fps", 30.0)),
-        )
+        if isinstance(value, dict):
+            if "data" not in value:
+                raise ValueError("no 'data'")
+            a = np.asarray(value["data"], dtype=float).ravel()
+            rows, cols = int(value.get("rows", 1)), int(value.get("cols", a.size))
+            a = a.reshape(rows, cols)
+        else:
+            a = np.asarray(value, dtype=float)
     except (ValueError, TypeError) as e:
-        raise VisionError(f"{where}: {e}") from None
+        raise VisionError(
+            f"{path}: {field_name}: expected a matrix (rows, cols, data), got {value!r} ({e})"
+        ) from None
+    if shape is not None:
+        if a.size != shape[0] * shape[1]:
+            raise VisionError(
+                f"{path}: {field_name}: expected {shape[0]}x{shape[1]} numbers, got {a.size}"
+            )
+        a = a.reshape(shape)
+    if not np.all(np.isfinite(a)):
+        raise VisionError(f"{path}: {field_name}: expected finite numbers, got {a.tolist()}")
+    return a
 
 
-def load_camera(path: str | Path, *, T_palm_camera: Any = None) -> CameraSpec:
-    """Camera intrinsics (and pose) from a TOML ``[camera]`` table or an OpenCV calibration file.
+def _size_field(path: Path, name: str, v: Any) -> int | None:
+    if v is None:
+        return None
+    try:
+        n = float(v)
+    except (TypeError, ValueError):
+        raise VisionError(f"{path}: {name}: expected a positive integer, got {v!r}") from None
+    if n == 0:
+        return None  # OpenCV reads a missing node as 0
+    if not (n > 0 and n == int(n)):
+        raise VisionError(f"{path}: {name}: expected a positive integer, got {v!r}")
+    return int(n)
 
-    ``T_palm_camera`` (4, 4) overrides the file's pose; without either, the identity (poses
-    then come out in the camera frame).
+
+def _dist_field(path: Path, d: Any, model: str | None = None) -> Array:
+    if d is None:
+        return np.zeros(5)
+    a = _matrix(path, "distortion_coefficients", d, None).ravel()
+    if model is not None and model not in ("plumb_bob", "rational_polynomial"):
+        raise VisionError(
+            f"{path}: distortion_model: expected plumb_bob or rational_polynomial (OpenCV's "
+            f"pinhole model), got {model!r}"
+        )
+    if a.size == 0:
+        return np.zeros(5)
+    if a.size not in (4, 5, 8, 12, 14):
+        raise VisionError(
+            f"{path}: distortion_coefficients: expected 4, 5, 8, 12 or 14 numbers, got {a.size}"
+        )
+    return a
+
+
+def read_calibration(path: str | Path) -> Calibration:
+    """Read a camera calibration file as users have them:
+
+    - TOML: a ``[camera]`` table (or the top level) with ``K``, ``dist``, and optionally
+      ``width``, ``height``, ``fps``, ``T_palm_camera``;
+    - OpenCV (``cv::FileStorage`` YAML with the ``%YAML:1.0`` header, XML or JSON):
+      ``camera_matrix``, ``distortion_coefficients``, optionally ``image_width`` and
+      ``image_height`` (OpenCV's calibration sample writes them; many files do not);
+    - ROS ``camera_info`` YAML (``camera_calibration``'s output): ``image_width``,
+      ``image_height``, ``camera_matrix`` / ``distortion_coefficients`` as
+      ``{rows, cols, data}``, ``distortion_model`` plumb_bob or rational_polynomial.
+
+    Errors (VisionError) name the file and the field.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"camera file not found: {path}")
-    if path.suffix.lower() == ".toml":
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
         try:
             data = tomllib.loads(path.read_text())
         except tomllib.TOMLDecodeError as e:
             raise VisionError(f"{path}: not valid TOML: {e}") from None
-        table = data.get("camera", data)
-        if T_palm_camera is not None:
-            table = {**table, "T_palm_camera": T_palm_camera}
-        return _camera_from_mapping(dict(table), f"{path} [camera]")
+        c = dict(data.get("camera", data))
+        where = Path(f"{path} [camera]")
+        if "K" not in c:
+            raise VisionError(f"{where}: K: missing; expected a 3x3 camera matrix [px]")
+        T = c.get("T_palm_camera")
+        return Calibration(
+            K=_matrix(where, "K", c["K"], (3, 3)),
+            dist=_dist_field(where, c.get("dist")),
+            width=_size_field(where, "width", c.get("width")),
+            height=_size_field(where, "height", c.get("height")),
+            path=str(where),
+            format="toml",
+            fps=float(c["fps"]) if "fps" in c else None,
+            T_palm_camera=None if T is None else _matrix(where, "T_palm_camera", T, (4, 4)),
+        )
+    head = path.read_bytes()[:64].lstrip()
+    if suffix in (".yaml", ".yml") and not head.startswith(b"%YAML"):
+        import yaml
+
+        try:
+            data = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            raise VisionError(f"{path}: not valid YAML: {e}") from None
+        if not isinstance(data, dict) or "camera_matrix" not in data:
+            raise VisionError(
+                f"{path}: camera_matrix: missing; expected a ROS camera_info YAML or an "
+                "OpenCV calibration file"
+            )
+        return Calibration(
+            K=_matrix(path, "camera_matrix", data["camera_matrix"], (3, 3)),
+            dist=_dist_field(path, data.get("distortion_coefficients"), data.get("distortion_model")),
+            width=_size_field(path, "image_width", data.get("image_width")),
+            height=_size_field(path, "image_height", data.get("image_height")),
+            path=str(path),
+            format="ros",
+        )
     import cv2
 
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except cv2.error as e:
+        raise VisionError(f"{path}: not an OpenCV YAML/XML/JSON calibration file ({e})") from None
     if not fs.isOpened():
         raise VisionError(f"{path}: not an OpenCV YAML/XML/JSON calibration file")
     try:
         K = fs.getNode("camera_matrix").mat()
         dist = fs.getNode("distortion_coefficients").mat()
-        w = fs.getNode("image_width").real()
-        h = fs.getNode("image_height").real()
+        wn, hn = fs.getNode("image_width"), fs.getNode("image_height")
+        w = None if wn.empty() else wn.real()
+        h = None if hn.empty() else hn.real()
     finally:
         fs.release()
     if K is None:
-        raise VisionError(f"{path}: no camera_matrix node")
-    table = {
-        "width": int(w),
-        "height": int(h),
-        "K": K,
-        "dist": np.zeros(5) if dist is None else dist.ravel(),
-        "T_palm_camera": np.eye(4) if T_palm_camera is None else T_palm_camera,
-    }
-    return _camera_from_mapping(table, str(path))
+        raise VisionError(f"{path}: camera_matrix: missing; expected a 3x3 opencv-matrix")
+    return Calibration(
+        K=_matrix(path, "camera_matrix", K, (3, 3)),
+        dist=_dist_field(path, dist),
+        width=_size_field(path, "image_width", w),
+        height=_size_field(path, "image_height", h),
+        path=str(path),
+        format="opencv",
+    )
+
+
+def frame_size(source: Any) -> tuple[int, int] | None:
+    """(W, H) of a frame source's first readable frame (None when it has none)."""
+    for i in range(min(len(source), 5)):
+        img = source.get(i)
+        if img is not None:
+            return int(img.shape[1]), int(img.shape[0])
+    return None
+
+
+def load_camera(
+    path: str | Path,
+    *,
+    T_palm_camera: Any = None,
+    image_size: tuple[int, int] | None = None,
+) -> CameraSpec:
+    """Camera intrinsics (and pose) from a calibration file (:func:`read_calibration`).
+
+    ``image_size`` (W, H): the frames' size, used when the file has none and checked against
+    it when it has. ``T_palm_camera`` (4, 4) overrides the file's pose; without either, the
+    identity (poses then come out in the camera frame).
+    """
+    return read_calibration(path).camera(image_size=image_size, T_palm_camera=T_palm_camera)
 
 
 def track_stream(
