@@ -70,7 +70,9 @@ def run(args: argparse.Namespace) -> int:
 
     kind = _sweep_kind(args.scene)
     if kind not in KINDS:
-        raise SceneError(f"{args.scene}: [sweep] kind: expected one of {sorted(KINDS)}, got {kind!r}")
+        raise SceneError(
+            f"{args.scene}: [sweep] kind: expected one of {sorted(KINDS)}, got {kind!r}"
+        )
     return KINDS[kind](args)
 
 

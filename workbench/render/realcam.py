@@ -192,9 +192,7 @@ def _disk_kernel(radius: float) -> NDArray[np.float32]:
 
 
 def _vignette(camera: CameraSpec, W: int, H: int, a: float) -> NDArray[np.float32]:
-    return _vignette_cached(
-        W, H, float(camera.K[0, 2]), float(camera.K[1, 2]), round(a, 6)
-    )
+    return _vignette_cached(W, H, float(camera.K[0, 2]), float(camera.K[1, 2]), round(a, 6))
 
 
 @lru_cache(maxsize=8)

@@ -27,7 +27,11 @@
    at 4-7 px modules; the blur term allows for neighbouring bits bleeding into a blurred
    profile). A corner near the image border, or a reprojection error above
    ``max_reprojection_rel`` of the side (clamped to [``min_reprojection_px``,
-   ``max_reprojection_px``], and never below 3 corner standard deviations) also reject;
+   ``max_reprojection_px``], and never below 3 corner standard deviations) also reject, and so
+   does a marker too small for its distance ("uncertain"): three standard deviations of the
+   distance the side length gives (``Z sigma_c / s``, with the corner's ``sigma_c`` at least
+   ``corner_sigma_floor_px`` + 0.1 x the edge width beyond 0.5 px) above ``max_depth_error_m``
+   (10 mm, the false-acceptance tolerance of the vision sweep);
 4. pose (:func:`ippe_candidates`, :func:`choose_candidate`):
    ``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)`` on the undistorted corners gives both
    solutions of the planar pose problem with their reprojection errors ``e1 <= e2``. They are
@@ -85,7 +89,15 @@ __all__ = [
 ]
 
 Reason = Literal[
-    "ok", "not_found", "reprojection", "edges", "border", "jump", "duplicate", "ambiguous"
+    "ok",
+    "not_found",
+    "reprojection",
+    "edges",
+    "border",
+    "uncertain",
+    "jump",
+    "duplicate",
+    "ambiguous",
 ]
 
 
@@ -94,7 +106,8 @@ class VisionEstimate:
     """One frame's vision result.
 
     ``status`` "ok" (``T_palm_object`` (4, 4) given), "lost" (``T_palm_object`` None; ``reason``
-    says why: not_found, reprojection, edges, border, jump, duplicate) or "ambiguous" (the two
+    says why: not_found, reprojection, edges, border, uncertain, jump, duplicate) or
+    "ambiguous" (the two
     IPPE solutions are near-equally good and no reference decided: no pose, both in
     ``Ts_palm_object_candidates`` (2, 4, 4), lowest reprojection error first).
     ``corners_px`` (4, 2) the detected corners (image pixels) when the marker was found (also
@@ -105,7 +118,8 @@ class VisionEstimate:
     worst edge profile's contrast over the median; ``edge_residual_px`` the worst edge's RMS
     line residual [px] and ``edge_limit_px`` its allowed value on this image; ``noise_levels``
     the measured image noise [grey levels]; ``edge_width_px`` the measured edge width (blur)
-    [px]; ``latency_s`` [s]; ``view_angle_deg`` the angle between the marker's normal and the
+    [px]; ``depth_sigma_m`` the predicted standard deviation of the marker's distance [m];
+    ``latency_s`` [s]; ``view_angle_deg`` the angle between the marker's normal and the
     line of sight to it [deg] (0: seen head-on, where the tilt is least determined).
     """
 
@@ -125,6 +139,7 @@ class VisionEstimate:
     edge_limit_px: float = math.nan
     noise_levels: float = math.nan
     edge_width_px: float = math.nan
+    depth_sigma_m: float = math.nan
     Ts_palm_object_candidates: Array | None = None
 
 
@@ -334,9 +349,7 @@ class EdgeFitter:
         e_prev = c - c[self._prev]
         e_next = c[self._next2] - c[self._next]
         across = (
-            0.5
-            * (np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1)))
-            * n_mod
+            0.5 * (np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1))) * n_mod
         )
         if across.min() < 0.5:
             return None
@@ -418,6 +431,8 @@ class TrustThresholds:
     max_reprojection_rel: float = 0.015
     min_reprojection_px: float = 0.3
     border_px: float = 2.0
+    max_depth_error_m: float = 0.01
+    corner_sigma_floor_px: float = 0.06
 
     def edge_limit_px(self, fit: EdgeFit, noise_levels: float) -> float:
         """The allowed worst-edge RMS residual [px] for this fit on an image with this noise."""
@@ -440,6 +455,13 @@ def corner_sigma_px(fit: EdgeFit) -> float:
     """Standard deviation [px] of an edge-line corner: two lines through 12 points each, every
     point off by the mean edge residual (line offset sigma r / sqrt(12), two lines)."""
     return fit.mean_residual_px * math.sqrt(2.0 / 12.0)
+
+
+def depth_sigma_m(distance_m: float, side_px: float, corner_sigma: float) -> float:
+    """Standard deviation [m] of a square marker's distance from its image side: ``Z = f L / s``
+    so ``sigma_Z = Z sigma_s / s``, with the mean side's ``sigma_s`` about one corner's
+    standard deviation ``corner_sigma`` [px]."""
+    return distance_m * corner_sigma / max(side_px, 1e-9)
 
 
 def check_marker(
@@ -599,6 +621,8 @@ class ArucoEstimator:
         min_edge_contrast: float = 0.5,
         min_contrast_levels: float = 20.0,
         border_px: float = 2.0,
+        max_depth_error_m: float = 0.01,
+        corner_sigma_floor_px: float = 0.06,
         max_jump_deg: float = 8.0,
         max_jump_m: float = 0.02,
         max_speed_deg_s: float = 180.0,
@@ -630,6 +654,8 @@ class ArucoEstimator:
             max_reprojection_rel=float(max_reprojection_rel),
             min_reprojection_px=float(min_reprojection_px),
             border_px=float(border_px),
+            max_depth_error_m=float(max_depth_error_m),
+            corner_sigma_floor_px=float(corner_sigma_floor_px),
         )
         self._T_palm_camera = camera.T_palm_camera
         self._T_marker_object = inv_T(marker.T_object_marker)
@@ -835,6 +861,13 @@ class ArucoEstimator:
         side = 0.25 * float(np.sum(np.linalg.norm(c_ideal - np.roll(c_ideal, 1, axis=0), axis=1)))
         if rms > self.thresholds.reprojection_limit_px(side, corner_sigma):
             return self._lost(t, "reprojection", t0, **common)
+        th = self.thresholds
+        w = float(extra.get("edge_width_px", math.nan))
+        sigma_c = th.corner_sigma_floor_px + (0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0)
+        sigma_z = depth_sigma_m(dist, side, max(sigma_c, corner_sigma))
+        common["depth_sigma_m"] = sigma_z
+        if 3.0 * sigma_z > th.max_depth_error_m:
+            return self._lost(t, "uncertain", t0, **common)
         if self.refine != "edges":
             contrast = self._edge_contrast(image, c_ideal)
             common["edge_contrast"] = contrast

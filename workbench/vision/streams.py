@@ -298,6 +298,11 @@ def _matrix(path: Path, field_name: str, value: Any, shape: tuple[int, int] | No
                 raise ValueError("no 'data'")
             a = np.asarray(value["data"], dtype=float).ravel()
             rows, cols = int(value.get("rows", 1)), int(value.get("cols", a.size))
+            if a.size != rows * cols:
+                raise VisionError(
+                    f"{path}: {field_name}: expected {rows}x{cols} ({rows * cols} numbers in "
+                    f"data), got {a.size}"
+                )
             a = a.reshape(rows, cols)
         else:
             a = np.asarray(value, dtype=float)
@@ -401,7 +406,9 @@ def read_calibration(path: str | Path) -> Calibration:
             )
         return Calibration(
             K=_matrix(path, "camera_matrix", data["camera_matrix"], (3, 3)),
-            dist=_dist_field(path, data.get("distortion_coefficients"), data.get("distortion_model")),
+            dist=_dist_field(
+                path, data.get("distortion_coefficients"), data.get("distortion_model")
+            ),
             width=_size_field(path, "image_width", data.get("image_width")),
             height=_size_field(path, "image_height", data.get("image_height")),
             path=str(path),

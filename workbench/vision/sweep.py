@@ -226,7 +226,9 @@ def _cell(deg: str, lv: Any) -> SweepCell:
         return SweepCell(deg, f"k1={d[0]:g} k3={d[4] if len(d) > 4 else 0:g}", RealCameraModel(), d)
     if deg == "noise":
         fw, rn = (float(x) for x in lv)
-        return SweepCell(deg, f"fw={fw:g} read={rn:g}", RealCameraModel(full_well=fw, read_noise=rn))
+        return SweepCell(
+            deg, f"fw={fw:g} read={rn:g}", RealCameraModel(full_well=fw, read_noise=rn)
+        )
     if deg == "small_marker":
         return SweepCell(deg, f"{float(lv):g} px", RealCameraModel(), None, float(lv))
     if deg == "jpeg":
@@ -439,12 +441,7 @@ def write_vision_sweep_csv(rows: list[dict[str, Any]], path: str | Path) -> Path
         w = csv.writer(f)
         w.writerow(CSV_COLUMNS)
         for r in rows:
-            w.writerow(
-                [
-                    f"{r[c]:.6g}" if isinstance(r[c], float) else r[c]
-                    for c in CSV_COLUMNS
-                ]
-            )
+            w.writerow([f"{r[c]:.6g}" if isinstance(r[c], float) else r[c] for c in CSV_COLUMNS])
     return p
 
 
