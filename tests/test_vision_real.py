@@ -91,7 +91,6 @@ def test_opencv_contour_corners_are_inward_of_the_truth():
     synthetic views (true corners known) bare ``detectMarkers`` corners lie inward of the
     truth by about half a pixel, the edge-line corners within ~0.2 px."""
     import cv2
-
     from test_vision import _camera, _marker, _true_corners, synthetic_view
 
     from workbench.vision.aruco import bare_opencv_pose
@@ -343,10 +342,10 @@ def test_pipeline_ambiguous_frames_keep_both_candidates():
     import tempfile
     from pathlib import Path
 
+    from test_vision import _camera, _marker, synthetic_view
+
     from workbench.episode import Episode, RunResult
     from workbench.pipeline import run_episode, write_estimates_csv
-
-    from test_vision import _camera, _marker, synthetic_view
 
     cam, mk = _camera(distance=0.6), _marker(size=0.025)
     rng = np.random.default_rng(7)
