@@ -17,7 +17,8 @@
 3. trust (:func:`check_marker`): a marker partly under a finger can still be "found" with a
    corner pulled onto the finger's outline. Such a detection is rejected ("lost") when an edge
    is not straight, or the border profile across an edge lacks the marker's own black-to-white
-   step (contrast below ``min_edge_contrast`` of the median profile). The straightness limit
+   step (its step over the quiet zone's level, which shading, vignetting and exposure leave
+   alone, below ``min_edge_contrast`` of the median profile's). The straightness limit
    scales with the image: the image noise ``sigma`` [grey levels] is measured on the marker's
    window (Immerkaer 1996) and the edge width ``w`` [px] (blur) on the profiles, and the
    allowed RMS residual is ``hypot(max_edge_residual_px, edge_noise_k * 0.33 * m * sigma / C)
@@ -296,7 +297,8 @@ class EdgeFit:
     ``corners_px`` (4, 2) image pixels; ``corners_ideal`` (4, 2) the same in undistorted pixels
     (what PnP takes with ``dist`` zero); ``residual_px`` the worst edge's RMS distance of its
     edge points from the fitted line [px]; ``mean_residual_px`` the mean over the four edges;
-    ``contrast`` the worst profile's contrast over the median; ``contrast_levels`` the median
+    ``contrast`` the worst profile's relative step (quiet zone minus border, over the quiet
+    zone's level) over the median one; ``contrast_levels`` the median
     contrast [grey levels]; ``module_px`` the smallest module across an edge [px];
     ``width_px`` the median edge width (gradient spread, blur) [px].
     """
@@ -365,11 +367,16 @@ class EdgeFitter:
             self._cv2.INTER_LINEAR,
         )
         prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-        # contrast of each profile: quiet zone (outer end) minus black border (inner end)
-        contrast = np.sort(prof[:, -1] - prof[:, 0])
+        # contrast of each profile: quiet zone (outer end) minus black border (inner end); its
+        # share of the quiet zone's level does not change with shading, vignetting or exposure
+        # (both ends scale with the light), so only something else there lowers it
+        step = prof[:, -1] - prof[:, 0]
+        contrast = np.sort(step)
         med = 0.5 * (contrast[(len(contrast) - 1) // 2] + contrast[len(contrast) // 2])
         if med < self.min_contrast_levels:
             return None
+        rel = np.sort(step / np.maximum(prof[:, -1], 1.0))
+        med_rel = 0.5 * (rel[(len(rel) - 1) // 2] + rel[len(rel) // 2])
         g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
         np.maximum(g, 0.0, out=g)
         wsum = np.maximum(g.sum(axis=1), 1e-9)
@@ -405,7 +412,7 @@ class EdgeFitter:
             corners_ideal=out,
             residual_px=float(per_edge.max()),
             mean_residual_px=float(per_edge.mean()),
-            contrast=float(contrast[0] / med),
+            contrast=float(rel[0] / med_rel) if med_rel > 0 else 0.0,
             contrast_levels=float(med),
             module_px=float(across.min()),
             width_px=width,
@@ -628,6 +635,7 @@ class ArucoEstimator:
         max_speed_deg_s: float = 180.0,
         max_speed_m_s: float = 0.5,
         jump_window_s: float = 0.5,
+        reference_window_s: float = 1.0,
         roi: bool = True,
         roi_margin: float = 1.0,
     ) -> None:
@@ -675,6 +683,9 @@ class ArucoEstimator:
         self._prior = None if prior is None else check_transform(prior, name="prior")
         self._last_T: Array | None = None
         self._last_t = -math.inf
+        self._ref_T: Array | None = None  # the last pose that may decide an ambiguity
+        self._ref_t = -math.inf
+        self.reference_window_s = float(reference_window_s)
         self._last_corners: Array | None = None
         self._state = "lost"
         self._cv2 = cv2
@@ -718,6 +729,8 @@ class ArucoEstimator:
         self._last_T = None
         self._last_corners = None
         self._last_t = -math.inf
+        self._ref_T = None
+        self._ref_t = -math.inf
         self._state = "lost"
         if prior is not None:
             self._prior = check_transform(prior, name="prior")
@@ -726,8 +739,10 @@ class ArucoEstimator:
         """Take ``T_palm_object`` (e.g. fusion's choice between ambiguous candidates) as the
         last trusted pose at ``t`` [s], for later ambiguity decisions and jump checks."""
         self._last_T = check_transform(T_palm_object, name="T_palm_object")
+        self._ref_T = self._last_T
         if math.isfinite(t):
             self._last_t = t
+            self._ref_t = t
 
     # ------------------------------------------------------------------ main entry
     def estimate(self, image: NDArray[np.uint8], t: float = math.nan) -> VisionEstimate:
@@ -808,8 +823,17 @@ class ArucoEstimator:
             t=t, status="lost", reason=reason, latency_s=time.perf_counter() - t0, **kw
         )
 
-    def _reference_R(self) -> Array | None:
-        reference = self._last_T if self._last_T is not None else self._prior
+    def _reference_R(self, t: float) -> Array | None:
+        """The marker orientation (camera frame) the reference predicts: the last pose that was
+        decided by its reprojection errors or by a reference (not one of two close, near-equal
+        solutions taken as they came), while at most ``reference_window_s`` old; before any,
+        the prior."""
+        reference = self._ref_T
+        if reference is not None and math.isfinite(t) and math.isfinite(self._ref_t):
+            if t - self._ref_t > self.reference_window_s:
+                reference = None
+        elif reference is None:
+            reference = self._prior
         if reference is None:
             return None
         return self._R_camera_palm @ reference[:3, :3] @ self._R_object_marker
@@ -834,11 +858,17 @@ class ArucoEstimator:
         Ts, errs = ippe_candidates(self._obj, c_ideal, self._K, None)
         if len(errs) < 1:
             return self._lost(t, "reprojection", t0, corners_px=c, **extra)
+        # the corners' standard deviation: the line fit's, but never below what sub-pixel
+        # corners achieve on real images (the floor, more with blurred edges)
+        th = self.thresholds
+        w = float(extra.get("edge_width_px", math.nan))
+        sigma_c = th.corner_sigma_floor_px + (0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0)
+        sigma_c = max(sigma_c, corner_sigma)
         k, near_equal, ratio = choose_candidate(
             Ts[:, :3, :3],
             errs,
-            R_reference=self._reference_R(),
-            corner_sigma_px=corner_sigma,
+            R_reference=self._reference_R(t),
+            corner_sigma_px=sigma_c,
             ambiguity_ratio=self.ambiguity_ratio,
             sep_deg=self.ambiguity_sep_deg,
             margin_deg=self.ambiguity_margin_deg,
@@ -861,10 +891,7 @@ class ArucoEstimator:
         side = 0.25 * float(np.sum(np.linalg.norm(c_ideal - np.roll(c_ideal, 1, axis=0), axis=1)))
         if rms > self.thresholds.reprojection_limit_px(side, corner_sigma):
             return self._lost(t, "reprojection", t0, **common)
-        th = self.thresholds
-        w = float(extra.get("edge_width_px", math.nan))
-        sigma_c = th.corner_sigma_floor_px + (0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0)
-        sigma_z = depth_sigma_m(dist, side, max(sigma_c, corner_sigma))
+        sigma_z = depth_sigma_m(dist, side, sigma_c)
         common["depth_sigma_m"] = sigma_z
         if 3.0 * sigma_z > th.max_depth_error_m:
             return self._lost(t, "uncertain", t0, **common)
@@ -892,6 +919,12 @@ class ArucoEstimator:
             return self._lost(t, "jump", t0, **common)
         self._last_T = T_po
         self._last_t = t if math.isfinite(t) else self._last_t
+        provisional = near_equal and math.degrees(
+            _angle_between(Ts[0, :3, :3], Ts[1, :3, :3])
+        ) < self.ambiguity_sep_deg
+        if not provisional:
+            self._ref_T = T_po
+            self._ref_t = self._last_t
         self._last_corners = c
         self._state = "ok"
         return VisionEstimate(
