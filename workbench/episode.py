@@ -2,7 +2,7 @@
 
 An :class:`Episode` is what the workbench knows about one run of an object held in a hand:
 the object model, the initial pose (A5), time-stamped tactile samples (palm-frame contacts per
-finger), and optionally ground truth, a camera with its frames, a marker, and hand joints.
+finger), and optionally ground truth, a camera with its frames, markers, and hand joints.
 Simulation (`workbench.sim`) produces one, a recorded session (`workbench.session`) reads one,
 `workbench.pipeline` runs the estimators over one and returns a :class:`RunResult`, and the
 viewer plays both.
@@ -100,6 +100,39 @@ class MarkerSpec:
         )
 
 
+def marker_set(
+    marker: MarkerSpec | None, markers: Sequence[MarkerSpec] = ()
+) -> tuple[MarkerSpec, ...]:
+    """The markers on an object from the single ``marker`` and the set ``markers``.
+
+    ``markers`` (the set, ``[[markers]]``) wins; ``marker`` (the single ``[marker]``, the first
+    of the set) alone gives a set of one. Both given: ``marker`` must be the set's first, or
+    replace a set of one (``dataclasses.replace(x, marker=m)`` on old code). Raises ValueError
+    on two markers with the same dictionary and id (a detector could not tell them apart).
+    """
+    ms = tuple(markers)
+    for m in ms:
+        if not isinstance(m, MarkerSpec):
+            raise ValueError(f"markers must be MarkerSpec values, got {type(m).__name__}")
+    if marker is not None and (not ms or (len(ms) == 1 and ms[0] is not marker)):
+        ms = (marker,)
+    elif marker is not None and ms[0] is not marker:
+        raise ValueError(
+            f"marker (id {marker.id}) must be the first of markers "
+            f"(ids {[m.id for m in ms]}) when both are given"
+        )
+    seen: dict[tuple[str, int], int] = {}
+    for k, m in enumerate(ms):
+        key = (m.dictionary, int(m.id))
+        if key in seen:
+            raise ValueError(
+                f"markers {seen[key]} and {k} are both {m.dictionary} id {m.id}: "
+                "ids in a set must be distinct"
+            )
+        seen[key] = k
+    return ms
+
+
 @dataclass(frozen=True)
 class TactileSample:
     """One tactile reading of the whole hand at time ``t`` [s].
@@ -189,6 +222,8 @@ class Episode:
     ``gt_t`` (K,) and ``Ts_palm_object_gt`` (K, 4, 4) give the ground truth when known.
     ``manipulation_axis_object`` (3,) is the object-frame axis the hand turns the object about
     (Fig. 5 plots the angle about it); z, the cylinder axis, by default.
+    ``markers`` is every marker on the object (a marker set); ``marker`` is its first (the
+    paper's single marker), kept for code that knows one: give either (see :func:`marker_set`).
     """
 
     name: str
@@ -204,8 +239,11 @@ class Episode:
     hand_urdf: Path | None = None
     manipulation_axis_object: Array = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     meta: dict[str, Any] = field(default_factory=dict)
+    markers: tuple[MarkerSpec, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "markers", marker_set(self.marker, self.markers))
+        object.__setattr__(self, "marker", self.markers[0] if self.markers else None)
         object.__setattr__(
             self,
             "T_palm_object_initial",

@@ -50,8 +50,11 @@ Array = NDArray[np.float64]
 __all__ = [
     "DEFAULT_GAP",
     "MarkerDefinition",
+    "APRILTAG_DICTIONARIES",
     "aruco_dictionary",
+    "check_on_surface",
     "dictionary_bits",
+    "is_apriltag",
     "load_markers",
     "marker_corners_marker",
     "marker_from_table",
@@ -149,6 +152,24 @@ def aruco_dictionary(name: str) -> Any:
         known = sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
         raise VisionError(f"unknown ArUco dictionary {name!r}; expected one of {known}")
     return cv2.aruco.getPredefinedDictionary(code)
+
+
+#: OpenCV's AprilTag families (``cv2.aruco.DICT_APRILTAG_*``): first-class dictionaries, used
+#: everywhere an ArUco name is (registry, ``[marker]``, ``[[markers]]``, sessions). OpenCV
+#: draws and detects them with the ArUco pipeline; ``size`` is still the side of the black
+#: square (the tag's outer black border), and a white quiet zone of ``margin_modules`` is
+#: printed around it (AprilTag's own white border: one module).
+APRILTAG_DICTIONARIES = (
+    "DICT_APRILTAG_16h5",
+    "DICT_APRILTAG_25h9",
+    "DICT_APRILTAG_36h10",
+    "DICT_APRILTAG_36h11",
+)
+
+
+def is_apriltag(name: str) -> bool:
+    """Whether ``name`` is one of OpenCV's AprilTag families."""
+    return name in APRILTAG_DICTIONARIES
 
 
 def dictionary_bits(name: str) -> int:
@@ -353,6 +374,36 @@ def _check_fits(d: MarkerDefinition, surface: Surface, T: Array, where: str) -> 
             f"{where}: the {d.label_size * 1000:.1f} mm label (marker {d.size * 1000:.1f} mm plus "
             f"quiet zone) overhangs the object: its corners are up to {dist.max() * 1000:.1f} mm "
             f"off the surface (at most {limit * 1000:.1f} mm); use a smaller size or another face"
+        )
+
+
+def check_on_surface(
+    m: MarkerSpec, surface: Surface | None, *, where: str, tol: float = 0.003
+) -> None:
+    """A marker must sit on the object: its square's centre and corners within ``tol`` +
+    10 % of its side [m] of the surface, its face (marker +z) pointing out of it (within 60 deg
+    of the surface normal there). Raises SceneError naming ``where`` otherwise (a marker placed
+    off the object would give vision a pose that no camera could ever measure)."""
+    if surface is None:
+        return
+    T = m.T_object_marker
+    ps = np.vstack([T[:3, 3], marker_corners_marker(m.size) @ T[:3, :3].T + T[:3, 3]])
+    q, ns = surface.closest_points(ps)
+    dist = np.linalg.norm(ps - q, axis=1)
+    limit = tol + 0.1 * m.size
+    if dist[0] > tol or np.any(dist[1:] > limit):
+        raise SceneError(
+            f"{where}: marker {m.dictionary} id {m.id} is off the object's surface: its centre "
+            f"is {dist[0] * 1000:.1f} mm and a corner up to {dist[1:].max() * 1000:.1f} mm from "
+            f"it (expected at most {tol * 1000:.1f} mm and {limit * 1000:.1f} mm)"
+        )
+    n = ns[0] / max(float(np.linalg.norm(ns[0])), 1e-12)
+    cos = float(n @ T[:3, 2])
+    if cos < 0.5:
+        raise SceneError(
+            f"{where}: marker {m.dictionary} id {m.id} does not face out of the object: its "
+            f"+z axis is {np.degrees(np.arccos(np.clip(cos, -1, 1))):.0f} deg from the surface "
+            "normal (expected at most 60 deg)"
         )
 
 

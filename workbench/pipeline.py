@@ -205,18 +205,16 @@ def run_episode(
         }
         for e in estimators
     }
-    estimator = None
+    estimator = single = None
     F = 0
     if frames is not None:
-        from .vision import ArucoEstimator
+        from .vision.markerset import VisionRecorder, make_vision_estimators
 
         F = len(frames)
-        estimator = ArucoEstimator(
-            episode.camera,  # type: ignore[arg-type]
-            episode.marker,  # type: ignore[arg-type]
-            prior=episode.T_palm_object_initial,
-            **(vision_options or {}),
-        )
+        # a marker set: vision from every marker, and vision_single from the paper's one
+        estimator, single = make_vision_estimators(episode, options=vision_options)
+        rec_set = VisionRecorder("vision", F)
+        rec_single = VisionRecorder("vision_single", F) if single is not None else None
     ft = np.asarray(frames.times, dtype=float) if frames is not None else np.zeros(0)
     vis: dict[str, Any] = {
         "T": _nan_T(F),
@@ -284,8 +282,13 @@ def run_episode(
                 if img is None:
                     vis["missing"] += 1
                     vis["reason"][idx] = "missing"
+                    if rec_single is not None:
+                        rec_single.missing(idx)
                 else:
                     v = estimator.estimate(img, t)  # type: ignore[union-attr]
+                    rec_set.add(idx, v)
+                    if rec_single is not None:
+                        rec_single.add(idx, single.estimate(img, t))  # type: ignore[union-attr]
                     vis["status"][idx] = v.status
                     vis["reason"][idx] = v.reason
                     vis["reproj"][idx] = v.reprojection_error_px
@@ -336,8 +339,12 @@ def run_episode(
                 "edge_contrast": vis["contrast"],
                 "corners_px": vis["corners"],
                 "reason": np.array(vis["reason"], dtype=object),
+                **(rec_set.set_extra() if single is not None else {}),
             },
         )
+        if rec_single is not None:
+            tracks["vision_single"] = rec_single.track(ft)
+            notes["vision_markers"] = len(episode.markers)
         notes["frames_missing"] = vis["missing"]
     contacts: dict[str, Sequence[Array]] = {}
     for e in estimators:
@@ -488,7 +495,7 @@ def compute_metrics(result: RunResult) -> dict[str, Any]:
             m["correction_eps"] = _stats(tr.correction)
         if tr.fitting_error is not None and np.isfinite(tr.fitting_error).any():
             m["fitting_error_mm"] = _stats(1000 * tr.fitting_error)
-        if name == "vision":
+        if name in ("vision", "vision_single"):
             reasons = [str(r) for r in tr.extra.get("reason", [])]
             m["lost_reasons"] = {
                 r: reasons.count(r) for r in sorted(set(reasons)) if r and r != "ok"
@@ -507,6 +514,10 @@ def compute_metrics(result: RunResult) -> dict[str, Any]:
                 a_gt_all = angle_about_axis_deg(gt, T0, axis)
                 m["gt_angle_range_deg"] = [float(np.nanmin(a_gt_all)), float(np.nanmax(a_gt_all))]
         out["sources"][name] = m
+    if "vision_single" in result.tracks:
+        from .vision.markerset import comparison
+
+        out["marker_set_comparison"] = comparison(result, occluded_below=OCCLUDED_BELOW)
     if result.marker_visible_fraction is not None:
         v = np.asarray(result.marker_visible_fraction, dtype=float)
         known = np.isfinite(v)

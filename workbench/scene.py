@@ -346,6 +346,13 @@ class Scene:
     sweep: SweepSpec | None = None
     camera_noise_std: float = 0.0
     camera_blur_sigma: float = 0.0
+    markers: tuple[MarkerSpec, ...] = ()
+
+    def __post_init__(self) -> None:
+        from .episode import marker_set
+
+        object.__setattr__(self, "markers", marker_set(self.marker, self.markers))
+        object.__setattr__(self, "marker", self.markers[0] if self.markers else None)
 
     @property
     def manipulation_axis_object(self) -> Array:
@@ -539,6 +546,7 @@ _TOP_KEYS = {
     "noise",
     "camera",
     "marker",
+    "markers",
     "sweep",
 }
 
@@ -586,7 +594,12 @@ def scene_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
         camera, cam_noise, cam_blur = _camera(top.table("camera"), motion)
     marker = None
     if top.has("marker"):
+        if top.has("markers"):
+            top.fail("markers", "either one [marker] table or a [[markers]] list, not both")
         marker = _marker(top.raw("marker"), surface, base, file)
+    markers: tuple[MarkerSpec, ...] = ()
+    if top.has("markers"):
+        markers = _markers(top.raw("markers"), surface, base, file)
     sweep = _sweep(top.table("sweep")) if top.has("sweep") else None
     top.finish(_TOP_KEYS)
     return Scene(
@@ -603,6 +616,7 @@ def scene_from_dict(data: Mapping[str, Any], *, path: str | Path | None = None) 
         contact_model=contact_model,
         camera=camera,
         marker=marker,
+        markers=markers,
         sweep=sweep,
         camera_noise_std=cam_noise,
         camera_blur_sigma=cam_blur,
@@ -980,22 +994,47 @@ def _camera(t: _Table, motion: MotionSpec) -> tuple[CameraSpec, float, float]:
     return cam, noise_std, blur
 
 
-def _marker(raw: Any, surface: Surface, base: Path, file: str) -> MarkerSpec:
-    from .markers import marker_from_table
+def _marker(raw: Any, surface: Surface, base: Path, file: str, key: str = "[marker]") -> MarkerSpec:
+    from .errors import VisionError
+    from .markers import check_on_surface, marker_from_table
 
     if not isinstance(raw, Mapping):
-        raise SceneError(f"{file}: [marker]: expected a table, got {_kind(raw)}")
+        raise SceneError(f"{file}: {key}: expected a table, got {_kind(raw)}")
     if "file" in raw and isinstance(raw["file"], str):
         mp = Path(raw["file"])
         mp = mp if mp.is_absolute() else base / mp
         if not mp.is_file():
             raise SceneError(
-                f"{file}: [marker] file: file not found: {raw['file']!r} (looked at {mp})"
+                f"{file}: {key} file: file not found: {raw['file']!r} (looked at {mp})"
             )
     try:
-        return marker_from_table(raw, surface, base_dir=base, where=f"{file}: [marker]")
-    except (ValueError, FileNotFoundError) as e:
-        raise SceneError(f"{file}: [marker]: {e}") from None
+        m = marker_from_table(raw, surface, base_dir=base, where=f"{file}: {key}")
+    except (ValueError, FileNotFoundError, VisionError) as e:
+        raise SceneError(f"{file}: {key}: {e}") from None
+    check_on_surface(m, surface, where=f"{file}: {key} T_object_marker")
+    return m
+
+
+def _markers(raw: Any, surface: Surface, base: Path, file: str) -> tuple[MarkerSpec, ...]:
+    """``[[markers]]``: a marker set, each entry a table like ``[marker]``; ids distinct."""
+    if not isinstance(raw, list) or not raw:
+        raise SceneError(
+            f"{file}: [[markers]]: expected a non-empty list of tables, got {_kind(raw)}"
+        )
+    out: list[MarkerSpec] = []
+    seen: dict[tuple[str, int], int] = {}
+    for k, entry in enumerate(raw):
+        key = f"[[markers]] #{k + 1}"
+        m = _marker(entry, surface, base, file, key=key)
+        ident = (m.dictionary, int(m.id))
+        if ident in seen:
+            raise SceneError(
+                f"{file}: {key} id: {m.dictionary} id {m.id} is already marker #{seen[ident]} "
+                "of the set; expected distinct ids (a detector cannot tell two copies apart)"
+            )
+        seen[ident] = k + 1
+        out.append(m)
+    return tuple(out)
 
 
 def _sweep(t: _Table) -> SweepSpec:

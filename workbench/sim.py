@@ -340,6 +340,7 @@ def simulate(
         Ts_palm_object_gt=Ts,
         camera=scene.camera,
         marker=scene.marker,
+        markers=scene.markers,
         frames=None,
         joints=joints,
         hand_urdf=scene.hand.urdf if scene.hand is not None else None,

@@ -68,7 +68,9 @@ class RenderedFrame:
     projected with K, ArUco order (NaN when behind the camera); ``marker_pixels`` the square's
     pixel count without the hand, ``visible_pixels`` with it; ``visible_fraction`` their ratio
     (0 when the marker faces away or is out of view, NaN without a marker);
-    ``T_camera_marker`` (4, 4) the true marker pose (OpenCV camera axes).
+    ``T_camera_marker`` (4, 4) the true marker pose (OpenCV camera axes). These are the first
+    marker's; with a marker set, ``visible_fractions`` (M,) and ``corners_px_all`` (M, 4, 2)
+    give every marker's, in the set's order.
     """
 
     rgb: NDArray[np.uint8]
@@ -78,6 +80,8 @@ class RenderedFrame:
     corners_px: Array
     T_camera_marker: Array | None
     depth: NDArray[np.float32] | None = None
+    visible_fractions: Array | None = None
+    corners_px_all: Array | None = None
 
 
 # pyrender's EGL platform terminates the (process-wide) EGL display when a renderer is deleted,
@@ -158,7 +162,8 @@ class SceneRenderer:
 
     ``camera``: intrinsics and T_palm_camera (OpenCV axes; no distortion).
     ``surface``: the object (``to_trimesh()``); ``marker``: the marker and its ``T_object_marker``
-    (None: a plain object); ``hand_links``: ``[(link, mesh in the link frame), ...]`` for the hand
+    (None: a plain object), or ``markers`` a marker set (every label drawn, each one's
+    visibility measured); ``hand_links``: ``[(link, mesh in the link frame), ...]`` for the hand
     (e.g. from ``workbench.hand.Hand.link_meshes``), posed per frame by name.
     ``noise_std`` [grey levels] Gaussian sensor noise per pixel and channel, ``blur_sigma`` [px]
     Gaussian blur (optics/motion), both applied to the colour image; ``seed`` makes the noise
@@ -176,6 +181,7 @@ class SceneRenderer:
         surface: Surface,
         marker: MarkerSpec | None = None,
         *,
+        markers: Sequence[MarkerSpec] = (),
         hand_links: Sequence[tuple[str, trimesh.Trimesh]] = (),
         noise_std: float = 0.0,
         blur_sigma: float = 0.0,
@@ -205,8 +211,11 @@ class SceneRenderer:
         if occlusion == "auto":
             occlusion = "segmentation" if getattr(surface, "kind", "") == "mesh" else "depth"
         self.occlusion: str = occlusion
+        from ..episode import marker_set
+
         self.camera = camera
-        self.marker = marker
+        self.markers = marker_set(marker, markers)
+        self.marker = self.markers[0] if self.markers else None
         self.noise_std = float(noise_std)
         self.blur_sigma = float(blur_sigma)
         self.depth_tol = float(depth_tol)
@@ -242,7 +251,8 @@ class SceneRenderer:
         # Marker label: a textured quad with the white quiet zone around the black square.
         self._marker_node = None
         self._corners_marker = None
-        if marker is not None:
+        self._marker_nodes: list[Any] = []
+        for marker in self.markers:
             bits = dictionary_bits(marker.dictionary)
             module = marker.size / (bits + 2)
             half = 0.5 * marker.size + margin_modules * module
@@ -269,8 +279,12 @@ class SceneRenderer:
                 indices=np.array([[0, 3, 2], [0, 2, 1]]),
                 material=mat,
             )
-            self._marker_node = self._scene.add(pyrender.Mesh([prim]), pose=marker.T_object_marker)
-            self._corners_marker = marker_corners_marker(marker.size)
+            self._marker_nodes.append(
+                self._scene.add(pyrender.Mesh([prim]), pose=marker.T_object_marker)
+            )
+        if self._marker_nodes:
+            self._marker_node = self._marker_nodes[0]
+            self._corners_marker = marker_corners_marker(self.markers[0].size)
         # Hand links: one skinned mesh (one draw call; each vertex follows its link's pose,
         # uploaded once per frame) with the fast shaders, else one node per link.
         from ._shaders import MAX_SKIN_LINKS
@@ -295,11 +309,14 @@ class SceneRenderer:
                 )
             self._hand_nodes.extend(self._link_nodes.values())
         self._seg_with = None
+        self._seg_cache: Any = None
         self._seg_without = None
         if self._marker_node is not None:
-            self._seg_with = {self._object_node: (0, 0, 255), self._marker_node: (255, 0, 0)}
+            # marker k is drawn (255, k, 0): one pass tells every marker's pixels apart
+            labels = {n: (255, k, 0) for k, n in enumerate(self._marker_nodes)}
+            self._seg_with = {self._object_node: (0, 0, 255), **labels}
             self._seg_with.update({n: (0, 255, 0) for n in self._hand_nodes})
-            self._seg_without = {self._object_node: (0, 0, 255), self._marker_node: (255, 0, 0)}
+            self._seg_without = {self._object_node: (0, 0, 255), **labels}
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
@@ -340,10 +357,14 @@ class SceneRenderer:
         T_po = np.asarray(T_palm_object, dtype=float)
         scene.set_pose(self._object_node, T_po)
         T_camera_marker = None
-        if self._marker_node is not None:
-            T_palm_marker = T_po @ self.marker.T_object_marker  # type: ignore[union-attr]
-            scene.set_pose(self._marker_node, T_palm_marker)
-            T_camera_marker = inv_T(self.camera.T_palm_camera) @ T_palm_marker
+        Ts_camera_marker = []
+        T_camera_palm = inv_T(self.camera.T_palm_camera)
+        for node, mk in zip(self._marker_nodes, self.markers, strict=True):
+            T_palm_marker = T_po @ mk.T_object_marker
+            scene.set_pose(node, T_palm_marker)
+            Ts_camera_marker.append(T_camera_palm @ T_palm_marker)
+        if Ts_camera_marker:
+            T_camera_marker = Ts_camera_marker[0]
         if link_poses:
             for name, T in link_poses.items():
                 k = self._skin_index.get(name)
@@ -364,11 +385,17 @@ class SceneRenderer:
             corners_px = np.full((4, 2), np.nan)
             marker_px = visible_px = 0
             fraction = float("nan")
-            if T_camera_marker is not None:
-                corners_px, marker_px, visible_px = self._marker_visibility(
-                    T_camera_marker, depth, show_hand
-                )
-                fraction = visible_px / marker_px if marker_px > 0 else 0.0
+            M = len(self.markers)
+            fractions = np.full(M, np.nan)
+            corners_all = np.full((M, 4, 2), np.nan)
+            self._seg_cache = None
+            for k, T_cm in enumerate(Ts_camera_marker):
+                c_k, m_px, v_px = self._marker_visibility(T_cm, depth, show_hand, k)
+                corners_all[k] = c_k
+                fractions[k] = v_px / m_px if m_px > 0 else 0.0
+                if k == 0:
+                    corners_px, marker_px, visible_px = c_k, m_px, v_px
+                    fraction = float(fractions[0])
         finally:
             _release_context(self._renderer)
         rng = self._rng if noise_seed is None else np.random.default_rng(noise_seed)
@@ -381,6 +408,8 @@ class SceneRenderer:
             corners_px=corners_px,
             T_camera_marker=T_camera_marker,
             depth=depth if self.keep_depth else None,
+            visible_fractions=fractions if M else None,
+            corners_px_all=corners_all if M else None,
         )
 
     def _sensor(self, color: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
@@ -399,15 +428,16 @@ class SceneRenderer:
         return img
 
     def _marker_visibility(
-        self, T_camera_marker: Array, depth: NDArray[np.float32], show_hand: bool
+        self, T_camera_marker: Array, depth: NDArray[np.float32], show_hand: bool, k: int = 0
     ) -> tuple[Array, int, int]:
-        """Projected corners (4, 2), the square's pixels without the hand and visible ones."""
+        """Marker ``k``'s projected corners (4, 2), its square's pixels without the hand and
+        the visible ones."""
         import cv2
 
         K = self.camera.K
         W, H = self.camera.width, self.camera.height
-        assert self._corners_marker is not None
-        ps = self._corners_marker @ T_camera_marker[:3, :3].T + T_camera_marker[:3, 3]
+        corners_marker = marker_corners_marker(self.markers[k].size)
+        ps = corners_marker @ T_camera_marker[:3, :3].T + T_camera_marker[:3, 3]
         if np.any(ps[:, 2] <= 1e-6):
             return np.full((4, 2), np.nan), 0, 0
         corners = project_points(K, ps)
@@ -427,15 +457,20 @@ class SceneRenderer:
         cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_8, shift=shift)
         inside = mask.astype(bool)
         if self.occlusion == "segmentation":
-            pr = self._pyrender
-            seg_with = self._seg_with if show_hand else self._seg_without
-            flags = pr.RenderFlags.SEG
-            seg_a, _ = self._renderer.render(self._scene, flags=flags, seg_node_map=seg_with)
-            seg_b, _ = self._renderer.render(
-                self._scene, flags=flags, seg_node_map=self._seg_without
-            )
-            red_a = seg_a[y0:y1, x0:x1, 0] == 255
-            red_b = seg_b[y0:y1, x0:x1, 0] == 255
+            if self._seg_cache is None:  # two passes per frame, shared by every marker
+                pr = self._pyrender
+                seg_with = self._seg_with if show_hand else self._seg_without
+                flags = pr.RenderFlags.SEG
+                seg_a, _ = self._renderer.render(self._scene, flags=flags, seg_node_map=seg_with)
+                seg_b, _ = self._renderer.render(
+                    self._scene, flags=flags, seg_node_map=self._seg_without
+                )
+                self._seg_cache = (seg_a, seg_b)
+            seg_a, seg_b = self._seg_cache
+            a = seg_a[y0:y1, x0:x1]
+            b = seg_b[y0:y1, x0:x1]
+            red_a = (a[..., 0] == 255) & (a[..., 1] == k) & (a[..., 2] == 0)
+            red_b = (b[..., 0] == 255) & (b[..., 1] == k) & (b[..., 2] == 0)
             total = int(np.count_nonzero(inside & red_b))
             return corners, total, int(np.count_nonzero(inside & red_a & red_b))
         total = int(np.count_nonzero(inside))
@@ -505,6 +540,8 @@ class RenderedFrameSource:
         self._options = opts
         self._renderer: SceneRenderer | None = None
         self.visible_fraction = np.full(len(self.times), np.nan)
+        #: every marker's visible fraction per frame (F, M), the set's order
+        self.visible_fractions = np.full((len(self.times), len(episode.markers)), np.nan)
         self.marker_pixels = np.zeros(len(self.times), dtype=int)
         self.corners_px = np.full((len(self.times), 4, 2), np.nan)
         self._last: tuple[int, NDArray[np.uint8]] | None = None
@@ -520,7 +557,7 @@ class RenderedFrameSource:
             self._renderer = SceneRenderer(
                 self.episode.camera,  # type: ignore[arg-type]
                 self.episode.surface,
-                self.episode.marker,
+                markers=self.episode.markers,
                 hand_links=links,
                 **self._options,
             )
@@ -541,6 +578,8 @@ class RenderedFrameSource:
         f = r.render(T, link_poses=link_poses, noise_seed=(self._seed, i))
         self.visible_fraction[i] = f.visible_fraction
         self.marker_pixels[i] = f.marker_pixels
+        if f.visible_fractions is not None:
+            self.visible_fractions[i] = f.visible_fractions
         self.corners_px[i] = f.corners_px
         self._last = (i, f.rgb)
         return f

@@ -265,6 +265,33 @@ class ArucoEstimator:
                 return self._lost(t, "edges", t0, corners_px=c, edge_contrast=contrast)
         return self._from_corners(image, c, t, t0, contrast)
 
+    def estimate_corners(
+        self,
+        image: NDArray[np.uint8],
+        corners: Array,
+        t: float = math.nan,
+        *,
+        reference: tuple[Array | None, float] | None = None,
+    ) -> VisionEstimate:
+        """The per-marker step on corners (4, 2) a caller detected (a marker set runs one
+        detection for all its markers, :mod:`workbench.vision.markerset`): the same corner
+        refinement, IPPE pose and trust checks as :meth:`estimate`. ``reference`` = (pose,
+        time) replaces the last trusted pose (for the ambiguity choice and the jump check) by
+        the caller's, e.g. the set's last pose; (None, -inf) means none (the prior decides)."""
+        t0 = time.perf_counter()
+        if reference is not None:
+            self._last_T, self._last_t = reference
+        c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+        contrast = math.nan
+        if self.refine == "edges":
+            refined = self._refine_edges(image, c)
+            if refined is None:
+                return self._lost(t, "edges", t0, corners_px=c)
+            c, residual, contrast = refined
+            if residual > self.max_edge_residual_px or not contrast >= self.min_edge_contrast:
+                return self._lost(t, "edges", t0, corners_px=c, edge_contrast=contrast)
+        return self._from_corners(image, c, t, t0, contrast)
+
     def _roi_box(self, shape: tuple[int, ...], c: Array) -> tuple[int, int, int, int]:
         """Pixel box (x0, y0, x1, y1) around corners ``c``, grown by ``roi_margin`` sides."""
         lo = c.min(axis=0)

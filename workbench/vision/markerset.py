@@ -1,0 +1,633 @@
+"""One object pose from every visible marker of a marker set (what a lab would build).
+
+The paper puts one ArUco marker on the object; :class:`MarkerSetEstimator` takes the object's
+whole set (``Episode.markers``, scene ``[[markers]]``) and per camera frame:
+
+1. detection: one ``cv2.aruco.ArucoDetector.detectMarkers`` per dictionary in the set (ArUco
+   and AprilTag families, ``DICT_APRILTAG_*``, alike); while the set is tracked, only on a view
+   around the projection of every label at the last pose (every marker is on the object, so a
+   marker that comes into view shows there), on the whole image when nothing is found there;
+2. per marker, the single-marker step of :class:`workbench.vision.aruco.ArucoEstimator`
+   (:meth:`~workbench.vision.aruco.ArucoEstimator.estimate_corners`): edge-line corners, IPPE
+   pose and the same trust checks (reprojection, straight edges, border, contrast, jump), with
+   the set's last pose as the reference that picks between the two IPPE solutions;
+3. one PnP over all corners of all trusted markers: ``cv2.solvePnPRefineLM`` (Levenberg-
+   Marquardt on the reprojection error of the 4M corners in the object frame,
+   ``T_object_marker @ corner``) from every trusted marker's IPPE pose and the last pose as
+   seeds; the seed that converges to the smallest error wins. Two markers on different faces
+   (or far apart on one) fix the tilt that one small square seen head-on leaves ambiguous, so
+   with two or more trusted markers the estimate is never ``ambiguous``;
+4. outliers: a marker whose corners stay more than ``outlier_px`` (RMS) off the joint fit is
+   dropped and the fit redone (of two markers that disagree, the one nearer the reference pose
+   is kept);
+5. covariance of the pose from the fit (Gauss-Newton): ``s^2 (J^T J)^-1`` with ``J`` the
+   Jacobian of the 2 x 4M reprojection residuals with respect to a perturbation of
+   ``T_palm_object`` (rotation vector in palm axes about the object origin [rad], then
+   translation [m]; 6 x 6) and ``s^2`` the residual variance ``SSR / (2 * 4M - 6)`` (floored at
+   ``min_sigma_px^2``);
+6. the set's own jump check (as the single marker's) against its last pose.
+
+``T_palm_object = T_palm_camera T_camera_object``. With one trusted marker the result is that
+marker's own (including its ``ambiguous`` flag). :func:`make_vision_estimators` builds what
+the pipeline runs: the set's estimator as ``vision``, and, for a set of two or more, the
+paper's single marker (the set's first) with :class:`ArucoEstimator` as ``vision_single``.
+
+OpenCV boards: :func:`board` gives the set as a ``cv2.aruco.Board`` (the object's own marker
+corners, any layout, also non-planar) for OpenCV's own tools (``matchImagePoints`` +
+``solvePnP``); the tests compare this estimator's pose with it. A ChArUco board needs a planar
+chessboard of known squares, which a marker set around a cylinder or a box is not: it fits a
+calibration card, not these objects, and is not used here.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..episode import CameraSpec, Episode, EstimateTrack, MarkerSpec, marker_set
+from ..errors import VisionError
+from ..geometry import check_transform, inv_T
+from ..markers import marker_corners_marker
+from .aruco import ArucoEstimator, VisionEstimate, _angle_between, make_detector
+
+Array = NDArray[np.float64]
+
+__all__ = [
+    "MarkerSetEstimate",
+    "MarkerSetEstimator",
+    "board",
+    "make_vision_estimators",
+    "set_corners_object",
+]
+
+
+@dataclass(frozen=True)
+class MarkerSetEstimate:
+    """One frame's marker-set result (the fields of :class:`VisionEstimate` and more).
+
+    ``status`` "ok" (``T_palm_object`` (4, 4) and ``covariance`` (6, 6) given) or "lost"
+    (``reason``: not_found, or the reason most of the seen markers were rejected, or jump).
+    ``markers_seen`` ids detected; ``markers_used`` ids in the final fit; ``markers_dropped``
+    ids dropped as outliers; ``per_marker`` every seen marker's own estimate.
+    ``reprojection_error_px`` RMS over the used corners; ``ambiguity_ratio`` inf with two or
+    more markers (no ambiguity), else the single marker's; ``view_angle_deg`` the largest
+    viewing angle among the used markers; ``corners_px`` (4, 2) the first used (else seen)
+    marker's corners, ``corners_all_px`` (M, 4, 2) every seen marker's.
+    """
+
+    t: float
+    status: Literal["ok", "lost"]
+    reason: str
+    T_palm_object: Array | None = None
+    covariance: Array | None = None
+    markers_seen: tuple[int, ...] = ()
+    markers_used: tuple[int, ...] = ()
+    markers_dropped: tuple[int, ...] = ()
+    per_marker: tuple[VisionEstimate, ...] = ()
+    corners_px: Array | None = None
+    corners_all_px: Array | None = None
+    reprojection_error_px: float = math.nan
+    ambiguity_ratio: float = math.nan
+    ambiguous: bool = False
+    edge_contrast: float = math.nan
+    latency_s: float = math.nan
+    view_angle_deg: float = math.nan
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def set_corners_object(markers: Sequence[MarkerSpec]) -> Array:
+    """Every marker's square corners in the object frame (M, 4, 3) [m], ArUco order."""
+    out = np.empty((len(markers), 4, 3))
+    for k, m in enumerate(markers):
+        T = m.T_object_marker
+        out[k] = marker_corners_marker(m.size) @ T[:3, :3].T + T[:3, 3]
+    return out
+
+
+def board(markers: Sequence[MarkerSpec]) -> Any:
+    """The set as a ``cv2.aruco.Board`` (object points in the object frame, float32), for
+    markers of one dictionary; raises VisionError for a set that mixes dictionaries."""
+    import cv2
+
+    from ..markers import aruco_dictionary
+
+    dicts = {m.dictionary for m in markers}
+    if len(dicts) != 1:
+        raise VisionError(f"a cv2.aruco.Board holds one dictionary, the set has {sorted(dicts)}")
+    pts = [c.astype(np.float32) for c in set_corners_object(markers)]
+    ids = np.array([m.id for m in markers], dtype=np.int32)
+    return cv2.aruco.Board(pts, aruco_dictionary(next(iter(dicts))), ids)
+
+
+def _Rt_to_T(rvec: Any, tvec: Any) -> Array:
+    import cv2
+
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
+    T[:3, 3] = np.asarray(tvec, dtype=np.float64).ravel()
+    return T
+
+
+class MarkerSetEstimator:
+    """Per-frame object pose from every visible marker of a set (see the module docstring).
+
+    ``camera``: intrinsics and ``T_palm_camera``; ``markers``: the set (ids distinct per
+    dictionary); ``prior``: a T_palm_object (4, 4) for the first frames (the known initial
+    pose). ``outlier_px``: a marker whose corners are off the joint fit by more than this RMS
+    [px] is dropped; ``min_sigma_px``: floor of the residual sigma in the covariance [px];
+    ``roi``: detect around the set's last pose. Other keywords (thresholds, ``refine``) go to
+    every marker's :class:`ArucoEstimator` and its jump limits are the set's too.
+    """
+
+    def __init__(
+        self,
+        camera: CameraSpec,
+        markers: Sequence[MarkerSpec],
+        *,
+        prior: Array | None = None,
+        outlier_px: float = 1.5,
+        min_sigma_px: float = 0.05,
+        roi: bool = True,
+        roi_margin: float = 0.5,
+        **marker_options: Any,
+    ) -> None:
+        import cv2
+
+        ms = marker_set(None, markers)
+        if not ms:
+            raise VisionError("a marker set needs at least one marker, got none")
+        self.camera = camera
+        self.markers = ms
+        self._cv2 = cv2
+        self.outlier_px = float(outlier_px)
+        self.min_sigma_px = float(min_sigma_px)
+        self.roi = bool(roi)
+        self.roi_margin = float(roi_margin)
+        opts = {k: v for k, v in marker_options.items() if k not in ("roi", "roi_margin")}
+        self._per = [ArucoEstimator(camera, m, prior=prior, roi=False, **opts) for m in ms]
+        refine = opts.get("refine", "edges")
+        self._detectors: dict[str, Any] = {}
+        self._index: dict[str, dict[int, int]] = {}
+        for k, m in enumerate(ms):
+            if m.dictionary not in self._detectors:
+                self._detectors[m.dictionary] = make_detector(m.dictionary, refine=refine)
+                self._index[m.dictionary] = {}
+            self._index[m.dictionary][int(m.id)] = k
+        self._X = set_corners_object(ms)  # (M, 4, 3)
+        # the whole labels (quiet zone included) in the object frame, for the detection view
+        self._labels = np.concatenate([self._X * 1.6 - 0.6 * self._X.mean(axis=1, keepdims=True)])
+        self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
+        self._dist = np.ascontiguousarray(camera.dist, dtype=np.float64)
+        self._T_palm_camera = camera.T_palm_camera
+        self._T_camera_palm = inv_T(camera.T_palm_camera)
+        ref = self._per[0]
+        self.max_jump_rad = ref.max_jump_rad
+        self.max_jump_m = ref.max_jump_m
+        self.max_speed_rad_s = ref.max_speed_rad_s
+        self.max_speed_m_s = ref.max_speed_m_s
+        self.jump_window_s = ref.jump_window_s
+        self._prior = None if prior is None else check_transform(prior, name="prior")
+        self._last_T: Array | None = None
+        self._last_t = -math.inf
+        self._state = "lost"
+
+    @property
+    def state(self) -> str:
+        """ "ok" after a trusted pose, "lost" before any or after a lost frame."""
+        return self._state
+
+    def reset(self, prior: Array | None = None) -> None:
+        """Forget the last pose (and set a new prior when given)."""
+        self._last_T = None
+        self._last_t = -math.inf
+        self._state = "lost"
+        if prior is not None:
+            self._prior = check_transform(prior, name="prior")
+        for e in self._per:
+            e.reset(prior)
+
+    # ------------------------------------------------------------------ detection
+    def _view_box(self, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
+        """Pixel box around every label projected at the last pose (None: use the image)."""
+        if self._last_T is None:
+            return None
+        T_co = self._T_camera_palm @ self._last_T
+        ps = self._labels.reshape(-1, 3) @ T_co[:3, :3].T + T_co[:3, 3]
+        if np.any(ps[:, 2] <= 1e-3):
+            return None
+        uv = ps[:, :2] / ps[:, 2:3] * (self._K[0, 0], self._K[1, 1]) + self._K[:2, 2]
+        lo, hi = uv.min(axis=0), uv.max(axis=0)
+        m = self.roi_margin * float(np.max(hi - lo)) + 16.0
+        x0, y0 = max(int(lo[0] - m), 0), max(int(lo[1] - m), 0)
+        x1, y1 = min(int(hi[0] + m) + 1, shape[1]), min(int(hi[1] + m) + 1, shape[0])
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return None
+        return x0, y0, x1, y1
+
+    def _detect(
+        self, image: NDArray[np.uint8], box: tuple[int, int, int, int] | None
+    ) -> tuple[dict[int, Array], set[int]]:
+        """Detected corners per set index (full-image px) and the indices seen twice."""
+        if box is None:
+            view, dx, dy = image, 0, 0
+        else:
+            x0, y0, x1, y1 = box
+            view, dx, dy = image[y0:y1, x0:x1], x0, y0
+        found: dict[int, Array] = {}
+        dup: set[int] = set()
+        for name, det in self._detectors.items():
+            corners, ids, _ = det.detectMarkers(view)
+            if ids is None or len(corners) == 0:  # OpenCV 5: ids may be set, corners empty
+                continue
+            index = self._index[name]
+            for c, i in zip(corners, ids.ravel(), strict=False):
+                k = index.get(int(i))
+                if k is None:
+                    continue
+                if k in found:
+                    dup.add(k)
+                cc = c.reshape(4, 2).astype(np.float64)
+                if dx or dy:
+                    cc += (dx, dy)
+                found[k] = cc
+        for k in dup:
+            found.pop(k, None)
+        return found, dup
+
+    # ------------------------------------------------------------------ main entry
+    def estimate(self, image: NDArray[np.uint8], t: float = math.nan) -> MarkerSetEstimate:
+        """Estimate from one image (RGB (H, W, 3) or gray (H, W) uint8) taken at ``t`` [s]."""
+        t0 = time.perf_counter()
+        if image.ndim not in (2, 3) or image.dtype != np.uint8:
+            raise VisionError(
+                f"image must be uint8 (H, W, 3) RGB or (H, W) gray, got {image.dtype} {image.shape}"
+            )
+        recent = (
+            self._last_T is not None and math.isfinite(t) and t - self._last_t <= self.jump_window_s
+        )
+        box = self._view_box(image.shape) if (self.roi and recent) else None
+        found, dup = self._detect(image, box)
+        if box is not None and not found:
+            found, dup = self._detect(image, None)
+        reference = (self._last_T, self._last_t)
+        per: list[tuple[int, VisionEstimate]] = []
+        for k in sorted(found):
+            per.append((k, self._per[k].estimate_corners(image, found[k], t, reference=reference)))
+        seen = tuple(int(self.markers[k].id) for k, _ in per)
+        corners_all = np.array([v.corners_px for _, v in per]) if per else np.zeros((0, 4, 2))
+        common: dict[str, Any] = {
+            "markers_seen": seen,
+            "per_marker": tuple(v for _, v in per),
+            "corners_all_px": corners_all,
+            "corners_px": per[0][1].corners_px if per else None,
+        }
+        trusted = [(k, v) for k, v in per if v.status == "ok" and v.T_palm_object is not None]
+        if not trusted:
+            reasons = [v.reason for _, v in per] + ["duplicate"] * len(dup)
+            reason = max(sorted(set(reasons)), key=reasons.count) if reasons else "not_found"
+            return self._lost(t, reason, t0, **common)
+        dropped: list[int] = []
+        if len(trusted) == 1:
+            k, v = trusted[0]
+            T_po, cov, rms = self._joint([k], [v.T_palm_object], found_c={k: v.corners_px})
+            T_po = v.T_palm_object  # one marker: its own IPPE pose, as the single estimator
+            used = [k]
+            out_kw = {
+                "ambiguity_ratio": v.ambiguity_ratio,
+                "ambiguous": v.ambiguous,
+                "reprojection_error_px": v.reprojection_error_px,
+            }
+        else:
+            corners = {k: v.corners_px for k, v in trusted}
+            used = [k for k, _ in trusted]
+            while True:
+                seeds = [v.T_palm_object for k, v in trusted if k in used]
+                if self._last_T is not None:
+                    seeds.append(self._last_T)
+                T_po, cov, rms = self._joint(used, seeds, found_c=corners)
+                if len(used) == 1:
+                    break
+                r = self._per_marker_rms(used, T_po, corners)
+                worst = int(np.argmax(r))
+                if r[worst] <= self.outlier_px:
+                    break
+                if len(used) == 2:
+                    # two that disagree: keep the one nearer the reference pose
+                    ref = self._last_T if self._last_T is not None else self._prior
+                    own = {k: v.T_palm_object for k, v in trusted}
+                    if ref is not None:
+                        d = [_angle_between(ref[:3, :3], own[k][:3, :3]) for k in used]
+                        worst = int(np.argmax(d))
+                dropped.append(used.pop(worst))
+            if len(used) == 1:
+                v1 = dict(trusted)[used[0]]
+                T_po = v1.T_palm_object
+                out_kw = {
+                    "ambiguity_ratio": v1.ambiguity_ratio,
+                    "ambiguous": v1.ambiguous,
+                    "reprojection_error_px": v1.reprojection_error_px,
+                }
+            else:
+                out_kw = {
+                    "ambiguity_ratio": math.inf,
+                    "ambiguous": False,
+                    "reprojection_error_px": rms,
+                }
+        vmap = dict(trusted)
+        out_kw["view_angle_deg"] = max(vmap[k].view_angle_deg for k in used)
+        out_kw["edge_contrast"] = min(
+            (vmap[k].edge_contrast for k in used if math.isfinite(vmap[k].edge_contrast)),
+            default=math.nan,
+        )
+        common["corners_px"] = vmap[used[0]].corners_px
+        ids_used = tuple(int(self.markers[k].id) for k in used)
+        ids_dropped = tuple(int(self.markers[k].id) for k in dropped)
+        if self._jumped(T_po, t):
+            return self._lost(t, "jump", t0, markers_dropped=ids_dropped, **common)
+        self._last_T = T_po
+        self._last_t = t if math.isfinite(t) else self._last_t
+        self._state = "ok"
+        return MarkerSetEstimate(
+            t=t,
+            status="ok",
+            reason="ok",
+            T_palm_object=T_po,
+            covariance=cov,
+            markers_used=ids_used,
+            markers_dropped=ids_dropped,
+            latency_s=time.perf_counter() - t0,
+            **common,
+            **out_kw,
+        )
+
+    def _lost(self, t: float, reason: str, t0: float, **kw: Any) -> MarkerSetEstimate:
+        self._state = "lost"
+        return MarkerSetEstimate(
+            t=t, status="lost", reason=reason, latency_s=time.perf_counter() - t0, **kw
+        )
+
+    def _jumped(self, T_po: Array, t: float) -> bool:
+        if self._last_T is None or not (math.isfinite(t) and math.isfinite(self._last_t)):
+            return False
+        dt = t - self._last_t
+        if dt > self.jump_window_s:
+            return False
+        dt = max(dt, 0.0)
+        ang = _angle_between(self._last_T[:3, :3], T_po[:3, :3])
+        dist = float(np.linalg.norm(T_po[:3, 3] - self._last_T[:3, 3]))
+        return bool(
+            ang > self.max_jump_rad + self.max_speed_rad_s * dt
+            or dist > self.max_jump_m + self.max_speed_m_s * dt
+        )
+
+    # ------------------------------------------------------------------ joint fit
+    def _joint(
+        self, used: Sequence[int], seeds: Sequence[Array], *, found_c: dict[int, Array]
+    ) -> tuple[Array, Array, float]:
+        """LM over the corners of markers ``used`` from each seed T_palm_object; the best
+        (T_palm_object, covariance (6, 6), RMS [px])."""
+        cv2 = self._cv2
+        X = np.ascontiguousarray(self._X[list(used)].reshape(-1, 3))
+        x = np.ascontiguousarray(np.concatenate([found_c[k] for k in used]).reshape(-1, 2))
+        best: tuple[float, Array] | None = None
+        for T_seed in seeds:
+            T_co = self._T_camera_palm @ T_seed
+            rvec = cv2.Rodrigues(np.ascontiguousarray(T_co[:3, :3]))[0]
+            tvec = T_co[:3, 3].reshape(3, 1).copy()
+            rvec, tvec = cv2.solvePnPRefineLM(X, x, self._K, self._dist, rvec, tvec)
+            proj, _ = cv2.projectPoints(X, rvec, tvec, self._K, self._dist)
+            ssr = float(np.sum((proj.reshape(-1, 2) - x) ** 2))
+            if best is None or ssr < best[0] - 1e-12:
+                best = (ssr, _Rt_to_T(rvec, tvec))
+        assert best is not None
+        ssr, T_co = best
+        T_po = self._T_palm_camera @ T_co
+        n = len(X)
+        rms = math.sqrt(ssr / n)
+        dof = max(2 * n - 6, 1)
+        s2 = max(ssr / dof, self.min_sigma_px**2)
+        J = self._jacobian(T_po, X)
+        try:
+            cov = s2 * np.linalg.inv(J.T @ J)
+        except np.linalg.LinAlgError:
+            cov = np.full((6, 6), np.inf)
+        return T_po, cov, rms
+
+    def _jacobian(self, T_po: Array, X: Array) -> Array:
+        """d(pixels) / d(rotation vector in palm axes about the object origin, translation
+        [m]) of ``T_palm_object``; (2N, 6). Pinhole (distortion ignored in the derivative)."""
+        R_cp = self._T_camera_palm[:3, :3]
+        q = X @ T_po[:3, :3].T  # object points rotated into palm axes (about the origin)
+        Xc = (q + T_po[:3, 3]) @ R_cp.T + self._T_camera_palm[:3, 3]
+        fx, fy = self._K[0, 0], self._K[1, 1]
+        z = Xc[:, 2]
+        n = len(X)
+        dproj = np.zeros((n, 2, 3))
+        dproj[:, 0, 0] = fx / z
+        dproj[:, 0, 2] = -fx * Xc[:, 0] / z**2
+        dproj[:, 1, 1] = fy / z
+        dproj[:, 1, 2] = -fy * Xc[:, 1] / z**2
+        # dX_palm = -[q]x dtheta + dp ; dX_cam = R_cp dX_palm
+        qx = np.zeros((n, 3, 3))
+        qx[:, 0, 1], qx[:, 0, 2] = -q[:, 2], q[:, 1]
+        qx[:, 1, 0], qx[:, 1, 2] = q[:, 2], -q[:, 0]
+        qx[:, 2, 0], qx[:, 2, 1] = -q[:, 1], q[:, 0]
+        dXc = np.concatenate([-(R_cp @ qx), np.broadcast_to(R_cp, (n, 3, 3))], axis=2)
+        return (dproj @ dXc).reshape(2 * n, 6)
+
+    def _per_marker_rms(self, used: Sequence[int], T_po: Array, corners: dict[int, Array]) -> Array:
+        cv2 = self._cv2
+        T_co = self._T_camera_palm @ T_po
+        rvec = cv2.Rodrigues(np.ascontiguousarray(T_co[:3, :3]))[0]
+        tvec = T_co[:3, 3].reshape(3, 1)
+        X = np.ascontiguousarray(self._X[list(used)].reshape(-1, 3))
+        proj, _ = cv2.projectPoints(X, rvec, tvec, self._K, self._dist)
+        d = proj.reshape(len(used), 4, 2) - np.array([corners[k] for k in used])
+        return np.sqrt((d**2).sum(axis=2).mean(axis=1))
+
+
+# --------------------------------------------------------------------------- pipeline
+
+
+def make_vision_estimators(
+    episode: Episode, *, options: dict[str, Any] | None = None
+) -> tuple[Any, Any]:
+    """What the pipeline runs on ``episode``'s frames: (``vision``, ``vision_single`` or None).
+
+    One marker: the single-marker :class:`ArucoEstimator` as ``vision`` (the paper's), no
+    ``vision_single``. A set of two or more: :class:`MarkerSetEstimator` as ``vision`` and the
+    paper's single marker (the set's first) with :class:`ArucoEstimator` as ``vision_single``,
+    so both run on the same frames. ``options`` go to both (thresholds, ``refine``, ``roi``).
+    """
+    if episode.camera is None or not episode.markers:
+        raise VisionError(f"episode {episode.name!r} has no camera or no marker for vision")
+    opts = dict(options or {})
+    prior = episode.T_palm_object_initial
+    set_only = {"outlier_px", "min_sigma_px"}
+    single_opts = {k: v for k, v in opts.items() if k not in set_only}
+    if len(episode.markers) == 1:
+        return ArucoEstimator(episode.camera, episode.markers[0], prior=prior, **single_opts), None
+    return (
+        MarkerSetEstimator(episode.camera, episode.markers, prior=prior, **opts),
+        ArucoEstimator(episode.camera, episode.markers[0], prior=prior, **single_opts),
+    )
+
+
+class VisionRecorder:
+    """Collects one vision estimator's results per camera frame into an EstimateTrack
+    (the pipeline's ``vision_single`` source, and the set's extra columns of ``vision``)."""
+
+    def __init__(self, source: str, n_frames: int) -> None:
+        F = n_frames
+        self.source = source
+        self.T = np.full((F, 4, 4), np.nan)
+        self.status = ["lost"] * F
+        self.reason = [""] * F
+        self.reproj = np.full(F, np.nan)
+        self.ratio = np.full(F, np.nan)
+        self.lat = np.full(F, np.nan)
+        self.corners = np.full((F, 4, 2), np.nan)
+        self.n_used = np.zeros(F)
+        self.n_seen = np.zeros(F)
+        self.cov = np.full((F, 6, 6), np.nan)
+
+    def add(self, idx: int, v: Any) -> None:
+        self.status[idx] = v.status
+        self.reason[idx] = v.reason
+        self.reproj[idx] = v.reprojection_error_px
+        self.ratio[idx] = v.ambiguity_ratio
+        self.lat[idx] = v.latency_s
+        if v.corners_px is not None:
+            self.corners[idx] = v.corners_px
+        if v.status == "ok" and v.T_palm_object is not None:
+            self.T[idx] = v.T_palm_object
+        used = getattr(v, "markers_used", None)
+        if used is not None:
+            self.n_used[idx] = len(used)
+            self.n_seen[idx] = len(v.markers_seen)
+            if v.covariance is not None:
+                self.cov[idx] = v.covariance
+        else:
+            self.n_used[idx] = self.n_seen[idx] = float(v.status == "ok")
+
+    def missing(self, idx: int) -> None:
+        self.reason[idx] = "missing"
+
+    def set_extra(self) -> dict[str, Array]:
+        """The marker set's columns for the ``vision`` track's ``extra``."""
+        return {"markers_used": self.n_used, "markers_seen": self.n_seen, "covariance": self.cov}
+
+    def track(self, t: Array) -> EstimateTrack:
+        return EstimateTrack(
+            source=self.source,
+            t=np.asarray(t, dtype=float),
+            Ts_palm_object=self.T,
+            status=tuple(self.status),
+            latency_s=self.lat,
+            extra={
+                "reprojection_error_px": self.reproj,
+                "ambiguity_ratio": self.ratio,
+                "corners_px": self.corners,
+                "reason": np.array(self.reason, dtype=object),
+            },
+        )
+
+
+# --------------------------------------------------------------------------- comparison
+
+#: The Fig. 5 comparison's rows on a marker-set scene, in order.
+COMPARED = ("vision_single", "vision", "tactile_rigid", "tactile_paper", "fused")
+
+
+def comparison(result: Any, *, occluded_below: float = 0.99) -> dict[str, Any]:
+    """Side by side on one run: the paper's single marker, the set, touch and fused.
+
+    Per source, at the camera frames (each source taken at its latest sample, the geodesic
+    rotation error against ground truth [deg] and the translation error [mm]):
+
+    - ``fraction_lost``: frames without a trusted pose;
+    - ``error_while_seen_deg``: mean / max over the frames with a pose; ``translation_*_mm``;
+    - ``error_overall_deg``: mean / max over every frame, holding the last pose while lost
+      (the initial pose before the first): what a user of that source alone would see.
+
+    With per-marker visibility (a rendered episode: ``frames.visible_fractions`` (F, M)):
+    ``all_hidden_frames`` the frames where no marker shows whole (every visible fraction below
+    ``occluded_below``), and for the set ``lost_frames`` and ``lost_while_some_marker_whole``
+    (frames lost although a marker was fully in view).
+    """
+    from ..geometry import rotation_error_deg
+    from ..pipeline import _at_times, _gt_at
+
+    ep = result.episode
+    ft = result.occlusion_t
+    out: dict[str, Any] = {"sources": {}}
+    if ft is None or len(ft) == 0 or ep.gt_t is None:
+        return out
+    gt = _gt_at(ep, ft)
+    assert gt is not None
+    for name in COMPARED:
+        tr = result.tracks.get(name)
+        if tr is None:
+            continue
+        T, ok = _at_times(tr, ft)
+        ok = ok & np.all(np.isfinite(T[:, :3, 3]), axis=1)
+        held = T.copy()
+        last = ep.T_palm_object_initial
+        for i in range(len(ft)):
+            if ok[i]:
+                last = T[i]
+            else:
+                held[i] = last
+        e_seen = np.asarray(rotation_error_deg(T[ok, :3, :3], gt[ok, :3, :3]), dtype=float)
+        e_all = np.asarray(rotation_error_deg(held[:, :3, :3], gt[:, :3, :3]), dtype=float)
+        tr_seen = 1000 * np.linalg.norm(T[ok, :3, 3] - gt[ok, :3, 3], axis=1)
+        out["sources"][name] = {
+            "frames": len(ft),
+            "fraction_lost": float(1.0 - ok.mean()),
+            "error_while_seen_deg": {
+                "mean": float(e_seen.mean()) if ok.any() else None,
+                "max": float(e_seen.max()) if ok.any() else None,
+            },
+            "translation_while_seen_mm": {
+                "mean": float(tr_seen.mean()) if ok.any() else None,
+                "max": float(tr_seen.max()) if ok.any() else None,
+            },
+            "error_overall_deg": {"mean": float(e_all.mean()), "max": float(e_all.max())},
+        }
+    vf = getattr(ep.frames, "visible_fractions", None)
+    if vf is not None and np.asarray(vf).ndim == 2 and np.isfinite(vf).all():
+        vf = np.asarray(vf, dtype=float)
+        some_whole = (vf >= occluded_below).any(axis=1)
+        out["markers"] = len(ep.markers)
+        out["all_hidden_frames"] = np.flatnonzero(~some_whole).tolist()
+        vt = result.tracks.get("vision")
+        if vt is not None:
+            lost = ~vt.ok
+            out["lost_frames"] = np.flatnonzero(lost).tolist()
+            out["lost_while_some_marker_whole"] = np.flatnonzero(lost & some_whole).tolist()
+            out["markers_whole_per_frame_min"] = int((vf >= occluded_below).sum(axis=1).min())
+    return out
+
+
+def comparison_table(comp: dict[str, Any]) -> str:
+    """The comparison as a Markdown table (rows in :data:`COMPARED` order)."""
+    rows = [
+        "| source | fraction lost | error while seen, mean / max [deg] | "
+        "error overall (last pose held), mean / max [deg] |",
+        "|---|---|---|---|",
+    ]
+    for name, m in comp.get("sources", {}).items():
+        s = m["error_while_seen_deg"]
+        o = m["error_overall_deg"]
+        seen = "-" if s["mean"] is None else f"{s['mean']:.2f} / {s['max']:.2f}"
+        rows.append(
+            f"| {name} | {100 * m['fraction_lost']:.1f} % | {seen} | "
+            f"{o['mean']:.2f} / {o['max']:.2f} |"
+        )
+    return "\n".join(rows)
