@@ -125,6 +125,7 @@ _TOP_KEYS = {
     "initial",
     "camera",
     "marker",
+    "markers",
     "hand",
     "tactile",
     "meta",
@@ -168,15 +169,18 @@ def _toml_dumps(data: Mapping[str, Any]) -> str:
     def table(d: Mapping[str, Any], prefix: str) -> None:
         subs = []
         for k, v in d.items():
-            if isinstance(v, Mapping):
+            if isinstance(v, Mapping) or (
+                isinstance(v, list | tuple) and v and all(isinstance(x, Mapping) for x in v)
+            ):
                 subs.append((k, v))
             else:
                 out.append(f"{_toml_key(k)} = {_toml_value(v, prefix + k)}")
         for k, v in subs:
             name = prefix + _toml_key(k)
-            out.append("")
-            out.append(f"[{name}]")
-            table(v, name + ".")
+            for item in [v] if isinstance(v, Mapping) else v:  # a table, or an array of them
+                out.append("")
+                out.append(f"[{name}]" if isinstance(v, Mapping) else f"[[{name}]]")
+                table(item, name + ".")
 
     table(data, "")
     text = "\n".join(out).lstrip("\n") + "\n"
@@ -313,6 +317,8 @@ class SessionWriter:
         surface / object_spec: the object, as a Surface or an ``[object]`` table.
         T_palm_object_initial: (4, 4) the initial pose (A5).
         camera, marker: optional CameraSpec / MarkerSpec.
+        markers: optional marker set (MarkerSpecs, the paper's single marker first), written
+            as ``[[markers]]`` when it holds more than one (else as ``[marker]``).
         hand: optional ``[hand]`` table, e.g. ``{"urdf": path, "fingertips": {...}}``; an
             existing URDF file is copied into the session as ``hand.urdf``.
         manipulation_axis: (3,) object-frame axis the hand turns the object about.
@@ -339,6 +345,7 @@ class SessionWriter:
         name: str | None = None,
         camera: CameraSpec | None = None,
         marker: MarkerSpec | None = None,
+        markers: Sequence[MarkerSpec] = (),
         hand: Mapping[str, Any] | None = None,
         manipulation_axis: ArrayLike = (0.0, 0.0, 1.0),
         tactile: Mapping[str, Any] | None = None,
@@ -403,13 +410,21 @@ class SessionWriter:
                 "dist": camera.dist.tolist(),
                 "T_palm_camera": camera.T_palm_camera.tolist(),
             }
-        if marker is not None:
-            doc["marker"] = {
-                "dictionary": marker.dictionary,
-                "id": int(marker.id),
-                "size": float(marker.size),
-                "T_object_marker": marker.T_object_marker.tolist(),
+        from .episode import marker_set
+
+        def marker_table(m: MarkerSpec) -> dict[str, Any]:
+            return {
+                "dictionary": m.dictionary,
+                "id": int(m.id),
+                "size": float(m.size),
+                "T_object_marker": m.T_object_marker.tolist(),
             }
+
+        ms = marker_set(marker, markers)
+        if len(ms) == 1:
+            doc["marker"] = marker_table(ms[0])
+        elif ms:
+            doc["markers"] = [marker_table(m) for m in ms]
         if hand is not None:
             h = dict(hand)
             urdf = h.get("urdf")
@@ -720,6 +735,7 @@ def write_session(
         name=episode.name,
         camera=episode.camera,
         marker=episode.marker,
+        markers=episode.markers,
         hand=_episode_hand_table(episode),
         manipulation_axis=episode.manipulation_axis_object,
         meta=meta,
@@ -1246,6 +1262,34 @@ def load_session_toml(session_dir: str | Path) -> dict[str, Any]:
     return doc
 
 
+def _session_marker(m: Any, key: str, path: Path) -> MarkerSpec:
+    """One ``[marker]`` / ``[[markers]]`` entry: dictionary, id, size, T_object_marker."""
+    if not isinstance(m, Mapping):
+        raise SessionError(f"{path}: [{key}]: expected a table, got {type(m).__name__}")
+    _check_keys(m, {"dictionary", "id", "size", "T_object_marker"}, key, path)
+    try:
+        spec = MarkerSpec(
+            dictionary=_toml_get(m, "dictionary", str, key, path=path),
+            id=_toml_get(m, "id", int, key, path=path),
+            size=_toml_get(m, "size", float, key, path=path),
+            T_object_marker=_transform(
+                _toml_get(m, "T_object_marker", list, key, path=path),
+                f"[{key}] T_object_marker",
+                path,
+            ),
+        )
+    except ValueError as e:
+        raise SessionError(f"{path}: [{key}] {e}") from None
+    from .errors import VisionError
+    from .markers import aruco_dictionary
+
+    try:
+        aruco_dictionary(spec.dictionary)
+    except VisionError as e:
+        raise SessionError(f"{path}: [{key}] dictionary: {e}") from None
+    return spec
+
+
 def _parse_session_toml(d: Path, doc: Mapping[str, Any]) -> dict[str, Any]:
     path = d / SESSION_TOML
     _check_keys(doc, _TOP_KEYS, "top level", path)
@@ -1306,22 +1350,27 @@ def _parse_session_toml(d: Path, doc: Mapping[str, Any]) -> dict[str, Any]:
             raise SessionError(f"{path}: [camera] {e}") from None
 
     out["marker"] = None
+    out["markers"] = ()
+    if "marker" in doc and "markers" in doc:
+        raise SessionError(
+            f"{path}: markers: expected either one [marker] table or a [[markers]] list, not both"
+        )
     if "marker" in doc:
-        m = doc["marker"]
-        _check_keys(m, {"dictionary", "id", "size", "T_object_marker"}, "marker", path)
-        try:
-            out["marker"] = MarkerSpec(
-                dictionary=_toml_get(m, "dictionary", str, "marker", path=path),
-                id=_toml_get(m, "id", int, "marker", path=path),
-                size=_toml_get(m, "size", float, "marker", path=path),
-                T_object_marker=_transform(
-                    _toml_get(m, "T_object_marker", list, "marker", path=path),
-                    "[marker] T_object_marker",
-                    path,
-                ),
-            )
-        except ValueError as e:
-            raise SessionError(f"{path}: [marker] {e}") from None
+        out["marker"] = _session_marker(doc["marker"], "marker", path)
+    if "markers" in doc:
+        raw = doc["markers"]
+        if not isinstance(raw, list) or not raw:
+            raise SessionError(f"{path}: [[markers]]: expected a non-empty list of tables")
+        ms = [_session_marker(m, f"markers #{k + 1}", path) for k, m in enumerate(raw)]
+        seen: dict[tuple[str, int], int] = {}
+        for k, m in enumerate(ms):
+            if (m.dictionary, m.id) in seen:
+                raise SessionError(
+                    f"{path}: [[markers]] #{k + 1} id: {m.dictionary} id {m.id} is already "
+                    f"marker #{seen[(m.dictionary, m.id)]}; expected distinct ids"
+                )
+            seen[(m.dictionary, m.id)] = k + 1
+        out["markers"] = tuple(ms)
 
     out["hand"] = None
     if "hand" in doc:
@@ -1423,6 +1472,7 @@ def read_session(session_dir: str | Path) -> Episode:
             Ts_palm_object_gt=Ts,
             camera=info["camera"],
             marker=info["marker"],
+            markers=info["markers"],
             frames=frames,
             joints=joints,
             hand_urdf=info.get("hand_urdf"),

@@ -14,9 +14,13 @@ whole set (``Episode.markers``, scene ``[[markers]]``) and per camera frame:
 3. one PnP over all corners of all trusted markers: ``cv2.solvePnPRefineLM`` (Levenberg-
    Marquardt on the reprojection error of the 4M corners in the object frame,
    ``T_object_marker @ corner``) from every trusted marker's IPPE pose and the last pose as
-   seeds; the seed that converges to the smallest error wins. Two markers on different faces
-   (or far apart on one) fix the tilt that one small square seen head-on leaves ambiguous, so
-   with two or more trusted markers the estimate is never ``ambiguous``;
+   seeds (both IPPE solutions of every trusted marker, and the last pose); the seed that
+   converges to the smallest error wins. Two markers on different faces fix the tilt that one
+   small square seen head-on leaves ambiguous: the other IPPE branch then converges to a far
+   worse minimum (``ambiguity_ratio``: its RMS over the best's, inf when every seed ends in
+   the same minimum), and the estimate is not ``ambiguous``. Coplanar markers close together
+   seen head-on can still leave two near-equal minima (ratio below the single marker's
+   ``ambiguity_ratio``): then the estimate says ``ambiguous`` and the reference pose picks;
 4. outliers: a marker whose corners stay more than ``outlier_px`` (RMS) off the joint fit is
    dropped and the fit redone (of two markers that disagree, the one nearer the reference pose
    is kept);
@@ -306,11 +310,12 @@ class MarkerSetEstimator:
         else:
             corners = {k: v.corners_px for k, v in trusted}
             used = [k for k, _ in trusted]
+            ippe = {k: self._ippe_both(k, corners[k]) for k in used}
             while True:
-                seeds = [v.T_palm_object for k, v in trusted if k in used]
+                seeds = [T for k in used for T in ippe[k]]
                 if self._last_T is not None:
                     seeds.append(self._last_T)
-                T_po, cov, rms = self._joint(used, seeds, found_c=corners)
+                T_po, cov, rms, alt = self._joint(used, seeds, found_c=corners, second=True)
                 if len(used) == 1:
                     break
                 r = self._per_marker_rms(used, T_po, corners)
@@ -334,9 +339,20 @@ class MarkerSetEstimator:
                     "reprojection_error_px": v1.reprojection_error_px,
                 }
             else:
+                # a second local minimum of the joint fit, as good as the first (coplanar
+                # markers close together, seen head-on): the reference pose decides, as for
+                # one marker; markers on different faces leave none (ratio inf)
+                ratio = math.inf if alt is None else alt[0] / max(rms, 1e-9)
+                ambiguous = ratio < self._per[0].ambiguity_ratio
+                ref = self._last_T if self._last_T is not None else self._prior
+                if ambiguous and alt is not None and ref is not None:
+                    d0 = _angle_between(ref[:3, :3], T_po[:3, :3])
+                    d1 = _angle_between(ref[:3, :3], alt[1][:3, :3])
+                    if d1 < d0:
+                        T_po, cov, rms = alt[1], alt[2], alt[0]
                 out_kw = {
-                    "ambiguity_ratio": math.inf,
-                    "ambiguous": False,
+                    "ambiguity_ratio": ratio,
+                    "ambiguous": bool(ambiguous),
                     "reprojection_error_px": rms,
                 }
         vmap = dict(trusted)
@@ -387,37 +403,69 @@ class MarkerSetEstimator:
         )
 
     # ------------------------------------------------------------------ joint fit
+    def _ippe_both(self, k: int, c: Array) -> list[Array]:
+        """Both IPPE solutions of marker ``k`` from its corners (4, 2), as T_palm_object."""
+        cv2 = self._cv2
+        est = self._per[k]
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+            est._obj, c, self._K, self._dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
+        )
+        return [
+            self._T_palm_camera @ _Rt_to_T(rvecs[j], tvecs[j]) @ est._T_marker_object
+            for j in range(n)
+        ]
+
     def _joint(
-        self, used: Sequence[int], seeds: Sequence[Array], *, found_c: dict[int, Array]
-    ) -> tuple[Array, Array, float]:
-        """LM over the corners of markers ``used`` from each seed T_palm_object; the best
-        (T_palm_object, covariance (6, 6), RMS [px])."""
+        self,
+        used: Sequence[int],
+        seeds: Sequence[Array],
+        *,
+        found_c: dict[int, Array],
+        second: bool = False,
+    ) -> Any:
+        """LM over the corners of markers ``used`` from each seed T_palm_object (seeds within
+        1 deg of an earlier one are skipped); the best (T_palm_object, covariance (6, 6),
+        RMS [px]), and with ``second`` also the best other local minimum (more than 1 deg
+        away) as (RMS, T_palm_object, covariance), or None."""
         cv2 = self._cv2
         X = np.ascontiguousarray(self._X[list(used)].reshape(-1, 3))
         x = np.ascontiguousarray(np.concatenate([found_c[k] for k in used]).reshape(-1, 2))
-        best: tuple[float, Array] | None = None
+        minima: list[tuple[float, Array]] = []
+        tried: list[Array] = []
+        close = math.radians(1.0)
         for T_seed in seeds:
+            if any(_angle_between(T_seed[:3, :3], R) < close for R in tried):
+                continue
+            tried.append(T_seed[:3, :3])
             T_co = self._T_camera_palm @ T_seed
             rvec = cv2.Rodrigues(np.ascontiguousarray(T_co[:3, :3]))[0]
             tvec = T_co[:3, 3].reshape(3, 1).copy()
             rvec, tvec = cv2.solvePnPRefineLM(X, x, self._K, self._dist, rvec, tvec)
             proj, _ = cv2.projectPoints(X, rvec, tvec, self._K, self._dist)
             ssr = float(np.sum((proj.reshape(-1, 2) - x) ** 2))
-            if best is None or ssr < best[0] - 1e-12:
-                best = (ssr, _Rt_to_T(rvec, tvec))
-        assert best is not None
-        ssr, T_co = best
-        T_po = self._T_palm_camera @ T_co
+            minima.append((ssr, self._T_palm_camera @ _Rt_to_T(rvec, tvec)))
+        minima.sort(key=lambda m: m[0])
+        ssr, T_po = minima[0]
         n = len(X)
-        rms = math.sqrt(ssr / n)
-        dof = max(2 * n - 6, 1)
+        best = (T_po, self._covariance(T_po, X, ssr), math.sqrt(ssr / n))
+        if not second:
+            return best
+        alt = None
+        for ssr2, T2 in minima[1:]:
+            if _angle_between(T2[:3, :3], T_po[:3, :3]) > close:
+                alt = (math.sqrt(ssr2 / n), T2, self._covariance(T2, X, ssr2))
+                break
+        return (*best, alt)
+
+    def _covariance(self, T_po: Array, X: Array, ssr: float) -> Array:
+        """``s^2 (J^T J)^-1`` (6, 6) at ``T_po`` for object points ``X`` (N, 3)."""
+        dof = max(2 * len(X) - 6, 1)
         s2 = max(ssr / dof, self.min_sigma_px**2)
         J = self._jacobian(T_po, X)
         try:
-            cov = s2 * np.linalg.inv(J.T @ J)
+            return s2 * np.linalg.inv(J.T @ J)
         except np.linalg.LinAlgError:
-            cov = np.full((6, 6), np.inf)
-        return T_po, cov, rms
+            return np.full((6, 6), np.inf)
 
     def _jacobian(self, T_po: Array, X: Array) -> Array:
         """d(pixels) / d(rotation vector in palm axes about the object origin, translation

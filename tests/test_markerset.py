@@ -1,0 +1,451 @@
+"""Marker sets: scene/session formats, the multi-marker estimator against ground truth and
+OpenCV's own board pose, outliers, covariance, AprilTags, and the Fig. 5 comparison."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workbench.episode import CameraSpec, marker_set
+from workbench.errors import SceneError
+from workbench.geometry import inv_T, make_T, rot_x, rot_y, rot_z, rotation_error_deg
+from workbench.scene import load_scene, scene_from_dict
+
+REPO = Path(__file__).resolve().parents[1]
+SCENES = REPO / "scenes"
+R_PALM_CAMERA = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # looks along +y
+
+
+def _camera(distance=0.35):
+    return CameraSpec.kinect_like(make_T(R_PALM_CAMERA, [0.0, -distance, 0.0]))
+
+
+def _box_set(dictionary="DICT_4X4_50", size=0.02):
+    """A 5 cm cube with markers on the -y face (two), the -x and +x faces and the top."""
+    from workbench.markers import MarkerDefinition, place_marker
+    from workbench.tactile.surfaces import Box
+
+    surf = Box((0.05, 0.05, 0.05))
+    rules = [
+        ("-y", [0.0, 0.012], 3),
+        ("-y", [0.0, -0.012], 4),
+        ("-x", [0.0, 0.0], 5),
+        ("+x", [0.0, 0.0], 6),
+        ("+z", [0.0, 0.0], 8),
+    ]
+    ms = [
+        place_marker(
+            MarkerDefinition(f"m{i}", dictionary, i, size, placement={"face": face, "offset": off}),
+            surf,
+            check_fit=False,
+        )
+        for face, off, i in rules
+    ]
+    return surf, tuple(ms)
+
+
+# --------------------------------------------------------------------------- formats
+
+
+def test_shipped_marker_set_scenes_load_with_the_papers_marker_first():
+    for name, single, n in (
+        ("cylinder_markers", "cylinder_rotate", 8),
+        ("box_markers", "box_rotate", 7),
+    ):
+        s = load_scene(SCENES / f"{name}.toml")
+        ref = load_scene(SCENES / f"{single}.toml")
+        assert len(s.markers) == n and s.marker is s.markers[0]
+        ids = [m.id for m in s.markers]
+        assert len(set(ids)) == n
+        np.testing.assert_allclose(s.marker.T_object_marker, ref.marker.T_object_marker, atol=1e-12)
+        assert s.motion == ref.motion
+        np.testing.assert_allclose(s.T_palm_object, ref.T_palm_object)
+        # every label on the object: centre on the surface, face out of it
+        for m in s.markers:
+            q, nrm = s.surface.closest_points(m.T_object_marker[:3, 3][None])
+            assert np.linalg.norm(q[0] - m.T_object_marker[:3, 3]) < 1e-3
+            assert nrm[0] @ m.T_object_marker[:3, 2] > 0.99
+
+
+def _scene_dict(name="box_markers"):
+    path = SCENES / f"{name}.toml"
+    d = tomllib.loads(path.read_text())
+    for m in d["markers"]:
+        if "file" in m:
+            m["file"] = str(REPO / "markers" / "markers.toml")
+    d["hand"]["urdf"] = str(SCENES / "hands" / "shadow_like.urdf")
+    return d
+
+
+def test_marker_set_bad_input_is_one_clear_scene_error():
+    d = _scene_dict()
+    assert len(scene_from_dict(d, path="x.toml").markers) == 7
+    bad = copy.deepcopy(d)
+    bad["markers"][3]["id"] = bad["markers"][1]["id"]
+    with pytest.raises(
+        SceneError, match=r"x\.toml: \[\[markers\]\] #4 id: DICT_4X4_50 id 20 is already marker #2"
+    ):
+        scene_from_dict(bad, path="x.toml")
+    bad = copy.deepcopy(d)
+    T = np.eye(4)
+    T[:3, 3] = [0.0, -0.03, 0.0]  # 10 mm in front of the -y face
+    T[:3, :3] = np.column_stack([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    bad["markers"][2] = {
+        "dictionary": "DICT_4X4_50",
+        "id": 30,
+        "size": 0.02,
+        "T_object_marker": T.tolist(),
+    }
+    with pytest.raises(
+        SceneError, match=r"x\.toml: \[\[markers\]\] #3 T_object_marker: .*off the object's surface"
+    ):
+        scene_from_dict(bad, path="x.toml")
+    T[:3, 3] = [0.0, -0.0203, 0.0]
+    T[:3, :3] = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # facing into the box
+    bad["markers"][2]["T_object_marker"] = T.tolist()
+    with pytest.raises(SceneError, match=r"#3 T_object_marker: .*does not face out"):
+        scene_from_dict(bad, path="x.toml")
+    bad = copy.deepcopy(d)
+    bad["markers"][5]["dictionary"] = "DICT_5X5_NOPE"
+    with pytest.raises(SceneError, match=r"x\.toml: \[\[markers\]\] #6.*dictionary.*DICT_5X5_NOPE"):
+        scene_from_dict(bad, path="x.toml")
+    bad = copy.deepcopy(d)
+    bad["marker"] = bad["markers"][0]
+    with pytest.raises(
+        SceneError,
+        match=r"x\.toml: markers: .*either one \[marker\] table or a \[\[markers\]\] list",
+    ):
+        scene_from_dict(bad, path="x.toml")
+    bad = copy.deepcopy(d)
+    bad["markers"] = {"id": 3}
+    with pytest.raises(SceneError, match=r"\[\[markers\]\]: expected a non-empty list"):
+        scene_from_dict(bad, path="x.toml")
+    bad = copy.deepcopy(d)
+    del bad["markers"]
+    bad["marker"] = {"dictionary": "DICT_NOPE", "id": 3, "size": 0.02, "face": "-y"}
+    with pytest.raises(SceneError, match=r"x\.toml: \[marker\].*DICT_NOPE"):
+        scene_from_dict(bad, path="x.toml")
+
+
+def test_marker_set_rules():
+    _, ms = _box_set()
+    assert marker_set(None, ms) == ms
+    assert marker_set(ms[0], ms) == ms
+    assert marker_set(ms[1], ms[:1]) == (ms[1],)  # replace() of a set of one
+    with pytest.raises(ValueError, match="must be the first"):
+        marker_set(ms[1], ms)
+    with pytest.raises(ValueError, match="ids in a set must be distinct"):
+        marker_set(None, (ms[0], dataclasses.replace(ms[1], id=ms[0].id)))
+
+
+def test_session_with_a_marker_set_round_trips_through_a_ros2_bag(tmp_path):
+    pytest.importorskip("rosbags")
+    from test_session import rich_episode
+
+    from workbench.rosbag import export_bag, import_bag
+    from workbench.session import read_session, write_session
+
+    _, ms = _box_set()
+    ep = dataclasses.replace(rich_episode(), marker=None, markers=ms)
+    assert ep.marker is ms[0]
+    write_session(ep, tmp_path / "s")
+    text = (tmp_path / "s" / "session.toml").read_text()
+    assert text.count("[[markers]]") == len(ms) and "[marker]" not in text
+    a = read_session(tmp_path / "s")
+    export_bag(tmp_path / "s", tmp_path / "bag")
+    import_bag(tmp_path / "bag", tmp_path / "back")
+    b = read_session(tmp_path / "back")
+    for e in (a, b):
+        assert [m.id for m in e.markers] == [m.id for m in ms]
+        assert e.marker.id == ms[0].id
+        for m, m0 in zip(e.markers, ms, strict=True):
+            assert (m.dictionary, m.size) == (m0.dictionary, m0.size)
+            np.testing.assert_allclose(m.T_object_marker, m0.T_object_marker, atol=1e-15)
+    assert len(a.frames) == len(b.frames)
+    for i in range(len(a.frames)):
+        np.testing.assert_array_equal(a.frames.get(i), b.frames.get(i))
+
+
+def test_old_single_marker_session_still_loads_and_bad_sets_are_refused(tmp_path):
+    from test_session import rich_episode
+
+    from workbench.errors import SessionError
+    from workbench.session import read_session, write_session
+
+    ep = rich_episode()
+    write_session(ep, tmp_path / "one")
+    text = (tmp_path / "one" / "session.toml").read_text()
+    assert "[marker]" in text and "[[markers]]" not in text
+    e = read_session(tmp_path / "one")
+    assert e.markers == (e.marker,) and e.marker.id == ep.marker.id
+    _, ms = _box_set()
+    write_session(dataclasses.replace(ep, marker=None, markers=ms[:2]), tmp_path / "two")
+    p = tmp_path / "two" / "session.toml"
+    p.write_text(p.read_text().replace("id = 4\n", "id = 3\n"))
+    with pytest.raises(
+        SessionError, match=r"session\.toml: \[\[markers\]\] #2 id: DICT_4X4_50 id 3"
+    ):
+        read_session(tmp_path / "two")
+
+
+# --------------------------------------------------------------------------- estimator
+
+
+def _render_set(ms, surf, poses, *, noise_std=1.0, camera=None):
+    from workbench.render import SceneRenderer
+
+    cam = camera or _camera()
+    with SceneRenderer(cam, surf, markers=ms, noise_std=noise_std) as r:
+        return cam, [r.render(T, noise_seed=k) for k, T in enumerate(poses)]
+
+
+def _poses(n, seed):
+    rng = np.random.default_rng(seed)
+    return [
+        make_T(
+            rot_z(np.radians(rng.uniform(-60, 60)))
+            @ rot_x(np.radians(rng.uniform(-25, 25)))
+            @ rot_y(np.radians(rng.uniform(-15, 15))),
+            rng.uniform(-0.02, 0.02, 3),
+        )
+        for _ in range(n)
+    ]
+
+
+@pytest.mark.render
+def test_set_pose_from_several_markers_matches_truth_and_opencvs_board():
+    """Rendered frames of a cube with five markers at random poses: the set's pose against the
+    truth, and against OpenCV's own board pose (matchImagePoints + solvePnP) on the same
+    detections; the set is at least as good as its best single marker."""
+    import cv2
+
+    from workbench.vision import ArucoEstimator
+    from workbench.vision.markerset import MarkerSetEstimator, board
+
+    surf, ms = _box_set()
+    poses = _poses(12, 3)
+    cam, frames = _render_set(ms, surf, poses)
+    b = board(ms)
+    det = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), cv2.aruco.DetectorParameters()
+    )
+    err_set, err_board, err_single, n_used = [], [], [], []
+    for T, f in zip(poses, frames, strict=True):
+        est = MarkerSetEstimator(cam, ms, prior=None).estimate(f.rgb, t=0.0)
+        assert est.status == "ok", est.reason
+        n_used.append(len(est.markers_used))
+        err_set.append(rotation_error_deg(est.T_palm_object[:3, :3], T[:3, :3]))
+        assert np.linalg.norm(est.T_palm_object[:3, 3] - T[:3, 3]) < 2e-3
+        corners, ids, _ = det.detectMarkers(f.rgb)
+        obj, img = b.matchImagePoints(corners, ids)
+        ok, rvec, tvec = cv2.solvePnP(obj, img, cam.K, cam.dist, flags=cv2.SOLVEPNP_SQPNP)
+        assert ok
+        T_co = np.eye(4)
+        T_co[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T_co[:3, 3] = tvec.ravel()
+        err_board.append(rotation_error_deg((cam.T_palm_camera @ T_co)[:3, :3], T[:3, :3]))
+        singles = []
+        for m in ms:
+            e1 = ArucoEstimator(cam, m, prior=T).estimate(f.rgb, t=0.0)
+            if e1.status == "ok":
+                singles.append(rotation_error_deg(e1.T_palm_object[:3, :3], T[:3, :3]))
+        err_single.append(np.mean(singles))  # a marker of the set on its own
+        # the covariance from the fit: symmetric positive definite, rotation sigma < 1 deg
+        C = est.covariance
+        np.testing.assert_allclose(C, C.T, atol=1e-12 * np.abs(C).max())
+        assert np.all(np.linalg.eigvalsh(C) > 0)
+        assert np.degrees(np.sqrt(np.diag(C)[:3])).max() < 1.0
+    assert max(n_used) >= 3
+    assert max(err_set) < 1.0 and np.mean(err_set) < 0.5, err_set
+    assert np.mean(err_set) <= np.mean(err_board) + 0.05, (err_set, err_board)
+    assert np.mean(err_set) <= np.mean(err_single) + 0.05, (err_set, err_single)
+
+
+@pytest.mark.render
+def test_two_markers_end_the_single_markers_ambiguity_and_an_outlier_is_dropped():
+    """Head-on, a lone small square has two near-equal IPPE poses; with a second marker on
+    another part of the object (here 40 deg further round a cylinder) the set is never
+    ambiguous. A marker glued elsewhere than the set says is dropped as an outlier."""
+    from workbench.markers import MarkerDefinition, place_marker
+    from workbench.tactile.surfaces import Cylinder
+    from workbench.vision import ArucoEstimator
+    from workbench.vision.markerset import MarkerSetEstimator
+
+    cyl = Cylinder(0.03, 0.08)
+    two = tuple(
+        place_marker(
+            MarkerDefinition(
+                f"m{i}", "DICT_4X4_50", i, 0.018, placement={"direction": d, "offset": [0, z]}
+            ),
+            cyl,
+        )
+        for i, d, z in ((1, [0, -1, 0], 0.012), (2, [np.cos(-0.873), np.sin(-0.873), 0], -0.012))
+    )
+    cam = _camera(0.45)
+    poses = [
+        make_T(rot_x(np.radians(a)) @ rot_z(np.radians(b)), [0, 0, 0])
+        for a, b in [(0, 0), (2, -2), (-2, 3), (3, 1), (-1, -3), (1, 2)]
+    ]
+    _, frames = _render_set(two, cyl, poses, noise_std=2.0, camera=cam)
+    ratios, both = [], 0
+    for T, f in zip(poses, frames, strict=True):
+        one = ArucoEstimator(cam, two[0]).estimate(f.rgb, t=0.0)
+        ratios.append(one.ambiguity_ratio)
+        est = MarkerSetEstimator(cam, two).estimate(f.rgb, t=0.0)
+        assert est.status == "ok"
+        assert rotation_error_deg(est.T_palm_object[:3, :3], T[:3, :3]) < 1.5
+        if len(est.markers_used) == 2:  # (the oblique one may fail its edge check)
+            both += 1
+            assert not est.ambiguous and est.ambiguity_ratio > 3.0
+    assert both >= 4
+    assert min(ratios) < 3.0  # the single marker was ambiguous in at least one of these views
+
+    surf, ms = _box_set()
+    # outlier: the set believes marker 6 (+x face) sits 4 mm lower than it is glued
+    poses = _poses(6, 5)
+    cam, frames = _render_set(ms, surf, poses)
+    wrong = list(ms)
+    k = [m.id for m in ms].index(5)
+    wrong[k] = dataclasses.replace(
+        ms[k], T_object_marker=ms[k].T_object_marker @ make_T(np.eye(3), [0, 0.004, 0])
+    )
+    dropped = 0
+    for T, f in zip(poses, frames, strict=True):
+        est = MarkerSetEstimator(cam, tuple(wrong)).estimate(f.rgb, t=0.0)
+        assert est.status == "ok"
+        trusted = [
+            i for i, v in zip(est.markers_seen, est.per_marker, strict=True) if v.status == "ok"
+        ]
+        if 5 in trusted and len(trusted) >= 3:
+            assert est.markers_dropped == (5,) and 5 not in est.markers_used
+            dropped += 1
+        assert rotation_error_deg(est.T_palm_object[:3, :3], T[:3, :3]) < 1.0
+    assert dropped >= 1
+
+
+def test_covariance_matches_the_spread_of_noisy_fits():
+    """Gaussian corner noise (sigma 0.3 px) on projected true corners, 300 fits: the fit's
+    covariance agrees with the empirical covariance of the pose errors (independent check)."""
+    from workbench.vision.markerset import MarkerSetEstimator, set_corners_object
+
+    surf, ms = _box_set()
+    cam = _camera()
+    T = make_T(rot_z(np.radians(35)) @ rot_x(np.radians(-20)), [0.005, 0.0, 0.01])
+    est = MarkerSetEstimator(cam, ms, min_sigma_px=0.0)
+    X = set_corners_object(ms)
+    T_co = inv_T(cam.T_palm_camera) @ T
+    ps = X.reshape(-1, 3) @ T_co[:3, :3].T + T_co[:3, 3]
+    uv = ps @ cam.K.T
+    uv = (uv[:, :2] / uv[:, 2:3]).reshape(len(ms), 4, 2)
+    rng = np.random.default_rng(0)
+    from scipy.spatial.transform import Rotation
+
+    errs, covs = [], []
+    used = [0, 1, 2]  # the markers facing the camera (-y face and the sides)
+    for _ in range(300):
+        noisy = {k: uv[k] + rng.normal(0, 0.3, (4, 2)) for k in used}
+        T_est, C, _ = est._joint(used, [T], found_c=noisy)
+        dth = Rotation.from_matrix(T_est[:3, :3] @ T[:3, :3].T).as_rotvec()
+        errs.append(np.concatenate([dth, T_est[:3, 3] - T[:3, 3]]))
+        covs.append(C)
+    emp = np.cov(np.array(errs).T)
+    pred = np.mean(covs, axis=0)
+    ratio = np.diag(emp) / np.diag(pred)
+    assert np.all((ratio > 0.7) & (ratio < 1.4)), ratio
+
+
+@pytest.mark.render
+@pytest.mark.parametrize("dictionary", ["DICT_APRILTAG_36h11", "DICT_APRILTAG_25h9"])
+def test_apriltag_marker_detected_and_posed_on_a_rendered_frame(dictionary):
+    from workbench.markers import APRILTAG_DICTIONARIES, dictionary_bits
+    from workbench.vision import ArucoEstimator
+    from workbench.vision.markerset import MarkerSetEstimator
+
+    assert dictionary in APRILTAG_DICTIONARIES
+    surf, ms = _box_set(dictionary=dictionary, size=0.018)
+    assert (
+        dictionary_bits(dictionary)
+        == {"DICT_APRILTAG_36h11": 6, "DICT_APRILTAG_25h9": 5}[dictionary]
+    )
+    poses = _poses(6, 11)
+    cam, frames = _render_set(ms, surf, poses)
+    n_single = 0
+    for T, f in zip(poses, frames, strict=True):
+        e = ArucoEstimator(cam, ms[0], prior=T).estimate(f.rgb, t=0.0)
+        if f.visible_fractions[0] == 1.0 and e.status == "ok":
+            n_single += 1
+            assert rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]) < 3.0
+            assert np.linalg.norm(e.T_palm_object[:3, 3] - T[:3, 3]) < 3e-3
+        s = MarkerSetEstimator(cam, ms).estimate(f.rgb, t=0.0)
+        assert s.status == "ok", s.reason
+        assert rotation_error_deg(s.T_palm_object[:3, :3], T[:3, :3]) < 1.0
+    assert n_single >= 3
+
+
+def test_apriltag_in_a_scene_is_a_first_class_dictionary():
+    d = _scene_dict()
+    d["markers"][1] = {
+        "dictionary": "DICT_APRILTAG_36h11",
+        "id": 20,
+        "size": 0.024,
+        "face": "-y",
+        "offset": [0.0, -0.032],
+    }
+    s = scene_from_dict(d, path="x.toml")
+    assert s.markers[1].dictionary == "DICT_APRILTAG_36h11"
+    d["markers"][1]["id"] = 100000
+    with pytest.raises(SceneError, match=r"#2.*id: DICT_APRILTAG_36h11 holds ids 0\.\.586"):
+        scene_from_dict(d, path="x.toml")
+
+
+# --------------------------------------------------------------------------- printing
+
+
+def test_markers_command_prints_a_sheet_per_face_at_true_scale(tmp_path):
+    from PIL import Image
+
+    from workbench.commands.markers import write_scene_sheets
+
+    paths = write_scene_sheets(SCENES / "box_markers.toml", tmp_path, dpi=150)
+    names = sorted(p.name for p in paths)
+    assert "face_-y.png" in names and "face_-x.png" in names and "face_+z.png" in names
+    assert "face_+x.png" not in names  # no label there
+    assert (tmp_path / "sheets.pdf").is_file()
+    img = np.asarray(Image.open(tmp_path / "face_-y.png").convert("L"))
+    # the black squares at 150 dpi: a 24 mm marker is 24 / 25.4 * 150 = 141.7 px wide
+    dark = img < 60
+    cols = np.flatnonzero(dark.any(axis=0))
+    runs = np.split(cols, np.flatnonzero(np.diff(cols) > 1) + 1)
+    widths = [len(r) for r in runs]
+    assert any(abs(w - 24 / 25.4 * 150) <= 3 for w in widths), widths
+
+
+# --------------------------------------------------------------------------- comparison
+
+
+@pytest.mark.slow
+@pytest.mark.render
+@pytest.mark.parametrize("name", ["cylinder_markers", "box_markers"])
+def test_fig5_on_marker_set_scenes_meets_the_targets(name, tmp_path):
+    from workbench.pipeline import run_episode, write_outputs
+    from workbench.sim import simulate
+
+    res = run_episode(simulate(load_scene(SCENES / f"{name}.toml")))
+    c = res.metrics["marker_set_comparison"]
+    s = c["sources"]
+    assert set(s) >= {"vision_single", "vision", "tactile_rigid", "fused"}
+    # lost only while every marker is hidden
+    assert c["lost_while_some_marker_whole"] == []
+    assert (
+        s["vision"]["error_while_seen_deg"]["mean"]
+        <= s["vision_single"]["error_while_seen_deg"]["mean"]
+    )
+    assert s["vision"]["error_while_seen_deg"]["max"] < 10.0
+    assert s["vision"]["fraction_lost"] < s["vision_single"]["fraction_lost"]
+    write_outputs(res, tmp_path)
+    assert (tmp_path / "fig5.png").is_file()
