@@ -20,6 +20,7 @@ SECTIONS: tuple[tuple[str, str, str], ...] = (
     ("sweep", "workbench.study", "bench_sweep"),
     ("replay", "workbench.session", "bench_replay"),
     ("vision", "workbench.vision.bench", "bench_vision"),
+    ("markerset", "workbench.vision.bench", "bench_marker_set"),
     ("viewer", "workbench.viewer.bench", "bench_viewer"),
 )
 

@@ -26,6 +26,13 @@ if TYPE_CHECKING:
 __all__ = ["fig5"]
 
 _STYLE = {
+    "vision_single": dict(
+        color="tab:cyan",
+        marker="x",
+        linestyle="none",
+        markersize=4,
+        label="vision, the paper's single marker",
+    ),
     "vision": dict(
         color="tab:blue", marker="*", linestyle="none", markersize=5, label="vision (ArUco)"
     ),
@@ -154,6 +161,38 @@ def fig5(result: RunResult, path: str | Path, *, gt_dot_period_s: float = 0.2) -
         ax_c.legend(loc="upper left", fontsize=7)
     ax_c.set_xlabel("t [s]")
     ax_c.grid(alpha=0.3)
+    comp = (result.metrics or {}).get("marker_set_comparison")
+    if comp and comp.get("sources"):
+        _comparison_box(ax_a, comp)
     fig.tight_layout()
     fig.savefig(str(path), dpi=110)
     plt.close(fig)
+
+
+def _comparison_box(ax, comp: dict) -> None:
+    """The marker-set comparison (``metrics["marker_set_comparison"]``) as a small table in
+    the angle plot: fraction lost, error while seen and overall (geodesic, deg)."""
+    lines = [f"{'':14s} lost   seen mean/max   overall mean/max [deg]"]
+    for name, m in comp["sources"].items():
+        s, o = m["error_while_seen_deg"], m["error_overall_deg"]
+        seen = "  -  " if s["mean"] is None else f"{s['mean']:5.2f}/{s['max']:5.2f}"
+        lines.append(
+            f"{name:14s} {100 * m['fraction_lost']:4.1f}%  {seen}     "
+            f"{o['mean']:5.2f}/{o['max']:5.2f}"
+        )
+    if "markers" in comp:
+        lines.append(
+            f"vision: {comp['markers']} markers, lost in {len(comp.get('lost_frames', []))}"
+            f" frames, every marker hidden in {len(comp.get('all_hidden_frames', []))}"
+        )
+    ax.text(
+        0.01,
+        0.02,
+        "\n".join(lines),
+        transform=ax.transAxes,
+        fontsize=6,
+        family="monospace",
+        va="bottom",
+        ha="left",
+        bbox=dict(facecolor="white", alpha=0.8, edgecolor="0.7"),
+    )

@@ -216,3 +216,81 @@ def _time_vision(
         "note": f"{len(frames)} frames x {repeats}, trusted in {100 * n_ok / n:.0f} %, "
         f"cv2 threads {cv2.getNumThreads()}",
     }
+
+
+def bench_marker_set(*, quick: bool = False) -> list[Row]:
+    """The whole marker-set estimate (:class:`workbench.vision.markerset.MarkerSetEstimator`:
+    detection, every marker's checks, the joint LM PnP, outliers, covariance) per frame of
+    the shipped marker-set scenes, against bare ``detectMarkers`` (OpenCV defaults, whole
+    image) on the same frames, timed alternately frame by frame (target <= 1.5x); and the
+    paper's single marker (:class:`ArucoEstimator`) on the same frames beside it."""
+    import cv2
+
+    from ..markers import aruco_dictionary
+    from ..render import RenderedFrameSource
+    from ..scene import load_scene
+    from ..sim import simulate
+    from .aruco import ArucoEstimator
+    from .markerset import MarkerSetEstimator
+
+    rows: list[Row] = []
+    root = Path(__file__).resolve().parents[2] / "scenes"
+    step = 4
+    repeats = 3 if quick else 6
+    for name in ("cylinder_markers", "box_markers"):
+        ep = simulate(load_scene(root / f"{name}.toml"))
+        src = RenderedFrameSource(ep)
+        n = len(src) if not quick else min(len(src), int(8 * ep.camera.fps))
+        frames = [src.render(i).rgb for i in range(0, n, step)]
+        src.close()
+        dt = step / ep.camera.fps
+        bare = cv2.aruco.ArucoDetector(
+            aruco_dictionary(ep.markers[0].dictionary), cv2.aruco.DetectorParameters()
+        )
+        for img in frames:
+            bare.detectMarkers(img)
+        t_bare = t_set = t_one = 0.0
+        n_ok = n_one = 0
+        for r in range(repeats):
+            est = MarkerSetEstimator(ep.camera, ep.markers, prior=ep.T_palm_object_initial)
+            one = ArucoEstimator(ep.camera, ep.markers[0], prior=ep.T_palm_object_initial)
+            for j, img in enumerate(frames):
+                order = (r + j) % 3
+                for k in range(3):
+                    what = (order + k) % 3
+                    a = time.perf_counter()
+                    if what == 0:
+                        bare.detectMarkers(img)
+                        t_bare += time.perf_counter() - a
+                    elif what == 1:
+                        e = est.estimate(img, j * dt)
+                        t_set += time.perf_counter() - a
+                        n_ok += e.status == "ok"
+                    else:
+                        e1 = one.estimate(img, j * dt)
+                        t_one += time.perf_counter() - a
+                        n_one += e1.status == "ok"
+        m = repeats * len(frames)
+        rows.append(
+            {
+                "name": f"marker-set estimate per frame, {name} ({len(ep.markers)} markers)",
+                "value": 1000 * t_set / m,
+                "unit": "ms",
+                "baseline_name": "bare detectMarkers, same frames",
+                "baseline_value": 1000 * t_bare / m,
+                "target": "<= 1.5x",
+                "note": f"{len(frames)} frames x {repeats}, pose in {100 * n_ok / m:.0f} %",
+            }
+        )
+        rows.append(
+            {
+                "name": f"  the paper's single marker on the same frames ({name})",
+                "value": 1000 * t_one / m,
+                "unit": "ms",
+                "baseline_name": "bare detectMarkers, same frames",
+                "baseline_value": 1000 * t_bare / m,
+                "target": "",
+                "note": f"pose in {100 * n_one / m:.0f} %",
+            }
+        )
+    return rows

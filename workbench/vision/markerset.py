@@ -602,7 +602,9 @@ def comparison(result: Any, *, occluded_below: float = 0.99) -> dict[str, Any]:
     - ``fraction_lost``: frames without a trusted pose;
     - ``error_while_seen_deg``: mean / max over the frames with a pose; ``translation_*_mm``;
     - ``error_overall_deg``: mean / max over every frame, holding the last pose while lost
-      (the initial pose before the first): what a user of that source alone would see.
+      (the initial pose before the first): what a user of that source alone would see;
+    - ``error_on_frames_both_visions_see_deg``: over the frames where both ``vision`` and
+      ``vision_single`` have a pose (the same moments for every source).
 
     With per-marker visibility (a rendered episode: ``frames.visible_fractions`` (F, M)):
     ``all_hidden_frames`` the frames where no marker shows whole (every visible fraction below
@@ -619,6 +621,11 @@ def comparison(result: Any, *, occluded_below: float = 0.99) -> dict[str, Any]:
         return out
     gt = _gt_at(ep, ft)
     assert gt is not None
+    both = np.ones(len(ft), dtype=bool)  # frames where both vision sources have a pose
+    for name in ("vision", "vision_single"):
+        tr = result.tracks.get(name)
+        if tr is not None:
+            both &= _at_times(tr, ft)[1]
     for name in COMPARED:
         tr = result.tracks.get(name)
         if tr is None:
@@ -648,6 +655,14 @@ def comparison(result: Any, *, occluded_below: float = 0.99) -> dict[str, Any]:
             },
             "error_overall_deg": {"mean": float(e_all.mean()), "max": float(e_all.max())},
         }
+        common = both & ok
+        if common.any():
+            e_c = np.asarray(rotation_error_deg(T[common, :3, :3], gt[common, :3, :3]), dtype=float)
+            out["sources"][name]["error_on_frames_both_visions_see_deg"] = {
+                "frames": int(common.sum()),
+                "mean": float(e_c.mean()),
+                "max": float(e_c.max()),
+            }
     vf = getattr(ep.frames, "visible_fractions", None)
     if vf is not None and np.asarray(vf).ndim == 2 and np.isfinite(vf).all():
         vf = np.asarray(vf, dtype=float)
@@ -667,15 +682,18 @@ def comparison_table(comp: dict[str, Any]) -> str:
     """The comparison as a Markdown table (rows in :data:`COMPARED` order)."""
     rows = [
         "| source | fraction lost | error while seen, mean / max [deg] | "
-        "error overall (last pose held), mean / max [deg] |",
-        "|---|---|---|---|",
+        "error overall (last pose held), mean / max [deg] | "
+        "error on the frames both visions see, mean / max [deg] |",
+        "|---|---|---|---|---|",
     ]
     for name, m in comp.get("sources", {}).items():
         s = m["error_while_seen_deg"]
         o = m["error_overall_deg"]
         seen = "-" if s["mean"] is None else f"{s['mean']:.2f} / {s['max']:.2f}"
+        c = m.get("error_on_frames_both_visions_see_deg")
+        both = "-" if c is None else f"{c['mean']:.2f} / {c['max']:.2f} ({c['frames']} frames)"
         rows.append(
             f"| {name} | {100 * m['fraction_lost']:.1f} % | {seen} | "
-            f"{o['mean']:.2f} / {o['max']:.2f} |"
+            f"{o['mean']:.2f} / {o['max']:.2f} | {both} |"
         )
     return "\n".join(rows)
