@@ -7,20 +7,26 @@ whole set (``Episode.markers``, scene ``[[markers]]``) and per camera frame:
    and AprilTag families, ``DICT_APRILTAG_*``, alike); while the set is tracked, only on a view
    around the projection of every label at the last pose (every marker is on the object, so a
    marker that comes into view shows there), on the whole image when nothing is found there;
-2. per marker, the single-marker step of :class:`workbench.vision.aruco.ArucoEstimator`
-   (:meth:`~workbench.vision.aruco.ArucoEstimator.estimate_corners`): edge-line corners, IPPE
-   pose and the same trust checks (reprojection, straight edges, border, contrast, jump), with
-   the set's last pose as the reference that picks between the two IPPE solutions;
+2. per marker, the single-marker step, built on the functions of
+   :mod:`workbench.vision.aruco` (:class:`~workbench.vision.aruco.EdgeFitter`,
+   :func:`~workbench.vision.aruco.estimate_noise`, :func:`~workbench.vision.aruco.check_marker`,
+   :func:`~workbench.vision.aruco.ippe_candidates`,
+   :func:`~workbench.vision.aruco.choose_candidate`) with each marker's thresholds: edge-line
+   corners in undistorted pixels, the noise-aware straightness, contrast, border and
+   reprojection checks, both IPPE solutions, and the set's last pose (or the prior) as the
+   reference that picks between them;
 3. one PnP over all corners of all trusted markers: ``cv2.solvePnPRefineLM`` (Levenberg-
-   Marquardt on the reprojection error of the 4M corners in the object frame,
-   ``T_object_marker @ corner``) from every trusted marker's IPPE pose and the last pose as
+   Marquardt on the reprojection error of the 4M undistorted corners against the object-frame
+   corners ``T_object_marker @ corner``, pinhole ``K``) from every trusted marker's
    seeds (both IPPE solutions of every trusted marker, and the last pose); the seed that
    converges to the smallest error wins. Two markers on different faces fix the tilt that one
    small square seen head-on leaves ambiguous: the other IPPE branch then converges to a far
    worse minimum (``ambiguity_ratio``: its RMS over the best's, inf when every seed ends in
    the same minimum), and the estimate is not ``ambiguous``. Coplanar markers close together
    seen head-on can still leave two near-equal minima (ratio below the single marker's
-   ``ambiguity_ratio``): then the estimate says ``ambiguous`` and the reference pose picks;
+   ``ambiguity_ratio``): then the reference pose picks as for one marker
+   (:func:`~workbench.vision.aruco.choose_candidate`), and when it cannot the status is
+   ``"ambiguous"`` with both poses in ``Ts_palm_object_candidates`` (as the single marker's);
 4. outliers: a marker whose corners stay more than ``outlier_px`` (RMS) off the joint fit is
    dropped and the fit redone (of two markers that disagree, the one nearer the reference pose
    is kept);
@@ -29,7 +35,9 @@ whole set (``Episode.markers``, scene ``[[markers]]``) and per camera frame:
    ``T_palm_object`` (rotation vector in palm axes about the object origin [rad], then
    translation [m]; 6 x 6) and ``s^2`` the residual variance ``SSR / (2 * 4M - 6)`` (floored at
    ``min_sigma_px^2``);
-6. the set's own jump check (as the single marker's) against its last pose.
+6. the jump check (the single marker's limits) on the set's pose against its last pose (a
+   marker's own pose is not jump-checked: a wrong IPPE branch of one marker is no reason to
+   drop its corners, the joint fit sorts it out).
 
 ``T_palm_object = T_palm_camera T_camera_object``. With one trusted marker the result is that
 marker's own (including its ``ambiguous`` flag). :func:`make_vision_estimators` builds what
@@ -58,7 +66,17 @@ from ..episode import CameraSpec, Episode, EstimateTrack, MarkerSpec, marker_set
 from ..errors import VisionError
 from ..geometry import check_transform, inv_T
 from ..markers import marker_corners_marker
-from .aruco import ArucoEstimator, VisionEstimate, _angle_between, make_detector
+from .aruco import (
+    ArucoEstimator,
+    VisionEstimate,
+    _angle_between,
+    check_marker,
+    choose_candidate,
+    corner_sigma_px,
+    estimate_noise,
+    ippe_candidates,
+    make_detector,
+)
 
 Array = NDArray[np.float64]
 
@@ -86,10 +104,11 @@ class MarkerSetEstimate:
     """
 
     t: float
-    status: Literal["ok", "lost"]
+    status: Literal["ok", "lost", "ambiguous"]
     reason: str
     T_palm_object: Array | None = None
     covariance: Array | None = None
+    Ts_palm_object_candidates: Array | None = None
     markers_seen: tuple[int, ...] = ()
     markers_used: tuple[int, ...] = ()
     markers_dropped: tuple[int, ...] = ()
@@ -127,6 +146,19 @@ def board(markers: Sequence[MarkerSpec]) -> Any:
     pts = [c.astype(np.float32) for c in set_corners_object(markers)]
     ids = np.array([m.id for m in markers], dtype=np.int32)
     return cv2.aruco.Board(pts, aruco_dictionary(next(iter(dicts))), ids)
+
+
+def _box(shape: tuple[int, ...], c: Array, margin: float) -> tuple[int, int, int, int]:
+    """Pixel box (x0, y0, x1, y1) around corners ``c`` (4, 2), grown by ``margin`` sides + 8 px
+    (as the single-marker estimator's noise window)."""
+    lo, hi = c.min(axis=0), c.max(axis=0)
+    m = margin * float(np.max(hi - lo)) + 8.0
+    return (
+        max(int(lo[0] - m), 0),
+        max(int(lo[1] - m), 0),
+        min(int(hi[0] + m) + 1, shape[1]),
+        min(int(hi[1] + m) + 1, shape[0]),
+    )
 
 
 def _Rt_to_T(rvec: Any, tvec: Any) -> Array:
@@ -265,6 +297,87 @@ class MarkerSetEstimator:
         return found, dup
 
     # ------------------------------------------------------------------ main entry
+    def _marker_step(
+        self, image: NDArray[np.uint8], k: int, c: Array, t: float, R_reference: Array | None
+    ) -> tuple[VisionEstimate, Array | None, Array]:
+        """Marker ``k``'s own step on its detected corners (4, 2), with the functions of
+        :mod:`workbench.vision.aruco` (edge-line fit, noise-aware trust checks, IPPE
+        candidates, the reference's choice): its estimate, its undistorted corners (None when
+        rejected) and both IPPE solutions as T_palm_object (n, 4, 4)."""
+        t0 = time.perf_counter()
+        est = self._per[k]
+        th = est.thresholds
+        none = np.zeros((0, 4, 4))
+        extra: dict[str, Any] = {}
+        sigma = 0.0
+        contrast = math.nan
+        if est.refine == "edges":
+            fit = est.fitter.fit(image, c)
+            if fit is None:
+                return VisionEstimate(t, "lost", "edges", corners_px=c), None, none
+            noise = estimate_noise(image, _box(image.shape, fit.corners_px, 0.25))
+            reason, limit = check_marker(fit, image.shape, noise_levels=noise, thresholds=th)
+            c, c_ideal, contrast = fit.corners_px, fit.corners_ideal, fit.contrast
+            extra = {
+                "edge_residual_px": fit.residual_px,
+                "edge_limit_px": limit,
+                "noise_levels": noise,
+                "edge_width_px": fit.width_px,
+                "edge_contrast": contrast,
+            }
+            if reason != "ok":
+                return VisionEstimate(t, "lost", reason, corners_px=c, **extra), None, none
+            sigma = corner_sigma_px(fit)
+        else:
+            c_ideal = est.lens.undistort(c)
+            H, W = image.shape[:2]
+            b = th.border_px
+            if c.min() < b or c[:, 0].max() > W - 1 - b or c[:, 1].max() > H - 1 - b:
+                return VisionEstimate(t, "lost", "border", corners_px=c), None, none
+        Ts_cm, errs = ippe_candidates(est._obj, c_ideal, self._K, None)
+        if len(errs) < 1:
+            return VisionEstimate(t, "lost", "reprojection", corners_px=c, **extra), None, none
+        Ts_po = np.array([self._T_palm_camera @ T @ est._T_marker_object for T in Ts_cm])
+        R_ref_cm = (
+            None if R_reference is None else est._R_camera_palm @ R_reference @ est._R_object_marker
+        )
+        j, near_equal, ratio = choose_candidate(
+            Ts_cm[:, :3, :3],
+            errs,
+            R_reference=R_ref_cm,
+            corner_sigma_px=sigma,
+            ambiguity_ratio=est.ambiguity_ratio,
+            sep_deg=est.ambiguity_sep_deg,
+            margin_deg=est.ambiguity_margin_deg,
+            reference_deg=est.ambiguity_reference_deg,
+        )
+        jj = 0 if j is None else j
+        T_cm = Ts_cm[jj]
+        tv = T_cm[:3, 3]
+        dist = math.sqrt(float(tv @ tv))
+        cos_view = abs(float(T_cm[:3, 2] @ tv)) / dist if dist > 0.0 else 1.0
+        common: dict[str, Any] = {
+            "corners_px": c,
+            "T_camera_marker": T_cm,
+            "reprojection_error_px": float(errs[jj]),
+            "ambiguity_ratio": ratio,
+            "ambiguous": bool(near_equal),
+            "view_angle_deg": math.degrees(math.acos(min(1.0, cos_view))),
+            "latency_s": time.perf_counter() - t0,
+            **extra,
+        }
+        common.setdefault("edge_contrast", contrast)
+        side = 0.25 * float(np.sum(np.linalg.norm(c_ideal - np.roll(c_ideal, 1, axis=0), axis=1)))
+        if errs[jj] > th.reprojection_limit_px(side, sigma):
+            return VisionEstimate(t, "lost", "reprojection", **common), None, none
+        if j is None:
+            common["T_camera_marker"] = None
+            v = VisionEstimate(
+                t, "ambiguous", "ambiguous", Ts_palm_object_candidates=Ts_po[:2], **common
+            )
+            return v, c_ideal, Ts_po
+        return VisionEstimate(t, "ok", "ok", T_palm_object=Ts_po[j], **common), c_ideal, Ts_po
+
     def estimate(self, image: NDArray[np.uint8], t: float = math.nan) -> MarkerSetEstimate:
         """Estimate from one image (RGB (H, W, 3) or gray (H, W) uint8) taken at ``t`` [s]."""
         t0 = time.perf_counter()
@@ -279,10 +392,17 @@ class MarkerSetEstimator:
         found, dup = self._detect(image, box)
         if box is not None and not found:
             found, dup = self._detect(image, None)
-        reference = (self._last_T, self._last_t)
+        ref = self._last_T if self._last_T is not None else self._prior
+        R_ref = None if ref is None else ref[:3, :3]
         per: list[tuple[int, VisionEstimate]] = []
+        ideal: dict[int, Array] = {}
+        cands: dict[int, Array] = {}
         for k in sorted(found):
-            per.append((k, self._per[k].estimate_corners(image, found[k], t, reference=reference)))
+            v, c_ideal, Ts = self._marker_step(image, k, found[k], t, R_ref)
+            per.append((k, v))
+            if c_ideal is not None:
+                ideal[k] = c_ideal
+                cands[k] = Ts
         seen = tuple(int(self.markers[k].id) for k, _ in per)
         corners_all = np.array([v.corners_px for _, v in per]) if per else np.zeros((0, 4, 2))
         common: dict[str, Any] = {
@@ -291,81 +411,77 @@ class MarkerSetEstimator:
             "corners_all_px": corners_all,
             "corners_px": per[0][1].corners_px if per else None,
         }
-        trusted = [(k, v) for k, v in per if v.status == "ok" and v.T_palm_object is not None]
-        if not trusted:
+        vmap = dict(per)
+        used = sorted(ideal)
+        if not used:
             reasons = [v.reason for _, v in per] + ["duplicate"] * len(dup)
             reason = max(sorted(set(reasons)), key=reasons.count) if reasons else "not_found"
             return self._lost(t, reason, t0, **common)
         dropped: list[int] = []
-        if len(trusted) == 1:
-            k, v = trusted[0]
-            T_po, cov, rms = self._joint([k], [v.T_palm_object], found_c={k: v.corners_px})
-            T_po = v.T_palm_object  # one marker: its own IPPE pose, as the single estimator
-            used = [k]
-            out_kw = {
-                "ambiguity_ratio": v.ambiguity_ratio,
-                "ambiguous": v.ambiguous,
-                "reprojection_error_px": v.reprojection_error_px,
-            }
-        else:
-            corners = {k: v.corners_px for k, v in trusted}
-            used = [k for k, _ in trusted]
-            ippe = {k: self._ippe_both(k, corners[k]) for k in used}
-            while True:
-                seeds = [T for k in used for T in ippe[k]]
-                if self._last_T is not None:
-                    seeds.append(self._last_T)
-                T_po, cov, rms, alt = self._joint(used, seeds, found_c=corners, second=True)
-                if len(used) == 1:
-                    break
-                r = self._per_marker_rms(used, T_po, corners)
-                worst = int(np.argmax(r))
-                if r[worst] <= self.outlier_px:
-                    break
-                if len(used) == 2:
-                    # two that disagree: keep the one nearer the reference pose
-                    ref = self._last_T if self._last_T is not None else self._prior
-                    own = {k: v.T_palm_object for k, v in trusted}
-                    if ref is not None:
-                        d = [_angle_between(ref[:3, :3], own[k][:3, :3]) for k in used]
-                        worst = int(np.argmax(d))
-                dropped.append(used.pop(worst))
+        alt = None
+        while True:
+            seeds = [T for k in used for T in cands[k]]
+            if self._last_T is not None:
+                seeds.append(self._last_T)
+            T_po, cov, rms, alt = self._joint(used, seeds, found_c=ideal, second=True)
             if len(used) == 1:
-                v1 = dict(trusted)[used[0]]
-                T_po = v1.T_palm_object
-                out_kw = {
-                    "ambiguity_ratio": v1.ambiguity_ratio,
-                    "ambiguous": v1.ambiguous,
-                    "reprojection_error_px": v1.reprojection_error_px,
-                }
-            else:
-                # a second local minimum of the joint fit, as good as the first (coplanar
-                # markers close together, seen head-on): the reference pose decides, as for
-                # one marker; markers on different faces leave none (ratio inf)
-                ratio = math.inf if alt is None else alt[0] / max(rms, 1e-9)
-                ambiguous = ratio < self._per[0].ambiguity_ratio
-                ref = self._last_T if self._last_T is not None else self._prior
-                if ambiguous and alt is not None and ref is not None:
-                    d0 = _angle_between(ref[:3, :3], T_po[:3, :3])
-                    d1 = _angle_between(ref[:3, :3], alt[1][:3, :3])
-                    if d1 < d0:
-                        T_po, cov, rms = alt[1], alt[2], alt[0]
-                out_kw = {
-                    "ambiguity_ratio": ratio,
-                    "ambiguous": bool(ambiguous),
-                    "reprojection_error_px": rms,
-                }
-        vmap = dict(trusted)
-        out_kw["view_angle_deg"] = max(vmap[k].view_angle_deg for k in used)
-        out_kw["edge_contrast"] = min(
-            (vmap[k].edge_contrast for k in used if math.isfinite(vmap[k].edge_contrast)),
-            default=math.nan,
-        )
-        common["corners_px"] = vmap[used[0]].corners_px
-        ids_used = tuple(int(self.markers[k].id) for k in used)
+                break
+            r = self._per_marker_rms(used, T_po, ideal)
+            worst = int(np.argmax(r))
+            if r[worst] <= self.outlier_px:
+                break
+            if len(used) == 2 and R_ref is not None:
+                # two that disagree: keep the one nearer the reference pose
+                d = [min(_angle_between(R_ref, T[:3, :3]) for T in cands[k]) for k in used]
+                worst = int(np.argmax(d))
+            dropped.append(used.pop(worst))
         ids_dropped = tuple(int(self.markers[k].id) for k in dropped)
+        common["corners_px"] = vmap[used[0]].corners_px
+        out_kw: dict[str, Any] = {
+            "view_angle_deg": max(vmap[k].view_angle_deg for k in used),
+            "edge_contrast": min(
+                (vmap[k].edge_contrast for k in used if math.isfinite(vmap[k].edge_contrast)),
+                default=math.nan,
+            ),
+            "markers_dropped": ids_dropped,
+        }
+        if len(used) == 1:
+            # one marker: its own IPPE pose (or its ambiguity), as the single estimator
+            v1 = vmap[used[0]]
+            out_kw.update(
+                ambiguity_ratio=v1.ambiguity_ratio,
+                ambiguous=v1.ambiguous,
+                reprojection_error_px=v1.reprojection_error_px,
+            )
+            if v1.status == "ambiguous":
+                return self._ambiguous(t, t0, v1.Ts_palm_object_candidates, used, common, out_kw)
+            T_po = v1.T_palm_object
+            X1 = self._X[used[0]]
+            cov = self._covariance(T_po, X1, rms**2 * 4)
+        else:
+            # a second local minimum as good as the best (coplanar markers close together,
+            # seen head-on): the reference decides as for one marker, else "ambiguous"
+            ratio = math.inf if alt is None else alt[0] / max(rms, 1e-9)
+            out_kw.update(ambiguity_ratio=ratio, ambiguous=False, reprojection_error_px=rms)
+            if alt is not None:
+                est = self._per[used[0]]
+                j, near_equal, _ = choose_candidate(
+                    np.array([T_po[:3, :3], alt[1][:3, :3]]),
+                    np.array([rms, alt[0]]),
+                    R_reference=R_ref,
+                    ambiguity_ratio=est.ambiguity_ratio,
+                    sep_deg=est.ambiguity_sep_deg,
+                    margin_deg=est.ambiguity_margin_deg,
+                    reference_deg=est.ambiguity_reference_deg,
+                )
+                out_kw["ambiguous"] = bool(near_equal)
+                if j is None:
+                    return self._ambiguous(t, t0, np.array([T_po, alt[1]]), used, common, out_kw)
+                if j == 1:
+                    T_po, cov, out_kw["reprojection_error_px"] = alt[1], alt[2], alt[0]
+        ids_used = tuple(int(self.markers[k].id) for k in used)
         if self._jumped(T_po, t):
-            return self._lost(t, "jump", t0, markers_dropped=ids_dropped, **common)
+            return self._lost(t, "jump", t0, **common, **out_kw)
         self._last_T = T_po
         self._last_t = t if math.isfinite(t) else self._last_t
         self._state = "ok"
@@ -376,7 +492,27 @@ class MarkerSetEstimator:
             T_palm_object=T_po,
             covariance=cov,
             markers_used=ids_used,
-            markers_dropped=ids_dropped,
+            latency_s=time.perf_counter() - t0,
+            **common,
+            **out_kw,
+        )
+
+    def _ambiguous(
+        self,
+        t: float,
+        t0: float,
+        candidates: Any,
+        used: Sequence[int],
+        common: dict[str, Any],
+        out_kw: dict[str, Any],
+    ) -> MarkerSetEstimate:
+        self._state = "ambiguous"
+        return MarkerSetEstimate(
+            t=t,
+            status="ambiguous",
+            reason="ambiguous",
+            markers_used=tuple(int(self.markers[k].id) for k in used),
+            Ts_palm_object_candidates=np.asarray(candidates)[:2],
             latency_s=time.perf_counter() - t0,
             **common,
             **out_kw,
@@ -403,18 +539,6 @@ class MarkerSetEstimator:
         )
 
     # ------------------------------------------------------------------ joint fit
-    def _ippe_both(self, k: int, c: Array) -> list[Array]:
-        """Both IPPE solutions of marker ``k`` from its corners (4, 2), as T_palm_object."""
-        cv2 = self._cv2
-        est = self._per[k]
-        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(
-            est._obj, c, self._K, self._dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
-        )
-        return [
-            self._T_palm_camera @ _Rt_to_T(rvecs[j], tvecs[j]) @ est._T_marker_object
-            for j in range(n)
-        ]
-
     def _joint(
         self,
         used: Sequence[int],
@@ -440,8 +564,8 @@ class MarkerSetEstimator:
             T_co = self._T_camera_palm @ T_seed
             rvec = cv2.Rodrigues(np.ascontiguousarray(T_co[:3, :3]))[0]
             tvec = T_co[:3, 3].reshape(3, 1).copy()
-            rvec, tvec = cv2.solvePnPRefineLM(X, x, self._K, self._dist, rvec, tvec)
-            proj, _ = cv2.projectPoints(X, rvec, tvec, self._K, self._dist)
+            rvec, tvec = cv2.solvePnPRefineLM(X, x, self._K, None, rvec, tvec)
+            proj, _ = cv2.projectPoints(X, rvec, tvec, self._K, None)
             ssr = float(np.sum((proj.reshape(-1, 2) - x) ** 2))
             minima.append((ssr, self._T_palm_camera @ _Rt_to_T(rvec, tvec)))
         minima.sort(key=lambda m: m[0])
@@ -495,7 +619,7 @@ class MarkerSetEstimator:
         rvec = cv2.Rodrigues(np.ascontiguousarray(T_co[:3, :3]))[0]
         tvec = T_co[:3, 3].reshape(3, 1)
         X = np.ascontiguousarray(self._X[list(used)].reshape(-1, 3))
-        proj, _ = cv2.projectPoints(X, rvec, tvec, self._K, self._dist)
+        proj, _ = cv2.projectPoints(X, rvec, tvec, self._K, None)
         d = proj.reshape(len(used), 4, 2) - np.array([corners[k] for k in used])
         return np.sqrt((d**2).sum(axis=2).mean(axis=1))
 
