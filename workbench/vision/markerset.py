@@ -217,7 +217,8 @@ class MarkerSetEstimator:
             self._index[m.dictionary][int(m.id)] = k
         self._X = set_corners_object(ms)  # (M, 4, 3)
         # the whole labels (quiet zone included) in the object frame, for the detection view
-        self._labels = np.concatenate([self._X * 1.6 - 0.6 * self._X.mean(axis=1, keepdims=True)])
+        self._labels = self._X * 1.6 - 0.6 * self._X.mean(axis=1, keepdims=True)
+        self._normals = np.array([m.T_object_marker[:3, 2] for m in ms])
         self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
         self._dist = np.ascontiguousarray(camera.dist, dtype=np.float64)
         self._T_palm_camera = camera.T_palm_camera
@@ -250,16 +251,27 @@ class MarkerSetEstimator:
 
     # ------------------------------------------------------------------ detection
     def _view_box(self, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
-        """Pixel box around every label projected at the last pose (None: use the image)."""
+        """Pixel box around the labels that face the camera at the last pose, grown by
+        ``roi_margin`` label sides (None: use the whole image)."""
         if self._last_T is None:
             return None
         T_co = self._T_camera_palm @ self._last_T
-        ps = self._labels.reshape(-1, 3) @ T_co[:3, :3].T + T_co[:3, 3]
+        labels = self._labels @ T_co[:3, :3].T + T_co[:3, 3]  # (M, 4, 3) camera frame
+        centre = labels.mean(axis=1)
+        normal = self._normals @ T_co[:3, :3].T
+        # labels turned towards the camera (more than 15 deg from edge-on): the others are
+        # not detectable, and their outline would only widen the window
+        cos = -np.einsum("ij,ij->i", normal, centre) / np.linalg.norm(centre, axis=1)
+        facing = cos > 0.26
+        if not facing.any():
+            return None
+        ps = labels[facing].reshape(-1, 3)
         if np.any(ps[:, 2] <= 1e-3):
             return None
         uv = ps[:, :2] / ps[:, 2:3] * (self._K[0, 0], self._K[1, 1]) + self._K[:2, 2]
         lo, hi = uv.min(axis=0), uv.max(axis=0)
-        m = self.roi_margin * float(np.max(hi - lo)) + 16.0
+        side = float(np.max(np.ptp(uv.reshape(-1, 4, 2), axis=1)))
+        m = self.roi_margin * side + 8.0
         x0, y0 = max(int(lo[0] - m), 0), max(int(lo[1] - m), 0)
         x1, y1 = min(int(hi[0] + m) + 1, shape[1]), min(int(hi[1] + m) + 1, shape[0])
         if x1 - x0 < 16 or y1 - y0 < 16:
@@ -298,12 +310,19 @@ class MarkerSetEstimator:
 
     # ------------------------------------------------------------------ main entry
     def _marker_step(
-        self, image: NDArray[np.uint8], k: int, c: Array, t: float, R_reference: Array | None
+        self,
+        image: NDArray[np.uint8],
+        k: int,
+        c: Array,
+        t: float,
+        R_reference: Array | None,
+        noise: float,
     ) -> tuple[VisionEstimate, Array | None, Array]:
         """Marker ``k``'s own step on its detected corners (4, 2), with the functions of
         :mod:`workbench.vision.aruco` (edge-line fit, noise-aware trust checks, IPPE
         candidates, the reference's choice): its estimate, its undistorted corners (None when
-        rejected) and both IPPE solutions as T_palm_object (n, 4, 4)."""
+        rejected) and both IPPE solutions as T_palm_object (n, 4, 4). ``noise``: the image
+        noise [grey levels], measured once per frame (around the largest marker in view)."""
         t0 = time.perf_counter()
         est = self._per[k]
         th = est.thresholds
@@ -315,7 +334,6 @@ class MarkerSetEstimator:
             fit = est.fitter.fit(image, c)
             if fit is None:
                 return VisionEstimate(t, "lost", "edges", corners_px=c), None, none
-            noise = estimate_noise(image, _box(image.shape, fit.corners_px, 0.25))
             reason, limit = check_marker(fit, image.shape, noise_levels=noise, thresholds=th)
             c, c_ideal, contrast = fit.corners_px, fit.corners_ideal, fit.contrast
             extra = {
@@ -397,8 +415,13 @@ class MarkerSetEstimator:
         per: list[tuple[int, VisionEstimate]] = []
         ideal: dict[int, Array] = {}
         cands: dict[int, Array] = {}
+        noise = math.nan
+        if found and self._per[0].refine == "edges":
+            # on the window the single estimator uses, around the largest marker in view
+            big = max(found.values(), key=lambda c: float(np.ptp(c, axis=0).prod()))
+            noise = estimate_noise(image, _box(image.shape, big, 0.25))
         for k in sorted(found):
-            v, c_ideal, Ts = self._marker_step(image, k, found[k], t, R_ref)
+            v, c_ideal, Ts = self._marker_step(image, k, found[k], t, R_ref, noise)
             per.append((k, v))
             if c_ideal is not None:
                 ideal[k] = c_ideal
@@ -418,14 +441,20 @@ class MarkerSetEstimator:
             reason = max(sorted(set(reasons)), key=reasons.count) if reasons else "not_found"
             return self._lost(t, reason, t0, **common)
         dropped: list[int] = []
-        alt = None
-        while True:
-            seeds = [T for k in used for T in cands[k]]
+        alt: Any = None
+        T_po = cov = None
+        rms = math.nan
+        while len(used) > 1:
+            # the best-fitting candidates first: the LM runs from them, the others only
+            # when they come close (see _joint)
+            seeds = [
+                T
+                for k in sorted(used, key=lambda k: vmap[k].reprojection_error_px)
+                for T in cands[k]
+            ]
             if self._last_T is not None:
-                seeds.append(self._last_T)
+                seeds.insert(0, self._last_T)
             T_po, cov, rms, alt = self._joint(used, seeds, found_c=ideal, second=True)
-            if len(used) == 1:
-                break
             r = self._per_marker_rms(used, T_po, ideal)
             worst = int(np.argmax(r))
             if r[worst] <= self.outlier_px:
@@ -456,8 +485,7 @@ class MarkerSetEstimator:
             if v1.status == "ambiguous":
                 return self._ambiguous(t, t0, v1.Ts_palm_object_candidates, used, common, out_kw)
             T_po = v1.T_palm_object
-            X1 = self._X[used[0]]
-            cov = self._covariance(T_po, X1, rms**2 * 4)
+            cov = self._covariance(T_po, self._X[used[0]], 4.0 * v1.reprojection_error_px**2)
         else:
             # a second local minimum as good as the best (coplanar markers close together,
             # seen head-on): the reference decides as for one marker, else "ambiguous"
@@ -478,7 +506,8 @@ class MarkerSetEstimator:
                 if j is None:
                     return self._ambiguous(t, t0, np.array([T_po, alt[1]]), used, common, out_kw)
                 if j == 1:
-                    T_po, cov, out_kw["reprojection_error_px"] = alt[1], alt[2], alt[0]
+                    T_po, out_kw["reprojection_error_px"] = alt[1], alt[0]
+                    cov = self._covariance(alt[1], alt[2], alt[3])
         ids_used = tuple(int(self.markers[k].id) for k in used)
         if self._jumped(T_po, t):
             return self._lost(t, "jump", t0, **common, **out_kw)
@@ -547,37 +576,52 @@ class MarkerSetEstimator:
         found_c: dict[int, Array],
         second: bool = False,
     ) -> Any:
-        """LM over the corners of markers ``used`` from each seed T_palm_object (seeds within
-        1 deg of an earlier one are skipped); the best (T_palm_object, covariance (6, 6),
-        RMS [px]), and with ``second`` also the best other local minimum (more than 1 deg
-        away) as (RMS, T_palm_object, covariance), or None."""
+        """LM over the corners of markers ``used`` from the seeds T_palm_object; the best
+        (T_palm_object, covariance (6, 6), RMS [px]), and with ``second`` also the best other
+        local minimum (more than 1 deg away) as (RMS, T_palm_object, covariance), or None.
+
+        LM runs from the first seed, then only from seeds more than 1 deg from every seed
+        already run whose raw squared error is within ``25x`` that of the best minimum so far
+        (plus 4 px^2 a corner): a seed that far off (e.g. a marker's wrong IPPE branch, which
+        the other markers contradict) cannot end in a minimum that rivals the best one, and
+        skipping it saves the LM (the cost that matters at 30 fps)."""
         cv2 = self._cv2
         X = np.ascontiguousarray(self._X[list(used)].reshape(-1, 3))
         x = np.ascontiguousarray(np.concatenate([found_c[k] for k in used]).reshape(-1, 2))
+        n = len(X)
         minima: list[tuple[float, Array]] = []
         tried: list[Array] = []
         close = math.radians(1.0)
+        R_cp, t_cp = self._T_camera_palm[:3, :3], self._T_camera_palm[:3, 3]
         for T_seed in seeds:
             if any(_angle_between(T_seed[:3, :3], R) < close for R in tried):
                 continue
+            R_co = R_cp @ T_seed[:3, :3]
+            t_co = R_cp @ T_seed[:3, 3] + t_cp
+            if minima:
+                pc = X @ R_co.T + t_co
+                if np.any(pc[:, 2] <= 1e-6):
+                    continue
+                uv = pc[:, :2] / pc[:, 2:3] * (self._K[0, 0], self._K[1, 1]) + self._K[:2, 2]
+                raw = float(np.sum((uv - x) ** 2))
+                if raw > 25.0 * minima[0][0] + 4.0 * n:
+                    continue
             tried.append(T_seed[:3, :3])
-            T_co = self._T_camera_palm @ T_seed
-            rvec = cv2.Rodrigues(np.ascontiguousarray(T_co[:3, :3]))[0]
-            tvec = T_co[:3, 3].reshape(3, 1).copy()
+            rvec = cv2.Rodrigues(np.ascontiguousarray(R_co))[0]
+            tvec = t_co.reshape(3, 1).copy()
             rvec, tvec = cv2.solvePnPRefineLM(X, x, self._K, None, rvec, tvec)
             proj, _ = cv2.projectPoints(X, rvec, tvec, self._K, None)
             ssr = float(np.sum((proj.reshape(-1, 2) - x) ** 2))
             minima.append((ssr, self._T_palm_camera @ _Rt_to_T(rvec, tvec)))
-        minima.sort(key=lambda m: m[0])
+            minima.sort(key=lambda m: m[0])
         ssr, T_po = minima[0]
-        n = len(X)
         best = (T_po, self._covariance(T_po, X, ssr), math.sqrt(ssr / n))
         if not second:
             return best
         alt = None
         for ssr2, T2 in minima[1:]:
             if _angle_between(T2[:3, :3], T_po[:3, :3]) > close:
-                alt = (math.sqrt(ssr2 / n), T2, self._covariance(T2, X, ssr2))
+                alt = (math.sqrt(ssr2 / n), T2, X, ssr2)  # covariance only when chosen
                 break
         return (*best, alt)
 
@@ -605,13 +649,13 @@ class MarkerSetEstimator:
         dproj[:, 0, 2] = -fx * Xc[:, 0] / z**2
         dproj[:, 1, 1] = fy / z
         dproj[:, 1, 2] = -fy * Xc[:, 1] / z**2
-        # dX_palm = -[q]x dtheta + dp ; dX_cam = R_cp dX_palm
-        qx = np.zeros((n, 3, 3))
-        qx[:, 0, 1], qx[:, 0, 2] = -q[:, 2], q[:, 1]
-        qx[:, 1, 0], qx[:, 1, 2] = q[:, 2], -q[:, 0]
-        qx[:, 2, 0], qx[:, 2, 1] = -q[:, 1], q[:, 0]
-        dXc = np.concatenate([-(R_cp @ qx), np.broadcast_to(R_cp, (n, 3, 3))], axis=2)
-        return (dproj @ dXc).reshape(2 * n, 6)
+        # dX_palm = dtheta x q + dp, dX_cam = R_cp dX_palm: a row a of dproj R_cp gives
+        # a . (dtheta x q) = dtheta . (q x a) for the rotation and a for the translation
+        A = dproj @ R_cp  # (n, 2, 3)
+        J = np.empty((n, 2, 6))
+        J[:, :, :3] = np.cross(q[:, None, :], A)
+        J[:, :, 3:] = A
+        return J.reshape(2 * n, 6)
 
     def _per_marker_rms(self, used: Sequence[int], T_po: Array, corners: dict[int, Array]) -> Array:
         cv2 = self._cv2
