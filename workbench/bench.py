@@ -22,6 +22,7 @@ SECTIONS: tuple[tuple[str, str, str], ...] = (
     ("study", "workbench.studies.bench", "bench_study"),
     ("replay", "workbench.session", "bench_replay"),
     ("vision", "workbench.vision.bench", "bench_vision"),
+    ("markerset", "workbench.vision.bench", "bench_marker_set"),
     ("viewer", "workbench.viewer.bench", "bench_viewer"),
     ("run", "workbench.run_bench", "bench_run"),
     ("live", "workbench.viewer.bench", "bench_live_latency"),

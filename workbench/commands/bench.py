@@ -15,10 +15,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
             "in the same run."
         ),
     )
+    from ..bench import SECTIONS  # a table of names only (the sections import on use)
+
     p.add_argument(
         "--only",
         default="",
-        help="comma-separated sections: tactile,sweep,replay,vision,viewer,run (default: all)",
+        help=f"comma-separated sections: {','.join(s[0] for s in SECTIONS)} (default: all)",
     )
     p.add_argument("--quick", action="store_true", help="fewer repetitions (rougher figures)")
     p.add_argument("--json", dest="json_out", default=None, help="also write the rows to FILE")
