@@ -470,6 +470,13 @@ def _run_engine(
         bar = tqdm(total=n_settle + n_run, desc=f"physics {scene.name}", unit="step", leave=False)
     ctrl_all = np.concatenate([targets, ang], axis=2).reshape(len(steps_t), model.nu)
     mujoco.mj_forward(model, data)
+    depth0 = np.zeros(F)
+    for c in data.contact[: data.ncon]:
+        g1, g2 = int(c.geom1), int(c.geom2)
+        i = tip_geom.get(g2 if g1 == obj_geom else g1)
+        if i is not None and obj_geom in (g1, g2):
+            depth0[i] = max(depth0[i], -float(c.dist))
+    _check_start(scene, ph, fingers, np.ones(F, bool), depth0, "at t = -settle (the start)")
     for step in range(n_settle + n_run + 1):
         if step > 0:
             data.ctrl[:] = ctrl_all[step]
@@ -559,7 +566,7 @@ def _run_engine(
             out_f[k, i] = Fsum[i]
             out_depth[k, i] = -dmin[i]
         if k == 0:
-            _check_start(scene, ph, fingers, out_in[0], out_depth[0], data, tip_body, obj_body)
+            _check_start(scene, ph, fingers, out_in[0], out_depth[0], "after settling")
     if bar is not None:
         bar.close()
     assert settle_pos is not None
@@ -632,16 +639,14 @@ def _check_start(
     fingers: tuple[str, ...],
     in_contact: NDArray[np.bool_],
     depth: Array,
-    data: Any,
-    tip_body: Any,
-    obj_body: int,
+    when: str,
 ) -> None:
-    """At t = 0 (after settling) every tip touches the object, none deep inside it."""
+    """Every tip touches the object (after settling), none starts deep inside it."""
     missing = [f for i, f in enumerate(fingers) if not in_contact[i]]
     if missing:
         raise SceneError(
             f"{ph.file}: [physics] standoff/squeeze: expected every fingertip of [contacts] to "
-            f"touch the object after settling ({ph.settle} s); {', '.join(missing)} cannot reach "
+            f"touch the object {when} ({ph.settle} s); {', '.join(missing)} cannot reach "
             f"it (standoff {1000 * ph.standoff:.1f} mm, squeeze {1000 * ph.squeeze:.2f} mm)"
         )
     deep = [(f, depth[i]) for i, f in enumerate(fingers) if depth[i] > MAX_START_DEPTH]
@@ -649,8 +654,8 @@ def _check_start(
         txt = ", ".join(f"{f} {1000 * d:.1f} mm" for f, d in deep)
         raise SceneError(
             f"{ph.file}: [physics] standoff/squeeze: expected the fingertips to start on the "
-            f"object's surface (at most {1000 * MAX_START_DEPTH:.0f} mm deep); they start inside "
-            f"it: {txt}"
+            f"object's surface (at most {1000 * MAX_START_DEPTH:.0f} mm deep {when}); they start "
+            f"inside it: {txt}"
         )
 
 
