@@ -343,7 +343,7 @@ class Scene:
     contact_model: Literal["rolling", "fixed"] = "rolling"
     camera: CameraSpec | None = None
     marker: MarkerSpec | None = None
-    sweep: SweepSpec | None = None
+    sweep: Any = None  # SweepSpec, or another kind's spec ([sweep] kind, see SWEEP_KINDS)
     camera_noise_std: float = 0.0
     camera_blur_sigma: float = 0.0
     engine: str = "kinematic"
@@ -1021,7 +1021,19 @@ def _marker(raw: Any, surface: Surface, base: Path, file: str) -> MarkerSpec:
         raise SceneError(f"{file}: [marker]: {e}") from None
 
 
-def _sweep(t: _Table) -> SweepSpec:
+#: ``[sweep] kind`` -> (module, parser of the table) for the studies other than the noise one.
+SWEEP_KINDS: dict[str, tuple[str, str]] = {
+    "physics": ("workbench.physics.sweep", "physics_sweep_from_table"),
+}
+
+
+def _sweep(t: _Table) -> Any:
+    kind = t.string("kind", "noise", choices=("noise", *SWEEP_KINDS))
+    if kind != "noise":
+        import importlib
+
+        module, func = SWEEP_KINDS[kind]
+        return getattr(importlib.import_module(module), func)(t)
     from .tactile.tracker import ESTIMATORS
 
     levels = t.numbers("levels", unit="%")

@@ -23,7 +23,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
             "of the paper's estimator and of the workbench tracker (paper Sec. IV, Fig. 3)."
         ),
     )
-    p.add_argument("scene", type=Path, help="scene with a [sweep] table (scenes/noise_sweep.toml)")
+    p.add_argument(
+        "scene",
+        type=Path,
+        help="scene with a [sweep] table (scenes/noise_sweep.toml; kind = 'physics': "
+        "scenes/physics_sweep.toml, the slip study under MuJoCo)",
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument(
         "--reading",
@@ -37,13 +42,31 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
+def _run_physics(scene, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
+    from ..physics.sweep import run_cli
+
+    return run_cli(scene, args.out, quiet=args.quiet)
+
+
+#: ``[sweep] kind`` -> the function running that study (default kind: the noise study).
+KINDS = {"physics": _run_physics}
+
+
 def run(args: argparse.Namespace) -> int:
     from ..scene import load_scene
-    from ..study import READINGS, format_table, plot_sweep, run_sweep, write_sweep_csv
 
     scene = load_scene(args.scene)
     if scene.sweep is None:
         raise ValueError(f"{args.scene}: no [sweep] table: nothing to sweep")
+    kind = getattr(scene.sweep, "kind", "noise")
+    if kind in KINDS:
+        return KINDS[kind](scene, args)
+    return _run_noise(scene, args)
+
+
+def _run_noise(scene, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
+    from ..study import READINGS, format_table, plot_sweep, run_sweep, write_sweep_csv
+
     if args.trajectories is not None and args.trajectories < 1:
         raise ValueError(f"--trajectories must be >= 1, got {args.trajectories}")
     main = scene.sweep.reading if args.reading in (None, "both") else args.reading
