@@ -21,6 +21,7 @@ SECTIONS: tuple[tuple[str, str, str], ...] = (
     ("replay", "workbench.session", "bench_replay"),
     ("vision", "workbench.vision.bench", "bench_vision"),
     ("viewer", "workbench.viewer.bench", "bench_viewer"),
+    ("physics", "workbench.physics.bench", "bench_physics"),
 )
 
 
