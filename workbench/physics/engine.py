@@ -276,11 +276,14 @@ def simulate_physics(
     seed: int | None = None,
     progress: bool = False,
     physics: PhysicsSpec | None = None,
+    check_contact: bool = True,
 ) -> Episode:
     """Simulate a ``engine = "mujoco"`` scene (see the module docstring) -> Episode.
 
     ``noise_percent`` / ``seed`` override the scene's contact noise and seed as in
-    :func:`workbench.sim.simulate`; ``physics`` overrides the scene's ``[physics]`` (sweeps).
+    :func:`workbench.sim.simulate`; ``physics`` overrides the scene's ``[physics]`` (sweeps);
+    ``check_contact=False`` (sweeps) lets an object the grip cannot hold drop instead of raising
+    (its samples then have no contacts).
     Raises SceneError naming the file and key for a scene the engine cannot run (tips that
     cannot reach the object or start deep inside it, a mesh MuJoCo rejects).
     """
@@ -304,7 +307,7 @@ def simulate_physics(
     wall_plan = time.perf_counter() - wall0
     t_tac = motion.tactile_times()
     t_cam = motion.camera_times() if scene.camera is not None else np.zeros(0)
-    run = _run_engine(scene, ph, plan, t_tac, t_cam, progress=progress)
+    run = _run_engine(scene, ph, plan, t_tac, t_cam, progress=progress, check_contact=check_contact)
     wall_engine = time.perf_counter() - wall0 - wall_plan
     hand = scene.hand.load()
     rng = np.random.default_rng(motion.seed)
@@ -373,6 +376,7 @@ def _run_engine(
     t_cam: Array,
     *,
     progress: bool = False,
+    check_contact: bool = True,
 ) -> PhysicsRun:
     import mujoco
 
@@ -565,7 +569,7 @@ def _run_engine(
             out_n[k, i] = n
             out_f[k, i] = Fsum[i]
             out_depth[k, i] = -dmin[i]
-        if k == 0:
+        if k == 0 and check_contact:
             _check_start(scene, ph, fingers, out_in[0], out_depth[0], "after settling")
     if bar is not None:
         bar.close()

@@ -94,7 +94,7 @@ def _cell(scene: Scene, mu: float, grip: float, spec: PhysicsSweepSpec) -> list[
     if spec.duration is not None:
         sc = replace(scene, motion=replace(scene.motion, duration=spec.duration))
     sc = replace(sc, camera=None, marker=None)
-    ep = simulate_physics(sc, physics=ph)
+    ep = simulate_physics(sc, physics=ph, check_contact=False)  # a dropped object is a result
     res = run_episode(ep, estimators=spec.estimators, vision=False, fused=False)
     m = res.metrics
     rows = []
