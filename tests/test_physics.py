@@ -214,3 +214,50 @@ def test_foreign_session_script_writes_a_session_the_reader_loads(tmp_path):
     q, _ = ep.surface.closest_points((s.ps_palm - T[:3, 3]) @ T[:3, :3])
     d = np.linalg.norm(q - (s.ps_palm - T[:3, 3]) @ T[:3, :3], axis=1)
     assert d.max() < 1e-3
+
+
+# --------------------------------------------------------------------------- the slip study
+
+
+def test_sweep_kind_physics_is_parsed_and_dispatched():
+    from workbench.commands.sweep import KINDS
+
+    s = load_scene(SCENES / "physics_sweep.toml")
+    assert s.sweep.kind == "physics" and "physics" in KINDS
+    assert min(s.sweep.friction) <= 0.2 and max(s.sweep.friction) >= 1.2
+    assert s.sweep.estimators == ("paper", "rigid", "robust")
+    assert type(load_scene(SCENES / "noise_sweep.toml").sweep).__name__ == "SweepSpec"
+    d = _data("physics_sweep")
+    d["sweep"]["friction"] = [1.0, 0.5]
+    with pytest.raises(SceneError, match=r"\[sweep\] friction"):
+        scene_from_dict(d, path=SCENES / "x.toml")
+    d["sweep"]["kind"] = "nope"
+    with pytest.raises(SceneError, match=r"\[sweep\] kind"):
+        scene_from_dict(d, path=SCENES / "x.toml")
+
+
+def test_physics_sweep_rows_per_estimator_and_cell(tmp_path):
+    from workbench.physics.sweep import PhysicsSweepSpec, run_physics_sweep, write_csv
+
+    s = load_scene(SCENES / "physics_sweep.toml")
+    spec = PhysicsSweepSpec(friction=(0.3, 1.0), grip_force=(3.0,), estimators=("rigid",),
+                            duration=0.6)  # fmt: skip
+    rows, _ = run_physics_sweep(s, spec)
+    assert [(r["estimator"], r["friction"]) for r in rows] == [("rigid", 0.3), ("rigid", 1.0)]
+    assert all(r["rot_err_max_deg"] is not None and r["rot_err_max_deg"] < 5 for r in rows)
+    write_csv(rows, tmp_path / "x.csv")
+    assert (tmp_path / "x.csv").read_text().splitlines()[0].startswith("estimator,friction")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["physics_box", "physics_cylinder", "physics_ycb"])
+def test_full_scene_carried_and_tracked(name):
+    from workbench.pipeline import run_episode
+    from workbench.sim import simulate
+
+    s = load_scene(SCENES / f"{name}.toml")
+    ep = simulate(replace(s, camera=None, marker=None))
+    a = _angles(ep)
+    assert np.max(np.abs(a - s.motion.angle_deg(ep.gt_t))) < 4.0
+    r = run_episode(ep, estimators=("rigid",), vision=False)
+    assert r.metrics["sources"]["tactile_rigid"]["rotation_error_deg"]["max"] < 5.0
