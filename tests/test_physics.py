@@ -261,3 +261,29 @@ def test_full_scene_carried_and_tracked(name):
     assert np.max(np.abs(a - s.motion.angle_deg(ep.gt_t))) < 4.0
     r = run_episode(ep, estimators=("rigid",), vision=False)
     assert r.metrics["sources"]["tactile_rigid"]["rotation_error_deg"]["max"] < 5.0
+
+
+def test_hand_mode_episode_renders_the_hand_at_the_engine_tips():
+    """tips = "hand": the kinematic scene's fingertip paths drive the engine and the hand's joints
+    are re-solved to the engine's tips; the renderer draws a frame from them."""
+    from workbench.physics.engine import simulate_physics
+    from workbench.render import RenderedFrameSource
+
+    d = _data("physics_box")
+    k = _data("../scenes/box_rotate")  # the kinematic Fig. 5 box: a grasp the hand reaches
+    for key in ("initial", "contacts", "hand", "marker", "camera"):
+        d[key] = k[key]
+    d["physics"].update(tips="hand", gravity=[0.0, 0.0, 0.0], grip_force=0.2, settle=0.1)
+    d["motion"]["duration"] = 0.3
+    s = scene_from_dict(d, path=SCENES / "hand_mode.toml")
+    ep = simulate_physics(s, check_contact=False)
+    assert ep.joints is not None and ep.hand_urdf is not None
+    hand = ep.meta["hand"]
+    run = ep.meta["physics_run"]
+    q = ep.joints.at(float(ep.joints.t[0]))
+    for i, f in enumerate(s.fingers):  # the drawn fingertip sits on the engine's tip
+        c = hand.fk_finger(f, q)[:3, 3]
+        assert np.linalg.norm(c - run.tip_centres[0, i]) < 1e-3
+    with RenderedFrameSource(ep) as src:
+        img = src.get(0)
+    assert img.shape == (480, 640, 3) and img.std() > 5
