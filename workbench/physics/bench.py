@@ -34,6 +34,7 @@ def bench_physics(*, quick: bool = False) -> list[dict[str, Any]]:
     ep = simulate_physics(replace(scene, camera=None, marker=None))
     m = ep.meta["physics"]
     # bare mj_step loop of the same model, the same number of steps
+    assert scene.hand is not None
     hand = scene.hand.load()
     radii = np.array([float(hand.tips[f].radii[0]) for f in scene.fingers])
     cs = np.array(

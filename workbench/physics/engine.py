@@ -395,7 +395,7 @@ def _run_engine(
     dt = ph.timestep
     n_settle = int(round(ph.settle / dt))
     n_run = int(round(scene.motion.duration / dt))
-    steps_t = (np.arange(n_settle + n_run + 1) - n_settle) * dt  # time after each step index
+    steps_t = ((np.arange(n_settle + n_run + 1) - n_settle) * dt).astype(np.float64)
     cs_plan, Rs_plan = _interp_plan(plan, fingers, steps_t)
     truth = plan.meta["truth"]
     # outward contact normals of the plan (tip centre minus contact, over r), interpolated
@@ -476,10 +476,10 @@ def _run_engine(
     mujoco.mj_forward(model, data)
     depth0 = np.zeros(F)
     for c in data.contact[: data.ncon]:
-        g1, g2 = int(c.geom1), int(c.geom2)
-        i = tip_geom.get(g2 if g1 == obj_geom else g1)
-        if i is not None and obj_geom in (g1, g2):
-            depth0[i] = max(depth0[i], -float(c.dist))
+        h1, h2 = int(c.geom1), int(c.geom2)
+        i0 = tip_geom.get(h2 if h1 == obj_geom else h1)
+        if i0 is not None and obj_geom in (h1, h2):
+            depth0[i0] = max(depth0[i0], -float(c.dist))
     _check_start(scene, ph, fingers, np.ones(F, bool), depth0, "at t = -settle (the start)")
     for step in range(n_settle + n_run + 1):
         if step > 0:
@@ -499,10 +499,10 @@ def _run_engine(
         ncon = int(data.ncon)
         if step > n_settle and ncon:
             con = data.contact
-            g1 = np.asarray(con.geom1[:ncon])
-            g2 = np.asarray(con.geom2[:ncon])
-            other = np.where(g1 == obj_geom, g2, g1)
-            sel = ((g1 == obj_geom) | (g2 == obj_geom)) & (tip_index[other] >= 0)
+            ga = np.asarray(con.geom1[:ncon])
+            gb = np.asarray(con.geom2[:ncon])
+            other = np.where(ga == obj_geom, gb, ga)
+            sel = ((ga == obj_geom) | (gb == obj_geom)) & (tip_index[other] >= 0)
             if sel.any():
                 fi = tip_index[other[sel]]
                 p = np.asarray(con.pos[:ncon])[sel]
@@ -542,9 +542,10 @@ def _run_engine(
             g1, g2 = int(c.geom1), int(c.geom2)
             if obj_geom not in (g1, g2):
                 continue
-            i = tip_geom.get(g2 if g1 == obj_geom else g1)
-            if i is None:
+            ti = tip_geom.get(g2 if g1 == obj_geom else g1)
+            if ti is None:
                 continue
+            i = ti
             mujoco.mj_contactForce(model, data, ci, f6)
             frame = c.frame.reshape(3, 3)
             f_on_g2 = frame.T @ f6[:3]
