@@ -37,7 +37,9 @@ ordinary :class:`workbench.episode.Episode`:
    ``sink_mm`` is the object's drop along gravity over the run (t = 0 to the end; also its largest
    value and the drop while settling).
 
-``episode.meta["physics"]`` holds those figures (``workbench run`` copies it into metrics.json's
+``episode.meta`` keys: ``"engine"`` ("mujoco"), ``"physics_run"`` (a :class:`PhysicsRun`: the
+engine's raw record, true contacts included), ``"hand"``, ``"camera_times"``, ``"seed"``, ...
+(as :func:`workbench.sim.simulate` leaves them). ``episode.meta["physics"]`` holds those figures (``workbench run`` copies it into metrics.json's
 ``physics`` table); ``episode.joints`` are the hand's joints at the camera frames, solved so the
 fingertips sit where the engine put them (the renderer draws the hand from them).
 """
