@@ -26,6 +26,7 @@ SECTIONS: tuple[tuple[str, str, str], ...] = (
     ("viewer", "workbench.viewer.bench", "bench_viewer"),
     ("run", "workbench.run_bench", "bench_run"),
     ("live", "workbench.viewer.bench", "bench_live_latency"),
+    ("physics", "workbench.physics.bench", "bench_physics"),
 )
 
 

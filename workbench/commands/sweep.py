@@ -28,7 +28,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
             "of the paper's estimator and of the workbench tracker (paper Sec. IV, Fig. 3)."
         ),
     )
-    p.add_argument("scene", type=Path, help="scene with a [sweep] table (scenes/noise_sweep.toml)")
+    p.add_argument(
+        "scene",
+        type=Path,
+        help="scene with a [sweep] table (scenes/noise_sweep.toml; kind = 'physics': "
+        "scenes/physics_sweep.toml, the slip study under MuJoCo)",
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument(
         "--reading",
@@ -61,8 +66,15 @@ def _run_vision(args: argparse.Namespace) -> int:
     return run_cli(args.scene, args.out, quiet=args.quiet)
 
 
+def _run_physics(args: argparse.Namespace) -> int:
+    from ..physics.sweep import run_cli
+    from ..scene import load_scene
+
+    return run_cli(load_scene(args.scene), args.out, quiet=args.quiet)
+
+
 #: ``[sweep] kind`` -> the function that runs it.
-KINDS = {"noise": lambda args: _run_noise(args), "vision": _run_vision}
+KINDS = {"noise": lambda args: _run_noise(args), "vision": _run_vision, "physics": _run_physics}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -78,11 +90,16 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_noise(args: argparse.Namespace) -> int:
     from ..scene import load_scene
-    from ..study import READINGS, format_table, plot_sweep, run_sweep, write_sweep_csv
 
     scene = load_scene(args.scene)
     if scene.sweep is None:
         raise ValueError(f"{args.scene}: no [sweep] table: nothing to sweep")
+    return _noise_study(scene, args)
+
+
+def _noise_study(scene, args: argparse.Namespace) -> int:  # type: ignore[no-untyped-def]
+    from ..study import READINGS, format_table, plot_sweep, run_sweep, write_sweep_csv
+
     if args.trajectories is not None and args.trajectories < 1:
         raise ValueError(f"--trajectories must be >= 1, got {args.trajectories}")
     main = scene.sweep.reading if args.reading in (None, "both") else args.reading
