@@ -40,8 +40,9 @@ ordinary :class:`workbench.episode.Episode`:
 ``episode.meta`` keys: ``"engine"`` ("mujoco"), ``"physics_run"`` (a :class:`PhysicsRun`: the
 engine's raw record, true contacts included), ``"hand"``, ``"camera_times"``, ``"seed"``, ...
 (as :func:`workbench.sim.simulate` leaves them). ``episode.meta["physics"]`` holds those
-figures (``workbench run`` copies it into metrics.json's ``physics`` table); ``episode.joints`` are the hand's joints at the camera frames, solved so the
-fingertips sit where the engine put them (the renderer draws the hand from them).
+figures (``workbench run`` copies it into metrics.json's ``physics`` table);
+``episode.joints`` are the hand's joints at the camera frames, solved so the fingertips sit
+where the engine put them (the renderer draws the hand from them).
 """
 
 from __future__ import annotations
