@@ -141,6 +141,15 @@ def test_marker_set_rules():
         marker_set(ms[1], ms)
     with pytest.raises(ValueError, match="ids in a set must be distinct"):
         marker_set(None, (ms[0], dataclasses.replace(ms[1], id=ms[0].id)))
+    # dataclasses.replace(x, marker=...) on a set this made: the new marker replaces the first
+    s = marker_set(None, ms)
+    assert marker_set(ms[0], s) == ms and marker_set(None, s) == ()
+    other = dataclasses.replace(ms[0], id=40)
+    assert marker_set(other, s) == (other, *ms[1:])
+    surf, _ = _box_set()
+    sc = load_scene(SCENES / "box_markers.toml")
+    assert dataclasses.replace(sc, marker=None).markers == ()
+    assert len(dataclasses.replace(sc, camera_noise_std=1.0).markers) == 7
 
 
 def test_session_with_a_marker_set_round_trips_through_a_ros2_bag(tmp_path):

@@ -100,6 +100,14 @@ class MarkerSpec:
         )
 
 
+class _MarkerSet(tuple):  # type: ignore[type-arg]
+    """A normalized marker set (what ``Episode.markers`` holds): remembers its first marker, so
+    that ``dataclasses.replace(x, marker=...)`` (which passes the old set along) is told apart
+    from a set given afresh."""
+
+    first: MarkerSpec | None = None
+
+
 def marker_set(
     marker: MarkerSpec | None, markers: Sequence[MarkerSpec] = ()
 ) -> tuple[MarkerSpec, ...]:
@@ -107,14 +115,20 @@ def marker_set(
 
     ``markers`` (the set, ``[[markers]]``) wins; ``marker`` (the single ``[marker]``, the first
     of the set) alone gives a set of one. Both given: ``marker`` must be the set's first, or
-    replace a set of one (``dataclasses.replace(x, marker=m)`` on old code). Raises ValueError
-    on two markers with the same dictionary and id (a detector could not tell them apart).
+    replace a set of one. On a set this function made (``dataclasses.replace(x, marker=m)``
+    on old code passes the old set along), a ``marker`` other than its first replaces the first
+    (None: no markers at all); so to hand an episode's set on, pass ``marker=`` with it (or a
+    plain tuple).
+    Raises ValueError on two markers with the same dictionary and id (a detector could not
+    tell them apart).
     """
     ms = tuple(markers)
     for m in ms:
         if not isinstance(m, MarkerSpec):
             raise ValueError(f"markers must be MarkerSpec values, got {type(m).__name__}")
-    if marker is not None and (not ms or (len(ms) == 1 and ms[0] is not marker)):
+    if isinstance(markers, _MarkerSet) and marker is not markers.first:
+        ms = () if marker is None else (marker, *ms[1:])
+    elif marker is not None and (not ms or (len(ms) == 1 and ms[0] is not marker)):
         ms = (marker,)
     elif marker is not None and ms[0] is not marker:
         raise ValueError(
@@ -130,7 +144,9 @@ def marker_set(
                 "ids in a set must be distinct"
             )
         seen[key] = k
-    return ms
+    out = _MarkerSet(ms)
+    out.first = ms[0] if ms else None
+    return out
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--only",
         default="",
-        help="comma-separated sections: tactile,sweep,replay,vision,markerset,viewer (default: all)",
+        help="comma-separated sections: tactile,sweep,replay,vision,markerset,viewer (default all)",
     )
     p.add_argument("--quick", action="store_true", help="fewer repetitions (rougher figures)")
     p.add_argument("--json", dest="json_out", default=None, help="also write the rows to FILE")

@@ -572,6 +572,7 @@ class RenderedFrameSource:
             self._renderer = SceneRenderer(
                 self._render_camera,
                 self.episode.surface,
+                self.episode.marker,
                 markers=self.episode.markers,
                 hand_links=links,
                 **self._options,

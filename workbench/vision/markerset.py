@@ -195,7 +195,7 @@ class MarkerSetEstimator:
     ) -> None:
         import cv2
 
-        ms = marker_set(None, markers)
+        ms = marker_set(None, tuple(markers))
         if not ms:
             raise VisionError("a marker set needs at least one marker, got none")
         self.camera = camera
