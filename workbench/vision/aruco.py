@@ -17,7 +17,8 @@
 3. trust (:func:`check_marker`): a marker partly under a finger can still be "found" with a
    corner pulled onto the finger's outline. Such a detection is rejected ("lost") when an edge
    is not straight, or the border profile across an edge lacks the marker's own black-to-white
-   step (contrast below ``min_edge_contrast`` of the median profile). The straightness limit
+   step (its step over the quiet zone's level, which shading, vignetting and exposure leave
+   alone, below ``min_edge_contrast`` of the median profile's). The straightness limit
    scales with the image: the image noise ``sigma`` [grey levels] is measured on the marker's
    window (Immerkaer 1996) and the edge width ``w`` [px] (blur) on the profiles, and the
    allowed RMS residual is ``hypot(max_edge_residual_px, edge_noise_k * 0.33 * m * sigma / C)
@@ -27,7 +28,11 @@
    at 4-7 px modules; the blur term allows for neighbouring bits bleeding into a blurred
    profile). A corner near the image border, or a reprojection error above
    ``max_reprojection_rel`` of the side (clamped to [``min_reprojection_px``,
-   ``max_reprojection_px``], and never below 3 corner standard deviations) also reject;
+   ``max_reprojection_px``], and never below 3 corner standard deviations) also reject, and so
+   does a marker too small for its distance ("uncertain"): three standard deviations of the
+   distance the side length gives (``Z sigma_c / s``, with the corner's ``sigma_c`` at least
+   ``corner_sigma_floor_px`` + 0.1 x the edge width beyond 0.5 px) above ``max_depth_error_m``
+   (10 mm, the false-acceptance tolerance of the vision sweep);
 4. pose (:func:`ippe_candidates`, :func:`choose_candidate`):
    ``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)`` on the undistorted corners gives both
    solutions of the planar pose problem with their reprojection errors ``e1 <= e2``. They are
@@ -85,7 +90,15 @@ __all__ = [
 ]
 
 Reason = Literal[
-    "ok", "not_found", "reprojection", "edges", "border", "jump", "duplicate", "ambiguous"
+    "ok",
+    "not_found",
+    "reprojection",
+    "edges",
+    "border",
+    "uncertain",
+    "jump",
+    "duplicate",
+    "ambiguous",
 ]
 
 
@@ -94,7 +107,8 @@ class VisionEstimate:
     """One frame's vision result.
 
     ``status`` "ok" (``T_palm_object`` (4, 4) given), "lost" (``T_palm_object`` None; ``reason``
-    says why: not_found, reprojection, edges, border, jump, duplicate) or "ambiguous" (the two
+    says why: not_found, reprojection, edges, border, uncertain, jump, duplicate) or
+    "ambiguous" (the two
     IPPE solutions are near-equally good and no reference decided: no pose, both in
     ``Ts_palm_object_candidates`` (2, 4, 4), lowest reprojection error first).
     ``corners_px`` (4, 2) the detected corners (image pixels) when the marker was found (also
@@ -105,7 +119,8 @@ class VisionEstimate:
     worst edge profile's contrast over the median; ``edge_residual_px`` the worst edge's RMS
     line residual [px] and ``edge_limit_px`` its allowed value on this image; ``noise_levels``
     the measured image noise [grey levels]; ``edge_width_px`` the measured edge width (blur)
-    [px]; ``latency_s`` [s]; ``view_angle_deg`` the angle between the marker's normal and the
+    [px]; ``depth_sigma_m`` the predicted standard deviation of the marker's distance [m];
+    ``latency_s`` [s]; ``view_angle_deg`` the angle between the marker's normal and the
     line of sight to it [deg] (0: seen head-on, where the tilt is least determined).
     """
 
@@ -125,6 +140,7 @@ class VisionEstimate:
     edge_limit_px: float = math.nan
     noise_levels: float = math.nan
     edge_width_px: float = math.nan
+    depth_sigma_m: float = math.nan
     Ts_palm_object_candidates: Array | None = None
 
 
@@ -281,7 +297,8 @@ class EdgeFit:
     ``corners_px`` (4, 2) image pixels; ``corners_ideal`` (4, 2) the same in undistorted pixels
     (what PnP takes with ``dist`` zero); ``residual_px`` the worst edge's RMS distance of its
     edge points from the fitted line [px]; ``mean_residual_px`` the mean over the four edges;
-    ``contrast`` the worst profile's contrast over the median; ``contrast_levels`` the median
+    ``contrast`` the worst profile's relative step (quiet zone minus border, over the quiet
+    zone's level) over the median one; ``contrast_levels`` the median
     contrast [grey levels]; ``module_px`` the smallest module across an edge [px];
     ``width_px`` the median edge width (gradient spread, blur) [px].
     """
@@ -334,9 +351,7 @@ class EdgeFitter:
         e_prev = c - c[self._prev]
         e_next = c[self._next2] - c[self._next]
         across = (
-            0.5
-            * (np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1)))
-            * n_mod
+            0.5 * (np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1))) * n_mod
         )
         if across.min() < 0.5:
             return None
@@ -352,11 +367,16 @@ class EdgeFitter:
             self._cv2.INTER_LINEAR,
         )
         prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-        # contrast of each profile: quiet zone (outer end) minus black border (inner end)
-        contrast = np.sort(prof[:, -1] - prof[:, 0])
+        # contrast of each profile: quiet zone (outer end) minus black border (inner end); its
+        # share of the quiet zone's level does not change with shading, vignetting or exposure
+        # (both ends scale with the light), so only something else there lowers it
+        step = prof[:, -1] - prof[:, 0]
+        contrast = np.sort(step)
         med = 0.5 * (contrast[(len(contrast) - 1) // 2] + contrast[len(contrast) // 2])
         if med < self.min_contrast_levels:
             return None
+        rel = np.sort(step / np.maximum(prof[:, -1], 1.0))
+        med_rel = 0.5 * (rel[(len(rel) - 1) // 2] + rel[len(rel) // 2])
         g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
         np.maximum(g, 0.0, out=g)
         wsum = np.maximum(g.sum(axis=1), 1e-9)
@@ -392,7 +412,7 @@ class EdgeFitter:
             corners_ideal=out,
             residual_px=float(per_edge.max()),
             mean_residual_px=float(per_edge.mean()),
-            contrast=float(contrast[0] / med),
+            contrast=float(rel[0] / med_rel) if med_rel > 0 else 0.0,
             contrast_levels=float(med),
             module_px=float(across.min()),
             width_px=width,
@@ -418,6 +438,8 @@ class TrustThresholds:
     max_reprojection_rel: float = 0.015
     min_reprojection_px: float = 0.3
     border_px: float = 2.0
+    max_depth_error_m: float = 0.01
+    corner_sigma_floor_px: float = 0.06
 
     def edge_limit_px(self, fit: EdgeFit, noise_levels: float) -> float:
         """The allowed worst-edge RMS residual [px] for this fit on an image with this noise."""
@@ -440,6 +462,13 @@ def corner_sigma_px(fit: EdgeFit) -> float:
     """Standard deviation [px] of an edge-line corner: two lines through 12 points each, every
     point off by the mean edge residual (line offset sigma r / sqrt(12), two lines)."""
     return fit.mean_residual_px * math.sqrt(2.0 / 12.0)
+
+
+def depth_sigma_m(distance_m: float, side_px: float, corner_sigma: float) -> float:
+    """Standard deviation [m] of a square marker's distance from its image side: ``Z = f L / s``
+    so ``sigma_Z = Z sigma_s / s``, with the mean side's ``sigma_s`` about one corner's
+    standard deviation ``corner_sigma`` [px]."""
+    return distance_m * corner_sigma / max(side_px, 1e-9)
 
 
 def check_marker(
@@ -599,11 +628,14 @@ class ArucoEstimator:
         min_edge_contrast: float = 0.5,
         min_contrast_levels: float = 20.0,
         border_px: float = 2.0,
+        max_depth_error_m: float = 0.01,
+        corner_sigma_floor_px: float = 0.06,
         max_jump_deg: float = 8.0,
         max_jump_m: float = 0.02,
         max_speed_deg_s: float = 180.0,
         max_speed_m_s: float = 0.5,
         jump_window_s: float = 0.5,
+        reference_window_s: float = 1.0,
         roi: bool = True,
         roi_margin: float = 1.0,
     ) -> None:
@@ -630,6 +662,8 @@ class ArucoEstimator:
             max_reprojection_rel=float(max_reprojection_rel),
             min_reprojection_px=float(min_reprojection_px),
             border_px=float(border_px),
+            max_depth_error_m=float(max_depth_error_m),
+            corner_sigma_floor_px=float(corner_sigma_floor_px),
         )
         self._T_palm_camera = camera.T_palm_camera
         self._T_marker_object = inv_T(marker.T_object_marker)
@@ -649,6 +683,9 @@ class ArucoEstimator:
         self._prior = None if prior is None else check_transform(prior, name="prior")
         self._last_T: Array | None = None
         self._last_t = -math.inf
+        self._ref_T: Array | None = None  # the last pose that may decide an ambiguity
+        self._ref_t = -math.inf
+        self.reference_window_s = float(reference_window_s)
         self._last_corners: Array | None = None
         self._state = "lost"
         self._cv2 = cv2
@@ -692,6 +729,8 @@ class ArucoEstimator:
         self._last_T = None
         self._last_corners = None
         self._last_t = -math.inf
+        self._ref_T = None
+        self._ref_t = -math.inf
         self._state = "lost"
         if prior is not None:
             self._prior = check_transform(prior, name="prior")
@@ -700,8 +739,10 @@ class ArucoEstimator:
         """Take ``T_palm_object`` (e.g. fusion's choice between ambiguous candidates) as the
         last trusted pose at ``t`` [s], for later ambiguity decisions and jump checks."""
         self._last_T = check_transform(T_palm_object, name="T_palm_object")
+        self._ref_T = self._last_T
         if math.isfinite(t):
             self._last_t = t
+            self._ref_t = t
 
     # ------------------------------------------------------------------ main entry
     def estimate(self, image: NDArray[np.uint8], t: float = math.nan) -> VisionEstimate:
@@ -782,8 +823,17 @@ class ArucoEstimator:
             t=t, status="lost", reason=reason, latency_s=time.perf_counter() - t0, **kw
         )
 
-    def _reference_R(self) -> Array | None:
-        reference = self._last_T if self._last_T is not None else self._prior
+    def _reference_R(self, t: float) -> Array | None:
+        """The marker orientation (camera frame) the reference predicts: the last pose that was
+        decided by its reprojection errors or by a reference (not one of two close, near-equal
+        solutions taken as they came), while at most ``reference_window_s`` old; before any,
+        the prior."""
+        reference = self._ref_T
+        if reference is not None and math.isfinite(t) and math.isfinite(self._ref_t):
+            if t - self._ref_t > self.reference_window_s:
+                reference = None
+        elif reference is None:
+            reference = self._prior
         if reference is None:
             return None
         return self._R_camera_palm @ reference[:3, :3] @ self._R_object_marker
@@ -808,11 +858,17 @@ class ArucoEstimator:
         Ts, errs = ippe_candidates(self._obj, c_ideal, self._K, None)
         if len(errs) < 1:
             return self._lost(t, "reprojection", t0, corners_px=c, **extra)
+        # the corners' standard deviation: the line fit's, but never below what sub-pixel
+        # corners achieve on real images (the floor, more with blurred edges)
+        th = self.thresholds
+        w = float(extra.get("edge_width_px", math.nan))
+        sigma_c = th.corner_sigma_floor_px + (0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0)
+        sigma_c = max(sigma_c, corner_sigma)
         k, near_equal, ratio = choose_candidate(
             Ts[:, :3, :3],
             errs,
-            R_reference=self._reference_R(),
-            corner_sigma_px=corner_sigma,
+            R_reference=self._reference_R(t),
+            corner_sigma_px=sigma_c,
             ambiguity_ratio=self.ambiguity_ratio,
             sep_deg=self.ambiguity_sep_deg,
             margin_deg=self.ambiguity_margin_deg,
@@ -835,6 +891,10 @@ class ArucoEstimator:
         side = 0.25 * float(np.sum(np.linalg.norm(c_ideal - np.roll(c_ideal, 1, axis=0), axis=1)))
         if rms > self.thresholds.reprojection_limit_px(side, corner_sigma):
             return self._lost(t, "reprojection", t0, **common)
+        sigma_z = depth_sigma_m(dist, side, sigma_c)
+        common["depth_sigma_m"] = sigma_z
+        if 3.0 * sigma_z > th.max_depth_error_m:
+            return self._lost(t, "uncertain", t0, **common)
         if self.refine != "edges":
             contrast = self._edge_contrast(image, c_ideal)
             common["edge_contrast"] = contrast
@@ -859,6 +919,12 @@ class ArucoEstimator:
             return self._lost(t, "jump", t0, **common)
         self._last_T = T_po
         self._last_t = t if math.isfinite(t) else self._last_t
+        provisional = near_equal and math.degrees(
+            _angle_between(Ts[0, :3, :3], Ts[1, :3, :3])
+        ) < self.ambiguity_sep_deg
+        if not provisional:
+            self._ref_T = T_po
+            self._ref_t = self._last_t
         self._last_corners = c
         self._state = "ok"
         return VisionEstimate(
