@@ -35,7 +35,10 @@ whole set (``Episode.markers``, scene ``[[markers]]``) and per camera frame:
    ``T_palm_object`` (rotation vector in palm axes about the object origin [rad], then
    translation [m]; 6 x 6) and ``s^2`` the residual variance ``SSR / (2 * 4M - 6)`` (floored at
    ``min_sigma_px^2``);
-6. the jump check (the single marker's limits) on the set's pose against its last pose (a
+6. "uncertain" (no pose) when three standard deviations of the position (the covariance's
+   worst direction; with one marker, the single estimator's distance sigma) exceed the single
+   marker's ``max_depth_error_m``; the jump check (the single marker's limits) on the set's
+   pose against its last pose (a
    marker's own pose is not jump-checked: a wrong IPPE branch of one marker is no reason to
    drop its corners, the joint fit sorts it out).
 
@@ -73,6 +76,7 @@ from .aruco import (
     check_marker,
     choose_candidate,
     corner_sigma_px,
+    depth_sigma_m,
     estimate_noise,
     ippe_candidates,
     make_detector,
@@ -94,7 +98,8 @@ class MarkerSetEstimate:
     """One frame's marker-set result (the fields of :class:`VisionEstimate` and more).
 
     ``status`` "ok" (``T_palm_object`` (4, 4) and ``covariance`` (6, 6) given) or "lost"
-    (``reason``: not_found, or the reason most of the seen markers were rejected, or jump).
+    (``reason``: not_found, or the reason most of the seen markers were rejected, uncertain or
+    jump).
     ``markers_seen`` ids detected; ``markers_used`` ids in the final fit; ``markers_dropped``
     ids dropped as outliers; ``per_marker`` every seen marker's own estimate.
     ``reprojection_error_px`` RMS over the used corners; ``ambiguity_ratio`` inf with two or
@@ -352,6 +357,11 @@ class MarkerSetEstimator:
             b = th.border_px
             if c.min() < b or c[:, 0].max() > W - 1 - b or c[:, 1].max() > H - 1 - b:
                 return VisionEstimate(t, "lost", "border", corners_px=c), None, none
+        # the corners' standard deviation, never below what sub-pixel corners achieve on real
+        # images (the single-marker estimator's floor, more with blurred edges)
+        w = float(extra.get("edge_width_px", math.nan))
+        floor = th.corner_sigma_floor_px + (0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0)
+        sigma = max(sigma, floor)
         Ts_cm, errs = ippe_candidates(est._obj, c_ideal, self._K, None)
         if len(errs) < 1:
             return VisionEstimate(t, "lost", "reprojection", corners_px=c, **extra), None, none
@@ -385,8 +395,8 @@ class MarkerSetEstimator:
             **extra,
         }
         common.setdefault("edge_contrast", contrast)
-        side = 0.25 * float(np.sum(np.linalg.norm(c_ideal - np.roll(c_ideal, 1, axis=0), axis=1)))
-        if errs[jj] > th.reprojection_limit_px(side, sigma):
+        common["depth_sigma_m"] = depth_sigma_m(dist, self._side(c_ideal), sigma)
+        if errs[jj] > th.reprojection_limit_px(self._side(c_ideal), sigma):
             return VisionEstimate(t, "lost", "reprojection", **common), None, none
         if j is None:
             common["T_camera_marker"] = None
@@ -395,6 +405,10 @@ class MarkerSetEstimator:
             )
             return v, c_ideal, Ts_po
         return VisionEstimate(t, "ok", "ok", T_palm_object=Ts_po[j], **common), c_ideal, Ts_po
+
+    @staticmethod
+    def _side(c: Array) -> float:
+        return 0.25 * float(np.sum(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
 
     def estimate(self, image: NDArray[np.uint8], t: float = math.nan) -> MarkerSetEstimate:
         """Estimate from one image (RGB (H, W, 3) or gray (H, W) uint8) taken at ``t`` [s]."""
@@ -509,6 +523,15 @@ class MarkerSetEstimator:
                     T_po, out_kw["reprojection_error_px"] = alt[1], alt[0]
                     cov = self._covariance(alt[1], alt[2], alt[3])
         ids_used = tuple(int(self.markers[k].id) for k in used)
+        # too uncertain (a marker too small for its distance, as the single estimator's
+        # "uncertain"): 3 sigma of the position along the worst direction over the limit
+        max_err = self._per[used[0]].thresholds.max_depth_error_m
+        if len(used) == 1:
+            sigma_pos = vmap[used[0]].depth_sigma_m
+        else:
+            sigma_pos = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:]).max()), 0.0))
+        if 3.0 * sigma_pos > max_err:
+            return self._lost(t, "uncertain", t0, **common, **out_kw)
         if self._jumped(T_po, t):
             return self._lost(t, "jump", t0, **common, **out_kw)
         self._last_T = T_po
