@@ -115,6 +115,8 @@ def fig5(result: RunResult, path: str | Path, *, gt_dot_period_s: float = 0.2) -
         if tr is None:
             continue
         a = angle_about_axis_deg(tr.Ts_palm_object, T0, axis)
+        if name == "vision" and "vision_single" in result.tracks:
+            style = {**style, "label": f"vision, the set of {len(ep.markers)} markers"}
         ax_a.plot(tr.t, a, **style)
         g = _gt_at(ep, tr.t)
         if g is not None:
