@@ -17,8 +17,9 @@
 3. trust (:func:`check_marker`): a marker partly under a finger can still be "found" with a
    corner pulled onto the finger's outline. Such a detection is rejected ("lost") when an edge
    is not straight, or the border profile across an edge lacks the marker's own black-to-white
-   step (its step over the quiet zone's level, which shading, vignetting and exposure leave
-   alone, below ``min_edge_contrast`` of the median profile's). The straightness limit
+   step (below ``min_edge_contrast`` of what an affine model of the light over the marker,
+   fitted robustly to all 48 profiles, predicts there: shading, vignetting and exposure vary
+   smoothly, a finger does not). The straightness limit
    scales with the image: the image noise ``sigma`` [grey levels] is measured on the marker's
    window (Immerkaer 1996) and the edge width ``w`` [px] (blur) on the profiles, and the
    allowed RMS residual is ``hypot(max_edge_residual_px, edge_noise_k * 0.33 * m * sigma / C)
@@ -36,12 +37,18 @@
 4. pose (:func:`ippe_candidates`, :func:`choose_candidate`):
    ``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)`` on the undistorted corners gives both
    solutions of the planar pose problem with their reprojection errors ``e1 <= e2``. They are
-   *near-equally good* when ``e2 < ambiguity_ratio * max(e1, corner sigma)``. Then, if the two
-   differ by more than ``ambiguity_sep_deg``, a reference decides (the last trusted pose, or the
-   ``prior``, e.g. the episode's known initial pose, the paper's A5) when one solution is
+   *near-equally good* when ``e2 < ambiguity_ratio * max(e1, sigma_c)``, with ``sigma_c`` the
+   corners' standard deviation (the line fit's, at least ``corner_sigma_floor_px`` + 0.1 x the
+   edge width beyond 0.5 px: a ratio of two errors far below the corner noise decides
+   nothing). Then two solutions less than ``ambiguity_sep_deg`` apart are no flip (the one
+   nearer the motion predicts is taken); otherwise a reference decides when one solution is
    within ``ambiguity_reference_deg`` of it and nearer by more than ``ambiguity_margin_deg``
-   and a quarter of the two's separation;
-   else the status is ``"ambiguous"``: no pose, both candidates in
+   and a quarter of the two's separation. The reference is the orientation predicted at
+   constant angular velocity from the last two *decided* poses (decided by their errors or by
+   a reference, never a pick between close solutions: a chain of such picks can lock onto the
+   mirrored branch where the object turns through head-on), while the last is at most
+   ``reference_window_s`` old; before any, the ``prior`` (e.g. the episode's known initial
+   pose, the paper's A5). Else the status is ``"ambiguous"``: no pose, both candidates in
    ``VisionEstimate.Ts_palm_object_candidates`` (fusion takes the one consistent with touch);
 5. ``T_palm_object = T_palm_camera T_camera_marker inv(T_object_marker)``; a pose that jumps
    from the last trusted one by more than ``max_jump_deg`` / ``max_jump_m`` plus
@@ -297,8 +304,8 @@ class EdgeFit:
     ``corners_px`` (4, 2) image pixels; ``corners_ideal`` (4, 2) the same in undistorted pixels
     (what PnP takes with ``dist`` zero); ``residual_px`` the worst edge's RMS distance of its
     edge points from the fitted line [px]; ``mean_residual_px`` the mean over the four edges;
-    ``contrast`` the worst profile's relative step (quiet zone minus border, over the quiet
-    zone's level) over the median one; ``contrast_levels`` the median
+    ``contrast`` the worst profile's step (quiet zone minus border) over the smooth light model
+    fitted to all profiles; ``contrast_levels`` the median
     contrast [grey levels]; ``module_px`` the smallest module across an edge [px];
     ``width_px`` the median edge width (gradient spread, blur) [px].
     """
@@ -367,16 +374,31 @@ class EdgeFitter:
             self._cv2.INTER_LINEAR,
         )
         prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-        # contrast of each profile: quiet zone (outer end) minus black border (inner end); its
-        # share of the quiet zone's level does not change with shading, vignetting or exposure
-        # (both ends scale with the light), so only something else there lowers it
+        # contrast of each profile: quiet zone (outer end) minus black border (inner end),
+        # against a smooth (affine) model of the light over the marker fitted robustly to all
+        # 48 profiles: shading, vignetting and exposure vary smoothly across the marker, a
+        # finger on the border changes a few neighbouring profiles
         step = prof[:, -1] - prof[:, 0]
         contrast = np.sort(step)
         med = 0.5 * (contrast[(len(contrast) - 1) // 2] + contrast[len(contrast) // 2])
         if med < self.min_contrast_levels:
             return None
-        rel = np.sort(step / np.maximum(prof[:, -1], 1.0))
-        med_rel = 0.5 * (rel[(len(rel) - 1) // 2] + rel[len(rel) // 2])
+        # per edge, linear along it (light and blur differ from edge to edge: an oblique edge
+        # with a module of 2-3 px across loses contrast to its neighbouring bits)
+        A = np.column_stack([np.ones(ns), self._line_s - 0.5])
+        model = np.empty(len(step))
+        for e in range(4):
+            se = step[e * ns : (e + 1) * ns]
+            keep = se > 0.5 * med
+            m = np.full(ns, med)
+            for _ in range(2):
+                if keep.sum() < 6:
+                    break
+                coef = np.linalg.lstsq(A[keep], se[keep], rcond=None)[0]
+                m = np.maximum(A @ coef, 0.25 * med)
+                keep = se > 0.75 * m
+            model[e * ns : (e + 1) * ns] = m
+        ratio_min = float(np.min(step / model))
         g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
         np.maximum(g, 0.0, out=g)
         wsum = np.maximum(g.sum(axis=1), 1e-9)
@@ -412,7 +434,7 @@ class EdgeFitter:
             corners_ideal=out,
             residual_px=float(per_edge.max()),
             mean_residual_px=float(per_edge.mean()),
-            contrast=float(rel[0] / med_rel) if med_rel > 0 else 0.0,
+            contrast=ratio_min,
             contrast_levels=float(med),
             module_px=float(across.min()),
             width_px=width,
@@ -535,16 +557,18 @@ def choose_candidate(
     R_reference: Array | None,
     corner_sigma_px: float = 0.0,
     ambiguity_ratio: float = 3.0,
-    sep_deg: float = 10.0,
+    sep_deg: float = 6.0,
     margin_deg: float = 2.0,
     reference_deg: float = 45.0,
+    R_recent: Array | None = None,
 ) -> tuple[int | None, bool, float]:
     """Which IPPE solution to take: ``(index or None when ambiguous, near_equal, ratio)``.
 
     ``Rs_camera_marker`` (n, 3, 3) lowest error first, ``errors_px`` (n,); ``R_reference`` the
     marker orientation in the camera frame a reference pose predicts (None: none). The errors
     are near-equal when ``e2 < ambiguity_ratio * max(e1, corner_sigma_px)``; then two solutions
-    less than ``sep_deg`` apart are no flip (the best one is taken, or the reference's nearer);
+    less than ``sep_deg`` apart are no flip (the one nearer ``R_recent``, e.g. the last pose
+    given, else the reference, is taken; the best without either);
     otherwise the reference decides when one solution is within ``reference_deg`` of it and
     nearer by more than ``margin_deg`` and a quarter of the two's separation; else None
     (ambiguous).
@@ -561,7 +585,11 @@ def choose_candidate(
         d = [_angle_between(R_reference, Rs_camera_marker[k]) for k in range(2)]
     sep = math.degrees(_angle_between(Rs_camera_marker[0], Rs_camera_marker[1]))
     if sep < sep_deg:
-        return (0 if d is None or d[0] <= d[1] else 1), True, ratio
+        R_close = R_recent if R_recent is not None else R_reference
+        if R_close is None:
+            return 0, True, ratio
+        dc = [_angle_between(R_close, Rs_camera_marker[k]) for k in range(2)]
+        return (0 if dc[0] <= dc[1] else 1), True, ratio
     if d is not None:
         k = 0 if d[0] <= d[1] else 1
         near, far = math.degrees(d[k]), math.degrees(d[1 - k])
@@ -622,7 +650,7 @@ class ArucoEstimator:
         max_reprojection_rel: float = 0.015,
         min_reprojection_px: float = 0.3,
         ambiguity_ratio: float = 3.0,
-        ambiguity_sep_deg: float = 10.0,
+        ambiguity_sep_deg: float = 6.0,
         ambiguity_margin_deg: float = 2.0,
         ambiguity_reference_deg: float = 45.0,
         min_edge_contrast: float = 0.5,
@@ -683,8 +711,9 @@ class ArucoEstimator:
         self._prior = None if prior is None else check_transform(prior, name="prior")
         self._last_T: Array | None = None
         self._last_t = -math.inf
-        self._ref_T: Array | None = None  # the last pose that may decide an ambiguity
-        self._ref_t = -math.inf
+        # the last two poses given, and the last two that may decide an ambiguity: (t, T)
+        self._hist: list[tuple[float, Array]] = []
+        self._ref_hist: list[tuple[float, Array]] = []
         self.reference_window_s = float(reference_window_s)
         self._last_corners: Array | None = None
         self._state = "lost"
@@ -729,8 +758,8 @@ class ArucoEstimator:
         self._last_T = None
         self._last_corners = None
         self._last_t = -math.inf
-        self._ref_T = None
-        self._ref_t = -math.inf
+        self._hist = []
+        self._ref_hist = []
         self._state = "lost"
         if prior is not None:
             self._prior = check_transform(prior, name="prior")
@@ -739,10 +768,10 @@ class ArucoEstimator:
         """Take ``T_palm_object`` (e.g. fusion's choice between ambiguous candidates) as the
         last trusted pose at ``t`` [s], for later ambiguity decisions and jump checks."""
         self._last_T = check_transform(T_palm_object, name="T_palm_object")
-        self._ref_T = self._last_T
         if math.isfinite(t):
             self._last_t = t
-            self._ref_t = t
+        self._hist = [*self._hist[-1:], (t, self._last_T)]
+        self._ref_hist = [*self._ref_hist[-1:], (t, self._last_T)]
 
     # ------------------------------------------------------------------ main entry
     def estimate(self, image: NDArray[np.uint8], t: float = math.nan) -> VisionEstimate:
@@ -823,20 +852,45 @@ class ArucoEstimator:
             t=t, status="lost", reason=reason, latency_s=time.perf_counter() - t0, **kw
         )
 
-    def _reference_R(self, t: float) -> Array | None:
-        """The marker orientation (camera frame) the reference predicts: the last pose that was
-        decided by its reprojection errors or by a reference (not one of two close, near-equal
-        solutions taken as they came), while at most ``reference_window_s`` old; before any,
-        the prior."""
-        reference = self._ref_T
-        if reference is not None and math.isfinite(t) and math.isfinite(self._ref_t):
-            if t - self._ref_t > self.reference_window_s:
-                reference = None
-        elif reference is None:
-            reference = self._prior
-        if reference is None:
+    def _predict(self, hist: list[tuple[float, Array]], t: float, window: float) -> Array | None:
+        """The marker orientation (camera frame) at ``t`` predicted from the last one or two
+        poses ``hist`` [(t, T_palm_object)] at constant angular velocity (the last pose alone
+        when there is one or their times are unknown); None when the last is older than
+        ``window`` [s]."""
+        if not hist:
             return None
-        return self._R_camera_palm @ reference[:3, :3] @ self._R_object_marker
+        t1, T1 = hist[-1]
+        finite = math.isfinite(t) and math.isfinite(t1)
+        if finite and t - t1 > window:
+            return None
+        R = T1[:3, :3]
+        if len(hist) > 1 and finite:
+            t0, T0 = hist[-2]
+            if math.isfinite(t0) and 0.0 < t1 - t0 <= window:
+                from scipy.spatial.transform import Rotation
+
+                rv = Rotation.from_matrix(T0[:3, :3].T @ R).as_rotvec()
+                R = R @ Rotation.from_rotvec(rv * ((t - t1) / (t1 - t0))).as_matrix()
+        return self._R_camera_palm @ R @ self._R_object_marker
+
+    def _recent_R(self, t: float) -> Array | None:
+        """The orientation the decided poses predict (:meth:`_reference_R`, without the
+        prior), else the last pose given (any) while at most ``jump_window_s`` old."""
+        if self._ref_hist:
+            R = self._predict(self._ref_hist, t, self.reference_window_s)
+            if R is not None:
+                return R
+        return self._predict(self._hist[-1:], t, self.jump_window_s)
+
+    def _reference_R(self, t: float) -> Array | None:
+        """The orientation the last poses that were decided (by their reprojection errors or
+        by a reference; not one of two close near-equal solutions taken as they came) predict,
+        while at most ``reference_window_s`` old; before any, the prior."""
+        if self._ref_hist:
+            return self._predict(self._ref_hist, t, self.reference_window_s)
+        if self._prior is None:
+            return None
+        return self._R_camera_palm @ self._prior[:3, :3] @ self._R_object_marker
 
     def _from_corners(
         self,
@@ -868,6 +922,7 @@ class ArucoEstimator:
             Ts[:, :3, :3],
             errs,
             R_reference=self._reference_R(t),
+            R_recent=self._recent_R(t),
             corner_sigma_px=sigma_c,
             ambiguity_ratio=self.ambiguity_ratio,
             sep_deg=self.ambiguity_sep_deg,
@@ -922,9 +977,9 @@ class ArucoEstimator:
         provisional = near_equal and math.degrees(
             _angle_between(Ts[0, :3, :3], Ts[1, :3, :3])
         ) < self.ambiguity_sep_deg
+        self._hist = [*self._hist[-1:], (t, T_po)]
         if not provisional:
-            self._ref_T = T_po
-            self._ref_t = self._last_t
+            self._ref_hist = [*self._ref_hist[-1:], (t, T_po)]
         self._last_corners = c
         self._state = "ok"
         return VisionEstimate(

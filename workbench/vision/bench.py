@@ -1,9 +1,11 @@
 """Speed of the vision side, each figure beside a baseline measured in the same run.
 
-- the whole vision estimate of a 640x480 frame (grayscale conversion, detection with sub-pixel
-  corners, IPPE pose, ambiguity resolution, reprojection/edge/jump checks) against OpenCV's bare
-  ``detectMarkers`` with the same detector on the same frames (target <= 1.2x); both are timed
-  alternately, frame by frame, so machine load hits them alike;
+- the whole vision estimate of a 640x480 frame (detection, edge-line corners in undistorted
+  coordinates, noise estimate, IPPE pose, ambiguity handling, trust checks) against OpenCV's
+  bare ``detectMarkers`` with the same detector on the same frames (target <= 1.2x), on the
+  rendered frames and on the same frames through the real-camera model
+  (:mod:`workbench.render.realcam`: lens distortion, JPEG, noise, defocus, vignetting); both
+  are timed alternately, frame by frame, so machine load hits them alike;
 - rendering the shipped 20 s scenario at 30 fps offscreen (colour + depth, occlusion from the
   depth buffer), and the whole ``run_episode`` (render + vision + tactile + fusion), against the
   scenario's own duration (real time; target < 1.0x);
@@ -163,6 +165,33 @@ def bench_vision(*, quick: bool = False) -> list[Row]:
         ("  the same, whole-image detection every frame (roi=False)", {"roi": False}),
     ):
         rows.append(_time_vision(ep, frames, repeats, label, opts, dt=step / ep.camera.fps))
+    # --- the same frames through the real-camera model (distortion, blur, noise, JPEG) ------
+    import dataclasses
+
+    from ..render.realcam import RealCameraModel
+
+    model = RealCameraModel(
+        jpeg_quality=85,
+        full_well=6000.0,
+        read_noise=2.0,
+        defocus_px=0.7,
+        vignetting=0.3,
+        exposure_amplitude=0.2,
+        exposure_jitter=0.03,
+    )
+    cam = dataclasses.replace(ep.camera, dist=np.array([0.0995, -0.206, 0.0075, 0.0034, 0.5]))
+    rng = np.random.default_rng(0)
+    real = [model.apply(f, cam, rng=rng, t=k * step / cam.fps) for k, f in enumerate(frames)]
+    rows.append(
+        _time_vision(
+            dataclasses.replace(ep, camera=cam),
+            real,
+            repeats,
+            "  the same frames through the real-camera model (lens distortion, JPEG 85, noise)",
+            {},
+            dt=step / ep.camera.fps,
+        )
+    )
     return rows
 
 
