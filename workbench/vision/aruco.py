@@ -48,7 +48,9 @@
    a reference, never a pick between close solutions: a chain of such picks can lock onto the
    mirrored branch where the object turns through head-on), while the last is at most
    ``reference_window_s`` old; before any, the ``prior`` (e.g. the episode's known initial
-   pose, the paper's A5). Else the status is ``"ambiguous"``: no pose, both candidates in
+   pose, the paper's A5); once the decided poses are older, the prior and the last decided
+   pose decide only when each of them decides and they agree. Else the status is
+   ``"ambiguous"``: no pose, both candidates in
    ``VisionEstimate.Ts_palm_object_candidates`` (fusion takes the one consistent with touch);
 5. ``T_palm_object = T_palm_camera T_camera_marker inv(T_object_marker)``; a pose that jumps
    from the last trusted one by more than ``max_jump_deg`` / ``max_jump_m`` plus
@@ -885,7 +887,8 @@ class ArucoEstimator:
     def _reference_R(self, t: float) -> Array | None:
         """The orientation the last poses that were decided (by their reprojection errors or
         by a reference; not one of two close near-equal solutions taken as they came) predict,
-        while at most ``reference_window_s`` old; before any, the prior."""
+        while at most ``reference_window_s`` old; before any, the prior. (None when the last
+        decided pose is older: then the prior and that old pose decide only together.)"""
         if self._ref_hist:
             return self._predict(self._ref_hist, t, self.reference_window_s)
         if self._prior is None:
@@ -918,17 +921,33 @@ class ArucoEstimator:
         w = float(extra.get("edge_width_px", math.nan))
         sigma_c = th.corner_sigma_floor_px + (0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0)
         sigma_c = max(sigma_c, corner_sigma)
+        opts = {
+            "corner_sigma_px": sigma_c,
+            "ambiguity_ratio": self.ambiguity_ratio,
+            "sep_deg": self.ambiguity_sep_deg,
+            "margin_deg": self.ambiguity_margin_deg,
+            "reference_deg": self.ambiguity_reference_deg,
+        }
+        R_ref = self._reference_R(t)
         k, near_equal, ratio = choose_candidate(
-            Ts[:, :3, :3],
-            errs,
-            R_reference=self._reference_R(t),
-            R_recent=self._recent_R(t),
-            corner_sigma_px=sigma_c,
-            ambiguity_ratio=self.ambiguity_ratio,
-            sep_deg=self.ambiguity_sep_deg,
-            margin_deg=self.ambiguity_margin_deg,
-            reference_deg=self.ambiguity_reference_deg,
+            Ts[:, :3, :3], errs, R_reference=R_ref, R_recent=self._recent_R(t), **opts
         )
+        if k is None and R_ref is None and len(errs) > 1:
+            # no recent decided pose: the priors left (the known initial pose, the last
+            # decided pose however old) decide only when each decides and all agree
+            priors = (
+                [self._R_camera_palm @ self._prior[:3, :3] @ self._R_object_marker]
+                if (self._prior is not None)
+                else []
+            )
+            if self._ref_hist:
+                T_old = self._ref_hist[-1][1]
+                priors.append(self._R_camera_palm @ T_old[:3, :3] @ self._R_object_marker)
+            picks = {
+                choose_candidate(Ts[:, :3, :3], errs, R_reference=R, **opts)[0] for R in priors
+            }
+            if len(picks) == 1 and None not in picks:
+                k = picks.pop()
         T_cm = Ts[0 if k is None else k]
         rms = float(errs[0 if k is None else k])
         tv = T_cm[:3, 3]
@@ -974,9 +993,10 @@ class ArucoEstimator:
             return self._lost(t, "jump", t0, **common)
         self._last_T = T_po
         self._last_t = t if math.isfinite(t) else self._last_t
-        provisional = near_equal and math.degrees(
-            _angle_between(Ts[0, :3, :3], Ts[1, :3, :3])
-        ) < self.ambiguity_sep_deg
+        provisional = (
+            near_equal
+            and math.degrees(_angle_between(Ts[0, :3, :3], Ts[1, :3, :3])) < self.ambiguity_sep_deg
+        )
         self._hist = [*self._hist[-1:], (t, T_po)]
         if not provisional:
             self._ref_hist = [*self._ref_hist[-1:], (t, T_po)]
