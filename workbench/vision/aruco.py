@@ -38,8 +38,8 @@
    ``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)`` on the undistorted corners gives both
    solutions of the planar pose problem with their reprojection errors ``e1 <= e2``. They are
    *near-equally good* when ``e2 < ambiguity_ratio * max(e1, sigma_c)``, with ``sigma_c`` the
-   corners' standard deviation (the line fit's, at least ``corner_sigma_floor_px`` + 0.1 x the
-   edge width beyond 0.5 px: a ratio of two errors far below the corner noise decides
+   corners' standard deviation (the line fit's, at least ``ambiguity_sigma_floor_px`` + 0.1 x
+   the edge width beyond 0.5 px: a ratio of two errors far below the corner noise decides
    nothing). Then two solutions less than ``ambiguity_sep_deg`` apart are no flip (the one
    nearer the motion predicts is taken); otherwise a reference decides when one solution is
    within ``ambiguity_reference_deg`` of it and nearer by more than ``ambiguity_margin_deg``
@@ -655,6 +655,7 @@ class ArucoEstimator:
         ambiguity_sep_deg: float = 6.0,
         ambiguity_margin_deg: float = 2.0,
         ambiguity_reference_deg: float = 45.0,
+        ambiguity_sigma_floor_px: float = 0.03,
         min_edge_contrast: float = 0.5,
         min_contrast_levels: float = 20.0,
         border_px: float = 2.0,
@@ -703,6 +704,7 @@ class ArucoEstimator:
         self.ambiguity_sep_deg = float(ambiguity_sep_deg)
         self.ambiguity_margin_deg = float(ambiguity_margin_deg)
         self.ambiguity_reference_deg = float(ambiguity_reference_deg)
+        self.ambiguity_sigma_floor_px = float(ambiguity_sigma_floor_px)
         self.min_edge_contrast = float(min_edge_contrast)
         self.min_contrast_levels = float(min_contrast_levels)
         self.max_jump_rad = math.radians(max_jump_deg)
@@ -921,8 +923,10 @@ class ArucoEstimator:
         w = float(extra.get("edge_width_px", math.nan))
         sigma_c = th.corner_sigma_floor_px + (0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0)
         sigma_c = max(sigma_c, corner_sigma)
+        blur = 0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0
+        sigma_amb = max(corner_sigma, self.ambiguity_sigma_floor_px + blur)
         opts = {
-            "corner_sigma_px": sigma_c,
+            "corner_sigma_px": sigma_amb,
             "ambiguity_ratio": self.ambiguity_ratio,
             "sep_deg": self.ambiguity_sep_deg,
             "margin_deg": self.ambiguity_margin_deg,
