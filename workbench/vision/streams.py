@@ -379,7 +379,7 @@ def read_calibration(path: str | Path) -> Calibration:
         c = dict(data.get("camera", data))
         where = Path(f"{path} [camera]")
         if "K" not in c:
-            raise VisionError(f"{where}: K: missing; expected a 3x3 camera matrix [px]")
+            raise VisionError(f"{where}: missing keys ['K']: expected a 3x3 camera matrix [px]")
         T = c.get("T_palm_camera")
         return Calibration(
             K=_matrix(where, "K", c["K"], (3, 3)),
