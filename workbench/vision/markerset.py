@@ -360,8 +360,9 @@ class MarkerSetEstimator:
         # the corners' standard deviation, never below what sub-pixel corners achieve on real
         # images (the single-marker estimator's floor, more with blurred edges)
         w = float(extra.get("edge_width_px", math.nan))
-        floor = th.corner_sigma_floor_px + (0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0)
-        sigma = max(sigma, floor)
+        blur = 0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0
+        sigma_amb = max(sigma, est.ambiguity_sigma_floor_px + blur)  # (as the single's)
+        sigma = max(sigma, th.corner_sigma_floor_px + blur)
         Ts_cm, errs = ippe_candidates(est._obj, c_ideal, self._K, None)
         if len(errs) < 1:
             return VisionEstimate(t, "lost", "reprojection", corners_px=c, **extra), None, none
@@ -373,7 +374,7 @@ class MarkerSetEstimator:
             Ts_cm[:, :3, :3],
             errs,
             R_reference=R_ref_cm,
-            corner_sigma_px=sigma,
+            corner_sigma_px=sigma_amb,
             ambiguity_ratio=est.ambiguity_ratio,
             sep_deg=est.ambiguity_sep_deg,
             margin_deg=est.ambiguity_margin_deg,
