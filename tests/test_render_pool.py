@@ -49,6 +49,26 @@ def test_pooled_frames_equal_in_process_frames(pool):
     src.close()
 
 
+def test_pooled_frames_keep_the_real_camera_model(pool):
+    """A realcam scene's degradations (here JPEG, sensor noise, motion blur) reach the workers:
+    the pooled frames are the in-process ones, and differ from the clean render."""
+    from workbench.render import RenderedFrameSource
+    from workbench.render.pool import PooledFrameSource
+    from workbench.render.realcam import RealCameraModel
+
+    model = RealCameraModel(jpeg_quality=80, full_well=2000.0, read_noise=2.0, exposure_time=0.01)
+    ep = make_episode(duration=0.3)
+    ep = dataclasses.replace(ep, meta={**ep.meta, "camera_realcam": model, "seed": 3})
+    ref = RenderedFrameSource(ep)
+    clean = RenderedFrameSource(make_episode(duration=0.3))
+    src = PooledFrameSource(ep, pool=pool, chunk=2, ahead=4)
+    for i in (0, 3, 7):
+        np.testing.assert_array_equal(src.get(i), ref.render(i).rgb)
+        assert not np.array_equal(src.get(i), clean.render(i).rgb)
+    for s in (ref, clean, src):
+        s.close()
+
+
 def test_pipeline_gets_the_same_result_from_the_pool(pool, monkeypatch):
     """run_episode through frame_source (pooled) and with rendering in-process agree."""
     from workbench.pipeline import run_episode

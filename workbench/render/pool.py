@@ -57,7 +57,14 @@ __all__ = [
 MIN_POOLED_FRAMES = 60
 
 #: Episode.meta keys a worker needs to render (the rest, e.g. the simulation's truth, stays home).
-_META_FOR_RENDER = ("camera_times", "seed", "camera_noise_std", "camera_blur_sigma", "hand")
+_META_FOR_RENDER = (
+    "camera_times",
+    "seed",
+    "camera_noise_std",
+    "camera_blur_sigma",
+    "camera_realcam",
+    "hand",
+)
 
 
 def default_workers() -> int:
