@@ -14,8 +14,8 @@ seed and the frame index alone) and their occlusion are those the in-process sou
 - :func:`shared_pool` is one pool per process, started on first use and closed at exit;
   :func:`warm_up` starts it early (``workbench run`` does it before simulating, so the workers
   import pyrender and make their GL context while the simulation runs).
-- Workers: ``WORKBENCH_RENDER_WORKERS`` (default: 2, at most the CPU count; 0 renders in the
-  caller's process). Each worker's llvmpipe draws with one thread (``LP_NUM_THREADS=1`` unless
+- Workers: ``WORKBENCH_RENDER_WORKERS`` (default: the CPU count less one for the pipeline, at
+  least 1, at most 4; 0 renders in the caller's process). Each worker's llvmpipe draws with one thread (``LP_NUM_THREADS=1`` unless
   set): on a small machine the workers, not the rasterizer's threads, share the cores.
 
 Workers are started with ``spawn`` (never ``fork``: a forked process would share the parent's
@@ -61,7 +61,9 @@ _META_FOR_RENDER = ("camera_times", "seed", "camera_noise_std", "camera_blur_sig
 
 
 def default_workers() -> int:
-    """Render workers: ``WORKBENCH_RENDER_WORKERS`` if set (0: in-process), else min(2, CPUs)."""
+    """Render workers: ``WORKBENCH_RENDER_WORKERS`` if set (0: in-process), else one per CPU
+    but the pipeline's own (at least 1, at most 4): on 2 cores one worker renders while the
+    pipeline runs the estimators and vision; a second would only share their cores."""
     env = os.environ.get("WORKBENCH_RENDER_WORKERS", "").strip()
     if env:
         try:
@@ -73,7 +75,7 @@ def default_workers() -> int:
         if n < 0:
             raise RenderError(f"WORKBENCH_RENDER_WORKERS: expected >= 0 workers, got {n}")
         return n
-    return max(1, min(2, os.cpu_count() or 1))
+    return max(1, min(4, (os.cpu_count() or 1) - 1))
 
 
 # --------------------------------------------------------------------------- worker side
@@ -187,6 +189,28 @@ def _close_shared() -> None:
     if _SHARED is not None:
         _SHARED.close()
         _SHARED = None
+    for path in list(_EPISODE_FILES):
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+    _EPISODE_FILES.clear()
+
+
+def _drop_shared(pool: RenderPool | None) -> None:
+    """Forget a broken shared pool, so that the next frame source starts a new one."""
+    global _SHARED
+    with _SHARED_LOCK:
+        if pool is not None and pool is _SHARED:
+            _SHARED = None
+            try:
+                pool.close()
+            except Exception:
+                pass
+
+
+#: Episode files handed to the workers, removed with their source or at exit.
+_EPISODE_FILES: set[str] = set()
 
 
 def warm_up(workers: int | None = None) -> bool:
@@ -246,6 +270,7 @@ class PooledFrameSource:
         fd, self._path = tempfile.mkstemp(prefix="workbench-render-", suffix=".pkl")
         with os.fdopen(fd, "wb") as f:
             f.write(blob)
+        _EPISODE_FILES.add(self._path)
         self._token = f"{os.getpid()}-{id(self)}-{self._path}"
         self._futures: dict[int, Future[tuple[list[Any], float]]] = {}
         self._ready: dict[int, NDArray[np.uint8]] = {}
@@ -269,7 +294,15 @@ class PooledFrameSource:
         start, stop = c * self._chunk, min((c + 1) * self._chunk, n)
         if start >= n:
             return
-        self._futures[c] = self._pool_().submit(self._token, self._path, start, stop)
+        try:
+            self._futures[c] = self._pool_().submit(self._token, self._path, start, stop)
+        except RuntimeError as e:  # BrokenProcessPool (a worker died), or a pool shut down
+            _drop_shared(self._pool)
+            raise RenderError(
+                f"rendering frames of episode {self.episode.name!r}: the render workers are "
+                f"gone ({type(e).__name__}: {e}); set WORKBENCH_RENDER_WORKERS=0 to render "
+                "in this process"
+            ) from e
 
     def _collect(self, c: int) -> None:
         import time
@@ -281,6 +314,7 @@ class PooledFrameSource:
         except RenderError:
             raise
         except Exception as e:  # a worker that died (killed, out of memory)
+            _drop_shared(self._pool)
             raise RenderError(
                 f"rendering frames of episode {self.episode.name!r} in a worker process "
                 f"failed: {type(e).__name__}: {e}"
@@ -327,6 +361,7 @@ class PooledFrameSource:
     def __del__(self) -> None:
         try:
             self.close()
+            _EPISODE_FILES.discard(self._path)
             os.unlink(self._path)
         except Exception:
             pass
