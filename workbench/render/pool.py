@@ -15,8 +15,9 @@ seed and the frame index alone) and their occlusion are those the in-process sou
   :func:`warm_up` starts it early (``workbench run`` does it before simulating, so the workers
   import pyrender and make their GL context while the simulation runs).
 - Workers: ``WORKBENCH_RENDER_WORKERS`` (default: the CPU count less one for the pipeline, at
-  least 1, at most 4; 0 renders in the caller's process). Each worker's llvmpipe draws with one thread (``LP_NUM_THREADS=1`` unless
-  set): on a small machine the workers, not the rasterizer's threads, share the cores.
+  least 1, at most 4; 0 renders in the caller's process). Each worker's llvmpipe draws with
+  one thread (``LP_NUM_THREADS=1`` unless set): the workers, not the rasterizer's threads,
+  share the cores.
 
 Workers are started with ``spawn`` (never ``fork``: a forked process would share the parent's
 GL state). An error in a worker (no OpenGL, a frame with no ground truth) is raised again in
