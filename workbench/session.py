@@ -809,6 +809,8 @@ def _read_csv(
         raw = path.read_bytes()
     except FileNotFoundError:
         raise SessionError(f"{path}: file not found") from None
+    except OSError as e:  # a folder where the file should be, no permission, ...
+        raise SessionError(f"{path}: cannot read the file: {e.strerror or e}") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
