@@ -170,8 +170,10 @@ def solve_paper(
     # Eq 12
     iterations = 0
     I3 = np.eye(3)
+    # (B1 R~)^+ = R~^T B1^+ for a rotation R~: one pseudo-inverse per solve, not per iteration
+    B1_pinv = np.linalg.pinv(B1)
     for _ in range(refine_iterations):
-        Delta = np.linalg.pinv(B1 @ Rp) @ (W - B2 @ d[None, :])
+        Delta = Rp.T @ (B1_pinv @ (W - B2 @ d[None, :]))
         Delta_rot, _Pd = polar_rotation(Delta)
         Rp = Rp @ Delta_rot
         d = (B2_pinv @ (W - B1 @ Rp)).ravel()
