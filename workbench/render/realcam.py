@@ -143,8 +143,9 @@ class RealCameraModel:
                 cv2.cvtColor(out, cv2.COLOR_RGB2BGR),
                 [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)],
             )
-            if ok:
-                out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            dec = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else None
+            if dec is not None:
+                out = cv2.cvtColor(dec, cv2.COLOR_BGR2RGB)
         return np.ascontiguousarray(out)
 
 

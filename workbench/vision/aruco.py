@@ -279,7 +279,7 @@ def estimate_noise(image: NDArray[np.uint8], box: tuple[int, int, int, int]) -> 
     import cv2
 
     x0, y0, x1, y1 = box
-    patch = image[y0:y1, x0:x1]
+    patch: Any = image[y0:y1, x0:x1]
     if patch.ndim == 3:
         patch = cv2.cvtColor(np.ascontiguousarray(patch), cv2.COLOR_RGB2GRAY)
     if patch.shape[0] < 3 or patch.shape[1] < 3:
@@ -925,7 +925,7 @@ class ArucoEstimator:
         sigma_c = max(sigma_c, corner_sigma)
         blur = 0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0
         sigma_amb = max(corner_sigma, self.ambiguity_sigma_floor_px + blur)
-        opts = {
+        opts: dict[str, Any] = {
             "corner_sigma_px": sigma_amb,
             "ambiguity_ratio": self.ambiguity_ratio,
             "sep_deg": self.ambiguity_sep_deg,
@@ -1046,7 +1046,7 @@ class ArucoEstimator:
         w = p[:, 2]
         if not np.all(w > 1e-9):
             return 0.0
-        ij = np.rint(self.lens.distort(p[:, :2] / w[:, None])).astype(np.intp)
+        ij = np.rint(self.lens.distort(np.asarray(p[:, :2] / w[:, None], float))).astype(np.intp)
         if ij.min() < 0 or ij[:, 0].max() >= W or ij[:, 1].max() >= H:
             np.clip(ij[:, 0], 0, W - 1, out=ij[:, 0])
             np.clip(ij[:, 1], 0, H - 1, out=ij[:, 1])

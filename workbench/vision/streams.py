@@ -296,7 +296,7 @@ def _matrix(path: Path, field_name: str, value: Any, shape: tuple[int, int] | No
         if isinstance(value, dict):
             if "data" not in value:
                 raise ValueError("no 'data'")
-            a = np.asarray(value["data"], dtype=float).ravel()
+            a: Any = np.asarray(value["data"], dtype=float).ravel()
             rows, cols = int(value.get("rows", 1)), int(value.get("cols", a.size))
             if a.size != rows * cols:
                 raise VisionError(

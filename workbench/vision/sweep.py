@@ -241,7 +241,8 @@ def _cell(deg: str, lv: Any) -> SweepCell:
             RealCameraModel(exposure_amplitude=a, exposure_period=2.0, exposure_jitter=0.25 * a),
         )
     field_name = DEGRADATIONS[deg]
-    return SweepCell(deg, f"{float(lv):g}", RealCameraModel(**{field_name: float(lv)}))
+    kw: dict[str, Any] = {field_name: float(lv)}
+    return SweepCell(deg, f"{float(lv):g}", RealCameraModel(**kw))
 
 
 # --------------------------------------------------------------------------- corpus
