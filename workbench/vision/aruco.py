@@ -387,19 +387,21 @@ class EdgeFitter:
             return None
         # per edge, linear along it (light and blur differ from edge to edge: an oblique edge
         # with a module of 2-3 px across loses contrast to its neighbouring bits)
-        A = np.column_stack([np.ones(ns), self._line_s - 0.5])
-        model = np.empty(len(step))
-        for e in range(4):
-            se = step[e * ns : (e + 1) * ns]
-            keep = se > 0.5 * med
-            m = np.full(ns, med)
-            for _ in range(2):
-                if keep.sum() < 6:
-                    break
-                coef = np.linalg.lstsq(A[keep], se[keep], rcond=None)[0]
-                m = np.maximum(A @ coef, 0.25 * med)
-                keep = se > 0.75 * m
-            model[e * ns : (e + 1) * ns] = m
+        x = self._line_s - 0.5
+        y = step.reshape(4, ns)
+        keep = (y > 0.5 * med).astype(np.float64)
+        model = np.full((4, ns), med)
+        for _ in range(2):
+            n = keep.sum(axis=1)
+            sx, sy = keep @ x, (keep * y).sum(axis=1)
+            sxx, sxy = keep @ (x * x), (keep * y) @ x
+            den = n * sxx - sx * sx
+            ok = (n >= 6) & (np.abs(den) > 1e-12)
+            slope = np.where(ok, (n * sxy - sx * sy) / np.where(ok, den, 1.0), 0.0)
+            icpt = np.where(ok, (sy - slope * sx) / np.maximum(n, 1.0), med)
+            model = np.maximum(icpt[:, None] + slope[:, None] * x[None, :], 0.25 * med)
+            keep = (y > 0.75 * model).astype(np.float64)
+        model = model.ravel()
         ratio_min = float(np.min(step / model))
         g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
         np.maximum(g, 0.0, out=g)
