@@ -873,10 +873,9 @@ class ArucoEstimator:
         if len(hist) > 1 and finite:
             t0, T0 = hist[-2]
             if math.isfinite(t0) and 0.0 < t1 - t0 <= window:
-                from scipy.spatial.transform import Rotation
-
-                rv = Rotation.from_matrix(T0[:3, :3].T @ R).as_rotvec()
-                R = R @ Rotation.from_rotvec(rv * ((t - t1) / (t1 - t0))).as_matrix()
+                rodrigues = self._cv2.Rodrigues
+                rv = rodrigues(np.ascontiguousarray(T0[:3, :3].T @ R))[0]
+                R = R @ rodrigues(rv * ((t - t1) / (t1 - t0)))[0]
         return self._R_camera_palm @ R @ self._R_object_marker
 
     def _recent_R(self, t: float) -> Array | None:
@@ -934,11 +933,14 @@ class ArucoEstimator:
             "margin_deg": self.ambiguity_margin_deg,
             "reference_deg": self.ambiguity_reference_deg,
         }
-        R_ref = self._reference_R(t)
+        # the references cost a little: only when the errors do not decide
+        decisive = len(errs) < 2 or errs[1] >= self.ambiguity_ratio * max(errs[0], sigma_amb)
+        R_ref = None if decisive else self._reference_R(t)
+        R_rec = None if decisive else self._recent_R(t)
         k, near_equal, ratio = choose_candidate(
-            Ts[:, :3, :3], errs, R_reference=R_ref, R_recent=self._recent_R(t), **opts
+            Ts[:, :3, :3], errs, R_reference=R_ref, R_recent=R_rec, **opts
         )
-        if k is None and R_ref is None and len(errs) > 1:
+        if k is None and R_ref is None and not decisive:
             # no recent decided pose: the priors left (the known initial pose, the last
             # decided pose however old) decide only when each decides and all agree
             priors = (
