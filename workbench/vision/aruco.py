@@ -279,7 +279,7 @@ def estimate_noise(image: NDArray[np.uint8], box: tuple[int, int, int, int]) -> 
     import cv2
 
     x0, y0, x1, y1 = box
-    patch = image[y0:y1, x0:x1]
+    patch: Any = image[y0:y1, x0:x1]
     if patch.ndim == 3:
         patch = cv2.cvtColor(np.ascontiguousarray(patch), cv2.COLOR_RGB2GRAY)
     if patch.shape[0] < 3 or patch.shape[1] < 3:
@@ -387,19 +387,21 @@ class EdgeFitter:
             return None
         # per edge, linear along it (light and blur differ from edge to edge: an oblique edge
         # with a module of 2-3 px across loses contrast to its neighbouring bits)
-        A = np.column_stack([np.ones(ns), self._line_s - 0.5])
-        model = np.empty(len(step))
-        for e in range(4):
-            se = step[e * ns : (e + 1) * ns]
-            keep = se > 0.5 * med
-            m = np.full(ns, med)
-            for _ in range(2):
-                if keep.sum() < 6:
-                    break
-                coef = np.linalg.lstsq(A[keep], se[keep], rcond=None)[0]
-                m = np.maximum(A @ coef, 0.25 * med)
-                keep = se > 0.75 * m
-            model[e * ns : (e + 1) * ns] = m
+        x = self._line_s - 0.5
+        y = step.reshape(4, ns)
+        keep = (y > 0.5 * med).astype(np.float64)
+        model = np.full((4, ns), med)
+        for _ in range(2):
+            n = keep.sum(axis=1)
+            sx, sy = keep @ x, (keep * y).sum(axis=1)
+            sxx, sxy = keep @ (x * x), (keep * y) @ x
+            den = n * sxx - sx * sx
+            ok = (n >= 6) & (np.abs(den) > 1e-12)
+            slope = np.where(ok, (n * sxy - sx * sy) / np.where(ok, den, 1.0), 0.0)
+            icpt = np.where(ok, (sy - slope * sx) / np.maximum(n, 1.0), med)
+            model = np.maximum(icpt[:, None] + slope[:, None] * x[None, :], 0.25 * med)
+            keep = (y > 0.75 * model).astype(np.float64)
+        model = model.ravel()
         ratio_min = float(np.min(step / model))
         g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
         np.maximum(g, 0.0, out=g)
@@ -871,10 +873,9 @@ class ArucoEstimator:
         if len(hist) > 1 and finite:
             t0, T0 = hist[-2]
             if math.isfinite(t0) and 0.0 < t1 - t0 <= window:
-                from scipy.spatial.transform import Rotation
-
-                rv = Rotation.from_matrix(T0[:3, :3].T @ R).as_rotvec()
-                R = R @ Rotation.from_rotvec(rv * ((t - t1) / (t1 - t0))).as_matrix()
+                rodrigues = self._cv2.Rodrigues
+                rv = rodrigues(np.ascontiguousarray(T0[:3, :3].T @ R))[0]
+                R = R @ rodrigues(rv * ((t - t1) / (t1 - t0)))[0]
         return self._R_camera_palm @ R @ self._R_object_marker
 
     def _recent_R(self, t: float) -> Array | None:
@@ -925,18 +926,21 @@ class ArucoEstimator:
         sigma_c = max(sigma_c, corner_sigma)
         blur = 0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0
         sigma_amb = max(corner_sigma, self.ambiguity_sigma_floor_px + blur)
-        opts = {
+        opts: dict[str, Any] = {
             "corner_sigma_px": sigma_amb,
             "ambiguity_ratio": self.ambiguity_ratio,
             "sep_deg": self.ambiguity_sep_deg,
             "margin_deg": self.ambiguity_margin_deg,
             "reference_deg": self.ambiguity_reference_deg,
         }
-        R_ref = self._reference_R(t)
+        # the references cost a little: only when the errors do not decide
+        decisive = len(errs) < 2 or errs[1] >= self.ambiguity_ratio * max(errs[0], sigma_amb)
+        R_ref = None if decisive else self._reference_R(t)
+        R_rec = None if decisive else self._recent_R(t)
         k, near_equal, ratio = choose_candidate(
-            Ts[:, :3, :3], errs, R_reference=R_ref, R_recent=self._recent_R(t), **opts
+            Ts[:, :3, :3], errs, R_reference=R_ref, R_recent=R_rec, **opts
         )
-        if k is None and R_ref is None and len(errs) > 1:
+        if k is None and R_ref is None and not decisive:
             # no recent decided pose: the priors left (the known initial pose, the last
             # decided pose however old) decide only when each decides and all agree
             priors = (
@@ -1046,7 +1050,7 @@ class ArucoEstimator:
         w = p[:, 2]
         if not np.all(w > 1e-9):
             return 0.0
-        ij = np.rint(self.lens.distort(p[:, :2] / w[:, None])).astype(np.intp)
+        ij = np.rint(self.lens.distort(np.asarray(p[:, :2] / w[:, None], float))).astype(np.intp)
         if ij.min() < 0 or ij[:, 0].max() >= W or ij[:, 1].max() >= H:
             np.clip(ij[:, 0], 0, W - 1, out=ij[:, 0])
             np.clip(ij[:, 1], 0, H - 1, out=ij[:, 1])
