@@ -32,16 +32,19 @@ ordinary :class:`workbench.episode.Episode`:
    ``forces_palm`` (the force the tip applies to the object). A finger without an engine contact
    at a sample is absent from that sample.
 4. **Slip**, from the engine's own velocities: at every engine step, for every tip-object contact,
-   the relative velocity of the two bodies' material points at the contact minus its normal part,
-   integrated over time per finger (``slip_mm`` per finger; ``slip_mm_max`` the largest).
+   the relative velocity of the two bodies' material points at the contact minus its normal part
+   (read in bulk from MuJoCo's constraint velocities ``efc_vel = J qvel``: the tangent rows of
+   each contact, elliptic or pyramidal cones), integrated over time per finger (``slip_mm`` per
+   finger; ``slip_mm_max`` the largest).
    ``sink_mm`` is the object's drop along gravity over the run (t = 0 to the end; also its largest
    value and the drop while settling).
 
 ``episode.meta`` keys: ``"engine"`` ("mujoco"), ``"physics_run"`` (a :class:`PhysicsRun`: the
 engine's raw record, true contacts included), ``"hand"``, ``"camera_times"``, ``"seed"``, ...
-(as :func:`workbench.sim.simulate` leaves them). ``episode.meta["physics"]`` holds those figures (``workbench run`` copies it into metrics.json's
-``physics`` table); ``episode.joints`` are the hand's joints at the camera frames, solved so the
-fingertips sit where the engine put them (the renderer draws the hand from them).
+(as :func:`workbench.sim.simulate` leaves them). ``episode.meta["physics"]`` holds those figures
+(``workbench run`` copies it into metrics.json's ``physics`` table); ``episode.joints`` are the
+hand's joints at the camera frames, solved so the fingertips sit where the engine put them (the
+renderer draws the hand from them).
 """
 
 from __future__ import annotations
@@ -430,12 +433,12 @@ def _run_engine(
     obj_geom = model.geom("object").id
     tip_body = np.array([model.body(f"tip_{f}").id for f in fingers])
     tip_geom = {model.geom(f"tip_{f}").id: i for i, f in enumerate(fingers)}
-    tip_index = np.full(model.ngeom, -1, dtype=int)
+    ngeom = model.ngeom
+    tip_index = np.full(ngeom, -1, dtype=int)
     for gid, i in tip_geom.items():
         tip_index[gid] = i
-    bodies = np.concatenate([[obj_body], tip_body]).astype(int)
-    nb = len(bodies)
-    OBJ_BODY = mujoco.mjtObj.mjOBJ_BODY
+    elliptic = ph.cone == "elliptic"
+    tan_rows = np.array([1, 2]) if elliptic else np.array([0, 1, 2, 3])
     g_full = np.array(ph.gravity, dtype=float)
     g_norm = float(np.linalg.norm(g_full))
     g_dir = g_full / g_norm if g_norm > 0 else np.zeros(3)
@@ -497,29 +500,31 @@ def _run_engine(
                 )
             if bar is not None and step % 200 == 0:
                 bar.update(200)
-        # slip: relative tangential velocity of the material points at every tip contact
-        ncon = int(data.ncon)
-        if step > n_settle and ncon:
+        # slip: relative tangential velocity of the material points at every tip contact, read
+        # in bulk from the engine's constraint velocities (efc_vel = J qvel in the contact frame:
+        # row 0 normal, rows 1-2 the two tangents; the same velocities the solver used)
+        ncon = data.ncon
+        if ncon and step > n_settle:
             con = data.contact
-            ga = np.asarray(con.geom1[:ncon])
-            gb = np.asarray(con.geom2[:ncon])
-            other = np.where(ga == obj_geom, gb, ga)
-            sel = ((ga == obj_geom) | (gb == obj_geom)) & (tip_index[other] >= 0)
-            if sel.any():
-                fi = tip_index[other[sel]]
-                p = np.asarray(con.pos[:ncon])[sel]
-                n = np.asarray(con.frame[:ncon])[sel, :3]
-                vel = np.empty((nb, 6))
-                for bi in range(nb):
-                    mujoco.mj_objectVelocity(model, data, OBJ_BODY, bodies[bi], vel[bi], 0)
-                com = data.xipos[bodies]
-                v_o = vel[0, 3:] + _cross(vel[0, :3], p - com[0])
-                tb = fi + 1
-                v_t = vel[tb, 3:] + _cross(vel[tb, :3], p - com[tb])
-                v_rel = v_o - v_t
-                v_rel -= np.sum(v_rel * n, axis=1, keepdims=True) * n
-                sp = np.linalg.norm(v_rel, axis=1)
-                np.add.at(slip, fi, sp * dt)
+            gg = con.geom
+            other = np.clip(gg.sum(axis=1) - obj_geom, 0, ngeom - 1)
+            fi = tip_index[other]
+            adr = con.efc_address
+            sel = (fi >= 0) & (adr >= 0) & ((gg[:, 0] == obj_geom) | (gg[:, 1] == obj_geom))
+            if not sel.all():
+                fi, adr = fi[sel], adr[sel]
+            if len(fi):
+                v = data.efc_vel[adr[:, None] + tan_rows]
+                if elliptic:
+                    v1, v2 = v[:, 0], v[:, 1]
+                else:  # pyramidal rows: v_n + mu_k v_k, v_n - mu_k v_k (k = 1, 2)
+                    mu = con.friction[:, :2]
+                    if not sel.all():
+                        mu = mu[sel]
+                    v1 = (v[:, 0] - v[:, 1]) / (2 * mu[:, 0])
+                    v2 = (v[:, 2] - v[:, 3]) / (2 * mu[:, 1])
+                sp = np.sqrt(v1 * v1 + v2 * v2)
+                slip += np.bincount(fi, sp, F) * dt
                 np.maximum.at(slip_speed_max, fi, sp)
         if step == n_settle:
             settle_pos = data.xpos[obj_body].copy()
