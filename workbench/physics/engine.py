@@ -433,8 +433,9 @@ def _run_engine(
     obj_geom = model.geom("object").id
     tip_body = np.array([model.body(f"tip_{f}").id for f in fingers])
     tip_geom = {model.geom(f"tip_{f}").id: i for i, f in enumerate(fingers)}
-    ngeom = model.ngeom
-    tip_index = np.full(ngeom, -1, dtype=int)
+    # finger index of a geom (-1: not a tip); twice ngeom long so that g1 + g2 - obj_geom of any
+    # contact, object or not, indexes it (negative values land in the -1 padding)
+    tip_index = np.full(2 * model.ngeom, -1, dtype=int)
     for gid, i in tip_geom.items():
         tip_index[gid] = i
     elliptic = ph.cone == "elliptic"
@@ -478,6 +479,8 @@ def _run_engine(
 
         bar = tqdm(total=n_settle + n_run, desc=f"physics {scene.name}", unit="step", leave=False)
     ctrl_all = np.concatenate([targets, ang], axis=2).reshape(len(steps_t), model.nu)
+    g_ramp = np.clip((np.arange(n_settle + 1) / max(n_settle, 1) - 0.2) / 0.4, 0.0, 1.0)
+    g_settle = g_ramp[:, None] * g_full
     mujoco.mj_forward(model, data)
     depth0 = np.zeros(F)
     for c in data.contact[: data.ncon]:
@@ -490,10 +493,10 @@ def _run_engine(
         if step > 0:
             data.ctrl[:] = ctrl_all[step]
             if step <= n_settle:
-                g_ramp = np.clip((step / max(n_settle, 1) - 0.2) / 0.4, 0.0, 1.0)
-                model.opt.gravity[:] = g_ramp * g_full
+                model.opt.gravity[:] = g_settle[step]
             mujoco.mj_step(model, data)
-            if not np.all(np.isfinite(data.qpos)):
+            qpos = data.qpos
+            if not math.isfinite(qpos @ qpos):  # NaN, inf or overflow anywhere in qpos
                 raise SceneError(
                     f"{ph.file}: [physics]: expected a stable simulation; the engine diverged at "
                     f"t={steps_t[step]:.3f} s (try a smaller timestep or softer solref)"
@@ -507,8 +510,7 @@ def _run_engine(
         if ncon and step > n_settle:
             con = data.contact
             gg = con.geom
-            other = np.clip(gg.sum(axis=1) - obj_geom, 0, ngeom - 1)
-            fi = tip_index[other]
+            fi = tip_index[gg[:, 0] + gg[:, 1] - obj_geom]  # the tip of an object contact
             adr = con.efc_address
             sel = (fi >= 0) & (adr >= 0) & ((gg[:, 0] == obj_geom) | (gg[:, 1] == obj_geom))
             if not sel.all():
