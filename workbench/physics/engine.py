@@ -438,8 +438,7 @@ def _run_engine(
     tip_index = np.full(2 * model.ngeom, -1, dtype=int)
     for gid, i in tip_geom.items():
         tip_index[gid] = i
-    elliptic = ph.cone == "elliptic"
-    tan_rows = np.array([1, 2]) if elliptic else np.array([0, 1, 2, 3])
+    slipper = _SlipIntegrator(tip_index, obj_geom, F, dt, elliptic=ph.cone == "elliptic")
     g_full = np.array(ph.gravity, dtype=float)
     g_norm = float(np.linalg.norm(g_full))
     g_dir = g_full / g_norm if g_norm > 0 else np.zeros(3)
@@ -461,8 +460,6 @@ def _run_engine(
     out_in = np.zeros((K, F), dtype=bool)
     out_depth = np.full((K, F), np.nan)
     Ts_gt = np.zeros((len(times), 4, 4))
-    slip = np.zeros(F)
-    slip_speed_max = np.zeros(F)
     f6 = np.zeros(6)
     ncon_hist = np.zeros(K, dtype=int)
     settle_pos = None
@@ -503,31 +500,10 @@ def _run_engine(
                 )
             if bar is not None and step % 200 == 0:
                 bar.update(200)
-        # slip: relative tangential velocity of the material points at every tip contact, read
-        # in bulk from the engine's constraint velocities (efc_vel = J qvel in the contact frame:
-        # row 0 normal, rows 1-2 the two tangents; the same velocities the solver used)
-        ncon = data.ncon
-        if ncon and step > n_settle:
-            con = data.contact
-            gg = con.geom
-            fi = tip_index[gg[:, 0] + gg[:, 1] - obj_geom]  # the tip of an object contact
-            adr = con.efc_address
-            sel = (fi >= 0) & (adr >= 0) & ((gg[:, 0] == obj_geom) | (gg[:, 1] == obj_geom))
-            if not sel.all():
-                fi, adr = fi[sel], adr[sel]
-            if len(fi):
-                v = data.efc_vel[adr[:, None] + tan_rows]
-                if elliptic:
-                    v1, v2 = v[:, 0], v[:, 1]
-                else:  # pyramidal rows: v_n + mu_k v_k, v_n - mu_k v_k (k = 1, 2)
-                    mu = con.friction[:, :2]
-                    if not sel.all():
-                        mu = mu[sel]
-                    v1 = (v[:, 0] - v[:, 1]) / (2 * mu[:, 0])
-                    v2 = (v[:, 2] - v[:, 3]) / (2 * mu[:, 1])
-                sp = np.sqrt(v1 * v1 + v2 * v2)
-                slip += np.bincount(fi, sp, F) * dt
-                np.maximum.at(slip_speed_max, fi, sp)
+        # slip: the engine's constraint velocities and contact pairs of this step, recorded raw
+        # (three array copies); _SlipIntegrator integrates them in bulk every few hundred steps
+        if step > n_settle:
+            slipper.record(data)
         if step == n_settle:
             settle_pos = data.xpos[obj_body].copy()
         for j in rec_index.get(step, ()):
@@ -583,6 +559,7 @@ def _run_engine(
             _check_start(scene, ph, fingers, out_in[0], out_depth[0], "after settling")
     if bar is not None:
         bar.close()
+    slip, slip_speed_max = slipper.result()
     assert settle_pos is not None
     y = (out_T[:, :3, 3] - out_T[0, :3, 3]) @ g_dir  # drop along gravity [m]
     slip_mm = {f: float(1000 * slip[i]) for i, f in enumerate(fingers)}
@@ -632,6 +609,97 @@ def _run_engine(
         Ts_gt=Ts_gt,
         metrics=metrics,
     )
+
+
+class _SlipIntegrator:
+    """Slip per finger (module docstring, 4) from the engine steps' raw records.
+
+    Every step, :meth:`record` copies the step's contact pairs, their constraint-row addresses
+    and the constraint velocities ``efc_vel = J qvel`` (contact frame: row 0 the normal, rows 1-2
+    the two tangents with elliptic cones; pyramidal rows ``v_n + mu_k v_k``, ``v_n - mu_k v_k``,
+    k = 1, 2) into preallocated buffers; every ``chunk`` steps (or when a step has more contacts
+    or constraint rows than the buffers hold) one numpy pass turns them into tangential speeds at
+    every tip-object contact and integrates them (``speed * dt``) per finger. Python work per
+    step: three array copies, not a dozen numpy calls."""
+
+    def __init__(
+        self, tip_index: NDArray[np.int_], obj_geom: int, F: int, dt: float, *, elliptic: bool,
+        chunk: int = 500,
+    ) -> None:  # fmt: skip
+        self.tip_index = tip_index
+        self.obj_geom = obj_geom
+        self.F = F
+        self.dt = dt
+        self.elliptic = elliptic
+        self.chunk = chunk
+        self.slip = np.zeros(F)
+        self.speed_max = np.zeros(F)
+        self._alloc(max(8, 2 * F), max(32, 8 * F))
+
+    def _alloc(self, ncap: int, ecap: int) -> None:
+        c = self.chunk
+        self.ncap, self.ecap = ncap, ecap
+        self.geom = np.zeros((c, ncap, 2), dtype=np.int32)
+        self.adr = np.zeros((c, ncap), dtype=np.int32)
+        self.mu = np.ones((c, ncap, 2))
+        self.vel = np.zeros((c, ecap + 4))
+        self.ncon = np.zeros(c, dtype=int)
+        self.n = 0
+
+    def record(self, data: Any) -> None:
+        ncon = data.ncon
+        nefc = data.nefc
+        if ncon > self.ncap or nefc > self.ecap:
+            self.flush()
+            self._alloc(max(ncon, 2 * self.ncap), max(nefc, 2 * self.ecap))
+        n = self.n
+        self.ncon[n] = ncon
+        if ncon:
+            con = data.contact
+            self.geom[n, :ncon] = con.geom
+            self.adr[n, :ncon] = con.efc_address
+            if not self.elliptic:
+                self.mu[n, :ncon] = con.friction[:, :2]
+            self.vel[n, :nefc] = data.efc_vel
+        self.n = n + 1
+        if self.n == self.chunk:
+            self.flush()
+
+    def flush(self) -> None:
+        n = self.n
+        self.n = 0
+        if n == 0:
+            return
+        valid = np.arange(self.ncap)[None, :] < self.ncon[:n, None]  # (n, ncap)
+        gg = self.geom[:n]
+        fi = self.tip_index[gg[..., 0] + gg[..., 1] - self.obj_geom]
+        adr = self.adr[:n]
+        sel = (
+            valid
+            & (fi >= 0)
+            & (adr >= 0)
+            & ((gg[..., 0] == self.obj_geom) | (gg[..., 1] == self.obj_geom))
+        )
+        k, j = np.nonzero(sel)
+        if len(k) == 0:
+            return
+        a = adr[k, j]
+        v = self.vel[:n]
+        if self.elliptic:
+            v1 = v[k, a + 1]
+            v2 = v[k, a + 2]
+        else:
+            mu = self.mu[k, j]
+            v1 = (v[k, a] - v[k, a + 1]) / (2 * mu[:, 0])
+            v2 = (v[k, a + 2] - v[k, a + 3]) / (2 * mu[:, 1])
+        sp = np.sqrt(v1 * v1 + v2 * v2)
+        f = fi[k, j]
+        self.slip += np.bincount(f, sp * self.dt, minlength=self.F)
+        np.maximum.at(self.speed_max, f, sp)
+
+    def result(self) -> tuple[Array, Array]:
+        self.flush()
+        return self.slip.copy(), self.speed_max.copy()
 
 
 def _cross(a: Array, b: Array) -> Array:
