@@ -460,7 +460,6 @@ def _run_engine(
     out_in = np.zeros((K, F), dtype=bool)
     out_depth = np.full((K, F), np.nan)
     Ts_gt = np.zeros((len(times), 4, 4))
-    f6 = np.zeros(6)
     ncon_hist = np.zeros(K, dtype=int)
     settle_pos = None
 
@@ -513,48 +512,12 @@ def _run_engine(
             continue
         T = obj_T()
         out_T[k] = T
-        for i in range(F):
-            b = tip_body[i]
-            out_c[k, i] = data.xpos[b]
-            out_R[k, i] = data.xmat[b].reshape(3, 3) @ R0[i]
-        Fsum = np.zeros((F, 3))
-        wsum = np.zeros(F)
-        psum = np.zeros((F, 3))
-        nsum = np.zeros((F, 3))
-        dmin = np.full(F, np.inf)
-        for ci in range(data.ncon):
-            c = data.contact[ci]
-            g1, g2 = int(c.geom1), int(c.geom2)
-            if obj_geom not in (g1, g2):
-                continue
-            ti = tip_geom.get(g2 if g1 == obj_geom else g1)
-            if ti is None:
-                continue
-            i = ti
-            mujoco.mj_contactForce(model, data, ci, f6)
-            frame = c.frame.reshape(3, 3)
-            f_on_g2 = frame.T @ f6[:3]
-            n_obj_out = frame[0] if g1 == obj_geom else -frame[0]
-            f_on_tip = f_on_g2 if g2 != obj_geom else -f_on_g2
-            w = max(float(f6[0]), 0.0)
-            Fsum[i] += f_on_tip
-            wsum[i] += w
-            psum[i] += w * c.pos
-            nsum[i] += w * n_obj_out
-            dmin[i] = min(dmin[i], float(c.dist))
-        ncon_hist[k] = int(np.sum(wsum > 0))
-        for i in range(F):
-            if wsum[i] <= 0:
-                continue
-            p = psum[i] / wsum[i]
-            d = p - out_c[k, i]
-            s = radii[i] * d / np.linalg.norm(d)  # on the tip sphere, palm axes
-            n = nsum[i] / np.linalg.norm(nsum[i])
-            out_in[k, i] = True
-            out_p[k, i] = out_c[k, i] + s
-            out_n[k, i] = n
-            out_f[k, i] = Fsum[i]
-            out_depth[k, i] = -dmin[i]
+        out_c[k] = data.xpos[tip_body]
+        out_R[k] = data.xmat[tip_body].reshape(F, 3, 3) @ R0
+        ncon_hist[k] = _tactile_contacts(
+            model, data, tip_index, obj_geom, radii, out_c[k],
+            out_in[k], out_p[k], out_n[k], out_f[k], out_depth[k],
+        )  # fmt: skip
         if k == 0 and check_contact:
             _check_start(scene, ph, fingers, out_in[0], out_depth[0], "after settling")
     if bar is not None:
@@ -609,6 +572,56 @@ def _run_engine(
         Ts_gt=Ts_gt,
         metrics=metrics,
     )
+
+
+def _tactile_contacts(
+    model: Any, data: Any, tip_index: NDArray[np.int_], obj_geom: int, radii: Array,
+    centres: Array, in_contact: NDArray[np.bool_], ps: Array, ns: Array, fs: Array, depth: Array,
+) -> int:  # fmt: skip
+    """One tactile sample of the engine's tip-object contacts, written into the finger rows of
+    ``in_contact`` / ``ps`` / ``ns`` / ``fs`` / ``depth`` (left as they are for a finger without a
+    contact): per finger the summed contact force on the tip, the force-weighted contact point
+    projected onto the tip sphere (``radii``, ``centres``), the force-weighted outward normal of
+    the object and the deepest penetration. Returns the number of fingers in contact."""
+    import mujoco
+
+    ncon = data.ncon
+    if ncon == 0:
+        return 0
+    con = data.contact
+    gg = con.geom
+    fi = tip_index[gg[:, 0] + gg[:, 1] - obj_geom]
+    obj_g1 = gg[:, 0] == obj_geom
+    idx = np.flatnonzero((fi >= 0) & (obj_g1 | (gg[:, 1] == obj_geom)))
+    if len(idx) == 0:
+        return 0
+    f6 = np.zeros((len(idx), 6))
+    for r, ci in enumerate(idx):
+        mujoco.mj_contactForce(model, data, int(ci), f6[r])
+    fi = fi[idx]
+    frame = con.frame[idx].reshape(-1, 3, 3)
+    sign = np.where(obj_g1[idx], 1.0, -1.0)[:, None]  # the object is geom1: frame[0] points out
+    f_on_tip = sign * np.einsum("nji,nj->ni", frame, f6[:, :3])  # frame^T f, on geom2 -> tip
+    n_out = sign * frame[:, 0]
+    w = np.maximum(f6[:, 0], 0.0)
+    F = len(radii)
+    onehot = (fi[None, :] == np.arange(F)[:, None]).astype(float)  # (F, n)
+    wsum = onehot @ w
+    ok = wsum > 0
+    if not ok.any():
+        return 0
+    psum = onehot @ (w[:, None] * con.pos[idx])
+    nsum = onehot @ (w[:, None] * n_out)
+    fsum = onehot @ f_on_tip
+    dmin = np.full(F, np.inf)
+    np.minimum.at(dmin, fi, con.dist[idx])
+    d = psum[ok] / wsum[ok, None] - centres[ok]
+    ps[ok] = centres[ok] + radii[ok, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
+    ns[ok] = nsum[ok] / np.linalg.norm(nsum[ok], axis=1, keepdims=True)
+    fs[ok] = fsum[ok]
+    depth[ok] = -dmin[ok]
+    in_contact[ok] = True
+    return int(ok.sum())
 
 
 class _SlipIntegrator:
