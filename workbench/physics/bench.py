@@ -2,8 +2,11 @@
 
 - the engine on ``scenes/physics_box.toml`` (13 s of scenario; ``quick``: its first 4 s):
   simulated seconds per wall second (target: > 1, faster than real time), beside a bare
-  ``mj_step`` loop of the same model for the same number of steps (the Python cost of contacts,
-  slip and the sensor chain is the difference);
+  ``mj_step`` loop of the same model for the same number of steps (servos idle: the tips do not
+  press, so fewer contacts and a cheaper solve), and beside the engine's own stepping floor
+  (:func:`~workbench.physics.engine.bare_step_loop`: the same model with the same servo targets
+  and gravity ramp, ``mj_step`` only: the Python cost of recording contacts, slip and the
+  tactile samples is the difference);
 - ``workbench run`` on it (simulate + render the camera + every estimator + vision + fused +
   outputs): wall time beside the scenario time (target: ratio < 1.0).
 """
@@ -25,7 +28,7 @@ def bench_physics(*, quick: bool = False) -> list[dict[str, Any]]:
 
     from ..pipeline import run_episode, write_outputs
     from ..scene import load_scene
-    from .engine import build_mjcf, simulate_physics
+    from .engine import bare_step_loop, build_mjcf, simulate_physics
 
     scene = load_scene(_SCENE)
     if quick:
@@ -49,6 +52,8 @@ def bench_physics(*, quick: bool = False) -> list[dict[str, Any]]:
     for _ in range(int(m["steps"])):
         mujoco.mj_step(model, data)
     bare = time.perf_counter() - t0
+    floor_steps, floor_s = bare_step_loop(scene)
+    assert floor_steps == int(m["steps"])
     rows: list[dict[str, Any]] = [
         {
             "name": f"physics engine, {scene.name} ({T:.1f} s simulated)",
@@ -56,6 +61,14 @@ def bench_physics(*, quick: bool = False) -> list[dict[str, Any]]:
             "unit": "sim s / wall s",
             "baseline_name": "bare mj_step loop",
             "baseline_value": T / bare,
+            "target": "> 1 (faster than real time)",
+        },
+        {
+            "name": f"physics engine, {scene.name}, beside its stepping floor",
+            "value": T / m["wall_engine_s"],
+            "unit": "sim s / wall s",
+            "baseline_name": "same model, same servo targets, mj_step only",
+            "baseline_value": T / floor_s,
             "target": "> 1 (faster than real time)",
         },
         {

@@ -373,19 +373,33 @@ def _compile(xml: str, ph: PhysicsSpec) -> Any:
         ) from None
 
 
-def _run_engine(
-    scene: Scene,
-    ph: PhysicsSpec,
-    plan: Episode,
-    t_tac: Array,
-    t_cam: Array,
-    *,
-    progress: bool = False,
-    check_contact: bool = True,
-) -> PhysicsRun:
-    import mujoco
+@dataclass(frozen=True)
+class _EngineSetup:
+    """The compiled model and everything the stepping loop needs (see :func:`_setup`)."""
 
-    from ..sim import _merge_times
+    model: Any
+    data: Any
+    fingers: tuple[str, ...]
+    radii: Array
+    dt: float
+    n_settle: int
+    n_run: int
+    steps_t: Array
+    R0: Array
+    obj_body: int
+    obj_geom: int
+    tip_body: NDArray[np.int_]
+    tip_geom: dict[int, int]
+    tip_index: NDArray[np.int_]
+    ctrl: Array
+    g_settle: Array
+    g_full: Array
+
+
+def _setup(scene: Scene, ph: PhysicsSpec, plan: Episode) -> _EngineSetup:
+    """The MuJoCo model of the scene and the servo targets of every engine step (the plan's tip
+    paths pushed ``squeeze`` into the object; the grip and gravity ramps while settling)."""
+    import mujoco
 
     hand = scene.hand.load()  # type: ignore[union-attr]
     fingers = scene.fingers
@@ -438,8 +452,59 @@ def _run_engine(
     tip_index = np.full(2 * model.ngeom, -1, dtype=int)
     for gid, i in tip_geom.items():
         tip_index[gid] = i
-    slipper = _SlipIntegrator(tip_index, obj_geom, F, dt, elliptic=ph.cone == "elliptic")
+    ctrl = np.concatenate([targets, ang], axis=2).reshape(len(steps_t), model.nu)
     g_full = np.array(ph.gravity, dtype=float)
+    g_ramp = np.clip((np.arange(n_settle + 1) / max(n_settle, 1) - 0.2) / 0.4, 0.0, 1.0)
+    return _EngineSetup(
+        model=model, data=data, fingers=fingers, radii=radii, dt=dt, n_settle=n_settle,
+        n_run=n_run, steps_t=steps_t, R0=R0, obj_body=obj_body, obj_geom=obj_geom,
+        tip_body=tip_body, tip_geom=tip_geom, tip_index=tip_index, ctrl=ctrl,
+        g_settle=g_ramp[:, None] * g_full, g_full=g_full,
+    )  # fmt: skip
+
+
+def bare_step_loop(scene: Scene, physics: PhysicsSpec | None = None) -> tuple[int, float]:
+    """The floor of :func:`simulate_physics`'s engine time: the same model stepped with the same
+    servo targets and gravity ramp (``mj_step`` and the control writes only, no recording).
+    Returns (steps, wall seconds)."""
+    import mujoco
+
+    ph = physics if physics is not None else scene.physics
+    if ph is None:
+        raise SceneError(f"{scene.path}: engine: a [physics] table for engine = 'mujoco'")
+    su = _setup(scene, ph, _plan(scene, ph))
+    model, data, ctrl, g_settle, n_settle = su.model, su.data, su.ctrl, su.g_settle, su.n_settle
+    n = n_settle + su.n_run
+    t0 = time.perf_counter()
+    for step in range(1, n + 1):
+        data.ctrl[:] = ctrl[step]
+        if step <= n_settle:
+            model.opt.gravity[:] = g_settle[step]
+        mujoco.mj_step(model, data)
+    return n, time.perf_counter() - t0
+
+
+def _run_engine(
+    scene: Scene,
+    ph: PhysicsSpec,
+    plan: Episode,
+    t_tac: Array,
+    t_cam: Array,
+    *,
+    progress: bool = False,
+    check_contact: bool = True,
+) -> PhysicsRun:
+    import mujoco
+
+    from ..sim import _merge_times
+
+    su = _setup(scene, ph, plan)
+    model, data, fingers, radii, dt = su.model, su.data, su.fingers, su.radii, su.dt
+    n_settle, n_run, steps_t, R0 = su.n_settle, su.n_run, su.steps_t, su.R0
+    obj_body, obj_geom, tip_body, tip_geom = su.obj_body, su.obj_geom, su.tip_body, su.tip_geom
+    tip_index, ctrl_all, g_settle, g_full = su.tip_index, su.ctrl, su.g_settle, su.g_full
+    F = len(fingers)
+    slipper = _SlipIntegrator(tip_index, obj_geom, F, dt, elliptic=ph.cone == "elliptic")
     g_norm = float(np.linalg.norm(g_full))
     g_dir = g_full / g_norm if g_norm > 0 else np.zeros(3)
 
@@ -474,9 +539,6 @@ def _run_engine(
         from tqdm import tqdm
 
         bar = tqdm(total=n_settle + n_run, desc=f"physics {scene.name}", unit="step", leave=False)
-    ctrl_all = np.concatenate([targets, ang], axis=2).reshape(len(steps_t), model.nu)
-    g_ramp = np.clip((np.arange(n_settle + 1) / max(n_settle, 1) - 0.2) / 0.4, 0.0, 1.0)
-    g_settle = g_ramp[:, None] * g_full
     mujoco.mj_forward(model, data)
     depth0 = np.zeros(F)
     for c in data.contact[: data.ncon]:
