@@ -526,6 +526,19 @@ def _run_engine(
     out_depth = np.full((K, F), np.nan)
     Ts_gt = np.zeros((len(times), 4, 4))
     ncon_hist = np.zeros(K, dtype=int)
+    tactile = _TactileRecorder()
+    tac_args = (
+        tip_index,
+        obj_geom,
+        radii,
+        out_c,
+        out_in,
+        out_p,
+        out_n,
+        out_f,
+        out_depth,
+        ncon_hist,
+    )
     settle_pos = None
 
     def obj_T() -> Array:
@@ -576,15 +589,14 @@ def _run_engine(
         out_T[k] = T
         out_c[k] = data.xpos[tip_body]
         out_R[k] = data.xmat[tip_body].reshape(F, 3, 3) @ R0
-        ncon_hist[k] = _tactile_contacts(
-            model, data, tip_index, obj_geom, radii, out_c[k],
-            out_in[k], out_p[k], out_n[k], out_f[k], out_depth[k],
-        )  # fmt: skip
+        tactile.record(k, model, data)
         if k == 0 and check_contact:
+            tactile.finish(*tac_args, only=0)
             _check_start(scene, ph, fingers, out_in[0], out_depth[0], "after settling")
     if bar is not None:
         bar.close()
     slip, slip_speed_max = slipper.result()
+    tactile.finish(*tac_args)
     assert settle_pos is not None
     y = (out_T[:, :3, 3] - out_T[0, :3, 3]) @ g_dir  # drop along gravity [m]
     slip_mm = {f: float(1000 * slip[i]) for i, f in enumerate(fingers)}
@@ -636,54 +648,94 @@ def _run_engine(
     )
 
 
-def _tactile_contacts(
-    model: Any, data: Any, tip_index: NDArray[np.int_], obj_geom: int, radii: Array,
-    centres: Array, in_contact: NDArray[np.bool_], ps: Array, ns: Array, fs: Array, depth: Array,
-) -> int:  # fmt: skip
-    """One tactile sample of the engine's tip-object contacts, written into the finger rows of
-    ``in_contact`` / ``ps`` / ``ns`` / ``fs`` / ``depth`` (left as they are for a finger without a
-    contact): per finger the summed contact force on the tip, the force-weighted contact point
-    projected onto the tip sphere (``radii``, ``centres``), the force-weighted outward normal of
-    the object and the deepest penetration. Returns the number of fingers in contact."""
-    import mujoco
+class _TactileRecorder:
+    """The engine's contacts at the tactile samples (module docstring, 3), recorded raw at each
+    sample (contact pairs, frames, points, distances and ``mj_contactForce`` wrenches) and turned
+    into per-finger measurements for all samples at once by :meth:`finish`."""
 
-    ncon = data.ncon
-    if ncon == 0:
-        return 0
-    con = data.contact
-    gg = con.geom
-    fi = tip_index[gg[:, 0] + gg[:, 1] - obj_geom]
-    obj_g1 = gg[:, 0] == obj_geom
-    idx = np.flatnonzero((fi >= 0) & (obj_g1 | (gg[:, 1] == obj_geom)))
-    if len(idx) == 0:
-        return 0
-    f6 = np.zeros((len(idx), 6))
-    for r, ci in enumerate(idx):
-        mujoco.mj_contactForce(model, data, int(ci), f6[r])
-    fi = fi[idx]
-    frame = con.frame[idx].reshape(-1, 3, 3)
-    sign = np.where(obj_g1[idx], 1.0, -1.0)[:, None]  # the object is geom1: frame[0] points out
-    f_on_tip = sign * np.einsum("nji,nj->ni", frame, f6[:, :3])  # frame^T f, on geom2 -> tip
-    n_out = sign * frame[:, 0]
-    w = np.maximum(f6[:, 0], 0.0)
-    F = len(radii)
-    onehot = (fi[None, :] == np.arange(F)[:, None]).astype(float)  # (F, n)
-    wsum = onehot @ w
-    ok = wsum > 0
-    if not ok.any():
-        return 0
-    psum = onehot @ (w[:, None] * con.pos[idx])
-    nsum = onehot @ (w[:, None] * n_out)
-    fsum = onehot @ f_on_tip
-    dmin = np.full(F, np.inf)
-    np.minimum.at(dmin, fi, con.dist[idx])
-    d = psum[ok] / wsum[ok, None] - centres[ok]
-    ps[ok] = centres[ok] + radii[ok, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
-    ns[ok] = nsum[ok] / np.linalg.norm(nsum[ok], axis=1, keepdims=True)
-    fs[ok] = fsum[ok]
-    depth[ok] = -dmin[ok]
-    in_contact[ok] = True
-    return int(ok.sum())
+    def __init__(self) -> None:
+        self.rows: list[tuple[int, Array, Array, Array, Array, Array]] = []
+
+    def record(self, k: int, model: Any, data: Any) -> None:
+        import mujoco
+
+        ncon = data.ncon
+        if ncon == 0:
+            return
+        con = data.contact
+        f6 = np.zeros((ncon, 6))
+        for ci in range(ncon):
+            mujoco.mj_contactForce(model, data, ci, f6[ci])
+        self.rows.append(
+            (k, con.geom.copy(), con.frame.copy(), con.pos.copy(), con.dist.copy(), f6)
+        )
+
+    def finish(
+        self, tip_index: NDArray[np.int_], obj_geom: int, radii: Array, centres: Array,
+        in_contact: NDArray[np.bool_], ps: Array, ns: Array, fs: Array, depth: Array,
+        ncontacts: NDArray[np.int_], only: int | None = None,
+    ) -> None:  # fmt: skip
+        """Write every recorded sample (``only``: that one) into the (K, F) rows of the outputs
+        (left as they are for a finger without a contact): per finger the summed contact force
+        on the tip, the force-weighted contact point projected onto the tip sphere (``radii``,
+        ``centres`` (K, F, 3)), the force-weighted outward normal of the object and the deepest
+        penetration; ``ncontacts`` (K,) the number of fingers in contact."""
+        rows = [r for r in self.rows if only is None or r[0] == only]
+        if not rows:
+            return
+        K, F = in_contact.shape
+        ks = np.concatenate([np.full(len(r[1]), r[0]) for r in rows])
+        gg = np.concatenate([r[1] for r in rows])
+        frame = np.concatenate([r[2] for r in rows]).reshape(-1, 3, 3)
+        pos = np.concatenate([r[3] for r in rows])
+        dist = np.concatenate([r[4] for r in rows])
+        f6 = np.concatenate([r[5] for r in rows])
+        fi = tip_index[gg[:, 0] + gg[:, 1] - obj_geom]
+        obj_g1 = gg[:, 0] == obj_geom
+        m = (fi >= 0) & (obj_g1 | (gg[:, 1] == obj_geom))  # tip-object contacts
+        ks, fi, obj_g1, frame, pos, dist, f6 = (
+            ks[m],
+            fi[m],
+            obj_g1[m],
+            frame[m],
+            pos[m],
+            dist[m],
+            f6[m],
+        )
+        sign = np.where(obj_g1, 1.0, -1.0)[:, None]  # the object is geom1: frame[0] points out
+        f_on_tip = sign * np.einsum("nji,nj->ni", frame, f6[:, :3])  # frame^T f: on geom2 -> tip
+        n_out = sign * frame[:, 0]
+        w = np.maximum(f6[:, 0], 0.0)
+        g = ks * F + fi  # (sample, finger) group of every contact
+        KF = K * F
+
+        def gsum(x: Array) -> Array:
+            if x.ndim == 1:
+                return np.bincount(g, x, KF).reshape(K, F)
+            return np.stack([np.bincount(g, x[:, a], KF) for a in range(x.shape[1])], 1).reshape(
+                K, F, x.shape[1]
+            )
+
+        wsum = gsum(w)
+        psum = gsum(w[:, None] * pos)
+        nsum = gsum(w[:, None] * n_out)
+        fsum = gsum(f_on_tip)
+        dmin = np.full(KF, np.inf)
+        np.minimum.at(dmin, g, dist)
+        dmin = dmin.reshape(K, F)
+        ok = wsum > 0
+        if only is not None:
+            ok[np.arange(K) != only] = False
+        kk, ii = np.nonzero(ok)
+        c = centres[kk, ii]
+        d = psum[kk, ii] / wsum[kk, ii, None] - c
+        ps[kk, ii] = c + radii[ii, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
+        ns[kk, ii] = nsum[kk, ii] / np.linalg.norm(nsum[kk, ii], axis=1, keepdims=True)
+        fs[kk, ii] = fsum[kk, ii]
+        depth[kk, ii] = -dmin[kk, ii]
+        in_contact[kk, ii] = True
+        sel = np.unique(ks) if only is None else np.array([only])
+        ncontacts[sel] = ok[sel].sum(axis=1)
 
 
 class _SlipIntegrator:
