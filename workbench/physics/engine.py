@@ -256,8 +256,9 @@ def _orbit_plan(scene: Scene, ph: PhysicsSpec) -> Episode:
     )
 
 
-def _interp_plan(plan: Episode, fingers: tuple[str, ...], times: Array) -> tuple[Array, Array]:
-    """Planned tip centres (N, F, 3) and orientations (N, F, 3, 3) at ``times`` (clamped)."""
+def _interp_plan(plan: Episode, fingers: tuple[str, ...], times: Array) -> tuple[Array, list[Any]]:
+    """Planned tip centres (N, F, 3) and orientations (per finger, a scipy Rotation of N) at
+    ``times`` (clamped)."""
     from scipy.spatial.transform import Rotation, Slerp
 
     truth = plan.meta["truth"]
@@ -266,11 +267,11 @@ def _interp_plan(plan: Episode, fingers: tuple[str, ...], times: Array) -> tuple
     tc = np.clip(times, tp[0], tp[-1])
     F = len(fingers)
     cs = np.zeros((len(times), F, 3))
-    Rs = np.zeros((len(times), F, 3, 3))
+    Rs = []
     for i in range(F):
         for a in range(3):
             cs[:, i, a] = np.interp(tc, tp, Ts[:, i, a, 3])
-        Rs[:, i] = Slerp(tp, Rotation.from_matrix(Ts[:, i, :3, :3]))(tc).as_matrix()
+        Rs.append(Slerp(tp, Rotation.from_matrix(Ts[:, i, :3, :3]))(tc))
     return cs, Rs
 
 
@@ -434,11 +435,10 @@ def _setup(scene: Scene, ph: PhysicsSpec, plan: Episode) -> _EngineSetup:
     s_ramp = s_ramp**3 * (10 - 15 * s_ramp + 6 * s_ramp * s_ramp)
     depth = ph.standoff - ph.squeeze * s_ramp
     targets = cs_plan + depth[:, None, None] * u_plan - c0[None]
-    from scipy.spatial.transform import Rotation
-
-    R0 = Rs_plan[0]
-    rel = np.einsum("nfij,fkj->nfik", Rs_plan, R0)  # R_plan(t) R_plan(0)^T
-    ang = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_euler("XYZ").reshape(-1, F, 3)
+    R0 = np.array([r[0].as_matrix() for r in Rs_plan])
+    # the hinge targets: R_plan(t) R_plan(0)^T as intrinsic X-Y-Z angles, composed as rotations
+    # (no round trip through matrices)
+    ang = np.stack([(r * r[0].inv()).as_euler("XYZ") for r in Rs_plan], axis=1)
 
     xml = build_mjcf(scene, c0, radii, physics=ph, T_palm_object=plan.T_palm_object_initial)
     model = _compile(xml, ph)
@@ -711,10 +711,9 @@ class _TactileRecorder:
 
         def gsum(x: Array) -> Array:
             if x.ndim == 1:
-                return np.bincount(g, x, KF).reshape(K, F)
-            return np.stack([np.bincount(g, x[:, a], KF) for a in range(x.shape[1])], 1).reshape(
-                K, F, x.shape[1]
-            )
+                return np.asarray(np.bincount(g, x, KF), dtype=float).reshape(K, F)
+            cols = [np.bincount(g, x[:, a], KF) for a in range(x.shape[1])]
+            return np.asarray(np.stack(cols, 1), dtype=float).reshape(K, F, x.shape[1])
 
         wsum = gsum(w)
         psum = gsum(w[:, None] * pos)
