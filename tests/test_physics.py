@@ -98,6 +98,48 @@ def test_low_friction_slips_and_sinks():
     assert m["sink_mm"] == pytest.approx(1000 * drop, abs=0.2)
 
 
+@pytest.mark.parametrize("name", ["physics_box", "physics_box_lowfriction"])
+def test_slip_speed_from_constraint_rows_matches_body_velocities(name):
+    """The bulk slip speeds (MuJoCo's efc_vel tangent rows, elliptic and pyramidal cones) against
+    an independent reference: the two bodies' velocities at the contact point (mj_objectVelocity),
+    minus the normal part."""
+    import mujoco
+
+    from workbench.physics.engine import _plan, _setup, _SlipIntegrator
+
+    s = _short(name, duration=1.0)
+    su = _setup(s, s.physics, _plan(s, s.physics))
+    model, data = su.model, su.data
+    for step in range(1, su.n_settle + 300):  # settle, then into the turn (the tips moving)
+        data.ctrl[:] = su.ctrl[step]
+        if step <= su.n_settle:
+            model.opt.gravity[:] = su.g_settle[step]
+        mujoco.mj_step(model, data)
+    slipper = _SlipIntegrator(
+        su.tip_index, su.obj_geom, len(su.fingers), 1.0, elliptic=s.physics.cone == "elliptic"
+    )
+    slipper.record(data)
+    got, got_max = slipper.result()
+    want = np.zeros(len(su.fingers))
+    OBJ = mujoco.mjtObj.mjOBJ_BODY
+    for ci in range(data.ncon):
+        c = data.contact[ci]
+        g1, g2 = int(c.geom1), int(c.geom2)
+        i = int(su.tip_index[g2 if g1 == su.obj_geom else g1])
+        v = []
+        for b in (su.obj_body, int(su.tip_body[i])):
+            vel = np.zeros(6)
+            mujoco.mj_objectVelocity(model, data, OBJ, b, vel, 0)
+            v.append(vel[3:] + np.cross(vel[:3], c.pos - data.xipos[b]))
+        n = c.frame[:3]
+        rel = v[0] - v[1]
+        want[i] += np.linalg.norm(rel - (rel @ n) * n)
+    assert data.ncon == len(su.fingers)
+    assert np.all(want > 1e-7)  # the turn moves the contacts: speeds to compare
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(got_max, want, rtol=1e-6, atol=1e-12)
+
+
 def test_run_episode_copies_physics_into_metrics(box_episode):
     from workbench.pipeline import run_episode
 
