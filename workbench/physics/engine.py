@@ -32,17 +32,19 @@ ordinary :class:`workbench.episode.Episode`:
    ``forces_palm`` (the force the tip applies to the object). A finger without an engine contact
    at a sample is absent from that sample.
 4. **Slip**, from the engine's own velocities: at every engine step, for every tip-object contact,
-   the relative velocity of the two bodies' material points at the contact minus its normal part,
-   integrated over time per finger (``slip_mm`` per finger; ``slip_mm_max`` the largest).
+   the relative velocity of the two bodies' material points at the contact minus its normal part
+   (read in bulk from MuJoCo's constraint velocities ``efc_vel = J qvel``: the tangent rows of
+   each contact, elliptic or pyramidal cones), integrated over time per finger (``slip_mm`` per
+   finger; ``slip_mm_max`` the largest).
    ``sink_mm`` is the object's drop along gravity over the run (t = 0 to the end; also its largest
    value and the drop while settling).
 
 ``episode.meta`` keys: ``"engine"`` ("mujoco"), ``"physics_run"`` (a :class:`PhysicsRun`: the
 engine's raw record, true contacts included), ``"hand"``, ``"camera_times"``, ``"seed"``, ...
-(as :func:`workbench.sim.simulate` leaves them). ``episode.meta["physics"]`` holds those
-figures (``workbench run`` copies it into metrics.json's ``physics`` table);
-``episode.joints`` are the hand's joints at the camera frames, solved so the fingertips sit
-where the engine put them (the renderer draws the hand from them).
+(as :func:`workbench.sim.simulate` leaves them). ``episode.meta["physics"]`` holds those figures
+(``workbench run`` copies it into metrics.json's ``physics`` table); ``episode.joints`` are the
+hand's joints at the camera frames, solved so the fingertips sit where the engine put them (the
+renderer draws the hand from them).
 """
 
 from __future__ import annotations
@@ -254,8 +256,9 @@ def _orbit_plan(scene: Scene, ph: PhysicsSpec) -> Episode:
     )
 
 
-def _interp_plan(plan: Episode, fingers: tuple[str, ...], times: Array) -> tuple[Array, Array]:
-    """Planned tip centres (N, F, 3) and orientations (N, F, 3, 3) at ``times`` (clamped)."""
+def _interp_plan(plan: Episode, fingers: tuple[str, ...], times: Array) -> tuple[Array, list[Any]]:
+    """Planned tip centres (N, F, 3) and orientations (per finger, a scipy Rotation of N) at
+    ``times`` (clamped)."""
     from scipy.spatial.transform import Rotation, Slerp
 
     truth = plan.meta["truth"]
@@ -264,11 +267,11 @@ def _interp_plan(plan: Episode, fingers: tuple[str, ...], times: Array) -> tuple
     tc = np.clip(times, tp[0], tp[-1])
     F = len(fingers)
     cs = np.zeros((len(times), F, 3))
-    Rs = np.zeros((len(times), F, 3, 3))
+    Rs = []
     for i in range(F):
         for a in range(3):
             cs[:, i, a] = np.interp(tc, tp, Ts[:, i, a, 3])
-        Rs[:, i] = Slerp(tp, Rotation.from_matrix(Ts[:, i, :3, :3]))(tc).as_matrix()
+        Rs.append(Slerp(tp, Rotation.from_matrix(Ts[:, i, :3, :3]))(tc))
     return cs, Rs
 
 
@@ -371,19 +374,33 @@ def _compile(xml: str, ph: PhysicsSpec) -> Any:
         ) from None
 
 
-def _run_engine(
-    scene: Scene,
-    ph: PhysicsSpec,
-    plan: Episode,
-    t_tac: Array,
-    t_cam: Array,
-    *,
-    progress: bool = False,
-    check_contact: bool = True,
-) -> PhysicsRun:
-    import mujoco
+@dataclass(frozen=True)
+class _EngineSetup:
+    """The compiled model and everything the stepping loop needs (see :func:`_setup`)."""
 
-    from ..sim import _merge_times
+    model: Any
+    data: Any
+    fingers: tuple[str, ...]
+    radii: Array
+    dt: float
+    n_settle: int
+    n_run: int
+    steps_t: Array
+    R0: Array
+    obj_body: int
+    obj_geom: int
+    tip_body: NDArray[np.int_]
+    tip_geom: dict[int, int]
+    tip_index: NDArray[np.int_]
+    ctrl: Array
+    g_settle: Array
+    g_full: Array
+
+
+def _setup(scene: Scene, ph: PhysicsSpec, plan: Episode) -> _EngineSetup:
+    """The MuJoCo model of the scene and the servo targets of every engine step (the plan's tip
+    paths pushed ``squeeze`` into the object; the grip and gravity ramps while settling)."""
+    import mujoco
 
     hand = scene.hand.load()  # type: ignore[union-attr]
     fingers = scene.fingers
@@ -418,11 +435,10 @@ def _run_engine(
     s_ramp = s_ramp**3 * (10 - 15 * s_ramp + 6 * s_ramp * s_ramp)
     depth = ph.standoff - ph.squeeze * s_ramp
     targets = cs_plan + depth[:, None, None] * u_plan - c0[None]
-    from scipy.spatial.transform import Rotation
-
-    R0 = Rs_plan[0]
-    rel = np.einsum("nfij,fkj->nfik", Rs_plan, R0)  # R_plan(t) R_plan(0)^T
-    ang = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_euler("XYZ").reshape(-1, F, 3)
+    R0 = np.array([r[0].as_matrix() for r in Rs_plan])
+    # the hinge targets: R_plan(t) R_plan(0)^T as intrinsic X-Y-Z angles, composed as rotations
+    # (no round trip through matrices)
+    ang = np.stack([(r * r[0].inv()).as_euler("XYZ") for r in Rs_plan], axis=1)
 
     xml = build_mjcf(scene, c0, radii, physics=ph, T_palm_object=plan.T_palm_object_initial)
     model = _compile(xml, ph)
@@ -431,13 +447,64 @@ def _run_engine(
     obj_geom = model.geom("object").id
     tip_body = np.array([model.body(f"tip_{f}").id for f in fingers])
     tip_geom = {model.geom(f"tip_{f}").id: i for i, f in enumerate(fingers)}
-    tip_index = np.full(model.ngeom, -1, dtype=int)
+    # finger index of a geom (-1: not a tip); twice ngeom long so that g1 + g2 - obj_geom of any
+    # contact, object or not, indexes it (negative values land in the -1 padding)
+    tip_index = np.full(2 * model.ngeom, -1, dtype=int)
     for gid, i in tip_geom.items():
         tip_index[gid] = i
-    bodies = np.concatenate([[obj_body], tip_body]).astype(int)
-    nb = len(bodies)
-    OBJ_BODY = mujoco.mjtObj.mjOBJ_BODY
+    ctrl = np.concatenate([targets, ang], axis=2).reshape(len(steps_t), model.nu)
     g_full = np.array(ph.gravity, dtype=float)
+    g_ramp = np.clip((np.arange(n_settle + 1) / max(n_settle, 1) - 0.2) / 0.4, 0.0, 1.0)
+    return _EngineSetup(
+        model=model, data=data, fingers=fingers, radii=radii, dt=dt, n_settle=n_settle,
+        n_run=n_run, steps_t=steps_t, R0=R0, obj_body=obj_body, obj_geom=obj_geom,
+        tip_body=tip_body, tip_geom=tip_geom, tip_index=tip_index, ctrl=ctrl,
+        g_settle=g_ramp[:, None] * g_full, g_full=g_full,
+    )  # fmt: skip
+
+
+def bare_step_loop(scene: Scene, physics: PhysicsSpec | None = None) -> tuple[int, float]:
+    """The floor of :func:`simulate_physics`'s engine time: the same model stepped with the same
+    servo targets and gravity ramp (``mj_step`` and the control writes only, no recording).
+    Returns (steps, wall seconds)."""
+    import mujoco
+
+    ph = physics if physics is not None else scene.physics
+    if ph is None:
+        raise SceneError(f"{scene.path}: engine: a [physics] table for engine = 'mujoco'")
+    su = _setup(scene, ph, _plan(scene, ph))
+    model, data, ctrl, g_settle, n_settle = su.model, su.data, su.ctrl, su.g_settle, su.n_settle
+    n = n_settle + su.n_run
+    t0 = time.perf_counter()
+    for step in range(1, n + 1):
+        data.ctrl[:] = ctrl[step]
+        if step <= n_settle:
+            model.opt.gravity[:] = g_settle[step]
+        mujoco.mj_step(model, data)
+    return n, time.perf_counter() - t0
+
+
+def _run_engine(
+    scene: Scene,
+    ph: PhysicsSpec,
+    plan: Episode,
+    t_tac: Array,
+    t_cam: Array,
+    *,
+    progress: bool = False,
+    check_contact: bool = True,
+) -> PhysicsRun:
+    import mujoco
+
+    from ..sim import _merge_times
+
+    su = _setup(scene, ph, plan)
+    model, data, fingers, radii, dt = su.model, su.data, su.fingers, su.radii, su.dt
+    n_settle, n_run, steps_t, R0 = su.n_settle, su.n_run, su.steps_t, su.R0
+    obj_body, obj_geom, tip_body, tip_geom = su.obj_body, su.obj_geom, su.tip_body, su.tip_geom
+    tip_index, ctrl_all, g_settle, g_full = su.tip_index, su.ctrl, su.g_settle, su.g_full
+    F = len(fingers)
+    slipper = _SlipIntegrator(tip_index, obj_geom, F, dt, elliptic=ph.cone == "elliptic")
     g_norm = float(np.linalg.norm(g_full))
     g_dir = g_full / g_norm if g_norm > 0 else np.zeros(3)
 
@@ -458,10 +525,20 @@ def _run_engine(
     out_in = np.zeros((K, F), dtype=bool)
     out_depth = np.full((K, F), np.nan)
     Ts_gt = np.zeros((len(times), 4, 4))
-    slip = np.zeros(F)
-    slip_speed_max = np.zeros(F)
-    f6 = np.zeros(6)
     ncon_hist = np.zeros(K, dtype=int)
+    tactile = _TactileRecorder()
+    tac_args = (
+        tip_index,
+        obj_geom,
+        radii,
+        out_c,
+        out_in,
+        out_p,
+        out_n,
+        out_f,
+        out_depth,
+        ncon_hist,
+    )
     settle_pos = None
 
     def obj_T() -> Array:
@@ -475,7 +552,6 @@ def _run_engine(
         from tqdm import tqdm
 
         bar = tqdm(total=n_settle + n_run, desc=f"physics {scene.name}", unit="step", leave=False)
-    ctrl_all = np.concatenate([targets, ang], axis=2).reshape(len(steps_t), model.nu)
     mujoco.mj_forward(model, data)
     depth0 = np.zeros(F)
     for c in data.contact[: data.ncon]:
@@ -488,40 +564,20 @@ def _run_engine(
         if step > 0:
             data.ctrl[:] = ctrl_all[step]
             if step <= n_settle:
-                g_ramp = np.clip((step / max(n_settle, 1) - 0.2) / 0.4, 0.0, 1.0)
-                model.opt.gravity[:] = g_ramp * g_full
+                model.opt.gravity[:] = g_settle[step]
             mujoco.mj_step(model, data)
-            if not np.all(np.isfinite(data.qpos)):
+            qpos = data.qpos
+            if not math.isfinite(qpos @ qpos):  # NaN, inf or overflow anywhere in qpos
                 raise SceneError(
                     f"{ph.file}: [physics]: expected a stable simulation; the engine diverged at "
                     f"t={steps_t[step]:.3f} s (try a smaller timestep or softer solref)"
                 )
             if bar is not None and step % 200 == 0:
                 bar.update(200)
-        # slip: relative tangential velocity of the material points at every tip contact
-        ncon = int(data.ncon)
-        if step > n_settle and ncon:
-            con = data.contact
-            ga = np.asarray(con.geom1[:ncon])
-            gb = np.asarray(con.geom2[:ncon])
-            other = np.where(ga == obj_geom, gb, ga)
-            sel = ((ga == obj_geom) | (gb == obj_geom)) & (tip_index[other] >= 0)
-            if sel.any():
-                fi = tip_index[other[sel]]
-                p = np.asarray(con.pos[:ncon])[sel]
-                n = np.asarray(con.frame[:ncon])[sel, :3]
-                vel = np.empty((nb, 6))
-                for bi in range(nb):
-                    mujoco.mj_objectVelocity(model, data, OBJ_BODY, bodies[bi], vel[bi], 0)
-                com = data.xipos[bodies]
-                v_o = vel[0, 3:] + _cross(vel[0, :3], p - com[0])
-                tb = fi + 1
-                v_t = vel[tb, 3:] + _cross(vel[tb, :3], p - com[tb])
-                v_rel = v_o - v_t
-                v_rel -= np.sum(v_rel * n, axis=1, keepdims=True) * n
-                sp = np.linalg.norm(v_rel, axis=1)
-                np.add.at(slip, fi, sp * dt)
-                np.maximum.at(slip_speed_max, fi, sp)
+        # slip: the engine's constraint velocities and contact pairs of this step, recorded raw
+        # (three array copies); _SlipIntegrator integrates them in bulk every few hundred steps
+        if step > n_settle:
+            slipper.record(data)
         if step == n_settle:
             settle_pos = data.xpos[obj_body].copy()
         for j in rec_index.get(step, ()):
@@ -531,52 +587,16 @@ def _run_engine(
             continue
         T = obj_T()
         out_T[k] = T
-        for i in range(F):
-            b = tip_body[i]
-            out_c[k, i] = data.xpos[b]
-            out_R[k, i] = data.xmat[b].reshape(3, 3) @ R0[i]
-        Fsum = np.zeros((F, 3))
-        wsum = np.zeros(F)
-        psum = np.zeros((F, 3))
-        nsum = np.zeros((F, 3))
-        dmin = np.full(F, np.inf)
-        for ci in range(data.ncon):
-            c = data.contact[ci]
-            g1, g2 = int(c.geom1), int(c.geom2)
-            if obj_geom not in (g1, g2):
-                continue
-            ti = tip_geom.get(g2 if g1 == obj_geom else g1)
-            if ti is None:
-                continue
-            i = ti
-            mujoco.mj_contactForce(model, data, ci, f6)
-            frame = c.frame.reshape(3, 3)
-            f_on_g2 = frame.T @ f6[:3]
-            n_obj_out = frame[0] if g1 == obj_geom else -frame[0]
-            f_on_tip = f_on_g2 if g2 != obj_geom else -f_on_g2
-            w = max(float(f6[0]), 0.0)
-            Fsum[i] += f_on_tip
-            wsum[i] += w
-            psum[i] += w * c.pos
-            nsum[i] += w * n_obj_out
-            dmin[i] = min(dmin[i], float(c.dist))
-        ncon_hist[k] = int(np.sum(wsum > 0))
-        for i in range(F):
-            if wsum[i] <= 0:
-                continue
-            p = psum[i] / wsum[i]
-            d = p - out_c[k, i]
-            s = radii[i] * d / np.linalg.norm(d)  # on the tip sphere, palm axes
-            n = nsum[i] / np.linalg.norm(nsum[i])
-            out_in[k, i] = True
-            out_p[k, i] = out_c[k, i] + s
-            out_n[k, i] = n
-            out_f[k, i] = Fsum[i]
-            out_depth[k, i] = -dmin[i]
+        out_c[k] = data.xpos[tip_body]
+        out_R[k] = data.xmat[tip_body].reshape(F, 3, 3) @ R0
+        tactile.record(k, model, data)
         if k == 0 and check_contact:
+            tactile.finish(*tac_args, only=0)
             _check_start(scene, ph, fingers, out_in[0], out_depth[0], "after settling")
     if bar is not None:
         bar.close()
+    slip, slip_speed_max = slipper.result()
+    tactile.finish(*tac_args)
     assert settle_pos is not None
     y = (out_T[:, :3, 3] - out_T[0, :3, 3]) @ g_dir  # drop along gravity [m]
     slip_mm = {f: float(1000 * slip[i]) for i, f in enumerate(fingers)}
@@ -626,6 +646,186 @@ def _run_engine(
         Ts_gt=Ts_gt,
         metrics=metrics,
     )
+
+
+class _TactileRecorder:
+    """The engine's contacts at the tactile samples (module docstring, 3), recorded raw at each
+    sample (contact pairs, frames, points, distances and ``mj_contactForce`` wrenches) and turned
+    into per-finger measurements for all samples at once by :meth:`finish`."""
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[int, Array, Array, Array, Array, Array]] = []
+
+    def record(self, k: int, model: Any, data: Any) -> None:
+        import mujoco
+
+        ncon = data.ncon
+        if ncon == 0:
+            return
+        con = data.contact
+        f6 = np.zeros((ncon, 6))
+        for ci in range(ncon):
+            mujoco.mj_contactForce(model, data, ci, f6[ci])
+        self.rows.append(
+            (k, con.geom.copy(), con.frame.copy(), con.pos.copy(), con.dist.copy(), f6)
+        )
+
+    def finish(
+        self, tip_index: NDArray[np.int_], obj_geom: int, radii: Array, centres: Array,
+        in_contact: NDArray[np.bool_], ps: Array, ns: Array, fs: Array, depth: Array,
+        ncontacts: NDArray[np.int_], only: int | None = None,
+    ) -> None:  # fmt: skip
+        """Write every recorded sample (``only``: that one) into the (K, F) rows of the outputs
+        (left as they are for a finger without a contact): per finger the summed contact force
+        on the tip, the force-weighted contact point projected onto the tip sphere (``radii``,
+        ``centres`` (K, F, 3)), the force-weighted outward normal of the object and the deepest
+        penetration; ``ncontacts`` (K,) the number of fingers in contact."""
+        rows = [r for r in self.rows if only is None or r[0] == only]
+        if not rows:
+            return
+        K, F = in_contact.shape
+        ks = np.concatenate([np.full(len(r[1]), r[0]) for r in rows])
+        gg = np.concatenate([r[1] for r in rows])
+        frame = np.concatenate([r[2] for r in rows]).reshape(-1, 3, 3)
+        pos = np.concatenate([r[3] for r in rows])
+        dist = np.concatenate([r[4] for r in rows])
+        f6 = np.concatenate([r[5] for r in rows])
+        fi = tip_index[gg[:, 0] + gg[:, 1] - obj_geom]
+        obj_g1 = gg[:, 0] == obj_geom
+        m = (fi >= 0) & (obj_g1 | (gg[:, 1] == obj_geom))  # tip-object contacts
+        ks, fi, obj_g1, frame, pos, dist, f6 = (
+            ks[m],
+            fi[m],
+            obj_g1[m],
+            frame[m],
+            pos[m],
+            dist[m],
+            f6[m],
+        )
+        sign = np.where(obj_g1, 1.0, -1.0)[:, None]  # the object is geom1: frame[0] points out
+        f_on_tip = sign * np.einsum("nji,nj->ni", frame, f6[:, :3])  # frame^T f: on geom2 -> tip
+        n_out = sign * frame[:, 0]
+        w = np.maximum(f6[:, 0], 0.0)
+        g = ks * F + fi  # (sample, finger) group of every contact
+        KF = K * F
+
+        def gsum(x: Array) -> Array:
+            if x.ndim == 1:
+                return np.asarray(np.bincount(g, x, KF), dtype=float).reshape(K, F)
+            cols = [np.bincount(g, x[:, a], KF) for a in range(x.shape[1])]
+            return np.asarray(np.stack(cols, 1), dtype=float).reshape(K, F, x.shape[1])
+
+        wsum = gsum(w)
+        psum = gsum(w[:, None] * pos)
+        nsum = gsum(w[:, None] * n_out)
+        fsum = gsum(f_on_tip)
+        dmin = np.full(KF, np.inf)
+        np.minimum.at(dmin, g, dist)
+        dmin = dmin.reshape(K, F)
+        ok = wsum > 0
+        if only is not None:
+            ok[np.arange(K) != only] = False
+        kk, ii = np.nonzero(ok)
+        c = centres[kk, ii]
+        d = psum[kk, ii] / wsum[kk, ii, None] - c
+        ps[kk, ii] = c + radii[ii, None] * d / np.linalg.norm(d, axis=1, keepdims=True)
+        ns[kk, ii] = nsum[kk, ii] / np.linalg.norm(nsum[kk, ii], axis=1, keepdims=True)
+        fs[kk, ii] = fsum[kk, ii]
+        depth[kk, ii] = -dmin[kk, ii]
+        in_contact[kk, ii] = True
+        sel = np.unique(ks) if only is None else np.array([only])
+        ncontacts[sel] = ok[sel].sum(axis=1)
+
+
+class _SlipIntegrator:
+    """Slip per finger (module docstring, 4) from the engine steps' raw records.
+
+    Every step, :meth:`record` copies the step's contact pairs, their constraint-row addresses
+    and the constraint velocities ``efc_vel = J qvel`` (contact frame: row 0 the normal, rows 1-2
+    the two tangents with elliptic cones; pyramidal rows ``v_n + mu_k v_k``, ``v_n - mu_k v_k``,
+    k = 1, 2) into preallocated buffers; every ``chunk`` steps (or when a step has more contacts
+    or constraint rows than the buffers hold) one numpy pass turns them into tangential speeds at
+    every tip-object contact and integrates them (``speed * dt``) per finger. Python work per
+    step: three array copies, not a dozen numpy calls."""
+
+    def __init__(
+        self, tip_index: NDArray[np.int_], obj_geom: int, F: int, dt: float, *, elliptic: bool,
+        chunk: int = 500,
+    ) -> None:  # fmt: skip
+        self.tip_index = tip_index
+        self.obj_geom = obj_geom
+        self.F = F
+        self.dt = dt
+        self.elliptic = elliptic
+        self.chunk = chunk
+        self.slip = np.zeros(F)
+        self.speed_max = np.zeros(F)
+        self._alloc(max(8, 2 * F), max(32, 8 * F))
+
+    def _alloc(self, ncap: int, ecap: int) -> None:
+        c = self.chunk
+        self.ncap, self.ecap = ncap, ecap
+        self.geom = np.zeros((c, ncap, 2), dtype=np.int32)
+        self.adr = np.zeros((c, ncap), dtype=np.int32)
+        self.mu = np.ones((c, ncap, 2))
+        self.vel = np.zeros((c, ecap + 4))
+        self.ncon = np.zeros(c, dtype=int)
+        self.n = 0
+
+    def record(self, data: Any) -> None:
+        ncon = data.ncon
+        nefc = data.nefc
+        if ncon > self.ncap or nefc > self.ecap:
+            self.flush()
+            self._alloc(max(ncon, 2 * self.ncap), max(nefc, 2 * self.ecap))
+        n = self.n
+        self.ncon[n] = ncon
+        if ncon:
+            con = data.contact
+            self.geom[n, :ncon] = con.geom
+            self.adr[n, :ncon] = con.efc_address
+            if not self.elliptic:
+                self.mu[n, :ncon] = con.friction[:, :2]
+            self.vel[n, :nefc] = data.efc_vel
+        self.n = n + 1
+        if self.n == self.chunk:
+            self.flush()
+
+    def flush(self) -> None:
+        n = self.n
+        self.n = 0
+        if n == 0:
+            return
+        valid = np.arange(self.ncap)[None, :] < self.ncon[:n, None]  # (n, ncap)
+        gg = self.geom[:n]
+        fi = self.tip_index[gg[..., 0] + gg[..., 1] - self.obj_geom]
+        adr = self.adr[:n]
+        sel = (
+            valid
+            & (fi >= 0)
+            & (adr >= 0)
+            & ((gg[..., 0] == self.obj_geom) | (gg[..., 1] == self.obj_geom))
+        )
+        k, j = np.nonzero(sel)
+        if len(k) == 0:
+            return
+        a = adr[k, j]
+        v = self.vel[:n]
+        if self.elliptic:
+            v1 = v[k, a + 1]
+            v2 = v[k, a + 2]
+        else:
+            mu = self.mu[k, j]
+            v1 = (v[k, a] - v[k, a + 1]) / (2 * mu[:, 0])
+            v2 = (v[k, a + 2] - v[k, a + 3]) / (2 * mu[:, 1])
+        sp = np.sqrt(v1 * v1 + v2 * v2)
+        f = fi[k, j]
+        self.slip += np.bincount(f, sp * self.dt, minlength=self.F)
+        np.maximum.at(self.speed_max, f, sp)
+
+    def result(self) -> tuple[Array, Array]:
+        self.flush()
+        return self.slip.copy(), self.speed_max.copy()
 
 
 def _cross(a: Array, b: Array) -> Array:
