@@ -293,6 +293,20 @@ def test_killed_study_resumes_with_only_missing_cells(tmp_path, client):
         proc.wait(timeout=30)
     kept = {p.stem for p in (out / "cells").glob("*.json")}
     assert 2 <= len(kept) < 8, f"the kill came too late or too early: {len(kept)} cells done"
+    # the killed run's worker process does not outlive it
+    pids = {json.loads(p.read_text())["worker"]["pid"] for p in (out / "cells").glob("*.json")}
+    deadline = time.time() + 60
+    alive = set(pids)
+    while alive and time.time() < deadline:
+        for pid in list(alive):
+            try:
+                state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+            except (FileNotFoundError, ProcessLookupError):
+                state = "gone"
+            if state in ("gone", "Z", "X"):  # exited (a zombie only waits for its reaper)
+                alive.discard(pid)
+        time.sleep(0.2)
+    assert not alive, f"worker processes {alive} outlived the killed study"
     spec = load_study(spec_path)
     res = run_study(spec, out, client=client, progress=False, plot=False)
     assert res.cells_cached == len(kept)
@@ -356,6 +370,10 @@ def test_smoke_study_same_results_on_1_and_2_workers_and_a_dask_cli_cluster(tmp_
     assert _reproducible(_rows(tmp_path / "cli" / "results.csv")) == w1
     scenes = {r["scene"] for r in w1}
     assert len(scenes) >= 3
+    physics = [r for r in w1 if r["physics.friction"]]
+    assert len(physics) >= 2 and all(r["physics.slip_mm_max"] for r in physics)
+    kinematic = [r for r in w1 if not r["physics.friction"]]
+    assert len(kinematic) >= 6
 
 
 def test_scheduler_without_workers_is_an_error_before_any_cell(tmp_path, capsys):
