@@ -97,10 +97,11 @@ def plot_summary(spec: StudySpec, results_csv: str | Path, path: str | Path) -> 
             else:
                 xs = list(range(len(values)))
             for label, col in lines:
-                means, stds = [], []
+                means: list[float] = []
+                stds: list[float] = []
                 for v in values:
-                    ys = [_num(r[col]) for r in sub if r[ax_key] == v]
-                    ys = [y for y in ys if y is not None]
+                    got = [_num(r[col]) for r in sub if r[ax_key] == v]
+                    ys = [y for y in got if y is not None]
                     if ys:
                         mu = sum(ys) / len(ys)
                         means.append(mu)
