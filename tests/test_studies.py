@@ -327,6 +327,7 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # three smoke studies of about a minute of CPU each, on a shared box
 def test_smoke_study_same_results_on_1_and_2_workers_and_a_dask_cli_cluster(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     base = [PY, "-m", "workbench.cli", "study", str(SMOKE), "--quiet", "--no-plot"]
