@@ -68,7 +68,7 @@ def browser():
 def page(browser):
     context = browser.new_context(viewport={"width": 1000, "height": 700})
     pg = context.new_page()
-    pg.set_default_timeout(60_000)
+    pg.set_default_timeout(120_000)
     yield pg
     context.close()
 

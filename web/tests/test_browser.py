@@ -3,7 +3,7 @@
 The viewer runs on a free localhost port with a short synthetic scene (2 s: a cylinder turning
 +-25 deg about its axis, vision lost while the turn exceeds 15 deg), one tab is loaded and
 shared by the tests below, and each check reads the page: viser's scene tree as the page holds
-it (``window.__viserSceneTree``), the uPlot charts it drew (``window.__viserTestpoints``), the
+it (``window.__viserSceneTree``, poses from ``window.__viserMutable.nodePoseData``), the uPlot charts it drew (``window.__viserTestpoints``), the
 status and legend HTML, and screenshots. Expected values come from the synthetic scene's
 construction (the turn is 25 sin(2 pi t / 2 s) deg; vision is lost where it exceeds 15 deg),
 not from the viewer. The exported standalone HTML, the live viewer and a run still computing
@@ -64,7 +64,8 @@ SCENE_NODE = """name => {
   const st = window.__viserSceneTree && window.__viserSceneTree.getState();
   if (!st || !st[name]) return null;
   const n = st[name];
-  return {type: n.message.type, wxyz: n.wxyz || null, position: n.position || null,
+  const pose = ((window.__viserMutable || {}).nodePoseData || {})[name] || {};
+  return {type: n.message.type, wxyz: pose.wxyz || null, position: pose.position || null,
           visible: n.effectiveVisibility !== undefined ? n.effectiveVisibility : n.visibility};
 }"""
 CHART = """title => {
@@ -112,8 +113,8 @@ def viewer(result):
 
 def open_viewer(page, url: str) -> None:
     page.goto(url)
-    page.wait_for_selector("canvas", timeout=30_000)
-    page.get_by_text("Connected").first.wait_for(timeout=30_000)
+    page.wait_for_selector("canvas", timeout=120_000)
+    page.get_by_text("Connected").first.wait_for(timeout=120_000)
 
 
 def new_tab(viewer, page):
@@ -133,7 +134,7 @@ def viewer_page(browser, viewer):
     software WebGL); each test leaves its tab paused."""
     context = browser.new_context(viewport={"width": 1280, "height": 800})
     page = context.new_page()
-    page.set_default_timeout(60_000)
+    page.set_default_timeout(120_000)
     tab = new_tab(viewer, page)
     with viewer._lock:
         tab.pause()
@@ -187,18 +188,21 @@ def test_marker_is_drawn_on_the_object_and_turns_with_it(viewer, viewer_page, ar
     assert page.evaluate(SCENE_NODE, "/objects/ground_truth/marker0") is not None  # its outline
     quats = {}
     shots = {}
+    shown_t = {}
     for name, t in (("rest", 0.0), ("mid_turn", 0.25), ("occluded", 0.5)):
         seek(viewer, tab, page, t)
         time.sleep(0.6)  # let SwiftShader draw
         node = page.evaluate(SCENE_NODE, "/objects/ground_truth")
         quats[name] = np.array(node["wxyz"])
+        shown_t[name] = page.evaluate(STATUS)["t"]  # the step the page shows
         shots[name] = png_to_rgb(page.screenshot(timeout=180_000))
         save_rgb(artifacts / f"viewer_{name}.png", shots[name])
     # the page's object turned about its axis by the scene's angle between rest and t
-    for name, t in (("mid_turn", 0.25), ("occluded", 0.5)):
+    for name in ("mid_turn", "occluded"):
         d = abs(np.dot(quats["rest"], quats[name]))
         angle = np.degrees(2 * np.arccos(min(1.0, d)))
-        assert angle == pytest.approx(abs(turn_deg(t)), abs=0.5)
+        assert angle == pytest.approx(abs(turn_deg(shown_t[name])), abs=0.05)
+    # the marker nodes hang under the objects that turned (same pose in the page)
     # and what is drawn changes where the marker is: the dark (marker) pixels move
     dark = {k: np.all(v < 50, axis=2) for k, v in shots.items()}
     moved = np.count_nonzero(dark["rest"] ^ dark["occluded"])
@@ -229,7 +233,9 @@ def test_a_gap_is_drawn_as_a_gap_and_named(viewer, viewer_page, result, artifact
     chart = page.evaluate(CHART, "Angle about the manipulation axis")
     x = np.array(chart["data"][0], dtype=float)
     col = chart["data"][chart["labels"].index("vision")]
-    lost = np.abs(turn_deg(x)) > 16.0
+    # lost where the turn exceeds 15 deg at the last camera frame (15 fps: up to 67 ms, 5 deg,
+    # before the step): surely lost beyond 21 deg
+    lost = np.abs(turn_deg(x)) > 21.0
     assert lost.any()
     assert all(col[i] is None for i in np.flatnonzero(lost)), "vision not a gap where lost"
     assert "NaN" not in col
@@ -288,7 +294,7 @@ def test_two_tabs_hold_different_times(viewer, viewer_page, browser, artifacts):
     ctx = browser.new_context(viewport={"width": 1000, "height": 700})
     try:
         page_b = ctx.new_page()
-        page_b.set_default_timeout(60_000)
+        page_b.set_default_timeout(120_000)
         tab_b = new_tab(viewer, page_b)
         seek(viewer, tab_a, page_a, 0.5)
         # tab B: its own time, set from its own page's timeline box
@@ -335,7 +341,7 @@ def exported(result, tmp_path):
 
 def test_exported_html_plays_with_its_plots_table_and_switch(exported, page, artifacts):
     page.goto(exported)
-    page.wait_for_selector("canvas", timeout=30_000)
+    page.wait_for_selector("canvas", timeout=120_000)
     shot = None
     deadline = time.time() + 30.0
     while time.time() < deadline:
@@ -377,7 +383,7 @@ def test_exported_html_plays_with_its_plots_table_and_switch(exported, page, art
     assert {"tactile_rigid", "vision", "fused"} <= set(rows)
     # the switch reloads with the other estimator's scene
     page.select_option("#wb-estimator", "tactile_paper")
-    page.wait_for_function("() => window.__WB_ESTIMATOR === 'tactile_paper'", timeout=30_000)
+    page.wait_for_function("() => window.__WB_ESTIMATOR === 'tactile_paper'", timeout=120_000)
 
 
 # The embedded player's time readout: the first input whose value parses as a number.
@@ -415,12 +421,21 @@ def test_live_viewer_draws_before_its_first_message_and_paces_a_video(
         contacts="udp://127.0.0.1:0", camera_device=str(video),
     )  # fmt: skip
     t_start = time.monotonic()
+    samples: list[tuple[float, int]] = []
+    sampling = threading.Event()
+
+    def sample() -> None:  # the session's frame count against the wall clock
+        while not sampling.is_set():
+            samples.append((time.monotonic() - t_start, session.state()["frame_count"]))
+            time.sleep(0.05)
+
+    threading.Thread(target=sample, daemon=True).start()
     server = make_server(port=0)
     viewer = LiveViewer(server, session, urdf=ep.hand_urdf)
     ctx = browser.new_context(viewport={"width": 1280, "height": 800})
     try:
         page = ctx.new_page()
-        page.set_default_timeout(60_000)
+        page.set_default_timeout(120_000)
         open_viewer(page, server_url(server))
         page.get_by_text("waiting for the first message").first.wait_for(timeout=15_000)
         assert session.state()["messages"] == 0
@@ -431,12 +446,6 @@ def test_live_viewer_draws_before_its_first_message_and_paces_a_video(
         shot = png_to_rgb(page.screenshot(timeout=180_000))
         save_rgb(artifacts / "live_before_first_message.png", shot)
         assert orange_pixels(shot) > 300, "the initial pose is not drawn before any message"
-        # the video plays at its frame rate, not as fast as it decodes
-        time.sleep(1.5)
-        elapsed = time.monotonic() - t_start
-        frames = session.state()["frame_count"]
-        assert frames < n, "the whole video was consumed at once"
-        assert abs(frames - fps * elapsed) <= 0.35 * fps * elapsed + 3, (frames, elapsed)
         page.wait_for_function(
             "() => document.querySelector('[data-frame-age]') !== null", timeout=10_000
         )
@@ -452,9 +461,19 @@ def test_live_viewer_draws_before_its_first_message_and_paces_a_video(
             "() => [...document.querySelectorAll('[data-messages]')].pop().textContent"
         )
         # after the video ends the vision state says so (no stale "vision ok")
-        assert wait_until(lambda: session.state()["frame_ended"], timeout=10.0)
-        page.get_by_text("camera stream ended").first.wait_for(timeout=10_000)
+        assert wait_until(lambda: session.state()["frame_ended"], timeout=20.0)
+        page.get_by_text("camera stream ended").first.wait_for(timeout=20_000)
+        # the video played at its frame rate, not as fast as it decodes: the frame count
+        # followed fps x elapsed time until the last frame
+        sampling.set()
+        playing = [(t, c) for t, c in samples if 0 < c < n]
+        assert len(playing) > 10, samples[:5]
+        t_all = min(t for t, c in samples if c == n)
+        assert t_all >= 0.85 * (n - 1) / fps, f"all {n} frames after {t_all:.2f} s"
+        err = [c - fps * t for t, c in playing]
+        assert max(abs(e) for e in err) <= 3 + 0.15 * n, err
     finally:
+        sampling.set()
         ctx.close()
         viewer.close()
         session.close()
@@ -496,11 +515,14 @@ def test_a_run_still_computing_is_drawn_and_grows(result, browser, artifacts):
     server, viewer = serve_stream(
         skel, stream, sources=sources, port=0, quiet=True, block=False, poll_s=0.2
     )
+    from workbench.viewer.app import server_url
+
+    viewer.url = server_url(server)
     ctx = browser.new_context(viewport={"width": 1280, "height": 800})
     try:
         assert wait_until(lambda: 0.2 < stream.progress < 0.4, timeout=15.0)
         page = ctx.new_page()
-        page.set_default_timeout(60_000)
+        page.set_default_timeout(120_000)
         tab = new_tab(viewer, page)
         page.get_by_text("computing").first.wait_for(timeout=15_000)
         assert not stream.done

@@ -299,6 +299,9 @@ def fit_series(playback: Playback, estimator: str, idx: NDArray[np.int64]) -> li
     if fit is not None:
         out.append(SeriesSpec("fit err [mm]", _cap(fit, playback, idx), hex_colour(estimator)))
     eps = playback.series(estimator, "eps")
-    if eps is not None:
-        out.append(SeriesSpec("eps", _cap(eps, playback, idx), "#7a4fbf", scale="eps"))
+    if out or eps is not None:
+        # always the same two series (eps empty for an estimator without it), so switching
+        # estimators updates the chart in place
+        v = _cap(eps, playback, idx) if eps is not None else np.full(len(idx), np.nan)
+        out.append(SeriesSpec("eps", v, "#7a4fbf", scale="eps"))
     return out
