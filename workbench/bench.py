@@ -22,6 +22,7 @@ SECTIONS: tuple[tuple[str, str, str], ...] = (
     ("vision", "workbench.vision.bench", "bench_vision"),
     ("viewer", "workbench.viewer.bench", "bench_viewer"),
     ("live", "workbench.viewer.bench", "bench_live_latency"),
+    ("demo", "workbench.viewer.bench", "bench_demo_start"),
 )
 
 

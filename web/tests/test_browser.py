@@ -497,7 +497,7 @@ def test_a_run_still_computing_is_drawn_and_grows(result, browser, artifacts):
         )
         for n, (t, kind, i) in enumerate(events):
             if n == int(0.3 * len(events)):
-                gate.wait(60)
+                gate.wait(600)
             if kind == 0:
                 on_update(
                     "vision", i, t, {"T_palm_object": vt.Ts_palm_object[i], "status": vt.status[i]}

@@ -349,3 +349,95 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def bench_demo_start(*, quick: bool = False, cache_dir: str | None = None) -> list[dict[str, Any]]:
+    """``workbench demo`` as a user starts it, twice, as subprocesses on a fresh cache:
+
+    1. cold: launch -> URL printed; a websocket client (a tab) connects at once: connect ->
+       its scene and first status received (the skeleton: hand, object, camera, panels),
+       while the run computes; launch -> run ready.
+    2. second start on the same code and scene: launch -> run ready (from the cache).
+
+    Long (the cold run computes the whole demo); not in ``--quick``.
+    """
+    import os
+    import re
+    import subprocess
+    import sys
+    import tempfile
+
+    if quick:
+        return []
+    tmp = cache_dir or tempfile.mkdtemp(prefix="workbench-cache-")
+    env = dict(os.environ, WORKBENCH_CACHE_DIR=tmp, PYTHONUNBUFFERED="1")
+    rows: list[dict[str, Any]] = []
+
+    def launch(label: str) -> dict[str, float]:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "workbench.cli", "demo", "--port", "0", "--paused"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        )  # fmt: skip
+        out: dict[str, float] = {}
+        client = None
+        try:
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                now = time.perf_counter() - t0
+                m = re.search(r"http://127\.0\.0\.1:(\d+)", line)
+                if m and "url" not in out:
+                    out["url"] = now
+                    c0 = time.perf_counter()
+                    client = _DrainingClient(f"ws://127.0.0.1:{m.group(1)}")
+                    if client.wait_for(b"data-step=", timeout=60.0):
+                        out["connect_to_drawn"] = time.perf_counter() - c0
+                if line.startswith("ready:"):
+                    out["ready"] = time.perf_counter() - t0
+                    break
+        finally:
+            if client is not None:
+                client.close()
+            proc.terminate()
+            proc.wait(10)
+        return out
+
+    cold = launch("cold")
+    warm = launch("cached")
+    rows.append(
+        {
+            "name": "demo cold: page connect -> scene drawn (skeleton, run computing)",
+            "value": round(cold.get("connect_to_drawn", float("nan")), 2),
+            "unit": "s",
+            "baseline_name": "target (issue 12)",
+            "baseline_value": 2.0,
+        }
+    )
+    rows.append(
+        {
+            "name": "demo cold: launch -> run ready (computed, results streamed meanwhile)",
+            "value": round(cold.get("ready", float("nan")), 1),
+            "unit": "s",
+            "baseline_name": "launch -> URL printed",
+            "baseline_value": round(cold.get("url", float("nan")), 2),
+        }
+    )
+    rows.append(
+        {
+            "name": "demo second start: launch -> run ready (from the cache)",
+            "value": round(warm.get("ready", float("nan")), 2),
+            "unit": "s",
+            "baseline_name": "target (issue 12)",
+            "baseline_value": 3.0,
+        }
+    )
+    rows.append(
+        {
+            "name": "demo cached: page connect -> scene drawn",
+            "value": round(warm.get("connect_to_drawn", float("nan")), 2),
+            "unit": "s",
+            "baseline_name": "target (issue 12)",
+            "baseline_value": 2.0,
+        }
+    )
+    return rows

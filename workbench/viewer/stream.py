@@ -327,16 +327,17 @@ class RunStream:
                 self._version += 1
             self.state = "running"
             result = self.run(ep, on_update=self._on_update)
-            with self._lock:
-                self.result = result
-                self.state = "done"
-                self.ready_s = time.perf_counter() - self.started
-                self._version += 1
-            if self.cache_path is not None:
+            ready = time.perf_counter() - self.started
+            if self.cache_path is not None:  # written before "done": a quit after it keeps it
                 try:
                     self.cache_bytes = save_cached(result, self.cache_path)
                 except Exception as e:  # a cache that cannot be written is no error of the run
                     print(f"workbench viewer: could not cache the run: {type(e).__name__}: {e}")
+            with self._lock:
+                self.result = result
+                self.state = "done"
+                self.ready_s = ready
+                self._version += 1
         except BaseException as e:
             self.error = e
             self.state = "failed"
@@ -453,7 +454,7 @@ class RunStream:
                         if vf is not None
                         else np.full(n, np.nan)
                     )
-            if ep.frames is not None and len(ep.frames):
+            if ep.frames is not None and len(ep.frames) and hasattr(ep.frames, "_kept"):
                 if self._kept_view is None:
                     self._kept_view = KeptFrames(ep.frames)
                 ep = replace(ep, frames=self._kept_view)
