@@ -3,7 +3,8 @@
 The viewer runs on a free localhost port with a short synthetic scene (2 s: a cylinder turning
 +-25 deg about its axis, vision lost while the turn exceeds 15 deg), one tab is loaded and
 shared by the tests below, and each check reads the page: viser's scene tree as the page holds
-it (``window.__viserSceneTree``, poses from ``window.__viserMutable.nodePoseData``), the uPlot charts it drew (``window.__viserTestpoints``), the
+it (``window.__viserSceneTree``, poses from ``window.__viserMutable.nodePoseData``), the uPlot
+charts it drew (``window.__viserTestpoints``), the
 status and legend HTML, and screenshots. Expected values come from the synthetic scene's
 construction (the turn is 25 sin(2 pi t / 2 s) deg; vision is lost where it exceeds 15 deg),
 not from the viewer. The exported standalone HTML, the live viewer and a run still computing
@@ -76,7 +77,8 @@ CHART = """title => {
     if (t.includes(title)) return {
       uuid, title: t, creates: tp.createCount,
       labels: c.series.map(s => s.label),
-      data: c.data.map(col => Array.from(col, v => (v === null ? null : (Number.isNaN(v) ? 'NaN' : v)))),
+      data: c.data.map(col => Array.from(col,
+        v => (v === null ? null : (Number.isNaN(v) ? 'NaN' : v)))),
     };
   }
   return null;
@@ -378,7 +380,8 @@ def test_exported_html_plays_with_its_plots_table_and_switch(exported, page, art
         timeout=15.0,
     )
     rows = page.evaluate(
-        "() => [...document.querySelectorAll('#wb-status tr[data-source]')].map(r => r.dataset.source)"
+        "() => [...document.querySelectorAll('#wb-status tr[data-source]')]"
+        ".map(r => r.dataset.source)"
     )
     assert {"tactile_rigid", "vision", "fused"} <= set(rows)
     # the switch reloads with the other estimator's scene
@@ -454,7 +457,8 @@ def test_live_viewer_draws_before_its_first_message_and_paces_a_video(
                 tx.send(ep.tactile[k])
                 time.sleep(0.01)
         page.wait_for_function(
-            "() => [...document.querySelectorAll('[data-messages]')].some(e => +e.dataset.messages >= 10)",
+            "() => [...document.querySelectorAll('[data-messages]')]"
+            ".some(e => +e.dataset.messages >= 10)",
             timeout=15_000,
         )
         assert f"t = {ep.tactile[9].t:.2f} s" in page.evaluate(
@@ -535,7 +539,8 @@ def test_a_run_still_computing_is_drawn_and_grows(result, browser, artifacts):
         assert wait_until(lambda: stream.done, timeout=30.0)
         assert wait_until(lambda: viewer.playback.complete, timeout=10.0)
         page.wait_for_function(
-            "() => ![...document.querySelectorAll('[data-step]')].pop().textContent.includes('computing')",
+            "() => ![...document.querySelectorAll('[data-step]')].pop()"
+            ".textContent.includes('computing')",
             timeout=15_000,
         )
         assert tab.t1 == pytest.approx(float(ep.gt_t[-1]))
