@@ -674,3 +674,18 @@ def test_joint_writer_matches_yourdfpy_forward_kinematics(rng):
                 assert abs(abs(np.dot(a.wxyz, b.wxyz)) - 1.0) < 1e-9
     finally:
         server.stop()
+
+
+def test_same_estimators_run_and_shown_first_everywhere():
+    from workbench.cli import build_parser
+    from workbench.live import DEFAULT_ESTIMATORS as LIVE
+    from workbench.viewer.app import default_estimator
+    from workbench.viewer.runs import DEFAULT_ESTIMATORS as VIEWER
+
+    parser = build_parser()
+    replay = parser.parse_args(["replay", "x", "--out", "y"]).estimators
+    view = parser.parse_args(["view", "x.toml"]).estimators
+    demo = parser.parse_args(["demo"]).estimators
+    assert tuple(replay) == tuple(view) == tuple(demo) == VIEWER == LIVE
+    names = tuple(f"tactile_{e}" for e in VIEWER) + ("fused",)
+    assert default_estimator(names) == "tactile_rigid"

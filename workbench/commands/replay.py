@@ -37,8 +37,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--estimators",
         type=_estimators,
-        default=("paper", "rigid"),
-        help="comma-separated: paper,rigid,robust (default: paper,rigid)",
+        default=("paper", "rigid", "robust"),
+        help="comma-separated: paper,rigid,robust (default: all three, as view/demo/live)",
     )
     p.add_argument(
         "--mode",
@@ -58,7 +58,7 @@ def replay_session(
     session: str | Path,
     out: str | Path | None,
     *,
-    estimators: tuple[str, ...] = ("paper", "rigid"),
+    estimators: tuple[str, ...] = ("paper", "rigid", "robust"),
     mode: str = "anchored",
     vision: bool = True,
     fused: bool = True,
