@@ -689,3 +689,16 @@ def test_same_estimators_run_and_shown_first_everywhere():
     assert tuple(replay) == tuple(view) == tuple(demo) == VIEWER == LIVE
     names = tuple(f"tactile_{e}" for e in VIEWER) + ("fused",)
     assert default_estimator(names) == "tactile_rigid"
+
+
+def test_camera_for_a_scene_without_camera_or_marker_is_warned(result):
+    import dataclasses
+
+    from workbench.commands.view import camera_warning
+
+    ep = result.episode
+    assert camera_warning(ep, "0", target="s.toml") is None
+    bare = dataclasses.replace(ep, camera=None, marker=None)
+    msg = camera_warning(bare, "0", target="s.toml")
+    assert "--camera 0 is ignored" in msg and "[camera] and no [marker]" in msg
+    assert "[marker]" in camera_warning(dataclasses.replace(ep, marker=None), "1", target="x")

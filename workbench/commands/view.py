@@ -46,6 +46,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def camera_warning(template, camera: str, *, target) -> str | None:
+    """The warning for ``--camera`` given with a scene/session that has no ``[camera]`` or no
+    ``[marker]`` (nothing to run vision with), or None."""
+    tables = (("[camera]", template.camera), ("[marker]", template.marker))
+    missing = [k for k, v in tables if v is None]
+    if not missing:
+        return None
+    return (
+        f"workbench view: warning: --camera {camera} is ignored: {target} has no "
+        f"{' and no '.join(missing)} table, so there is no vision to run on its frames "
+        "(add them to the scene file or session.toml)"
+    )
+
+
 def _run_live(args: argparse.Namespace) -> int:
     import sys
     import time
@@ -59,19 +73,9 @@ def _run_live(args: argparse.Namespace) -> int:
     device = None
     if args.camera is not None:
         device = int(args.camera) if str(args.camera).isdigit() else args.camera
-        missing = [
-            k
-            for k, v in (("[camera]", template.camera), ("[marker]", template.marker))
-            if v is None
-        ]
-        if missing and not args.no_vision:
-            print(
-                f"workbench view: warning: --camera {args.camera} is ignored: {args.target} has "
-                f"no {' and no '.join(missing)} table, so there is no vision to run on its "
-                "frames (add them to the scene / session.toml)",
-                file=sys.stderr,
-                flush=True,
-            )
+        warning = camera_warning(template, args.camera, target=args.target)
+        if warning and not args.no_vision:
+            print(warning, file=sys.stderr, flush=True)
             device = None
     session = LiveSession(
         template.surface,
