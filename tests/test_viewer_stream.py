@@ -56,7 +56,9 @@ def cache(tmp_path, monkeypatch):
     return d
 
 
-def test_stream_grows_to_the_pipeline_result_and_the_second_start_is_cached(tmp_path, cache):
+def test_stream_grows_to_the_pipeline_result_and_the_second_start_is_cached(
+    tmp_path, cache, monkeypatch
+):
     from workbench.pipeline import run_episode
     from workbench.viewer.runs import load_episode
     from workbench.viewer.stream import prepare
@@ -109,12 +111,14 @@ def test_stream_grows_to_the_pipeline_result_and_the_second_start_is_cached(tmp_
         final.tracks["tactile_rigid"].Ts_palm_object,
         equal_nan=True,
     )
-    # --no-cache recomputes
+    # --no-cache recomputes (the stream is not started here: only the choice is checked)
+    from workbench.viewer import stream as stream_module
+
+    monkeypatch.setattr(stream_module.RunStream, "start", lambda self: self)
     _, stream3, _, how3 = prepare(
         scene, estimators=("paper", "rigid"), vision=False, use_cache=False
     )
-    assert how3 == "computing"
-    stream3.join(120)
+    assert how3 == "computing" and stream3 is not None and stream3.state == "starting"
 
 
 def test_cache_key_follows_the_scene_and_the_options(tmp_path):
