@@ -117,6 +117,10 @@ def open_viewer(page, url: str) -> None:
     page.goto(url)
     page.wait_for_selector("canvas", timeout=120_000)
     page.get_by_text("Connected").first.wait_for(timeout=120_000)
+    # viser's "Software WebGL rendering detected" notice covers the legend: close it
+    close = page.locator(".mantine-Notification-closeButton")
+    if close.count():
+        close.first.click()
 
 
 def new_tab(viewer, page):

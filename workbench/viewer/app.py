@@ -263,9 +263,10 @@ class Tab:
         T = self.viewer.playback.episode.T_palm_object_initial
         target = T[:3, 3]
         cam = self.target.initial_camera if self.client_id is None else self.target.camera
-        cam.look_at = target
-        cam.position = target + np.array([0.16, -0.20, 0.10])
+        # A tab's camera keeps its orientation when moved: position first, then look at.
         cam.up = (0.0, 0.0, 1.0)
+        cam.position = target + np.array([0.16, -0.20, 0.10])
+        cam.look_at = target
 
     def _build_gui(self) -> None:
         gui = self.target.gui

@@ -344,7 +344,9 @@ class SceneLayers:
                 self._joints_out = None
                 self.urdf.update_cfg(self._joint_rest)
 
-        outline = outline_segments(mesh)
+        # Feature edges only (a cylinder's rims, a box's edges): the thin truth outline; the
+        # marker outline and the axes show the turn about a symmetry axis.
+        outline = outline_segments(mesh, crease_deg=20.0)
         self.markers = tuple(markers)
         marker_geometry = [marker_meshes(mk) for mk in self.markers]
         axes = dict(axes_length=0.75 * extent, axes_radius=0.012 * scale)
@@ -377,7 +379,7 @@ class SceneLayers:
                     s, opacity = 0.99 - 0.006 * tactile_i, None
                     tactile_i += 1
                 else:
-                    s, opacity = 1.012 + 0.012 * outside_i, 0.45
+                    s, opacity = 1.012 + 0.012 * outside_i, 0.3
                     outside_i += 1
                 scene.add_mesh_simple(
                     f"/objects/{name}/mesh", _shell(V, self._centre, s), F, color=colour,
