@@ -37,6 +37,18 @@ def orange_pixels(rgb: np.ndarray) -> int:
     return int(np.count_nonzero((r > 170) & (g > 60) & (g < 205) & (b < 110) & (r - g > 40)))
 
 
+def scene_only(rgb: np.ndarray) -> np.ndarray:
+    """The 3D view of a viewer screenshot with the panels blanked: the control panel (right),
+    the legend (top left) and the camera panel (bottom left) as the viewer floats them, so
+    that colour counts see the scene, not the panels' text and camera image."""
+    out = rgb.copy()
+    h, w = out.shape[:2]
+    out[:, w - 400 :] = 255
+    out[:230, :330] = 255
+    out[h - 380 :, :510] = 255
+    return out
+
+
 def png_to_rgb(data: bytes) -> np.ndarray:
     import cv2
 
@@ -180,7 +192,7 @@ def test_play_advances_this_tabs_time_and_the_scene_is_drawn(viewer, viewer_page
     page.get_by_role("button", name="Pause").click()
     assert wait_until(lambda: not tab.playing)
     shot = png_to_rgb(page.screenshot(timeout=180_000))
-    assert orange_pixels(shot) > 300, "the tactile object is not on screen"
+    assert orange_pixels(scene_only(shot)) > 300, "the tactile object is not on screen"
 
 
 def test_marker_is_drawn_on_the_object_and_turns_with_it(viewer, viewer_page, artifacts):
@@ -210,7 +222,7 @@ def test_marker_is_drawn_on_the_object_and_turns_with_it(viewer, viewer_page, ar
         assert angle == pytest.approx(abs(turn_deg(shown_t[name])), abs=0.05)
     # the marker nodes hang under the objects that turned (same pose in the page)
     # and what is drawn changes where the marker is: the dark (marker) pixels move
-    dark = {k: np.all(v < 50, axis=2) for k, v in shots.items()}
+    dark = {k: np.all(scene_only(v) < 50, axis=2) for k, v in shots.items()}
     moved = np.count_nonzero(dark["rest"] ^ dark["occluded"])
     assert moved > 50, "the marker's pixels did not change during the turn"
 
@@ -452,7 +464,9 @@ def test_live_viewer_draws_before_its_first_message_and_paces_a_video(
         time.sleep(0.5)
         shot = png_to_rgb(page.screenshot(timeout=180_000))
         save_rgb(artifacts / "live_before_first_message.png", shot)
-        assert orange_pixels(shot) > 300, "the initial pose is not drawn before any message"
+        assert orange_pixels(scene_only(shot)) > 300, (
+            "the initial pose is not drawn before any message"
+        )
         page.wait_for_function(
             "() => document.querySelector('[data-frame-age]') !== null", timeout=10_000
         )
@@ -537,7 +551,7 @@ def test_a_run_still_computing_is_drawn_and_grows(result, browser, artifacts):
         time.sleep(0.6)
         shot = png_to_rgb(page.screenshot(timeout=180_000))
         save_rgb(artifacts / "viewer_computing.png", shot)
-        assert orange_pixels(shot) > 300, "nothing drawn while the run computes"
+        assert orange_pixels(scene_only(shot)) > 300, "nothing drawn while the run computes"
         assert tab.t1 < 0.5 * DURATION  # playback only over what exists
         gate.set()
         assert wait_until(lambda: stream.done, timeout=30.0)

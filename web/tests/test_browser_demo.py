@@ -18,7 +18,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_browser import SCENE_NODE, STATUS, new_tab, orange_pixels, png_to_rgb, save_rgb
+from test_browser import (
+    SCENE_NODE,
+    STATUS,
+    new_tab,
+    orange_pixels,
+    png_to_rgb,
+    save_rgb,
+    scene_only,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -71,7 +79,7 @@ def test_demo_screenshots_at_rest_mid_turn_and_occluded(browser, artifacts):
             if name == "occluded":
                 assert st["rows"]["vision"] in ("lost", "ambiguous"), st["rows"]
         for shot in shots.values():
-            assert orange_pixels(shot) > 300
+            assert orange_pixels(scene_only(shot)) > 300
         d = abs(float(np.dot(quats["rest"], quats["occluded"])))
         turned = np.degrees(2 * np.arccos(min(1.0, d)))
         assert turned == pytest.approx(abs(gt[k_occ] - gt[k_rest]), abs=5.0)
