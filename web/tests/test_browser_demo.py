@@ -28,7 +28,7 @@ from test_browser import (
     scene_only,
 )
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
 
 def test_demo_screenshots_at_rest_mid_turn_and_occluded(browser, artifacts):
