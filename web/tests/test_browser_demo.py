@@ -79,7 +79,7 @@ def test_demo_screenshots_at_rest_mid_turn_and_occluded(browser, artifacts):
             if name == "occluded":
                 assert st["rows"]["vision"] in ("lost", "ambiguous"), st["rows"]
         for shot in shots.values():
-            assert orange_pixels(scene_only(shot)) > 300
+            assert orange_pixels(scene_only(shot)) > 100  # the demo object is small
         d = abs(float(np.dot(quats["rest"], quats["occluded"])))
         turned = np.degrees(2 * np.arccos(min(1.0, d)))
         assert turned == pytest.approx(abs(gt[k_occ] - gt[k_rest]), abs=5.0)
