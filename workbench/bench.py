@@ -27,6 +27,7 @@ SECTIONS: tuple[tuple[str, str, str], ...] = (
     ("run", "workbench.run_bench", "bench_run"),
     ("live", "workbench.viewer.bench", "bench_live_latency"),
     ("physics", "workbench.physics.bench", "bench_physics"),
+    ("demo", "workbench.viewer.bench", "bench_demo_start"),
 )
 
 

@@ -41,8 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--estimators",
         type=_estimators,
-        default=("paper", "rigid"),
-        help=f"comma-separated registered names: {','.join(_names())} (default: paper,rigid)",
+        default=("paper", "rigid", "robust"),
+        help=f"comma-separated registered names: {','.join(_names())} "
+        "(default: paper,rigid,robust, as view/demo/live)",
     )
     p.add_argument(
         "--mode",
@@ -62,7 +63,7 @@ def replay_session(
     session: str | Path,
     out: str | Path | None,
     *,
-    estimators: tuple[str, ...] = ("paper", "rigid"),
+    estimators: tuple[str, ...] = ("paper", "rigid", "robust"),
     mode: str = "anchored",
     vision: bool = True,
     fused: bool = True,
