@@ -276,11 +276,14 @@ def simulate_physics(
     seed: int | None = None,
     progress: bool = False,
     physics: PhysicsSpec | None = None,
+    check_contact: bool = True,
 ) -> Episode:
     """Simulate a ``engine = "mujoco"`` scene (see the module docstring) -> Episode.
 
     ``noise_percent`` / ``seed`` override the scene's contact noise and seed as in
-    :func:`workbench.sim.simulate`; ``physics`` overrides the scene's ``[physics]`` (sweeps).
+    :func:`workbench.sim.simulate`; ``physics`` overrides the scene's ``[physics]`` (sweeps);
+    ``check_contact=False`` (sweeps) lets an object the grip cannot hold drop instead of raising
+    (its samples then have no contacts).
     Raises SceneError naming the file and key for a scene the engine cannot run (tips that
     cannot reach the object or start deep inside it, a mesh MuJoCo rejects).
     """
@@ -304,7 +307,7 @@ def simulate_physics(
     wall_plan = time.perf_counter() - wall0
     t_tac = motion.tactile_times()
     t_cam = motion.camera_times() if scene.camera is not None else np.zeros(0)
-    run = _run_engine(scene, ph, plan, t_tac, t_cam, progress=progress)
+    run = _run_engine(scene, ph, plan, t_tac, t_cam, progress=progress, check_contact=check_contact)
     wall_engine = time.perf_counter() - wall0 - wall_plan
     hand = scene.hand.load()
     rng = np.random.default_rng(motion.seed)
@@ -373,6 +376,7 @@ def _run_engine(
     t_cam: Array,
     *,
     progress: bool = False,
+    check_contact: bool = True,
 ) -> PhysicsRun:
     import mujoco
 
@@ -470,6 +474,13 @@ def _run_engine(
         bar = tqdm(total=n_settle + n_run, desc=f"physics {scene.name}", unit="step", leave=False)
     ctrl_all = np.concatenate([targets, ang], axis=2).reshape(len(steps_t), model.nu)
     mujoco.mj_forward(model, data)
+    depth0 = np.zeros(F)
+    for c in data.contact[: data.ncon]:
+        g1, g2 = int(c.geom1), int(c.geom2)
+        i = tip_geom.get(g2 if g1 == obj_geom else g1)
+        if i is not None and obj_geom in (g1, g2):
+            depth0[i] = max(depth0[i], -float(c.dist))
+    _check_start(scene, ph, fingers, np.ones(F, bool), depth0, "at t = -settle (the start)")
     for step in range(n_settle + n_run + 1):
         if step > 0:
             data.ctrl[:] = ctrl_all[step]
@@ -558,8 +569,8 @@ def _run_engine(
             out_n[k, i] = n
             out_f[k, i] = Fsum[i]
             out_depth[k, i] = -dmin[i]
-        if k == 0:
-            _check_start(scene, ph, fingers, out_in[0], out_depth[0], data, tip_body, obj_body)
+        if k == 0 and check_contact:
+            _check_start(scene, ph, fingers, out_in[0], out_depth[0], "after settling")
     if bar is not None:
         bar.close()
     assert settle_pos is not None
@@ -632,16 +643,14 @@ def _check_start(
     fingers: tuple[str, ...],
     in_contact: NDArray[np.bool_],
     depth: Array,
-    data: Any,
-    tip_body: Any,
-    obj_body: int,
+    when: str,
 ) -> None:
-    """At t = 0 (after settling) every tip touches the object, none deep inside it."""
+    """Every tip touches the object (after settling), none starts deep inside it."""
     missing = [f for i, f in enumerate(fingers) if not in_contact[i]]
     if missing:
         raise SceneError(
             f"{ph.file}: [physics] standoff/squeeze: expected every fingertip of [contacts] to "
-            f"touch the object after settling ({ph.settle} s); {', '.join(missing)} cannot reach "
+            f"touch the object {when} ({ph.settle} s); {', '.join(missing)} cannot reach "
             f"it (standoff {1000 * ph.standoff:.1f} mm, squeeze {1000 * ph.squeeze:.2f} mm)"
         )
     deep = [(f, depth[i]) for i, f in enumerate(fingers) if depth[i] > MAX_START_DEPTH]
@@ -649,8 +658,8 @@ def _check_start(
         txt = ", ".join(f"{f} {1000 * d:.1f} mm" for f, d in deep)
         raise SceneError(
             f"{ph.file}: [physics] standoff/squeeze: expected the fingertips to start on the "
-            f"object's surface (at most {1000 * MAX_START_DEPTH:.0f} mm deep); they start inside "
-            f"it: {txt}"
+            f"object's surface (at most {1000 * MAX_START_DEPTH:.0f} mm deep {when}); they start "
+            f"inside it: {txt}"
         )
 
 
