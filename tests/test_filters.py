@@ -72,7 +72,7 @@ def test_filters_converge_from_a_perturbed_pose(name, opts, tol_deg, tol_mm):
         errs.append(
             (rot_err_deg(u.T_palm_object, T), np.linalg.norm(u.T_palm_object[:3, 3] - T[:3, 3]))
         )
-    r0, t0 = rot_err_deg(perturbed(T0), T0), 4.0
+    r0 = rot_err_deg(perturbed(T0), T0)
     r_end, t_end = errs[-1][0], 1000 * errs[-1][1]
     assert r0 > 3.9
     assert r_end < tol_deg, f"{name}: {r_end:.2f} deg after {len(ss)} updates"
