@@ -62,7 +62,7 @@ class PhysicsSweepSpec:
 
 def physics_sweep_from_table(t: _Table) -> PhysicsSweepSpec:
     """Validate a ``[sweep]`` table of kind "physics" (SceneError naming the key)."""
-    from ..tactile.tracker import ESTIMATORS
+    from ..tactile.registry import estimator_names
 
     t.string("kind", choices=("physics",))
     mu = t.numbers("friction", unit="")
@@ -73,8 +73,8 @@ def physics_sweep_from_table(t: _Table) -> PhysicsSweepSpec:
         t.fail("grip_force", f"grip forces in (0, 200] N, got {grip.tolist()}")
     est = t.strings("estimators", ("paper", "rigid", "robust"))
     for e in est:
-        if e not in ESTIMATORS:
-            t.fail("estimators", f"names from {list(ESTIMATORS)}, got {e!r}")
+        if e not in estimator_names():
+            t.fail("estimators", f"registered names {list(estimator_names())}, got {e!r}")
     duration = t.number("duration", lo=0.0, lo_open=True, unit="s") if t.has("duration") else None
     t.finish()
     return PhysicsSweepSpec(
