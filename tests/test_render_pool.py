@@ -89,22 +89,15 @@ def test_pipeline_gets_the_same_result_from_the_pool(pool, monkeypatch):
 
 
 def test_worker_errors_come_back_as_render_errors(pool):
-    from workbench.episode import CameraSpec
+    """An error raised inside a worker (here the renderer refusing a negative noise level, which
+    only the worker's renderer checks) reaches the caller as one RenderError naming the episode."""
     from workbench.render.pool import PooledFrameSource
 
     ep = make_episode(duration=0.2)
-    cam = ep.camera
-    bad = CameraSpec(
-        width=cam.width,
-        height=cam.height,
-        K=cam.K,
-        dist=np.array([0.1, 0, 0, 0, 0]),  # the renderer refuses distortion
-        T_palm_camera=cam.T_palm_camera,
-        fps=cam.fps,
-    )
-    src = PooledFrameSource(dataclasses.replace(ep, camera=bad), pool=pool)
-    with pytest.raises(RenderError, match="dist all zero"):
+    src = PooledFrameSource(ep, pool=pool, noise_std=-1.0)
+    with pytest.raises(RenderError, match=f"episode {ep.name!r} in a worker process"):
         src.get(0)
+    src.close()
 
 
 def test_worker_count_from_the_environment(monkeypatch):
@@ -118,15 +111,15 @@ def test_worker_count_from_the_environment(monkeypatch):
 
 
 def test_antialiased_pass_still_available():
-    """pyrender's 4x multisampled pass (antialias=True) against the default single-sample
+    """pyrender's 4x multisampled pass (antialias=True, the default) against the single-sample
     pass: the same scene, differing only along edges."""
     from workbench.render import SceneRenderer
 
     ep = make_episode(duration=0.2)
     T = ep.Ts_palm_object_gt[0]
-    with SceneRenderer(ep.camera, ep.surface, ep.marker) as r:
+    with SceneRenderer(ep.camera, ep.surface, ep.marker, antialias=False) as r:
         single = r.render(T)
-    with SceneRenderer(ep.camera, ep.surface, ep.marker, antialias=True) as r:
+    with SceneRenderer(ep.camera, ep.surface, ep.marker) as r:
         multi = r.render(T)
     diff = np.any(single.rgb != multi.rgb, axis=2)
     assert 0 < diff.mean() < 0.05  # edges only

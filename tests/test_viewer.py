@@ -174,10 +174,13 @@ def test_scene_places_each_object_at_its_source(viewer, result):
             np.testing.assert_allclose(
                 viewer.layers.gaps["vision"].position, T_last[:3, 3], atol=1e-12
             )
-        # badge and visible fraction are those of the frame on screen
-        assert ("vision lost" in viewer.status.content) == (
-            not pb.frame_detection(viewer._shown_frame).ok
-        )
+        # badge and visible fraction are those of the frame on screen (before any frame is
+        # shown, vision's state at this step)
+        if viewer._shown_frame >= 0:
+            frame_lost = not pb.frame_detection(viewer._shown_frame).ok
+        else:
+            frame_lost = lost
+        assert ("vision lost" in viewer.status.content) == frame_lost
 
 
 def test_estimator_choice_moves_the_tactile_object(viewer, result):

@@ -234,8 +234,10 @@ class SceneRenderer:
     ``"fast"`` (default) a Lambert shader (:mod:`workbench.render._shaders`, ~3x faster on the
     CPU) or ``"pbr"``
     pyrender's own physically based one. ``antialias``: draw with pyrender's 4x multisampling
-    (smooth edges, about twice the frame time on the CPU); off (default) each pixel is sampled
-    at its centre, as the pinhole model and the depth occlusion measure take it.
+    (default: smooth edges, as a real camera's pixels integrate light; the vision figures and
+    trust checks are measured on these); off, each pixel is sampled at its centre, about half
+    the frame time on the CPU, but a partly covered marker's aliased edges then pass the trust
+    checks with a pulled corner (tests/test_vision.py shows it), so it is for speed studies only.
     """
 
     def __init__(
@@ -257,7 +259,7 @@ class SceneRenderer:
         keep_depth: bool = False,
         shading: Literal["fast", "pbr"] = "fast",
         skin: bool = True,
-        antialias: bool = False,
+        antialias: bool = True,
         znear: float = 0.02,
         zfar: float = 5.0,
     ) -> None:
