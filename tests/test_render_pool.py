@@ -110,6 +110,28 @@ def test_worker_count_from_the_environment(monkeypatch):
         default_workers()
 
 
+def _workers_in_a_daemon(q):  # module level: a spawned process imports it
+    from workbench.render.pool import default_workers
+
+    q.put(default_workers())
+
+
+def test_no_render_workers_inside_a_daemonic_process(monkeypatch):
+    """A Dask or multiprocessing worker is daemonic and may not start processes (a study's
+    physics cells failed with "daemonic processes are not allowed to have children"): frames
+    render in-process there."""
+    import multiprocessing as mp
+
+    monkeypatch.delenv("WORKBENCH_RENDER_WORKERS", raising=False)
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_workers_in_a_daemon, args=(q,), daemon=True)
+    p.start()
+    got = q.get(timeout=60)
+    p.join(timeout=30)
+    assert got == 0
+
+
 def test_antialiased_pass_still_available():
     """pyrender's 4x multisampled pass (antialias=True, the default) against the single-sample
     pass: the same scene, differing only along edges."""

@@ -71,7 +71,13 @@ _META_FOR_RENDER = (
 def default_workers() -> int:
     """Render workers: ``WORKBENCH_RENDER_WORKERS`` if set (0: in-process), else one per CPU
     but the pipeline's own (at least 1, at most 4): on 2 cores one worker renders while the
-    pipeline runs the estimators and vision; a second would only share their cores."""
+    pipeline runs the estimators and vision; a second would only share their cores. 0 inside
+    a daemonic process (a Dask or multiprocessing worker), which may not start processes of its
+    own: there the frames render in-process."""
+    import multiprocessing
+
+    if multiprocessing.current_process().daemon:
+        return 0
     env = os.environ.get("WORKBENCH_RENDER_WORKERS", "").strip()
     if env:
         try:
