@@ -77,6 +77,7 @@ def test_pipeline_gets_the_same_result_from_the_pool(pool, monkeypatch):
     ep = make_episode(duration=1.0)
     monkeypatch.setattr(pool_mod, "MIN_POOLED_FRAMES", 1)
     monkeypatch.setattr(pool_mod, "shared_pool", lambda workers=None: pool)
+    monkeypatch.setenv("WORKBENCH_RENDER_WORKERS", "1")  # (none by default on 2 cores)
     pooled = run_episode(ep)
     assert type(pooled.episode.frames).__name__ == "PooledFrameSource"
     monkeypatch.setenv("WORKBENCH_RENDER_WORKERS", "0")

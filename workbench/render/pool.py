@@ -70,8 +70,9 @@ _META_FOR_RENDER = (
 
 def default_workers() -> int:
     """Render workers: ``WORKBENCH_RENDER_WORKERS`` if set (0: in-process), else one per CPU
-    but the pipeline's own (at least 1, at most 4): on 2 cores one worker renders while the
-    pipeline runs the estimators and vision; a second would only share their cores. 0 inside
+    but two (at most 4), and none on 2 cores or fewer: measured on an idle 2-core machine,
+    ``workbench run scenes/cylinder_rotate.toml`` took 83 s with one render worker and 54 s
+    rendering in-process (Mesa's llvmpipe already spreads a frame over the cores). 0 inside
     a daemonic process (a Dask or multiprocessing worker), which may not start processes of its
     own: there the frames render in-process."""
     import multiprocessing
@@ -89,7 +90,7 @@ def default_workers() -> int:
         if n < 0:
             raise RenderError(f"WORKBENCH_RENDER_WORKERS: expected >= 0 workers, got {n}")
         return n
-    return max(1, min(4, (os.cpu_count() or 1) - 1))
+    return max(0, min(4, (os.cpu_count() or 1) - 2))
 
 
 # --------------------------------------------------------------------------- worker side
