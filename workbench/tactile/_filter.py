@@ -22,6 +22,8 @@ import math
 
 import numpy as np
 
+from ..episode import TactileSample
+from ..errors import DegenerateContacts
 from .estimate import Array
 from .surfaces import Surface
 
@@ -237,3 +239,37 @@ def process_noise(
 def rotation_angle(R: Array) -> float:
     c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
     return math.acos(max(-1.0, min(1.0, c)))
+
+
+def begin_update(
+    t_last: float | None,
+    sample: TactileSample,
+    anchors: dict[str, Array],
+    sensor: dict[str, Array],
+) -> tuple[Array, float]:
+    """The checks and bookkeeping every filter starts an update with: times strictly
+    increasing, finite palm contacts (the bad fingers named), and the anchors (and sensor
+    readings) of fingers that lifted off forgotten. Returns the palm contacts (N, 3) [m] and
+    the step ``dt`` [s] (0 for the first sample)."""
+    if t_last is not None and not sample.t > t_last:
+        raise ValueError(f"sample time must increase: got t={sample.t} after t={t_last}")
+    Q = sample.ps_palm
+    if not np.isfinite(Q).all():
+        bad = [f for f, p in zip(sample.fingers, Q, strict=True) if not np.isfinite(p).all()]
+        raise DegenerateContacts(f"palm contacts must be finite at t={sample.t}: {bad}")
+    for f in [f for f in anchors if f not in sample.fingers]:
+        del anchors[f]
+        sensor.pop(f, None)
+    return Q, (0.0 if t_last is None else sample.t - t_last)
+
+
+def held_motion(
+    q_prev: dict[str, Array], fingers: tuple[str, ...], Q: Array
+) -> tuple[list[int], Array | None]:
+    """The rigid motion (4, 4) of the contacts held since the last sample (indices into
+    ``fingers``), or None with fewer than three or when they cannot fix one."""
+    held = [i for i, f in enumerate(fingers) if f in q_prev]
+    if len(held) < 3:
+        return held, None
+    Qp = np.array([q_prev[fingers[i]] for i in held])
+    return held, contact_motion(Qp, Q[held])

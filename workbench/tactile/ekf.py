@@ -35,9 +35,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..episode import TactileSample
-from ..errors import DegenerateContacts
 from ..geometry import check_transform
-from ._filter import contact_motion, map_update, process_noise, rotation_angle
+from ._filter import begin_update, held_motion, map_update, process_noise, rotation_angle
 from .estimate import Array
 from .protocol import SourceUpdate, check_options
 from .surfaces import Surface
@@ -127,28 +126,17 @@ class ContactFilter:
 
     def update(self, sample: TactileSample) -> SourceUpdate:
         start = time.perf_counter()
-        if self._t is not None and not sample.t > self._t:
-            raise ValueError(f"sample time must increase: got t={sample.t} after t={self._t}")
-        Q = sample.ps_palm
-        if not np.isfinite(Q).all():
-            bad = [f for f, p in zip(sample.fingers, Q, strict=True) if not np.isfinite(p).all()]
-            raise DegenerateContacts(f"palm contacts must be finite at t={sample.t}: {bad}")
-        dt = 0.0 if self._t is None else sample.t - self._t
+        Q, dt = begin_update(self._t, sample, self._anchors, self._sensor)
         self._t = sample.t
         fingers = sample.fingers
-        for f in [f for f in self._anchors if f not in fingers]:
-            del self._anchors[f]
-            self._sensor.pop(f, None)
         # prediction: the object follows the held contacts
-        held = [i for i, f in enumerate(fingers) if f in self._q_prev]
         turn = move = 0.0
-        if self.process == "fingers" and len(held) >= 3:
+        held, dT = held_motion(self._q_prev, fingers, Q)
+        if self.process == "fingers" and dT is not None:
             Qp = np.array([self._q_prev[fingers[i]] for i in held])
-            dT = contact_motion(Qp, Q[held])
-            if dT is not None:
-                self._T = dT @ self._T
-                turn = rotation_angle(dT[:3, :3])
-                move = float(np.linalg.norm(dT[:3, 3] + dT[:3, :3] @ Qp.mean(0) - Qp.mean(0)))
+            self._T = dT @ self._T
+            turn = rotation_angle(dT[:3, :3])
+            move = float(np.linalg.norm(dT[:3, 3] + dT[:3, :3] @ Qp.mean(0) - Qp.mean(0)))
         self._P = self._P + self._process(dt, turn, move, sample, held)
         self._q_prev = {f: Q[i].copy() for i, f in enumerate(fingers)}
         # rolling: anchors move by the contact's displacement on the fingertip sensor

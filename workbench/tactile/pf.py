@@ -38,9 +38,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..episode import TactileSample
-from ..errors import DegenerateContacts
 from ..geometry import check_transform
-from ._filter import contact_motion, rotation_angle
+from ._filter import begin_update, held_motion, rotation_angle
 from .estimate import Array
 from .protocol import SourceUpdate, check_options
 from .surfaces import Surface
@@ -158,28 +157,18 @@ class ParticleFilter:
 
     def update(self, sample: TactileSample) -> SourceUpdate:
         start = time.perf_counter()
-        if self._t is not None and not sample.t > self._t:
-            raise ValueError(f"sample time must increase: got t={sample.t} after t={self._t}")
-        Q = sample.ps_palm
-        if not np.isfinite(Q).all():
-            raise DegenerateContacts(f"palm contacts must be finite at t={sample.t}")
-        dt = 0.0 if self._t is None else sample.t - self._t
+        Q, dt = begin_update(self._t, sample, self._anchors, self._sensor)
         self._t = sample.t
         fingers = sample.fingers
-        for f in [f for f in self._anchors if f not in fingers]:
-            del self._anchors[f]
-            self._sensor.pop(f, None)
         # prediction: move with the held contacts, then diffuse
-        held = [i for i, f in enumerate(fingers) if f in self._q_prev]
         turn = move = 0.0
-        if len(held) >= 3:
+        held, dT = held_motion(self._q_prev, fingers, Q)
+        if dT is not None:
             Qp = np.array([self._q_prev[fingers[i]] for i in held])
-            dT = contact_motion(Qp, Q[held])
-            if dT is not None:
-                self.R = dT[:3, :3][None] @ self.R
-                self.d = self.d @ dT[:3, :3].T + dT[:3, 3]
-                turn = rotation_angle(dT[:3, :3])
-                move = float(np.linalg.norm(Q[held].mean(0) - Qp.mean(0)))
+            self.R = dT[:3, :3][None] @ self.R
+            self.d = self.d @ dT[:3, :3].T + dT[:3, 3]
+            turn = rotation_angle(dT[:3, :3])
+            move = float(np.linalg.norm(Q[held].mean(0) - Qp.mean(0)))
         self._q_prev = {f: Q[i].copy() for i, f in enumerate(fingers)}
         sr = math.sqrt(self.q_rot**2 * dt + (self.motion_fraction * turn) ** 2)
         st = math.sqrt(self.q_trans**2 * dt + (self.motion_fraction * move) ** 2)
