@@ -31,32 +31,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..viewer.cli_args import serve_args
     from ..viewer.runs import default_scene_path
-    from ..viewer.serve import progress_enabled, serve_stream
-    from ..viewer.stream import prepare
 
     scene = default_scene_path()
-    first, stream, sources, _ = prepare(
-        scene,
-        estimators=args.estimators,
-        mode=args.mode,
-        vision=not args.no_vision,
-        fused=not args.no_vision,
-        noise=args.noise,
-        seed=args.seed,
-        use_cache=not args.no_cache,
-        progress=progress_enabled(args.quiet),
-    )
-    serve_stream(
-        first,
-        stream,
-        sources=sources,
-        host=args.host,
-        port=args.port,
-        autoplay=not args.paused,
-        loop=not args.no_loop,
-        speed=args.speed,
-        estimator=args.estimator,
-        quiet=args.quiet,
-    )
-    return 0
+    return serve_args(scene, args)

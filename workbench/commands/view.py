@@ -114,33 +114,9 @@ def run(args: argparse.Namespace) -> int:
         return _run_live(args)
     if args.camera is not None:
         raise ValueError("--camera is for live input: add --live")
-    from ..viewer.serve import progress_enabled, serve_stream
-    from ..viewer.stream import prepare
+    from ..viewer.cli_args import serve_args
 
     target = args.target
     if not target.exists():
         raise FileNotFoundError(f"no scene file or session folder at {target}")
-    first, stream, sources, _ = prepare(
-        target,
-        estimators=args.estimators,
-        mode=args.mode,
-        vision=not args.no_vision,
-        fused=not args.no_vision,
-        noise=args.noise,
-        seed=args.seed,
-        use_cache=not args.no_cache,
-        progress=progress_enabled(args.quiet),
-    )
-    serve_stream(
-        first,
-        stream,
-        sources=sources,
-        host=args.host,
-        port=args.port,
-        autoplay=not args.paused,
-        loop=not args.no_loop,
-        speed=args.speed,
-        estimator=args.estimator,
-        quiet=args.quiet,
-    )
-    return 0
+    return serve_args(target, args)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 #: Tactile estimators the viewer commands run by default (the Tracker's three fits).
 ESTIMATORS = ("paper", "rigid", "robust")
@@ -68,3 +69,35 @@ def add_cache(p: argparse.ArgumentParser) -> None:
         help="recompute the run even when an identical one is in the cache "
         "($XDG_CACHE_HOME/workbench/runs)",
     )
+
+
+def serve_args(target: Path, args: argparse.Namespace) -> int:
+    """Prepare ``target`` (a scene file or a session folder) with the viewer arguments above
+    and serve it, streaming results as they are computed (``demo`` and ``view``)."""
+    from .serve import progress_enabled, serve_stream
+    from .stream import prepare
+
+    first, stream, sources, _ = prepare(
+        target,
+        estimators=args.estimators,
+        mode=args.mode,
+        vision=not args.no_vision,
+        fused=not args.no_vision,
+        noise=args.noise,
+        seed=args.seed,
+        use_cache=not args.no_cache,
+        progress=progress_enabled(args.quiet),
+    )
+    serve_stream(
+        first,
+        stream,
+        sources=sources,
+        host=args.host,
+        port=args.port,
+        autoplay=not args.paused,
+        loop=not args.no_loop,
+        speed=args.speed,
+        estimator=args.estimator,
+        quiet=args.quiet,
+    )
+    return 0
