@@ -103,6 +103,24 @@ def test_scaled_rotation_projects_back_to_itself(scale, seed):
     np.testing.assert_allclose(P, scale * np.eye(3), atol=1e-12 * scale)
 
 
+@given(seed=st.integers(0, 2**31 - 1), noise=st.floats(0.0, 2.0))
+def test_float_polar_agrees_with_the_svd(seed, noise):
+    """The Eq 12 loop's Newton polar on floats against numpy's SVD (the reference form)."""
+    from workbench.tactile.paper import _polar_floats
+
+    rng = np.random.default_rng(seed)
+    A = Rotation.random(random_state=seed).as_matrix() + noise * rng.normal(size=(3, 3))
+    r = _polar_floats(A.ravel().tolist())
+    if np.linalg.det(A) <= 0.0:
+        assert r is None  # the det fix acts: the SVD takes over
+        return
+    if r is None:  # a near-singular A is left to the SVD
+        assert np.linalg.cond(A) > 1e3
+        return
+    U, _, Vt = np.linalg.svd(A)
+    np.testing.assert_allclose(np.array(r).reshape(3, 3), U @ Vt, atol=1e-11)
+
+
 def test_polar_fixes_reflections(rng):
     A = Rotation.random(random_state=1).as_matrix() @ np.diag([1.0, 2.0, -0.5])
     R, _ = polar_rotation(A)

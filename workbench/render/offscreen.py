@@ -212,6 +212,12 @@ def _skinned_primitive(pyrender: Any, links: Sequence[tuple[str, Any]]) -> Any:
     )
 
 
+def _box_corners(V: Array) -> Array:
+    """The 8 corners (8, 3) of the axis-aligned box around points ``V`` (N, 3)."""
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
 def _material(pyrender: Any, rgba: Sequence[float]) -> Any:
     return pyrender.MetallicRoughnessMaterial(
         baseColorFactor=list(rgba), metallicFactor=0.0, roughnessFactor=0.8
@@ -238,6 +244,13 @@ class SceneRenderer:
     trust checks are measured on these); off, each pixel is sampled at its centre, about half
     the frame time on the CPU, but a partly covered marker's aliased edges then pass the trust
     checks with a pulled corner (tests/test_vision.py shows it), so it is for speed studies only.
+    ``crop``: draw only the part of the frame the scene's geometry can cover (the projected
+    bounding boxes of the object, its labels and the hand's links, a few pixels wider, rounded
+    up to 32 px) and fill the rest with the background, which is all a full frame has there:
+    the rasterizer's cost is per pixel, and the hand and object cover about 5 % of the
+    Fig. 5 camera's frame. The crop's camera is the full camera's intrinsics shifted to the
+    crop, so every pixel it draws is the full frame's (tests/test_render.py compares the two).
+    Frames whose geometry reaches behind the camera, or covers most of it, are drawn whole.
     """
 
     def __init__(
@@ -260,6 +273,7 @@ class SceneRenderer:
         shading: Literal["fast", "pbr"] = "fast",
         skin: bool = True,
         antialias: bool = True,
+        crop: bool = True,
         znear: float = 0.02,
         zfar: float = 5.0,
     ) -> None:
@@ -304,7 +318,19 @@ class SceneRenderer:
             ambient_light=[0.45, 0.45, 0.45], bg_color=[*background_rgb, 1.0]
         )
         cam = pyrender.IntrinsicsCamera(
-            fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=H - K[1, 2] - 0.5, znear=znear, zfar=zfar
+            fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=znear, zfar=zfar
+        )
+        self._cam = cam
+        self._full_size = (W, H)
+        self._znear = float(znear)
+        # cropping needs framebuffers that can be resized without a new context (EGL, not OSMesa)
+        platform = getattr(self._renderer, "_platform", None)
+        self.crop = bool(crop) and bool(
+            platform is not None and platform.supports_framebuffers()
+        )
+        self._crop_rect: tuple[int, int, int, int] | None = None
+        self._bg_u8 = np.round(np.clip(np.asarray(background_rgb, float), 0, 1) * 255).astype(
+            np.uint8
         )
         T_palm_camgl = camera.T_palm_camera @ _GL_FROM_CV
         self._scene.add(cam, pose=T_palm_camgl)
@@ -385,12 +411,30 @@ class SceneRenderer:
             self._seg_with = {self._object_node: (0, 0, 255), **labels}
             self._seg_with.update({n: (0, 255, 0) for n in self._hand_nodes})
             self._seg_without = {self._object_node: (0, 0, 255), **labels}
+        # What the crop must hold: the object's and labels' box corners (object frame) and each
+        # hand link's box corners (link frame), at the links' last poses.
+        box = [_box_corners(np.asarray(obj_mesh.vertices, dtype=float))]
+        for marker in self.markers:
+            bits = dictionary_bits(marker.dictionary)
+            half = 0.5 * marker.size + margin_modules * marker.size / (bits + 2)
+            q = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]])
+            box.append(q @ marker.T_object_marker[:3, :3].T + marker.T_object_marker[:3, 3])
+        self._object_box = np.vstack(box)
+        self._link_names = [name for name, _ in hand_links]
+        self._link_boxes = np.array(
+            [_box_corners(np.asarray(m.vertices, dtype=float)) for _, m in hand_links]
+        ).reshape(len(hand_links), 8, 3)
+        self._link_T = np.tile(np.eye(4), (len(hand_links), 1, 1))
+        self._link_row = {name: k for k, name in enumerate(self._link_names)}
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
         r = getattr(self, "_renderer", None)
         if r is not None:
             self._renderer = None
+            full = getattr(self, "_full_size", None)
+            if full is not None:  # back to the size it is pooled under
+                r.viewport_width, r.viewport_height = full
             _release_renderer(r)
 
     def __del__(self) -> None:
@@ -435,6 +479,9 @@ class SceneRenderer:
             T_camera_marker = Ts_camera_marker[0]
         if link_poses:
             for name, T in link_poses.items():
+                row = self._link_row.get(name)
+                if row is not None:
+                    self._link_T[row] = T
                 k = self._skin_index.get(name)
                 if k is not None:
                     self._skin_poses[k] = T
@@ -449,8 +496,9 @@ class SceneRenderer:
             self._shaders.skin_poses = self._skin_poses
             self._shaders.skin_version += 1
         self._renderer._renderer._wb_single = not self.antialias
+        self._set_crop(T_po, show_hand)
         try:
-            color, depth = self._renderer.render(scene, flags=pr.RenderFlags.NONE)
+            color, depth = self._pass(pr.RenderFlags.NONE)
             corners_px = np.full((4, 2), np.nan)
             marker_px = visible_px = 0
             fraction = float("nan")
@@ -480,6 +528,78 @@ class SceneRenderer:
             visible_fractions=fractions if M else None,
             corners_px_all=corners_all if M else None,
         )
+
+    def _set_crop(self, T_palm_object: Array, show_hand: bool) -> None:
+        """Point the GL camera and viewport at the part of the frame the geometry can cover
+        (see ``crop`` in the class docstring), or at the whole frame."""
+        W, H = self._full_size
+        rect = self._crop_for(T_palm_object, show_hand) if self.crop else None
+        x0, y0, w, h = rect if rect is not None else (0, 0, W, H)
+        K = self.camera.K
+        # pyrender's IntrinsicsCamera puts pixel row v = cy + fy Y/Z, (u, v) counted from the
+        # top-left pixel's corner: OpenCV's (pixel centres) plus a half pixel
+        self._cam.cx = K[0, 2] + 0.5 - x0
+        self._cam.cy = K[1, 2] + 0.5 - y0
+        self._renderer.viewport_width = w
+        self._renderer.viewport_height = h
+        self._crop_rect = rect
+
+    def _crop_for(self, T_palm_object: Array, show_hand: bool) -> tuple[int, int, int, int] | None:
+        W, H = self._full_size
+        T_cp = inv_T(self.camera.T_palm_camera)
+        T_co = T_cp @ T_palm_object
+        pts = [self._object_box @ T_co[:3, :3].T + T_co[:3, 3]]
+        if show_hand and len(self._link_names):
+            T_cl = np.einsum("ij,ljk->lik", T_cp, self._link_T)
+            pts.append(
+                (np.einsum("lij,lkj->lki", T_cl[:, :3, :3], self._link_boxes) + T_cl[:, None, :3, 3])
+                .reshape(-1, 3)
+            )
+        P = np.vstack(pts)
+        if not np.all(np.isfinite(P)) or P[:, 2].min() <= 1.05 * self._znear:
+            return None  # something reaches behind the camera: no safe box
+        K = self.camera.K
+        u = K[0, 0] * P[:, 0] / P[:, 2] + K[0, 2]
+        v = K[1, 1] * P[:, 1] / P[:, 2] + K[1, 2]
+        pad = 3
+        bx0 = max(int(np.floor(u.min())) - pad, 0)
+        by0 = max(int(np.floor(v.min())) - pad, 0)
+        bx1 = min(int(np.ceil(u.max())) + pad + 1, W)
+        by1 = min(int(np.ceil(v.max())) + pad + 1, H)
+        if bx1 <= bx0 or by1 <= by0:  # nothing in view: a small patch of background
+            bx0, by0, bx1, by1 = 0, 0, min(W, 32), min(H, 32)
+        step = 32  # sizes in steps, so the framebuffers are rarely re-made
+        w = min(W, -(-(bx1 - bx0) // step) * step)
+        h = min(H, -(-(by1 - by0) // step) * step)
+        if w * h > 0.6 * W * H:
+            return None
+        x0 = min(bx0, W - w)
+        y0 = min(by0, H - h)
+        return x0, y0, w, h
+
+    def _pass(self, flags: int, seg_node_map: Any = None) -> tuple[Any, Any]:
+        """One render pass, pasted into a full frame when cropped (background colour, or black
+        for a segmentation pass; depth 0, pyrender's "nothing here")."""
+        if seg_node_map is None:
+            color, depth = self._renderer.render(self._scene, flags=flags)
+        else:
+            color, depth = self._renderer.render(self._scene, flags=flags, seg_node_map=seg_node_map)
+        rect = self._crop_rect
+        if rect is None:
+            return color, depth
+        W, H = self._full_size
+        x0, y0, w, h = rect
+        full = np.empty((H, W, color.shape[2]), dtype=np.uint8)
+        if seg_node_map is None:
+            full[...] = self._bg_u8[: color.shape[2]] if color.shape[2] <= 3 else 255
+            if color.shape[2] == 4:
+                full[..., :3] = self._bg_u8
+        else:
+            full[...] = 0
+        full[y0 : y0 + h, x0 : x0 + w] = color
+        dfull = np.zeros((H, W), dtype=np.float32)
+        dfull[y0 : y0 + h, x0 : x0 + w] = depth
+        return full, dfull
 
     def _sensor(self, color: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
         if self.blur_sigma == 0 and self.noise_std == 0:
@@ -530,10 +650,8 @@ class SceneRenderer:
                 pr = self._pyrender
                 seg_with = self._seg_with if show_hand else self._seg_without
                 flags = pr.RenderFlags.SEG
-                seg_a, _ = self._renderer.render(self._scene, flags=flags, seg_node_map=seg_with)
-                seg_b, _ = self._renderer.render(
-                    self._scene, flags=flags, seg_node_map=self._seg_without
-                )
+                seg_a, _ = self._pass(flags, seg_with)
+                seg_b, _ = self._pass(flags, self._seg_without)
                 self._seg_cache = (seg_a, seg_b)
             seg_a, seg_b = self._seg_cache
             a = seg_a[y0:y1, x0:x1]

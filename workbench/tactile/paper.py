@@ -35,13 +35,15 @@ least-squares rigid fit; see :func:`workbench.tactile.rigid.solve_rigid` for tha
 
 from __future__ import annotations
 
+import math
 from itertools import combinations
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from ..errors import DegenerateContacts
-from .estimate import Array, PoseEstimate, check_contacts, make_T
+from ._smallfit import check_small
+from .estimate import COLLINEAR_RATIO, DUPLICATE_TOL, Array, PoseEstimate, check_contacts, make_T
 
 #: ``B`` whose reciprocal condition number is below this is treated as singular (coplanar).
 SINGULAR_RCOND = 1e-6
@@ -63,6 +65,60 @@ def polar_rotation(A: Array) -> tuple[Array, Array]:
         S = S.copy()
         S[-1] = -S[-1]
     return U @ Vt, (Vt.T * S) @ Vt
+
+
+def _polar_floats(a: list[float], max_iter: int = 40) -> list[float] | None:
+    """The rotation factor of Eq 9 for a row-major 3x3 ``a`` with ``det(a) > 0``, on Python
+    floats: Higham's Newton iteration ``X <- (g X + X^-T / g) / 2`` with determinant scaling
+    ``g = |det X|^(-1/3)``, which converges quadratically to the orthogonal polar factor
+    ``U V^T`` (for ``det(a) > 0`` the same rotation as the SVD form with its det fix).
+
+    Returns None when the det fix would act (``det(a) <= 0``), ``a`` is near singular, or the
+    iteration does not settle: then use :func:`polar_rotation`. numpy's per-call cost on 3x3
+    arrays is what made the Eq 12 loop slow (80 SVDs per update); this is about 10x cheaper.
+    """
+    x0, x1, x2, x3, x4, x5, x6, x7, x8 = a
+    scale = abs(x0) + abs(x1) + abs(x2) + abs(x3) + abs(x4) + abs(x5) + abs(x6) + abs(x7) + abs(x8)
+    if not math.isfinite(scale) or scale == 0.0:
+        return None
+    for _ in range(max_iter):
+        # cofactors of X: X^-T = C / det
+        c0 = x4 * x8 - x5 * x7
+        c1 = x5 * x6 - x3 * x8
+        c2 = x3 * x7 - x4 * x6
+        det = x0 * c0 + x1 * c1 + x2 * c2
+        if not det > 1e-12 * scale**3:
+            return None
+        c3 = x2 * x7 - x1 * x8
+        c4 = x0 * x8 - x2 * x6
+        c5 = x1 * x6 - x0 * x7
+        c6 = x1 * x5 - x2 * x4
+        c7 = x2 * x3 - x0 * x5
+        c8 = x0 * x4 - x1 * x3
+        g = det ** (-1.0 / 3.0)
+        h = 0.5 / (g * det)
+        g *= 0.5
+        y0, y1, y2 = g * x0 + h * c0, g * x1 + h * c1, g * x2 + h * c2
+        y3, y4, y5 = g * x3 + h * c3, g * x4 + h * c4, g * x5 + h * c5
+        y6, y7, y8 = g * x6 + h * c6, g * x7 + h * c7, g * x8 + h * c8
+        step = (
+            (y0 - x0) ** 2 + (y1 - x1) ** 2 + (y2 - x2) ** 2 + (y3 - x3) ** 2 + (y4 - x4) ** 2
+            + (y5 - x5) ** 2 + (y6 - x6) ** 2 + (y7 - x7) ** 2 + (y8 - x8) ** 2
+        )  # fmt: skip
+        x0, x1, x2, x3, x4, x5, x6, x7, x8 = y0, y1, y2, y3, y4, y5, y6, y7, y8
+        scale = 3.0  # X is near orthogonal from here on: |X|_1 ~ 3
+        if step < 1e-30:  # |X_k+1 - X_k|_F < 1e-15
+            return [x0, x1, x2, x3, x4, x5, x6, x7, x8]
+    return None
+
+
+def _polar(a: list[float]) -> list[float]:
+    """Eq 9's rotation factor of row-major ``a``: the float iteration, else the SVD with its
+    det fix."""
+    r = _polar_floats(a)
+    if r is None:
+        r = polar_rotation(np.array(a).reshape(3, 3))[0].ravel().tolist()
+    return r
 
 
 def synthesize_fourth(P3: Array, Q3: Array, lift: float) -> tuple[Array, Array]:
@@ -87,15 +143,18 @@ def _rcond_B(X: Array) -> float:
 
 
 def _pick_four(P: Array) -> tuple[tuple[int, ...] | None, float]:
-    """The four contacts with the best-conditioned ``B``, or None if all are ~coplanar."""
-    best, best_rc = None, -1.0
-    for idx in combinations(range(len(P)), 4):
-        rc = _rcond_B(P[list(idx)])
-        if rc > best_rc * (1 + 1e-12):
-            best, best_rc = idx, rc
+    """The four contacts with the best-conditioned ``B``, or None if all are ~coplanar (ties
+    go to the first choice in ``combinations`` order; one batched SVD for every choice)."""
+    choices = list(combinations(range(len(P)), 4))
+    X = P[np.array(choices)]  # (C, 4, 3)
+    Bs = np.concatenate([X, np.ones((len(choices), 4, 1))], axis=2)
+    s = np.linalg.svd(Bs, compute_uv=False)
+    rc = s[:, -1] / s[:, 0]
+    best_rc = float(rc.max())
+    k = int(np.argmax(rc * (1 + 1e-12) >= best_rc))
     if best_rc < SINGULAR_RCOND:
         return None, best_rc
-    return best, best_rc
+    return choices[k], float(rc[k])
 
 
 def _pick_three(P: Array) -> tuple[int, ...]:
@@ -137,7 +196,14 @@ def solve_paper(
     Raises:
         DegenerateContacts: < 3 contacts, NaN/inf, duplicates, collinear, mismatched shapes.
     """
-    P, Q = check_contacts(ps_object, ps_palm)
+    P = np.asarray(ps_object, dtype=float)
+    Q = np.asarray(ps_palm, dtype=float)
+    if P.ndim == 2 and P.shape == Q.shape and P.shape[1] == 3 and 3 <= len(P) <= 12:
+        msg = check_small(P.tolist(), Q.tolist(), DUPLICATE_TOL, COLLINEAR_RATIO)  # floats
+        if msg is not None:
+            raise DegenerateContacts(msg)
+    else:
+        P, Q = check_contacts(P, Q)
     if not np.isfinite(lift) or lift <= 0.0:
         raise ValueError(f"lift must be a positive length in metres, got {lift}")
     if refine_iterations < 0:
@@ -160,26 +226,61 @@ def solve_paper(
     # Eq 8
     M = np.linalg.solve(B, W)
     A: Array = np.asarray(M[:3], dtype=np.float64)  # = R^T in the paper's row convention (Eq 7)
-    B1, B2 = B[:, :3], B[:, 3:]
-    B2_pinv = np.linalg.pinv(B2)  # = 1/4 [1 1 1 1]
+    B1 = B[:, :3]
     # Eq 9 (in the paper's row convention, R_p = R^T)
-    Rp, _P = polar_rotation(A)
-    correction = float(np.linalg.norm(A - Rp))
-    # Eq 11
-    d = (B2_pinv @ (W - B1 @ Rp)).ravel()
-    # Eq 12
-    iterations = 0
-    I3 = np.eye(3)
-    # (B1 R~)^+ = R~^T B1^+ for a rotation R~: one pseudo-inverse per solve, not per iteration
+    r = _polar(A.ravel().tolist())
+    correction = float(np.linalg.norm(A - np.array(r).reshape(3, 3)))
+    # Eq 11 and Eq 12 on Python floats (3x3 products; numpy's per-call cost dominated them).
+    # With B2 a column of ones, B2^+ (W - B1 R~) is the mean row: d~ = mean(W) - mean(B1) R~.
+    # (B1 R~)^+ = R~^T B1^+ for a rotation R~, and B1^+ (W - B2 d~) = G - g d~^T with
+    # G = B1^+ W and g = B1^+ 1: one pseudo-inverse per solve, not per iteration.
     B1_pinv = np.linalg.pinv(B1)
+    G = (B1_pinv @ W).ravel().tolist()
+    gx, gy, gz = B1_pinv.sum(axis=1).tolist()
+    wx, wy, wz = W.mean(axis=0).tolist()
+    bx, by, bz = B1.mean(axis=0).tolist()
+
+    def refit(r: list[float]) -> tuple[float, float, float]:  # Eq 11
+        return (
+            wx - (bx * r[0] + by * r[3] + bz * r[6]),
+            wy - (bx * r[1] + by * r[4] + bz * r[7]),
+            wz - (bx * r[2] + by * r[5] + bz * r[8]),
+        )
+
+    dx, dy, dz = refit(r)
+    iterations = 0
     for _ in range(refine_iterations):
-        Delta = Rp.T @ (B1_pinv @ (W - B2 @ d[None, :]))
-        Delta_rot, _Pd = polar_rotation(Delta)
-        Rp = Rp @ Delta_rot
-        d = (B2_pinv @ (W - B1 @ Rp)).ravel()
+        # Delta = R~^T (G - g d~^T)
+        e = (
+            G[0] - gx * dx, G[1] - gx * dy, G[2] - gx * dz,
+            G[3] - gy * dx, G[4] - gy * dy, G[5] - gy * dz,
+            G[6] - gz * dx, G[7] - gz * dy, G[8] - gz * dz,
+        )  # fmt: skip
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = r
+        delta = [
+            r0 * e[0] + r3 * e[3] + r6 * e[6], r0 * e[1] + r3 * e[4] + r6 * e[7],
+            r0 * e[2] + r3 * e[5] + r6 * e[8],
+            r1 * e[0] + r4 * e[3] + r7 * e[6], r1 * e[1] + r4 * e[4] + r7 * e[7],
+            r1 * e[2] + r4 * e[5] + r7 * e[8],
+            r2 * e[0] + r5 * e[3] + r8 * e[6], r2 * e[1] + r5 * e[4] + r8 * e[7],
+            r2 * e[2] + r5 * e[5] + r8 * e[8],
+        ]  # fmt: skip
+        q0, q1, q2, q3, q4, q5, q6, q7, q8 = _polar(delta)  # Delta = Delta~ P
+        r = [
+            r0 * q0 + r1 * q3 + r2 * q6, r0 * q1 + r1 * q4 + r2 * q7, r0 * q2 + r1 * q5 + r2 * q8,
+            r3 * q0 + r4 * q3 + r5 * q6, r3 * q1 + r4 * q4 + r5 * q7, r3 * q2 + r4 * q5 + r5 * q8,
+            r6 * q0 + r7 * q3 + r8 * q6, r6 * q1 + r7 * q4 + r8 * q7, r6 * q2 + r7 * q5 + r8 * q8,
+        ]  # fmt: skip
+        dx, dy, dz = refit(r)
         iterations += 1
-        if np.linalg.norm(Delta_rot - I3) < tol:
+        off = (
+            (q0 - 1.0) ** 2 + q1 * q1 + q2 * q2 + q3 * q3 + (q4 - 1.0) ** 2 + q5 * q5
+            + q6 * q6 + q7 * q7 + (q8 - 1.0) ** 2
+        )  # fmt: skip
+        if math.sqrt(off) < tol:
             break
+    Rp = np.array(r).reshape(3, 3)
+    d = np.array([dx, dy, dz])
     M_fit = np.vstack([Rp, d[None, :]])
     resid = W - B @ M_fit
     fitting_error = float(np.linalg.norm(resid) / np.sqrt(len(W)))  # Eq 13
