@@ -242,3 +242,70 @@ def test_skinned_hand_matches_one_node_per_link():
         bg = images["skin", k][0, 0]
         assert np.count_nonzero(np.any(images["skin", k] != bg, axis=2)) > 5000  # the hand is drawn
     assert np.abs(images["skin", 0].astype(int) - images["skin", 1]).max() > 50  # and it moved
+
+
+@pytest.mark.parametrize("cx, cy", [(250.0, 180.0), (400.0, 300.0)])
+def test_off_centre_principal_point_is_where_opencv_finds_the_corners(cx, cy):
+    """A calibrated camera's principal point is rarely the image centre: the rendered marker's
+    corners must still be where K projects them (OpenCV's detector as the reference)."""
+    from workbench.geometry import inv_T
+    from workbench.markers import marker_corners_marker
+    from workbench.render import SceneRenderer, project_points
+
+    K = np.array([[525.0, 0.0, cx], [0.0, 525.0, cy], [0.0, 0.0, 1.0]])
+    cam = CameraSpec(640, 480, K, _camera().T_palm_camera)
+    box, marker = _box_and_marker()
+    T = make_T(rot_z(np.radians(20)), [0.03, 0.0, 0.02])
+    for crop in (True, False):
+        with SceneRenderer(cam, box, marker, crop=crop) as r:
+            f = r.render(T)
+        T_cm = inv_T(cam.T_palm_camera) @ T @ marker.T_object_marker
+        expected = project_points(
+            K, marker_corners_marker(marker.size) @ T_cm[:3, :3].T + T_cm[:3, 3]
+        )
+        found = _detect(f.rgb, marker)
+        assert found is not None
+        assert np.abs(found - expected).max() < 0.8, (crop, found, expected)
+
+
+def test_cropped_frames_are_the_full_frames():
+    """Drawing only the box the geometry can cover gives the frame drawn whole: every pixel
+    equal but for a few anti-aliased edge pixels, the same occlusion and depth."""
+    from pathlib import Path
+
+    from workbench.hand import Hand
+    from workbench.markers import placement_T_object_marker
+    from workbench.render import SceneRenderer
+    from workbench.tactile.surfaces import Cylinder
+
+    hand = Hand.from_urdf(Path(__file__).resolve().parents[1] / "scenes/hands/shadow_like.urdf")
+    links = [(name, mesh) for name, mesh, _ in hand.link_meshes()]
+    eye = np.array([0.02, -0.45, 0.35])
+    target = np.array([0.0, -0.05, 0.1])
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, -1.0])
+    x /= np.linalg.norm(x)
+    cam = CameraSpec.kinect_like(make_T(np.column_stack([x, np.cross(z, x), z]), eye))
+    cyl = Cylinder(0.02, 0.08)
+    marker = MarkerSpec(
+        "DICT_4X4_50", 7, 0.02, placement_T_object_marker({"direction": [0.0, -1.0, 0.0]}, cyl)
+    )
+    frames = {}
+    for crop in (True, False):
+        with SceneRenderer(cam, cyl, marker, hand_links=links, crop=crop, keep_depth=True) as r:
+            for k, q in enumerate((hand.preferred, 0.5 * (hand.lower + hand.upper) * 0.3)):
+                T_obj = make_T(rot_y(np.pi / 2) @ rot_z(0.4 * k), [0.01, -0.07, 0.12])
+                f = r.render(T_obj, link_poses=hand.link_transforms(q))
+                frames[crop, k] = (f, r._crop_rect)
+    for k in (0, 1):
+        (a, rect), (b, _) = frames[True, k], frames[False, k]
+        assert rect is not None and rect[2] * rect[3] < 0.6 * 640 * 480  # it did crop
+        bg = b.rgb[0, 0]
+        assert np.count_nonzero(np.any(b.rgb != bg, axis=2)) > 5000  # hand and object drawn
+        diff = np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max(axis=2)
+        assert np.count_nonzero(diff) <= 40, np.count_nonzero(diff)
+        assert a.marker_pixels > 0
+        assert a.visible_fraction == pytest.approx(b.visible_fraction, abs=0.01)
+        both = (a.depth > 0) & (b.depth > 0)
+        assert np.count_nonzero((a.depth > 0) != (b.depth > 0)) <= 40
+        np.testing.assert_allclose(a.depth[both], b.depth[both], atol=1e-4)

@@ -215,7 +215,9 @@ def _skinned_primitive(pyrender: Any, links: Sequence[tuple[str, Any]]) -> Any:
 def _box_corners(V: Array) -> Array:
     """The 8 corners (8, 3) of the axis-aligned box around points ``V`` (N, 3)."""
     lo, hi = V.min(axis=0), V.max(axis=0)
-    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    return np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
 
 
 def _material(pyrender: Any, rgba: Sequence[float]) -> Any:
@@ -325,9 +327,7 @@ class SceneRenderer:
         self._znear = float(znear)
         # cropping needs framebuffers that can be resized without a new context (EGL, not OSMesa)
         platform = getattr(self._renderer, "_platform", None)
-        self.crop = bool(crop) and bool(
-            platform is not None and platform.supports_framebuffers()
-        )
+        self.crop = bool(crop) and bool(platform is not None and platform.supports_framebuffers())
         self._crop_rect: tuple[int, int, int, int] | None = None
         self._bg_u8 = np.round(np.clip(np.asarray(background_rgb, float), 0, 1) * 255).astype(
             np.uint8
@@ -552,8 +552,10 @@ class SceneRenderer:
         if show_hand and len(self._link_names):
             T_cl = np.einsum("ij,ljk->lik", T_cp, self._link_T)
             pts.append(
-                (np.einsum("lij,lkj->lki", T_cl[:, :3, :3], self._link_boxes) + T_cl[:, None, :3, 3])
-                .reshape(-1, 3)
+                (
+                    np.einsum("lij,lkj->lki", T_cl[:, :3, :3], self._link_boxes)
+                    + T_cl[:, None, :3, 3]
+                ).reshape(-1, 3)
             )
         P = np.vstack(pts)
         if not np.all(np.isfinite(P)) or P[:, 2].min() <= 1.05 * self._znear:
@@ -583,7 +585,9 @@ class SceneRenderer:
         if seg_node_map is None:
             color, depth = self._renderer.render(self._scene, flags=flags)
         else:
-            color, depth = self._renderer.render(self._scene, flags=flags, seg_node_map=seg_node_map)
+            color, depth = self._renderer.render(
+                self._scene, flags=flags, seg_node_map=seg_node_map
+            )
         rect = self._crop_rect
         if rect is None:
             return color, depth
