@@ -217,6 +217,22 @@ def _fk_jac_floats(
     """Tip pose (4, 4) and position Jacobian (3, n_joints) of a chain, on Python floats (the
     per-call cost of numpy on 3x3 arrays dominates otherwise). Same result as
     :meth:`Hand._fk_jac` (a test compares them)."""
+    R, (px, py, pz), cols = _fk_jac_lists(consts, q.tolist())
+    J = np.zeros((3, n_joints))
+    for i, (jx, jy, jz) in cols.items():
+        J[0, i], J[1, i], J[2, i] = jx, jy, jz
+    T = np.array(
+        [[R[0], R[1], R[2], px], [R[3], R[4], R[5], py], [R[6], R[7], R[8], pz], [0, 0, 0, 1.0]]
+    )
+    return T, J
+
+
+def _fk_jac_lists(
+    consts: list[tuple[int, bool, tuple[float, ...] | None, tuple[float, ...], tuple[float, ...]]],
+    q: list[float],
+) -> tuple[list[float], tuple[float, float, float], dict[int, tuple[float, float, float]]]:
+    """:func:`_fk_jac_floats` without numpy: the tip's rotation (row-major 9 floats), its
+    position and the Jacobian's column of every joint of the chain ``{joint index: (x, y, z)}``."""
     R = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
     px = py = pz = 0.0
     cols: list[tuple[int, bool, float, float, float, float, float, float]] = []
@@ -234,7 +250,7 @@ def _fk_jac_floats(
         x, y, z = ax
         aw = (r0 * x + r1 * y + r2 * z, r3 * x + r4 * y + r5 * z, r6 * x + r7 * y + r8 * z)
         cols.append((i, prism, aw[0], aw[1], aw[2], px, py, pz))
-        qi = float(q[i])
+        qi = q[i]
         if prism:
             px += aw[0] * qi
             py += aw[1] * qi
@@ -248,19 +264,14 @@ def _fk_jac_floats(
             z * x * C - y * s_, z * y * C + x * s_, c + z * z * C,
         )  # fmt: skip
         R = _mat3(R, Rq)
-    J = np.zeros((3, n_joints))
+    J: dict[int, tuple[float, float, float]] = {}
     for i, prism, ax_, ay, az, ox, oy, oz in cols:
         if prism:
-            J[0, i], J[1, i], J[2, i] = ax_, ay, az
+            J[i] = (ax_, ay, az)
         else:
             dx, dy, dz = px - ox, py - oy, pz - oz
-            J[0, i] = ay * dz - az * dy
-            J[1, i] = az * dx - ax_ * dz
-            J[2, i] = ax_ * dy - ay * dx
-    T = np.array(
-        [[R[0], R[1], R[2], px], [R[3], R[4], R[5], py], [R[6], R[7], R[8], pz], [0, 0, 0, 1.0]]
-    )
-    return T, J
+            J[i] = (ay * dz - az * dy, az * dx - ax_ * dz, ax_ * dy - ay * dx)
+    return R, (px, py, pz), J
 
 
 class Hand:
@@ -692,58 +703,128 @@ class Hand:
         T = np.eye(4)
         converged_T: Array | None = None
         lam2 = damping**2
+        # Damped least squares on Python floats: 3 x m Jacobians (m <= 5 free joints), where
+        # numpy's per-call cost would be most of the time.
+        ql = q.tolist()
+        fl = free.tolist()
+        lol, hil, prefl = lo.tolist(), hi.tolist(), pref.tolist()
+        m = len(fl)
+        px, py, pz = p.tolist()
+        nx, ny, nz = n.tolist()
+        use_null0 = null_gain > 0 and m > 3
+        Rl: list[float] = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        tl = (0.0, 0.0, 0.0)
+        converged = False
         for it in range(1, max_iter + 1):  # noqa: B007
-            T, Jfull = _fk_jac_floats(ch.consts, q, len(self.joint_names))
+            Rl, tl, cols = _fk_jac_lists(ch.consts, ql)
             if sphere:
-                target = p + r_sphere * n
+                tx, ty, tz = px + r_sphere * nx, py + r_sphere * ny, pz + r_sphere * nz
             else:
-                R = T[:3, :3]
-                target = p - R @ tip.point_with_normal((R.T @ -n)[None])[0]
-            e = target - T[:3, 3]
-            err = float(np.linalg.norm(e))
+                R = np.array(Rl).reshape(3, 3)
+                off = R @ tip.point_with_normal((R.T @ -n)[None])[0]
+                tx, ty, tz = px - off[0], py - off[1], pz - off[2]
+            ex, ey, ez = tx - tl[0], ty - tl[1], tz - tl[2]
+            err = math.sqrt(ex * ex + ey * ey + ez * ez)
             if err < tol:
-                converged_T = T
+                converged = True
                 break
             for fo, le, r in follow:
-                Jfull[:, le] += r * Jfull[:, fo]
-            J = Jfull[:, free]
-            active = np.ones(len(free), dtype=bool)
-            dq = np.zeros(len(free))
-            e_eff = e.copy()
+                a, b = cols[le], cols[fo]
+                cols[le] = (a[0] + r * b[0], a[1] + r * b[1], a[2] + r * b[2])
+            J = [cols[j] for j in fl]
+            active = [True] * m
+            dq = [0.0] * m
             # Levenberg-Marquardt damping scaled to the error: fast near the solution.
             lam = lam2 * min(1.0, err / 1e-3)
             # Null-space pull towards the preferred posture (redundant fingers only), dropped
             # in an iteration where a joint limit binds: there it would leak into the task.
-            use_null = null_gain > 0 and len(free) > 3
-            for _ in range(len(free) + 2):
-                Ja = J[:, active]
-                A = Ja @ Ja.T + lam * np.eye(3)
-                step = Ja.T @ np.linalg.solve(A, e_eff)
-                if use_null and Ja.shape[1] > 3:
-                    Jp = Ja.T @ np.linalg.solve(A, Ja)
-                    step += (np.eye(Ja.shape[1]) - Jp) @ (
-                        null_gain * (pref[active] - q[free][active])
-                    )
-                dq[:] = 0.0
-                dq[active] = step
-                qn = q[free] + dq
-                viol = active & ((qn < lo - 1e-12) | (qn > hi + 1e-12))
-                if not viol.any():
+            use_null = use_null0
+            qf = [ql[j] for j in fl]
+            for _ in range(m + 2):
+                act = [k for k in range(m) if active[k]]
+                # A = Ja Ja^T + lam I (symmetric) and its inverse by cofactors
+                a00 = a11 = a22 = lam
+                a01 = a02 = a12 = 0.0
+                for k in act:
+                    cx, cy, cz = J[k]
+                    a00 += cx * cx
+                    a11 += cy * cy
+                    a22 += cz * cz
+                    a01 += cx * cy
+                    a02 += cx * cz
+                    a12 += cy * cz
+                i00 = a11 * a22 - a12 * a12
+                i01 = a02 * a12 - a01 * a22
+                i02 = a01 * a12 - a02 * a11
+                i11 = a00 * a22 - a02 * a02
+                i12 = a01 * a02 - a00 * a12
+                i22 = a00 * a11 - a01 * a01
+                det = a00 * i00 + a01 * i01 + a02 * i02
+                i00, i01, i02, i11, i12, i22 = (
+                    i00 / det,
+                    i01 / det,
+                    i02 / det,
+                    i11 / det,
+                    i12 / det,
+                    i22 / det,
+                )
+                xx = i00 * ex + i01 * ey + i02 * ez
+                xy = i01 * ex + i11 * ey + i12 * ez
+                xz = i02 * ex + i12 * ey + i22 * ez
+                step = {k: J[k][0] * xx + J[k][1] * xy + J[k][2] * xz for k in act}
+                if use_null and len(act) > 3:
+                    # (I - Ja^T A^-1 Ja) v with v the pull towards the preferred posture
+                    zx = zy = zz = 0.0
+                    v = {}
+                    for k in act:
+                        vk = null_gain * (prefl[k] - qf[k])
+                        v[k] = vk
+                        cx, cy, cz = J[k]
+                        zx += (i00 * cx + i01 * cy + i02 * cz) * vk
+                        zy += (i01 * cx + i11 * cy + i12 * cz) * vk
+                        zz += (i02 * cx + i12 * cy + i22 * cz) * vk
+                    for k in act:
+                        cx, cy, cz = J[k]
+                        step[k] += v[k] - (cx * zx + cy * zy + cz * zz)
+                dq = [0.0] * m
+                viol = []
+                for k in act:
+                    dq[k] = step[k]
+                    qn = qf[k] + step[k]
+                    if qn < lol[k] - 1e-12 or qn > hil[k] + 1e-12:
+                        viol.append(k)
+                if not viol:
                     break
                 if use_null:
                     use_null = False
                     continue
                 # Fix the violating joints at their limit and solve again for the rest.
-                clamp = np.clip(qn, lo, hi)
-                fixed_step = clamp - q[free]
-                e_eff = e_eff - J[:, viol] @ fixed_step[viol]
-                dq[viol] = fixed_step[viol]
-                active &= ~viol
-                if not active.any():
+                for k in viol:
+                    qn = qf[k] + step[k]
+                    fixed = min(max(qn, lol[k]), hil[k]) - qf[k]
+                    cx, cy, cz = J[k]
+                    ex -= cx * fixed
+                    ey -= cy * fixed
+                    ez -= cz * fixed
+                    dq[k] = fixed
+                    active[k] = False
+                if not any(active):
                     break
-            q[free] = np.clip(q[free] + dq, lo, hi)
+            for k in range(m):
+                j = fl[k]
+                ql[j] = min(max(ql[j] + dq[k], lol[k]), hil[k])
             for fo, le, r in follow:
-                q[fo] = r * q[le]
+                ql[fo] = r * ql[le]
+        q = np.array(ql)
+        if converged:
+            converged_T = np.array(
+                [
+                    [Rl[0], Rl[1], Rl[2], tl[0]],
+                    [Rl[3], Rl[4], Rl[5], tl[1]],
+                    [Rl[6], Rl[7], Rl[8], tl[2]],
+                    [0.0, 0.0, 0.0, 1.0],
+                ]
+            )
         if err > reach_tol:
             when = "" if t is None else f" at t={t:.3f} s"
             raise KinematicsError(
