@@ -39,6 +39,7 @@ Ground-truth extras in ``episode.meta`` (documented keys):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -203,8 +204,16 @@ def simulate(
     noise_percent: float | None = None,
     seed: int | None = None,
     progress: bool = False,
+    on_start: Callable[[Episode], None] | None = None,
+    on_step: Callable[[int, Array], None] | None = None,
 ) -> Episode:
     """Simulate ``scene`` (see the module docstring) and return the Episode.
+
+    ``on_start(episode)`` is called once before the first step with what is known before
+    simulating (the ground-truth timeline ``gt_t``/``Ts_palm_object_gt``, camera, markers,
+    ``meta`` with the hand and ``camera_times``; no tactile samples, no joints), and
+    ``on_step(k, q)`` after step ``k`` of ``gt_t`` with the hand's joint vector then (hand
+    scenes only): :mod:`workbench.render.ahead` renders the frames while the steps run.
 
     ``noise_percent`` overrides the scene's contact-level noise [%]; ``seed`` its random seed
     (``[motion] seed``), which draws the noise (and a ``"random"`` trajectory).
@@ -268,6 +277,23 @@ def simulate(
         }
         joints_q = np.zeros((len(times), len(hand.joint_names)))
         rolling = scene.contact_model == "rolling"
+        if on_start is not None:
+            on_start(
+                Episode(
+                    name=scene.name,
+                    surface=surface,
+                    T_palm_object_initial=Ts[0],
+                    tactile=(),
+                    gt_t=times,
+                    Ts_palm_object_gt=Ts,
+                    camera=scene.camera,
+                    marker=scene.marker,
+                    markers=scene.markers,
+                    hand_urdf=scene.hand.urdf,
+                    manipulation_axis_object=scene.manipulation_axis_object,
+                    meta={"hand": hand, **_frame_meta(scene, motion.seed, t_cam)},
+                )
+            )
         bar = None
         if progress:
             from tqdm import tqdm
@@ -300,6 +326,8 @@ def simulate(
                     st.R_obj = T[:3, :3].copy()
                     st.R_tip = ik.T_palm_fingertip[:3, :3].copy()
             joints_q[k] = q
+            if on_step is not None:
+                on_step(k, q)
             if bar is not None:
                 bar.update(1)
         if bar is not None:
@@ -322,16 +350,12 @@ def simulate(
     meta: dict[str, Any] = {
         "truth": truth,
         "ik_residual_max": float(residual.max()) if residual.size else 0.0,
-        "camera_times": t_cam,
-        "seed": int(motion.seed),
+        **_frame_meta(scene, motion.seed, t_cam),
         "noise_percent": float(noise.percent),
         "noise_reading": noise.reading,
         "sensor_noise": bool(noise.sensor),
         "contact_model": scene.contact_model,
         "scene": str(scene.path) if scene.path is not None else None,
-        "camera_noise_std": scene.camera_noise_std,
-        "camera_blur_sigma": scene.camera_blur_sigma,
-        "camera_realcam": scene.camera_realcam,
     }
     joints = None
     if hand is not None:
@@ -354,6 +378,17 @@ def simulate(
         manipulation_axis_object=scene.manipulation_axis_object,
         meta=meta,
     )
+
+
+def _frame_meta(scene: Scene, seed: int, t_cam: Array) -> dict[str, Any]:
+    """The Episode.meta keys the camera frames are rendered from."""
+    return {
+        "camera_times": t_cam,
+        "seed": int(seed),
+        "camera_noise_std": scene.camera_noise_std,
+        "camera_blur_sigma": scene.camera_blur_sigma,
+        "camera_realcam": scene.camera_realcam,
+    }
 
 
 def _measure(

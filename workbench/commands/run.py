@@ -215,7 +215,12 @@ def run(args: argparse.Namespace) -> int:
         from ..render.pool import warm_up
 
         warm_up()  # the render workers start up while the scene is simulated
-    episode = simulate(scene, noise_percent=args.noise, seed=args.seed)
+    if args.no_vision:
+        episode = simulate(scene, noise_percent=args.noise, seed=args.seed)
+    else:  # the frames render beside the simulation
+        from ..render.ahead import simulate_rendering
+
+        episode = simulate_rendering(scene, noise_percent=args.noise, seed=args.seed)
     progress = not args.quiet and sys.stderr.isatty()
     result = run_episode(
         episode,

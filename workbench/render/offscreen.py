@@ -773,7 +773,6 @@ class RenderedFrameSource:
         """Render frame ``i`` and record its occlusion."""
         if not 0 <= i < len(self.times):
             raise IndexError(f"frame {i} out of range 0..{len(self.times) - 1}")
-        r = self._ensure()
         t = float(self.times[i])
         T = self.episode.ground_truth_at(t)
         if T is None:
@@ -781,6 +780,17 @@ class RenderedFrameSource:
         link_poses = None
         if self.hand is not None and self.episode.joints is not None:
             link_poses = self.hand.link_transforms(self.episode.joints.at(t))
+        return self.render_at(i, T, link_poses)
+
+    def render_at(
+        self, i: int, T_palm_object: Array, link_poses: Mapping[str, Array] | None
+    ) -> RenderedFrame:
+        """Render frame ``i`` with the object and the hand's links at the poses given (what
+        :meth:`render` takes from the episode), e.g. while the episode is still being
+        simulated (:mod:`workbench.render.ahead`)."""
+        r = self._ensure()
+        t = float(self.times[i])
+        T = T_palm_object
         f = r.render(T, link_poses=link_poses, noise_seed=(self._seed, i))
         if self.realcam is not None:
             f = self._real(f, t, i)

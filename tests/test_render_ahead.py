@@ -1,0 +1,77 @@
+"""Frames rendered beside the simulation (workbench.render.ahead) are the pipeline's own."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workbench.scene import load_scene
+
+pytestmark = pytest.mark.render
+
+SCENES = Path(__file__).resolve().parents[1] / "scenes"
+
+
+def _short(name: str, duration: float = 1.5):
+    s = load_scene(SCENES / f"{name}.toml")
+    a = max(abs(x) for x in s.motion.angles_deg)
+    motion = dataclasses.replace(
+        s.motion, angles_deg=(a,), move_time=1.0, pause=0.2, start_pause=0.2, duration=duration
+    )
+    return dataclasses.replace(s, motion=motion)
+
+
+def test_frames_rendered_ahead_are_the_frames_rendered_after():
+    from workbench.pipeline import run_episode
+    from workbench.render import RenderedFrameSource
+    from workbench.render.ahead import AheadFrames, simulate_rendering
+    from workbench.sim import simulate
+
+    scene = _short("cylinder_rotate")
+    ahead = simulate_rendering(scene)
+    plain = simulate(scene)
+    assert isinstance(ahead.frames, AheadFrames) and plain.frames is None
+    np.testing.assert_array_equal(ahead.joints.q, plain.joints.q)
+    ref = RenderedFrameSource(plain)
+    assert len(ahead.frames) == len(ref) > 20
+    for i in range(len(ref)):
+        np.testing.assert_array_equal(ahead.frames.get(i), ref.get(i), err_msg=f"frame {i}")
+    np.testing.assert_array_equal(ahead.frames.visible_fraction, ref.visible_fraction)
+    # a frame read again is rendered again, the same
+    np.testing.assert_array_equal(ahead.frames.get(3), ref.get(3))
+    ref.close()
+    ahead.frames.close()
+    # and the run on it is the run on the plain episode
+    a = run_episode(simulate_rendering(scene), estimators=["rigid"])
+    b = run_episode(plain, estimators=["rigid"])
+    for src in ("vision", "tactile_rigid", "fused"):
+        np.testing.assert_array_equal(a.tracks[src].Ts_palm_object, b.tracks[src].Ts_palm_object)
+        assert a.tracks[src].status == b.tracks[src].status
+    np.testing.assert_array_equal(a.marker_visible_fraction, b.marker_visible_fraction)
+
+
+def test_a_failing_render_reaches_the_reader(monkeypatch):
+    """An error in the render thread is raised where the frame is read, as itself."""
+    from workbench.errors import RenderError
+    from workbench.render import RenderedFrameSource
+    from workbench.render.ahead import simulate_rendering
+
+    def boom(self, i, T, link_poses):
+        raise RenderError(f"no GL for frame {i}")
+
+    monkeypatch.setattr(RenderedFrameSource, "render_at", boom)
+    ep = simulate_rendering(_short("cylinder_rotate", 0.6))
+    with pytest.raises(RenderError, match="no GL for frame 0"):
+        ep.frames.get(0)
+    ep.frames.close()
+
+
+def test_scenes_without_a_hand_are_simulated_as_usual():
+    from workbench.render.ahead import simulate_rendering
+
+    s2 = _short("cylinder_rotate", 0.5)
+    s2 = dataclasses.replace(s2, marker=None, markers=())
+    assert simulate_rendering(s2).frames is None
