@@ -215,21 +215,22 @@ def run(args: argparse.Namespace) -> int:
         from ..render.pool import warm_up
 
         warm_up()  # the render workers start up while the scene is simulated
-    if args.no_vision:
-        episode = simulate(scene, noise_percent=args.noise, seed=args.seed)
-    else:  # the frames render beside the simulation
-        from ..render.ahead import simulate_rendering
+    from ..render.ahead import quick_handoff, simulate_rendering
 
-        episode = simulate_rendering(scene, noise_percent=args.noise, seed=args.seed)
     progress = not args.quiet and sys.stderr.isatty()
-    result = run_episode(
-        episode,
-        estimators=args.estimators,
-        mode=args.mode,
-        vision=not args.no_vision,
-        fused=not args.no_fused and not args.no_vision,
-        progress=progress,
-    )
+    with quick_handoff():  # frames render in a thread beside the simulation and the estimators
+        if args.no_vision:
+            episode = simulate(scene, noise_percent=args.noise, seed=args.seed)
+        else:
+            episode = simulate_rendering(scene, noise_percent=args.noise, seed=args.seed)
+        result = run_episode(
+            episode,
+            estimators=args.estimators,
+            mode=args.mode,
+            vision=not args.no_vision,
+            fused=not args.no_fused and not args.no_vision,
+            progress=progress,
+        )
     write_outputs(result, args.out, save_frames=args.save_frames, progress=progress)
     if not args.quiet:
         print(f"ran {episode.name} ({', '.join(result.tracks)}) -> {args.out}")

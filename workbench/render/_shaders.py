@@ -34,12 +34,34 @@ layout(location = COLOR_0_LOC) in vec4 color_0;
 #ifdef TEXCOORD_1_LOC
 layout(location = TEXCOORD_1_LOC) in vec2 texcoord_1;  // x: index of the vertex's hand link
 uniform mat4 link_poses[MAX_SKIN_LINKS];
+// The skinned hand is flat shaded (every face's vertices carry its normal) and untextured:
+// its Lambert colour is constant over a face, so it is lit here, per vertex, instead of for
+// every sample of every covered pixel (llvmpipe shades each of the 4 MSAA samples).
+struct DirectionalLight {
+    vec3 color;
+    float intensity;
+    vec3 direction;
+};
+struct Material {
+    vec3 emissive_factor;
+#ifdef USE_METALLIC_MATERIAL
+    vec4 base_color_factor;
+    float metallic_factor;
+    float roughness_factor;
+#endif
+};
+uniform Material material;
+uniform DirectionalLight directional_lights[MAX_DIRECTIONAL_LIGHTS];
+uniform int n_directional_lights;
+uniform vec3 ambient_light;
+out vec4 lit_color;
 #endif
 layout(location = INST_M_LOC) in mat4 inst_m;
 uniform mat4 M;
 uniform mat4 V;
 uniform mat4 P;
 out vec3 frag_position;
+const float PI = 3.141592653589793;
 #ifdef NORMAL_LOC
 out vec3 frag_normal;
 #endif
@@ -67,6 +89,28 @@ void main()
 #endif
 #ifdef COLOR_0_LOC
     color_multiplier = color_0;
+#endif
+#ifdef TEXCOORD_1_LOC
+#ifdef USE_METALLIC_MATERIAL
+    vec4 base = material.base_color_factor;
+#else
+    vec4 base = vec4(1.0);
+#endif
+#ifdef COLOR_0_LOC
+    base = base * color_0;
+#endif
+#ifdef NORMAL_LOC
+    vec3 n = normalize(mat3(MI) * normal);  // back faces are culled: no flip needed
+#else
+    vec3 n = vec3(0.0, 0.0, 1.0);
+#endif
+    vec3 c_diff = base.rgb * (1.0 - 0.04);
+    vec3 color = base.rgb * ambient_light;
+    for (int i = 0; i < n_directional_lights; i++) {
+        float nl = clamp(dot(n, -directional_lights[i].direction), 0.0, 1.0);
+        color += c_diff / PI * directional_lights[i].intensity * directional_lights[i].color * nl;
+    }
+    lit_color = clamp(vec4(pow(color, vec3(1.0 / 2.2)), base.a), 0.0, 1.0);
 #endif
 }
 """
@@ -126,6 +170,9 @@ in vec2 uv_0;
 in vec4 color_multiplier;
 #endif
 out vec4 frag_color;
+#ifdef TEXCOORD_1_LOC
+in vec4 lit_color;
+#endif
 const float PI = 3.141592653589793;
 vec4 srgb_to_linear(vec4 srgb)
 {
@@ -136,6 +183,10 @@ vec4 srgb_to_linear(vec4 srgb)
 }
 void main()
 {
+#ifdef TEXCOORD_1_LOC
+    frag_color = lit_color;  // the skinned hand, lit per vertex
+    return;
+#endif
 #ifdef USE_METALLIC_MATERIAL
     vec4 base = material.base_color_factor;
 #else

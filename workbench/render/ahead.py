@@ -16,9 +16,12 @@ forgets it (a frame read again, e.g. by ``--save-frames``, is rendered again on 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import sys
 import threading
 from collections import deque
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -27,7 +30,7 @@ from numpy.typing import NDArray
 from ..episode import Episode
 from ..errors import RenderError
 
-__all__ = ["AheadFrames", "simulate_rendering"]
+__all__ = ["AheadFrames", "quick_handoff", "simulate_rendering"]
 
 #: Most rendered frames held before the pipeline reads them (640x480 RGB: 0.9 MB each); past
 #: this, the thread waits (the simulation never does).
@@ -156,6 +159,21 @@ class AheadFrames:
             self._thread.join(timeout=10.0)
         if self._src is not None:
             self._src.close()
+
+
+@contextlib.contextmanager
+def quick_handoff(interval_s: float = 1e-4) -> Iterator[None]:
+    """Let a thread waiting for the interpreter lock get it sooner (``sys.setswitchinterval``,
+    5 ms by default) while rendering runs beside Python work: each of the renderer's many GL
+    calls gives the lock up and then waits for it back, and with the default a render thread
+    beside the simulation drew 130 of 571 frames in 17 s; with 0.1 ms, 171 frames in 11.5 s
+    and the whole run 28 s instead of 40 s (cylinder_rotate, idle 2-core machine)."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(interval_s)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old)
 
 
 def simulate_rendering(scene: Any, **simulate_args: Any) -> Episode:
