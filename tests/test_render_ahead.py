@@ -24,15 +24,17 @@ def _short(name: str, duration: float = 1.5):
     return dataclasses.replace(s, motion=motion)
 
 
-def test_frames_rendered_ahead_are_the_frames_rendered_after():
+@pytest.mark.parametrize("process", [True, False])
+def test_frames_rendered_ahead_are_the_frames_rendered_after(process):
     from workbench.pipeline import run_episode
     from workbench.render import RenderedFrameSource
     from workbench.render.ahead import AheadFrames, simulate_rendering
     from workbench.sim import simulate
 
     scene = _short("cylinder_rotate")
-    ahead = simulate_rendering(scene)
+    ahead = simulate_rendering(scene, process=process)
     plain = simulate(scene)
+    assert ahead.frames.process == process
     assert isinstance(ahead.frames, AheadFrames) and plain.frames is None
     np.testing.assert_array_equal(ahead.joints.q, plain.joints.q)
     ref = RenderedFrameSource(plain)
@@ -45,7 +47,7 @@ def test_frames_rendered_ahead_are_the_frames_rendered_after():
     ref.close()
     ahead.frames.close()
     # and the run on it is the run on the plain episode
-    a = run_episode(simulate_rendering(scene), estimators=["rigid"])
+    a = run_episode(simulate_rendering(scene, process=process), estimators=["rigid"])
     b = run_episode(plain, estimators=["rigid"])
     for src in ("vision", "tactile_rigid", "fused"):
         np.testing.assert_array_equal(a.tracks[src].Ts_palm_object, b.tracks[src].Ts_palm_object)
@@ -63,10 +65,30 @@ def test_a_failing_render_reaches_the_reader(monkeypatch):
         raise RenderError(f"no GL for frame {i}")
 
     monkeypatch.setattr(RenderedFrameSource, "render_at", boom)
-    ep = simulate_rendering(_short("cylinder_rotate", 0.6))
+    ep = simulate_rendering(_short("cylinder_rotate", 0.6), process=False)
     with pytest.raises(RenderError, match="no GL for frame 0"):
         ep.frames.get(0)
     ep.frames.close()
+
+
+def test_a_render_process_that_dies_leaves_the_frames_to_the_reader():
+    """The child killed mid-run: every frame is still had, rendered here, and the same."""
+    from workbench.render import RenderedFrameSource
+    from workbench.render.ahead import simulate_rendering
+    from workbench.sim import simulate
+
+    scene = _short("cylinder_rotate", 0.8)
+    ep = simulate_rendering(scene, process=True)
+    assert ep.frames.process and ep.frames._proc is not None
+    first = ep.frames.get(0)
+    ep.frames._proc.kill()
+    ep.frames._proc.join(5)
+    ref = RenderedFrameSource(simulate(scene))
+    np.testing.assert_array_equal(first, ref.get(0))
+    for i in range(1, len(ref)):
+        np.testing.assert_array_equal(ep.frames.get(i), ref.get(i), err_msg=f"frame {i}")
+    ep.frames.close()
+    ref.close()
 
 
 def test_scenes_without_a_hand_are_simulated_as_usual():

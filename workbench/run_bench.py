@@ -7,8 +7,9 @@ For each of the paper's Fig. 5 scenes (``scenes/cylinder_rotate.toml``, ``box_ro
   (start-up, scene load, simulation, rendering, vision, estimators, writing), against the
   scenario's own duration: wall / scenario time < 1.0 is faster than real time;
 - the same stages in this process, each timed (wall) and set against the scenario's duration:
-  the scene load, the simulation, the run (``run_episode``: the camera frames rendered in
-  worker processes, :mod:`workbench.render.pool`, while the tactile estimators and vision run),
+  the scene load, the simulation (with the camera frames rendering in a thread beside it,
+  :mod:`workbench.render.ahead`, and how many were done by its end), the run
+  (``run_episode``: the remaining frames rendering while the tactile estimators and vision run),
   inside it the time the pipeline waited for frames, vision's and the estimators' summed
   update latencies, and the outputs (estimates.csv, occlusion.csv, metrics.json, fig5.png).
   Start-up is the shell figure less the in-process total. Rendering's CPU time (the workers'
@@ -54,39 +55,37 @@ def stages(scene_path: Path, out: Path) -> dict[str, float]:
     """Run ``scene_path`` as ``workbench run`` does, timing each stage (seconds)."""
     from .pipeline import run_episode, write_outputs
     from .scene import load_scene
-    from .sim import simulate
 
     t: dict[str, float] = {}
     t0 = time.perf_counter()
     scene = load_scene(scene_path)
     t1 = time.perf_counter()
     t["scene load"] = t1 - t0
-    try:
-        from .render.pool import warm_up
-    except ImportError:  # a tree without the render pool (the baseline)
-        pass
-    else:
-        warm_up()
-    episode = simulate(scene)
-    t2 = time.perf_counter()
-    t["simulation"] = t2 - t1
     from .render import offscreen
+    from .render.ahead import quick_handoff, simulate_rendering
 
     in_process = [0.0]
-    render = offscreen.RenderedFrameSource.render
+    render_at = offscreen.RenderedFrameSource.render_at
 
-    def timed(self: Any, i: int) -> Any:  # frames rendered in this process (no pool)
+    def timed(self: Any, i: int, T: Any, link_poses: Any) -> Any:  # any thread of this process
         c0 = time.thread_time()
         try:
-            return render(self, i)
+            return render_at(self, i, T, link_poses)
         finally:
             in_process[0] += time.thread_time() - c0
 
-    offscreen.RenderedFrameSource.render = timed  # type: ignore[method-assign]
+    offscreen.RenderedFrameSource.render_at = timed  # type: ignore[method-assign]
     try:
-        result = run_episode(episode, estimators=("paper", "rigid"))
+        with quick_handoff():  # as workbench run: frames render beside the simulation
+            episode = simulate_rendering(scene)
+            t2 = time.perf_counter()
+            t["simulation (frames rendering beside it)"] = t2 - t1
+            done = getattr(episode.frames, "_done", None)
+            if done is not None:
+                t["  frames rendered by then"] = float(len(done))
+            result = run_episode(episode, estimators=("paper", "rigid"))
     finally:
-        offscreen.RenderedFrameSource.render = render  # type: ignore[method-assign]
+        offscreen.RenderedFrameSource.render_at = render_at  # type: ignore[method-assign]
     t3 = time.perf_counter()
     t["run (render + vision + estimators + fusion)"] = t3 - t2
     write_outputs(result, out)
@@ -97,8 +96,10 @@ def stages(scene_path: Path, out: Path) -> dict[str, float]:
     if frames is not None and hasattr(frames, "render_busy_s"):
         t["  waiting for frames"] = float(frames.render_busy_s)
         t["  rendering, workers' CPU"] = float(frames.render_cpu_s)
+    elif frames is not None and np.isfinite(getattr(frames, "render_cpu_s", np.nan)):
+        t["  rendering, the render process's CPU"] = float(frames.render_cpu_s)
     else:
-        t["  rendering in this process, CPU"] = in_process[0]
+        t["  rendering in this process's threads, CPU"] = in_process[0]
     lat = {
         name: float(np.nansum(tr.latency_s))
         for name, tr in result.tracks.items()
@@ -146,7 +147,7 @@ def bench_run(*, quick: bool = False) -> list[Row]:
                 {
                     "name": f"{name}: {stage}",
                     "value": v,
-                    "unit": "s",
+                    "unit": "frames" if "frames rendered" in stage else "s",
                     "baseline_name": "scenario",
                     "baseline_value": scen,
                 }
@@ -157,4 +158,4 @@ def bench_run(*, quick: bool = False) -> list[Row]:
 if __name__ == "__main__":  # python -m workbench.run_bench SCENE.toml: the stages alone
     with tempfile.TemporaryDirectory() as d:
         for k, v in stages(Path(sys.argv[1]), Path(d)).items():
-            print(f"{k:45s} {v:7.2f} s")
+            print(f"{k:45s} {v:7.2f}" + ("" if "frames rendered" in k else " s"))
