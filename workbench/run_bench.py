@@ -74,7 +74,7 @@ def stages(scene_path: Path, out: Path) -> dict[str, float]:
         finally:
             in_process[0] += time.thread_time() - c0
 
-    offscreen.RenderedFrameSource.render_at = timed  # type: ignore[method-assign]
+    offscreen.RenderedFrameSource.render_at = timed  # type: ignore[method-assign, assignment]
     try:
         with quick_handoff():  # as workbench run: frames render beside the simulation
             episode = simulate_rendering(scene)
@@ -96,8 +96,8 @@ def stages(scene_path: Path, out: Path) -> dict[str, float]:
     if frames is not None and hasattr(frames, "render_busy_s"):
         t["  waiting for frames"] = float(frames.render_busy_s)
         t["  rendering, workers' CPU"] = float(frames.render_cpu_s)
-    elif frames is not None and np.isfinite(getattr(frames, "render_cpu_s", np.nan)):
-        t["  rendering, the render process's CPU"] = float(frames.render_cpu_s)
+    elif np.isfinite(cpu := float(getattr(frames, "render_cpu_s", np.nan))):
+        t["  rendering, the render process's CPU"] = cpu
     else:
         t["  rendering in this process's threads, CPU"] = in_process[0]
     lat = {

@@ -76,6 +76,7 @@ class AheadFrames:
         assert stub.camera is not None
         self._shape = (stub.camera.height, stub.camera.width, 3)
         self._src = RenderedFrameSource(stub)
+        self.times: NDArray[np.float64] = self._src.times
         self._src.hand = hand  # the stub has no joints yet: the thread poses the links
         self._hand = hand
         self._names = list(hand.joint_names) if hand is not None else []
@@ -231,10 +232,6 @@ class AheadFrames:
     # -------------------------------------------------------------- read by the pipeline
     def __len__(self) -> int:
         return 0 if self._src is None else len(self._src)
-
-    @property
-    def times(self) -> NDArray[np.float64]:
-        return self._src.times
 
     def __getattr__(self, name: str) -> Any:
         # occlusion records (visible_fraction, corners_px, ...) are the renderer's

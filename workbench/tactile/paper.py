@@ -265,17 +265,17 @@ def solve_paper(
             r2 * e[0] + r5 * e[3] + r8 * e[6], r2 * e[1] + r5 * e[4] + r8 * e[7],
             r2 * e[2] + r5 * e[5] + r8 * e[8],
         ]  # fmt: skip
-        q0, q1, q2, q3, q4, q5, q6, q7, q8 = _polar(delta)  # Delta = Delta~ P
+        u0, u1, u2, u3, u4, u5, u6, u7, u8 = _polar(delta)  # Delta = Delta~ P
         r = [
-            r0 * q0 + r1 * q3 + r2 * q6, r0 * q1 + r1 * q4 + r2 * q7, r0 * q2 + r1 * q5 + r2 * q8,
-            r3 * q0 + r4 * q3 + r5 * q6, r3 * q1 + r4 * q4 + r5 * q7, r3 * q2 + r4 * q5 + r5 * q8,
-            r6 * q0 + r7 * q3 + r8 * q6, r6 * q1 + r7 * q4 + r8 * q7, r6 * q2 + r7 * q5 + r8 * q8,
+            r0 * u0 + r1 * u3 + r2 * u6, r0 * u1 + r1 * u4 + r2 * u7, r0 * u2 + r1 * u5 + r2 * u8,
+            r3 * u0 + r4 * u3 + r5 * u6, r3 * u1 + r4 * u4 + r5 * u7, r3 * u2 + r4 * u5 + r5 * u8,
+            r6 * u0 + r7 * u3 + r8 * u6, r6 * u1 + r7 * u4 + r8 * u7, r6 * u2 + r7 * u5 + r8 * u8,
         ]  # fmt: skip
         dx, dy, dz = refit(r)
         iterations += 1
         off = (
-            (q0 - 1.0) ** 2 + q1 * q1 + q2 * q2 + q3 * q3 + (q4 - 1.0) ** 2 + q5 * q5
-            + q6 * q6 + q7 * q7 + (q8 - 1.0) ** 2
+            (u0 - 1.0) ** 2 + u1 * u1 + u2 * u2 + u3 * u3 + (u4 - 1.0) ** 2 + u5 * u5
+            + u6 * u6 + u7 * u7 + (u8 - 1.0) ** 2
         )  # fmt: skip
         if math.sqrt(off) < tol:
             break
