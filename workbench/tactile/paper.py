@@ -107,7 +107,7 @@ def _polar_floats(a: list[float], max_iter: int = 40) -> list[float] | None:
         )  # fmt: skip
         x0, x1, x2, x3, x4, x5, x6, x7, x8 = y0, y1, y2, y3, y4, y5, y6, y7, y8
         scale = 3.0  # X is near orthogonal from here on: |X|_1 ~ 3
-        if step < 1e-18:  # |X_k+1 - X_k|_F < 1e-9: quadratic convergence leaves X_k+1 ~1e-17 off
+        if step < 1e-24:  # |X_k+1 - X_k|_F < 1e-12: quadratic convergence leaves X_k+1 ~1e-24 off
             return [x0, x1, x2, x3, x4, x5, x6, x7, x8]
     return None
 
