@@ -56,15 +56,18 @@ def cache(tmp_path, monkeypatch):
     return d
 
 
+@pytest.mark.parametrize("process", [False, True], ids=["thread", "process"])
 def test_stream_grows_to_the_pipeline_result_and_the_second_start_is_cached(
-    tmp_path, cache, monkeypatch
+    tmp_path, cache, monkeypatch, process
 ):
     from workbench.pipeline import run_episode
     from workbench.viewer.runs import load_episode
     from workbench.viewer.stream import prepare
 
     scene = _short_scene(tmp_path)
-    first, stream, sources, how = prepare(scene, estimators=("paper", "rigid"), vision=False)
+    first, stream, sources, how = prepare(
+        scene, estimators=("paper", "rigid"), vision=False, process=process
+    )
     assert how == "computing" and stream is not None
     # The skeleton: the object at its initial pose, every source listed, nothing computed.
     assert first.progress == 0.0 and set(first.estimators) == {"tactile_paper", "tactile_rigid"}
@@ -100,6 +103,13 @@ def test_stream_grows_to_the_pipeline_result_and_the_second_start_is_cached(
             atol=1e-12,
         )
         assert not view.ok[k + 1 :].any()
+        # the fitting error (Eq 13) streamed with each update is the pipeline's
+        fit = p.tracks[name].fitting_error_mm
+        ok = view.ok[: k + 1] & np.isfinite(final.tracks[name].fitting_error_mm[: k + 1])
+        assert ok.any()
+        np.testing.assert_allclose(
+            fit[: k + 1][ok], final.tracks[name].fitting_error_mm[: k + 1][ok], rtol=1e-9
+        )
     # The second start: from the cache, complete, the same numbers.
     assert any(cache.glob("*.pkl"))
     t0 = time.perf_counter()

@@ -72,12 +72,11 @@ def add_cache(p: argparse.ArgumentParser) -> None:
 
 
 def serve_args(target: Path, args: argparse.Namespace) -> int:
-    """Prepare ``target`` (a scene file or a session folder) with the viewer arguments above
-    and serve it, streaming results as they are computed (``demo`` and ``view``)."""
-    from .serve import progress_enabled, serve_stream
-    from .stream import prepare
+    """Serve ``target`` (a scene file or a session folder) with the viewer arguments above,
+    the URL at once and results streaming in as they are computed (``demo`` and ``view``)."""
+    from .serve import serve_target
 
-    first, stream, sources, _ = prepare(
+    serve_target(
         target,
         estimators=args.estimators,
         mode=args.mode,
@@ -86,12 +85,6 @@ def serve_args(target: Path, args: argparse.Namespace) -> int:
         noise=args.noise,
         seed=args.seed,
         use_cache=not args.no_cache,
-        progress=progress_enabled(args.quiet),
-    )
-    serve_stream(
-        first,
-        stream,
-        sources=sources,
         host=args.host,
         port=args.port,
         autoplay=not args.paused,

@@ -68,22 +68,12 @@ def load_episode(
     return simulate(load_scene(p), noise_percent=noise, seed=seed)
 
 
-def run_for_viewer(
-    episode: Episode,
-    *,
-    estimators: Sequence[str] = DEFAULT_ESTIMATORS,
-    mode: str = "anchored",
-    vision: bool = True,
-    fused: bool = True,
-    progress: bool = False,
-    frame_width: int = 640,
-    on_update: Callable[[str, int, float, Any], None] | None = None,
-) -> RunResult:
-    """Run the pipeline over ``episode``, keeping shrunk copies of the camera frames.
-
-    ``on_update``: the pipeline's per-update hook (results streaming to the viewer)."""
-    from ..pipeline import run_episode
-
+def with_recorded_frames(
+    episode: Episode, *, vision: bool = True, frame_width: int = 640
+) -> Episode:
+    """``episode`` with its camera frames wrapped in a :class:`RecordingFrames` (rendered from
+    the ground truth when it has none), so the frames vision uses are kept, shrunk, for
+    playback; unchanged without vision or frames."""
     frames = episode.frames
     if (
         vision
@@ -96,7 +86,30 @@ def run_for_viewer(
 
         frames = RenderedFrameSource(episode)  # what the pipeline would render itself
     if vision and frames is not None and len(frames):
-        episode = replace(episode, frames=RecordingFrames(frames, max_width=frame_width))
+        return replace(episode, frames=RecordingFrames(frames, max_width=frame_width))
+    return episode
+
+
+def run_for_viewer(
+    episode: Episode,
+    *,
+    estimators: Sequence[str] = DEFAULT_ESTIMATORS,
+    mode: str = "anchored",
+    vision: bool = True,
+    fused: bool = True,
+    progress: bool = False,
+    frame_width: int = 640,
+    on_update: Callable[[str, int, float, Any], None] | None = None,
+    recorded: bool = False,
+) -> RunResult:
+    """Run the pipeline over ``episode``, keeping shrunk copies of the camera frames.
+
+    ``on_update``: the pipeline's per-update hook (results streaming to the viewer).
+    ``recorded``: the episode already went through :func:`with_recorded_frames`."""
+    from ..pipeline import run_episode
+
+    if not recorded:
+        episode = with_recorded_frames(episode, vision=vision, frame_width=frame_width)
     return run_episode(
         episode,
         estimators=tuple(estimators),

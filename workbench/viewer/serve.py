@@ -98,22 +98,29 @@ def serve_stream(
     block: bool = True,
     poll_s: float = 0.5,
     on_ready: Callable[[Any], None] | None = None,
+    server: Any = None,
+    t_launch: float | None = None,
 ) -> tuple[Any, ReplayViewer]:
     """Serve ``skeleton`` at once, then what ``stream`` (a RunStream, or None for a finished
     run already in ``skeleton``) computes, swapped in every ``poll_s`` seconds.
 
-    Returns ``(server, viewer)`` (only reached with ``block=False``; the updater thread runs
-    until the stream is done or the viewer closes).
+    ``server``: one already up (its URL already printed; see :func:`serve_target`), else one
+    is made on ``host:port``. Returns ``(server, viewer)`` (only reached with
+    ``block=False``; the updater thread runs until the stream is done or the viewer closes).
     """
     import threading
 
-    t_launch = time.perf_counter()
-    server = make_server(host, port)
-    url = server_url(server)
+    if t_launch is None:
+        t_launch = time.perf_counter()
+    if server is None:
+        server = make_server(host, port)
+        say(
+            f"workbench viewer: {server_url(server)}  (open it in a browser; Ctrl-C stops)",
+            quiet=quiet,
+        )
     viewer = ReplayViewer(
         server, skeleton, autoplay=autoplay, loop=loop, speed=speed, estimator=estimator
     )
-    say(f"workbench viewer: {url}  (open it in a browser; Ctrl-C stops)", quiet=quiet)
 
     def update() -> None:
         seen = -1
@@ -167,8 +174,80 @@ def serve_stream(
         say("stopping", quiet=quiet)
     finally:
         viewer.close()
+        if stream is not None and hasattr(stream, "close"):
+            stream.close()
         server.stop()
     return server, viewer
+
+
+def serve_target(
+    target: Any,
+    *,
+    estimators: tuple[str, ...],
+    mode: str = "anchored",
+    vision: bool = True,
+    fused: bool = True,
+    noise: float | None = None,
+    seed: int | None = None,
+    use_cache: bool = True,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    autoplay: bool = True,
+    loop: bool = True,
+    speed: float = 1.0,
+    estimator: str | None = None,
+    quiet: bool = False,
+    block: bool = True,
+) -> tuple[Any, ReplayViewer]:
+    """``workbench demo`` / ``view``: a scene file or a session folder served from launch.
+
+    In this order: the run starts in a child process (unless an identical run is cached),
+    the server comes up and its URL is printed, then the first playback is made (the cached
+    run, or the skeleton from the scene file alone: hand at rest, object at its initial
+    pose, camera) and served; results stream in from the child as they are computed.
+    """
+    from pathlib import Path
+
+    from .stream import cache_path_for, first_playback, load_cached, run_options
+    from .worker import ProcessRunStream
+
+    t_launch = time.perf_counter()
+    p = Path(target)
+    options = run_options(estimators, mode=mode, vision=vision, fused=fused, noise=noise, seed=seed)
+    cache_path = cache_path_for(p, options)
+    cached_file = use_cache and cache_path is not None and cache_path.is_file()
+    stream = None
+    if not cached_file and p.is_file():  # start computing before anything else
+        stream = ProcessRunStream(p, options, cache_path=cache_path).start()
+    server = make_server(host, port)
+    say(
+        f"workbench viewer: {server_url(server)}  (open it in a browser; Ctrl-C stops)", quiet=quiet
+    )
+    try:
+        first = None
+        if cached_file:
+            assert cache_path is not None
+            cached = load_cached(cache_path)
+            if cached is not None:
+                first, sources = build_playback(cached), tuple(cached.tracks)
+            else:  # unreadable or of another format: compute it again
+                stream = ProcessRunStream(p, options, cache_path=cache_path).start()
+        if first is None:
+            first, sources, session = first_playback(p, options)
+            if stream is None:
+                stream = ProcessRunStream(
+                    p, options, cache_path=cache_path,
+                    fallback_frames=session.frames if session is not None else None,
+                ).start()  # fmt: skip
+    except BaseException:
+        if stream is not None:
+            stream.close()
+        server.stop()
+        raise
+    return serve_stream(
+        first, stream, sources=sources, autoplay=autoplay, loop=loop, speed=speed,
+        estimator=estimator, quiet=quiet, block=block, server=server, t_launch=t_launch,
+    )  # fmt: skip
 
 
 def progress_enabled(quiet: bool) -> bool:

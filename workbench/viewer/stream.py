@@ -35,7 +35,7 @@ from .playback import Playback, build_playback
 Array = NDArray[np.float64]
 
 #: Bump when the cached file's layout changes.
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 
 
 # --------------------------------------------------------------------------- the cache
@@ -103,22 +103,37 @@ class StoredFrames:
         return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
 
 
-def save_cached(result: RunResult, path: Path) -> int:
-    """Write a finished run (frames as the kept JPEG copies) to ``path``; returns bytes."""
+def storable(result: RunResult) -> RunResult | None:
+    """``result`` as the cache holds it: frames as their kept JPEG copies
+    (:class:`StoredFrames`), the episode's non-data ``meta["hand"]`` (meshes, a ray index,
+    rebuilt from ``hand_urdf`` when needed) left out; None when its frames have no kept
+    copies (they could not be stored without rendering them again)."""
     frames = result.episode.frames
     stored = None
     if frames is not None and len(frames):
-        kept = getattr(frames, "_kept", None)
-        if kept is None:
-            return 0  # frames we cannot store without rendering them again: no cache
-        vf = getattr(frames, "visible_fraction", None)
-        stored = StoredFrames(
-            np.asarray(frames.times, dtype=float),
-            [kept.get(i) for i in range(len(frames))],
-            np.full(len(frames), np.nan) if vf is None else np.asarray(vf, dtype=float),
-        )
-    ep = replace(result.episode, frames=stored)
-    out = replace(result, episode=ep)
+        if isinstance(frames, StoredFrames):
+            stored = frames
+        else:
+            kept = getattr(frames, "_kept", None)
+            if kept is None:
+                return None
+            vf = getattr(frames, "visible_fraction", None)
+            stored = StoredFrames(
+                np.asarray(frames.times, dtype=float),
+                [kept.get(i) for i in range(len(frames))],
+                np.full(len(frames), np.nan) if vf is None else np.asarray(vf, dtype=float),
+            )
+    meta = {k: v for k, v in result.episode.meta.items() if k != "hand"}
+    ep = replace(result.episode, frames=stored, meta=meta)
+    return replace(result, episode=ep)
+
+
+def save_cached(result: RunResult, path: Path, *, stored: bool = False) -> int:
+    """Write a finished run (frames as the kept JPEG copies) to ``path``; returns bytes
+    (0: not cached, see :func:`storable`). ``stored``: ``result`` is already storable."""
+    out = result if stored else storable(result)
+    if out is None:
+        return 0
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     with open(tmp, "wb") as f:
@@ -384,9 +399,12 @@ class RunStream:
             if lat is not None:
                 c.lat[index] = float(lat)
             est = _field(u, "estimate")
-            if est is not None:
-                c.fit[index] = float(getattr(est, "fitting_error", np.nan))
-                c.eps[index] = float(getattr(est, "correction", np.nan))
+            fit = _field(u, "fitting_error", getattr(est, "fitting_error", None))
+            eps = _field(u, "correction", getattr(est, "correction", None))
+            if fit is not None:
+                c.fit[index] = float(fit)
+            if eps is not None:
+                c.eps[index] = float(eps)
             ps = _field(u, "ps_object")
             if ps is not None and source.startswith("tactile_"):
                 c.contacts.append(np.asarray(ps, dtype=float))
@@ -492,6 +510,52 @@ class RunStream:
 # --------------------------------------------------------------------------- commands
 
 
+def run_options(
+    estimators: Sequence[str],
+    *,
+    mode: str = "anchored",
+    vision: bool = True,
+    fused: bool = True,
+    noise: float | None = None,
+    seed: int | None = None,
+) -> dict[str, Any]:
+    """The options of a viewer run (what its cache key covers)."""
+    return {
+        "estimators": tuple(estimators), "mode": mode, "vision": vision, "fused": fused,
+        "noise": noise, "seed": seed,
+    }  # fmt: skip
+
+
+def cache_path_for(target: str | Path, options: dict[str, Any]) -> Path | None:
+    """Where the finished run of a scene file with ``options`` is cached (None: a session
+    folder, not cached)."""
+    p = Path(target)
+    if not p.is_file():
+        return None
+    return cache_dir() / f"{p.stem}-{cache_key(p, options)}.pkl"
+
+
+def first_playback(
+    target: str | Path, options: dict[str, Any]
+) -> tuple[Playback, tuple[str, ...], Episode | None]:
+    """What a tab draws before anything is computed: ``(skeleton playback, sources, the
+    session's episode or None)``. A scene file gives the object at its initial pose, the
+    hand at rest, the camera (no simulation); a session folder is read (it is the data)."""
+    from .runs import load_episode
+
+    p = Path(target)
+    if p.is_file():
+        skel, t_base = skeleton_from_scene(p)
+        session = None
+    else:
+        session = load_episode(p, noise=options["noise"], seed=options["seed"])
+        skel, t_base = session, None
+    sources = expected_sources(
+        options["estimators"], vision=options["vision"], fused=options["fused"], episode=skel
+    )
+    return skeleton_playback(skel, sources, t_base=t_base), sources, session
+
+
 def prepare(
     target: str | Path,
     *,
@@ -503,46 +567,44 @@ def prepare(
     seed: int | None = None,
     use_cache: bool = True,
     progress: bool = False,
+    process: bool = False,
 ) -> tuple[Playback, RunStream | None, tuple[str, ...], str]:
     """What ``demo``/``view`` serve for ``target`` (a scene .toml or a session folder):
     ``(first playback, stream or None, sources, how)``. From the cache when an identical run
     is there (``stream`` None, the playback complete); else a skeleton at once and a started
-    :class:`RunStream` (saving the finished run to the cache of a scene file)."""
-    from .runs import load_episode, run_for_viewer
+    :class:`RunStream` (saving the finished run to the cache of a scene file); ``process``:
+    the run in a child process (:class:`~workbench.viewer.worker.ProcessRunStream`), else in a
+    thread of this one."""
+    from .runs import load_episode, run_for_viewer, with_recorded_frames
 
     p = Path(target)
-    options = {
-        "estimators": tuple(estimators), "mode": mode, "vision": vision, "fused": fused,
-        "noise": noise, "seed": seed,
-    }  # fmt: skip
-    cache_path = None
-    if p.is_file():
-        cache_path = cache_dir() / f"{p.stem}-{cache_key(p, options)}.pkl"
-        if use_cache:
-            cached = load_cached(cache_path)
-            if cached is not None:
-                return build_playback(cached), None, tuple(cached.tracks), "cache"
+    options = run_options(estimators, mode=mode, vision=vision, fused=fused, noise=noise, seed=seed)
+    cache_path = cache_path_for(p, options)
+    if cache_path is not None and use_cache:
+        cached = load_cached(cache_path)
+        if cached is not None:
+            return build_playback(cached), None, tuple(cached.tracks), "cache"
+
+    first, sources, session = first_playback(p, options)
+    stream: RunStream
+    if process:
+        from .worker import ProcessRunStream
+
+        stream = ProcessRunStream(
+            p, options, cache_path=cache_path,
+            fallback_frames=session.frames if session is not None else None,
+        ).start()  # fmt: skip
+        return first, stream, sources, "computing"
 
     def make_episode() -> Episode:
-        return load_episode(p, noise=noise, seed=seed)
+        ep = session if session is not None else load_episode(p, noise=noise, seed=seed)
+        return with_recorded_frames(ep, vision=vision)  # frames shown as they are made
 
     def run(episode: Episode, *, on_update: Callable[..., None]) -> RunResult:
         return run_for_viewer(
             episode, estimators=estimators, mode=mode, vision=vision, fused=fused,
-            progress=progress, on_update=on_update,
+            progress=progress, on_update=on_update, recorded=True,
         )  # fmt: skip
 
-    if p.is_file():
-        skel, t_base = skeleton_from_scene(p)
-        first_episode = None
-    else:  # a session folder is read at once: its episode is the skeleton
-        first_episode = make_episode()
-        skel, t_base = first_episode, None
-    sources = expected_sources(estimators, vision=vision, fused=fused, episode=skel)
-    first = skeleton_playback(skel, sources, t_base=t_base)
-    stream = RunStream(
-        make_episode if first_episode is None else (lambda: first_episode),
-        run,
-        cache_path=cache_path,
-    ).start()
+    stream = RunStream(make_episode, run, cache_path=cache_path).start()
     return first, stream, sources, "computing"
