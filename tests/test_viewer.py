@@ -705,3 +705,58 @@ def test_camera_for_a_scene_without_camera_or_marker_is_warned(result):
     msg = camera_warning(bare, "0", target="s.toml")
     assert "--camera 0 is ignored" in msg and "[camera] and no [marker]" in msg
     assert "[marker]" in camera_warning(dataclasses.replace(ep, marker=None), "1", target="x")
+
+
+# ----------------------------------------------------------------------------- nested shells
+
+
+def _cylinder_signed_distance(P: np.ndarray, r: float, h: float) -> np.ndarray:
+    """Signed distance [m] of points near a z-axis cylinder's surface (radius r, height h,
+    centred): positive outside. Exact near a face, which is all the shells need."""
+    rho = np.linalg.norm(P[:, :2], axis=1)
+    dz = np.abs(P[:, 2]) - 0.5 * h
+    dr = rho - r
+    inside = (dr < 0) & (dz < 0)
+    return np.where(inside, np.maximum(dr, dz), np.maximum(dr, dz))
+
+
+def test_source_shells_are_nested_a_step_apart_on_a_cylinder():
+    from workbench.tactile.surfaces import Cylinder
+    from workbench.viewer.layers import offset_shell, shell_step, vertex_normals
+
+    cyl = Cylinder(radius=0.015, height=0.08)
+    mesh = cyl.to_trimesh()
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    n = vertex_normals(V, F)
+    step = shell_step(0.08)
+    assert step >= 4e-4
+    for k in (-3, -2, -1, 1, 2):
+        sd = _cylinder_signed_distance(offset_shell(V, n, k * step).astype(float), 0.015, 0.08)
+        # every vertex moved to the side asked, by the step from every face it touches
+        assert np.all(np.sign(sd) == np.sign(k))
+        # (outside, a vertex lies up to 1/cos(pi/sections) further: the faces are chords)
+        assert np.all(np.abs(sd) >= abs(k) * step * (1 - 1e-3))
+        assert np.all(np.abs(sd) <= abs(k) * step * 1.05)
+    # inside-out winding gives the same outward normals
+    np.testing.assert_allclose(vertex_normals(V, F[:, ::-1]), n, atol=1e-12)
+
+
+def test_a_solid_enclosed_in_another_at_the_same_pose_is_not_drawn(viewer):
+    """tactile sources at one pose: the inner surface is hidden (no depth fight); apart, both
+    are drawn."""
+    layers = viewer.layers
+    solids = [n for n in layers.sources if n.startswith("tactile_")]
+    assert len(solids) >= 2
+    outer, inner = solids[0], solids[1]
+    assert layers.shell_offset[inner] < layers.shell_offset[outer] < 0
+    for name in (outer, inner):
+        viewer.set_layer(name, True)
+    T = np.eye(4)
+    T[:3, 3] = [0.01, -0.07, 0.11]
+    layers._hide_enclosed({outer: T, inner: T.copy()})
+    assert all(not nd.visible for nd in layers.surface_nodes[inner])
+    assert all(nd.visible for nd in layers.surface_nodes[outer])
+    T2 = T.copy()
+    T2[:3, :3] = Rotation.from_euler("z", 5, degrees=True).as_matrix()
+    layers._hide_enclosed({outer: T, inner: T2})
+    assert all(nd.visible for nd in layers.surface_nodes[inner])

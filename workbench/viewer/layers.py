@@ -165,15 +165,67 @@ def marker_meshes(marker: Any, *, margin_modules: float = 1.0) -> tuple[Any, Any
     return Vw, Fw, Vb, Fb
 
 
-def _shell(V: NDArray[np.float32], centre: NDArray[np.float32], s: float) -> NDArray[np.float32]:
-    return (centre + s * (V - centre)).astype(np.float32)
+#: Least distance between two nested source shells [m] (see :func:`shell_step`).
+SHELL_STEP_MIN = 4e-4
 
 
-def _scale_T(T: Array, centre: Array, s: float, lift: float) -> Array:
-    """A pose on the model (e.g. ``T_object_marker``) moved onto the shell scaled by ``s``
-    about ``centre`` and lifted ``lift`` [m] along its own z."""
+def shell_step(extent: float) -> float:
+    """Distance [m] between two nested source shells of an object ``extent`` [m] across:
+    0.4 % of its size and at least :data:`SHELL_STEP_MIN`, several times the depth
+    resolution of a 16-bit depth buffer (software WebGL) at arm's length (~0.1 mm at 0.3 m
+    with the viewer's 1 cm near plane), so that coincident shells never fight."""
+    return max(SHELL_STEP_MIN, 0.004 * float(extent))
+
+
+def vertex_normals(V: NDArray[np.floating], F: NDArray[np.integer]) -> Array:
+    """Outward offset directions (V, 3) of a triangle mesh's vertices: the angle-weighted mean
+    of the adjacent face normals (summed over every vertex at the same position, so a mesh
+    whose seams duplicate vertices, a cylinder's rims, moves as one piece and opens no
+    crack), lengthened by ``1 / min(n . f)`` over the adjacent face normals ``f`` (a mitre,
+    at most x2) so that moving a vertex by ``d`` along it moves every adjacent face's plane by
+    at least ``d``; flipped when the mesh is wound inside out (negative signed volume). Zero
+    where undefined (an isolated vertex)."""
+    V = np.asarray(V, dtype=float)
+    F = np.asarray(F, dtype=np.int64)
+    if len(V) == 0 or len(F) == 0:
+        return np.zeros_like(V)
+    _, merged = np.unique(np.round(V / 1e-7).astype(np.int64), axis=0, return_inverse=True)
+    merged = merged.reshape(-1)
+    P = V[F]  # (F, 3, 3)
+    fn = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    fnorm = np.linalg.norm(fn, axis=1, keepdims=True)
+    fn = np.divide(fn, fnorm, out=np.zeros_like(fn), where=fnorm > 0)
+    if np.einsum("ij,ij->i", P[:, 0], np.cross(P[:, 1], P[:, 2])).sum() < 0:  # 6 x volume
+        fn = -fn
+    M = int(merged.max()) + 1
+    acc = np.zeros((M, 3))
+    for k in range(3):
+        e1 = P[:, (k + 1) % 3] - P[:, k]
+        e2 = P[:, (k + 2) % 3] - P[:, k]
+        cos = np.einsum("ij,ij->i", e1, e2) / np.maximum(
+            np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-30
+        )
+        angle = np.arccos(np.clip(cos, -1.0, 1.0))
+        np.add.at(acc, merged[F[:, k]], angle[:, None] * fn)
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    n = np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
+    least = np.ones(M)
+    for k in range(3):
+        np.minimum.at(least, merged[F[:, k]], np.einsum("ij,ij->i", n[merged[F[:, k]]], fn))
+    n = n / np.clip(least, 0.5, 1.0)[:, None]
+    return n[merged]
+
+
+def offset_shell(V: NDArray[np.floating], normals: Array, distance: float) -> NDArray[np.float32]:
+    """The mesh moved ``distance`` [m] along :func:`vertex_normals` (negative: inward)."""
+    return (np.asarray(V, dtype=float) + distance * normals).astype(np.float32)
+
+
+def _lift_T(T: Array, lift: float) -> Array:
+    """A pose on the model (e.g. ``T_object_marker``) moved ``lift`` [m] along its own z (out
+    of the face it sits on)."""
     out = np.array(T, dtype=float)
-    out[:3, 3] = centre + s * (out[:3, 3] - centre) + lift * out[:3, 2]
+    out[:3, 3] = out[:3, 3] + lift * out[:3, 2]
     return out
 
 
@@ -352,6 +404,16 @@ class SceneLayers:
         axes = dict(axes_length=0.75 * extent, axes_radius=0.012 * scale)
         self.objects: dict[str, Any] = {}
         self.truth_copies: dict[str, Any] = {}
+        # Nested shells: each solid (touch) source one step further inside the truth outline,
+        # each translucent one one step further outside, so no two surfaces coincide.
+        self.shell_step = shell_step(extent)
+        normals = vertex_normals(V, F)
+        #: signed offset [m] of each source's surface from the model's (negative: inside)
+        self.shell_offset: dict[str, float] = {}
+        #: the nodes drawing each solid source's surface (mesh and markers, not its axes)
+        self.surface_nodes: dict[str, list[Any]] = {}
+        #: the farthest a model point lies from the object frame's origin [m]
+        self._reach = float(np.linalg.norm(V, axis=1).max()) if len(V) else scale
         tactile_i = 0
         outside_i = 0
         for name in self.sources:
@@ -359,7 +421,7 @@ class SceneLayers:
             colour = source_colour(name)
             frame = scene.add_frame(f"/objects/{name}", visible=False, **axes)  # type: ignore[arg-type]
             if style == "outline":
-                s = 1.0
+                self.shell_offset[name] = 0.0
                 scene.add_line_segments(
                     f"/objects/{name}/outline", outline, colors=colour, thickness=1.5,
                     thickness_units="screen",
@@ -367,7 +429,7 @@ class SceneLayers:
                 for j, mk in enumerate(self.markers):
                     from ..markers import marker_corners_marker
 
-                    T = _scale_T(mk.T_object_marker, self._centre, s, MARKER_LIFT)
+                    T = _lift_T(mk.T_object_marker, MARKER_LIFT)
                     c = marker_corners_marker(mk.size) @ T[:3, :3].T + T[:3, 3]
                     seg = np.stack([c, np.roll(c, -1, axis=0)], axis=1).astype(np.float32)
                     scene.add_line_segments(
@@ -376,19 +438,22 @@ class SceneLayers:
                     )  # fmt: skip
             else:
                 if style == "solid":
-                    s, opacity = 0.99 - 0.006 * tactile_i, None
                     tactile_i += 1
+                    d, opacity = -tactile_i * self.shell_step, None
                 else:
-                    s, opacity = 1.012 + 0.012 * outside_i, 0.3
                     outside_i += 1
-                scene.add_mesh_simple(
-                    f"/objects/{name}/mesh", _shell(V, self._centre, s), F, color=colour,
-                    side="double", opacity=opacity,
-                )  # fmt: skip
+                    d, opacity = outside_i * self.shell_step, 0.3
+                self.shell_offset[name] = d
+                surface = [
+                    scene.add_mesh_simple(
+                        f"/objects/{name}/mesh", offset_shell(V, normals, d), F, color=colour,
+                        side="double", opacity=opacity,
+                    )
+                ]  # fmt: skip
                 for j, (mk, (Vw, Fw, Vb, Fb)) in enumerate(
                     zip(self.markers, marker_geometry, strict=True)
                 ):
-                    T = _scale_T(mk.T_object_marker, self._centre, s, MARKER_LIFT)
+                    T = _lift_T(mk.T_object_marker, d + MARKER_LIFT)
                     node = scene.add_frame(
                         f"/objects/{name}/marker{j}", show_axes=False,
                         wxyz=R_to_quat_wxyz(T[:3, :3]), position=T[:3, 3],
@@ -402,7 +467,9 @@ class SceneLayers:
                         color=(15, 15, 15), side="double", cast_shadow=False,
                         receive_shadow=False,
                     )  # fmt: skip
-                    del node
+                    surface.append(node)
+                if style == "solid":
+                    self.surface_nodes[name] = surface
                 # the truth's outline beside this source, shown with the ghost offset only
                 self.truth_copies[name] = scene.add_line_segments(
                     f"/objects/{name}_truth", outline, colors=COLOURS["ground_truth"],
@@ -410,6 +477,8 @@ class SceneLayers:
                 )  # fmt: skip
             self.objects[name] = frame
             self.nodes[name].append(frame)
+        #: solid sources whose surface is hidden now: enclosed in an outer one (same pose)
+        self.enclosed: set[str] = set()
 
         # Gaps: a greyed outline at the last valid pose and a label naming the state.
         self.gaps: dict[str, Any] = {}
@@ -579,6 +648,8 @@ class SceneLayers:
                     self._place(node, cands[i], off)
                 self._show(node, name, has)
 
+        self._hide_enclosed(poses)
+
         n = len(m.ps_palm)
         if n:
             self.palm_points.points = m.ps_palm.astype(np.float32)
@@ -623,6 +694,36 @@ class SceneLayers:
         if self.frustum is not None and frame is not None and frame_index != self._last_frame:
             self.frustum.image = frame
             self._last_frame = frame_index
+
+    def _hide_enclosed(self, poses: Mapping[str, Array | None]) -> None:
+        """Hide the surface of a solid source lying wholly inside another shown solid's
+        (poses equal to within the gap between their shells): it could not be seen anyway,
+        and two nearly coincident surfaces would fight for the depth buffer. The pose that
+        moves every model point by less than the gap: ``|dt| + theta * reach < gap``
+        (``theta`` the relative rotation angle, ``reach`` the model's farthest point from the
+        object origin)."""
+        shown = [
+            (n, poses.get(n))
+            for n in self.surface_nodes
+            if self.layer_on[n] and poses.get(n) is not None and self.ghost <= 0
+        ]
+        enclosed: set[str] = set()
+        for i, (inner, Ti) in enumerate(shown):
+            assert Ti is not None
+            for outer, To in shown[:i]:  # outer: earlier, so nearer the truth's surface
+                assert To is not None
+                gap = abs(self.shell_offset[inner]) - abs(self.shell_offset[outer])
+                dR = Ti[:3, :3].T @ To[:3, :3]
+                theta = float(np.arccos(np.clip(0.5 * (np.trace(dR) - 1.0), -1.0, 1.0)))
+                move = float(np.linalg.norm(Ti[:3, 3] - To[:3, 3])) + theta * self._reach
+                if move < gap:
+                    enclosed.add(inner)
+                    break
+        if enclosed != self.enclosed:
+            for name, nodes in self.surface_nodes.items():
+                for node in nodes:
+                    node.visible = name not in enclosed
+            self.enclosed = enclosed
 
     @property
     def actuated_joint_names(self) -> tuple[str, ...]:

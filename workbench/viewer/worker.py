@@ -37,6 +37,9 @@ from .stream import RunStream
 BATCH_UPDATES = 200
 BATCH_SECONDS = 0.1
 
+#: How much lower the child's scheduling priority is than the viewer's (``os.nice``).
+CHILD_NICE = 5
+
 #: The fields of an update the viewer shows (see RunStream._on_update).
 _FIELDS = ("status", "T_palm_object", "latency_s", "fitting_error", "correction", "ps_object")
 _VISION_FIELDS = ("corners_px", "reason")
@@ -100,7 +103,16 @@ def slim_update(source: str, u: Any) -> dict[str, Any] | None:
 
 
 def _child(conn: Any, target: str, options: dict[str, Any], cache_path: str | None) -> None:
-    """The child process: simulate (or read), run, stream everything back, cache the result."""
+    """The child process: simulate (or read), run, stream everything back, cache the result.
+
+    It runs at a lower priority than the viewer (``nice`` +:data:`CHILD_NICE`): on a busy
+    machine the server answering a tab comes first, the computation after."""
+    try:
+        import os
+
+        os.nice(CHILD_NICE)
+    except (AttributeError, OSError):
+        pass
     try:
         from .frames import RecordingFrames
         from .runs import load_episode, run_for_viewer, with_recorded_frames
