@@ -660,7 +660,9 @@ class ReplayViewer:
             self.frames = FrameCache(ep.frames, max_width=frame_width)
         size = float(ep.surface.characteristic_size())
         self.scale = max(size, 0.02)
-        self.mesh = ep.surface.to_trimesh()
+        # the arrays a cached run carries (no trimesh import), else from the surface
+        geometry = ep.meta.get("viewer_geometry") if isinstance(ep.meta, dict) else None
+        self.mesh = geometry if geometry is not None else ep.surface.to_trimesh()
         self.urdf = _load_urdf(ep.hand_urdf)
         self.sources = tuple(playback.tracks) or ("ground_truth",)
         self.markers = episode_markers(ep)
@@ -846,23 +848,12 @@ class ReplayViewer:
 
 
 def _load_urdf(path: Any) -> Any:
-    """The hand URDF loaded once (yourdfpy, with meshes, as ViserUrdf would) for every tab."""
+    """The hand URDF loaded once for every tab (:func:`~workbench.viewer.layers.load_hand_urdf`)."""
     if path is None:
         return None
-    from functools import partial
-    from pathlib import Path
+    from .layers import load_hand_urdf
 
-    import yourdfpy
-
-    p = Path(path)
-    return yourdfpy.URDF.load(
-        p,
-        build_scene_graph=True,
-        build_collision_scene_graph=False,
-        load_meshes=True,
-        load_collision_meshes=False,
-        filename_handler=partial(yourdfpy.filename_handler_magic, dir=p.parent),
-    )
+    return load_hand_urdf(path)
 
 
 def serve_forever(server: viser.ViserServer, *, on_exit: Callable[[], None] | None = None) -> None:

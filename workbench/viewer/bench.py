@@ -374,17 +374,29 @@ def bench_demo_start(*, quick: bool = False, cache_dir: str | None = None) -> li
     rows: list[dict[str, Any]] = []
 
     def launch(label: str) -> dict[str, float]:
+        import queue
+
         t0 = time.perf_counter()
         proc = subprocess.Popen(
             [sys.executable, "-m", "workbench.cli", "demo", "--port", "0", "--paused"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
         )  # fmt: skip
+        lines: queue.Queue[tuple[float, str]] = queue.Queue()
+
+        def read() -> None:  # each line stamped when it arrives, whatever the client does
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                lines.put((time.perf_counter() - t0, line))
+            lines.put((time.perf_counter() - t0, ""))
+
+        threading.Thread(target=read, daemon=True).start()
         out: dict[str, float] = {}
         client = None
         try:
-            assert proc.stdout is not None
-            for line in proc.stdout:
-                now = time.perf_counter() - t0
+            while True:
+                now, line = lines.get(timeout=1800)
+                if not line:
+                    break
                 m = re.search(r"http://127\.0\.0\.1:(\d+)", line)
                 if m and "url" not in out:
                     out["url"] = now
@@ -393,7 +405,7 @@ def bench_demo_start(*, quick: bool = False, cache_dir: str | None = None) -> li
                     if client.wait_for(b"data-step=", timeout=60.0):
                         out["connect_to_drawn"] = time.perf_counter() - c0
                 if line.startswith("ready:"):
-                    out["ready"] = time.perf_counter() - t0
+                    out["ready"] = now
                     break
         finally:
             if client is not None:

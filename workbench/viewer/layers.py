@@ -26,6 +26,7 @@ says.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -33,7 +34,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..episode import CameraSpec
-from ..geometry import R_to_quat_wxyz, quat_wxyz_to_R
 from .playback import Moment
 
 if TYPE_CHECKING:
@@ -85,6 +85,51 @@ NORMAL_LENGTH = 0.015
 MARKER_LIFT = 0.0004
 
 
+def R_to_quat_wxyz(R: Any) -> Array:
+    """Rotation matrix (3, 3) -> unit quaternion (w, x, y, z), w >= 0, in numpy alone
+    (Shepperd's method: the largest of the four squared components decides the branch).
+    The same result as :func:`workbench.geometry.R_to_quat_wxyz` (scipy), which the viewer
+    does not import: scipy.spatial costs seconds of a start on a busy machine."""
+    m = np.asarray(R, dtype=float)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    d = (tr, m[0, 0], m[1, 1], m[2, 2])
+    i = int(np.argmax(d))
+    if i == 0:
+        s = 2.0 * np.sqrt(max(1.0 + tr, 0.0))
+        q = np.array(
+            [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+        )
+    elif i == 1:
+        s = 2.0 * np.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 0.0))
+        q = np.array(
+            [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+        )
+    elif i == 2:
+        s = 2.0 * np.sqrt(max(1.0 - m[0, 0] + m[1, 1] - m[2, 2], 0.0))
+        q = np.array(
+            [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+        )
+    else:
+        s = 2.0 * np.sqrt(max(1.0 - m[0, 0] - m[1, 1] + m[2, 2], 0.0))
+        q = np.array(
+            [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+        )
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def quat_wxyz_to_R(q: Any) -> Array:
+    """Unit quaternion (w, x, y, z) -> rotation matrix (3, 3), in numpy alone (normalized)."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
 def _hex(rgb: Sequence[int]) -> str:
     return "#{:02x}{:02x}{:02x}".format(*rgb)
 
@@ -128,6 +173,28 @@ def outline_segments(mesh: Any, *, crease_deg: float = 1.0, max_segments: int = 
     if len(edges) > max_segments:
         edges = edges[:: int(np.ceil(len(edges) / max_segments))]
     return np.asarray(mesh.vertices, dtype=np.float32)[edges]
+
+
+@dataclass(frozen=True)
+class ObjectGeometry:
+    """What the viewer draws of an object model, as plain arrays (no trimesh needed to draw
+    it): vertices (V, 3) float32 [m], faces (F, 3) uint32, and the feature-edge outline
+    (M, 2, 3) float32 of :func:`outline_segments` (20 deg creases)."""
+
+    vertices: NDArray[np.float32]
+    faces: NDArray[np.uint32]
+    outline: NDArray[np.float32]
+
+
+def object_geometry(mesh: Any) -> ObjectGeometry:
+    """An object model (a trimesh, or an ObjectGeometry already) as an :class:`ObjectGeometry`."""
+    if isinstance(mesh, ObjectGeometry):
+        return mesh
+    return ObjectGeometry(
+        np.asarray(mesh.vertices, dtype=np.float32),
+        np.asarray(mesh.faces, dtype=np.uint32),
+        np.asarray(outline_segments(mesh, crease_deg=20.0), dtype=np.float32),
+    )
 
 
 def marker_texture(marker: Any) -> NDArray[np.uint8]:
@@ -321,7 +388,7 @@ class SceneLayers:
 
     Args:
         target: the viser server (a scene every tab shares) or one tab's ClientHandle.
-        mesh: the object model in the object frame.
+        mesh: the object model in the object frame (a trimesh, or an :class:`ObjectGeometry`).
         urdf: the hand URDF (a path, or a loaded ``yourdfpy.URDF``), or None for no hand.
         joint_names: names of the joints a Moment's ``joints`` array holds, in order.
         camera: the camera, or None.
@@ -335,7 +402,7 @@ class SceneLayers:
     def __init__(
         self,
         target: viser.ViserServer | viser.ClientHandle,
-        mesh: trimesh.Trimesh,
+        mesh: trimesh.Trimesh | ObjectGeometry,
         *,
         urdf: Any = None,
         joint_names: Sequence[str] = (),
@@ -368,15 +435,23 @@ class SceneLayers:
         self.urdf = None
         self._joint_map: NDArray[np.int64] | None = None
         if urdf is not None:
-            from viser.extras import ViserUrdf
+            from .urdf_light import PrimitiveUrdf, PrimitiveUrdfDrawer
 
             hand_root = scene.add_frame("/hand", show_axes=False)
-            self.urdf = ViserUrdf(
-                target,
-                urdf if not isinstance(urdf, str | Path) else Path(urdf),
-                root_node_name="/hand",
-                mesh_color_override=(*COLOURS["hand"], 0.55),
-            )
+            if isinstance(urdf, str | Path):
+                urdf = load_hand_urdf(urdf)
+            if isinstance(urdf, PrimitiveUrdf):  # no yourdfpy / trimesh import
+                self.urdf = PrimitiveUrdfDrawer(
+                    target, urdf, root_node_name="/hand",
+                    mesh_color_override=(*COLOURS["hand"], 0.55),
+                )  # fmt: skip
+            else:
+                from viser.extras import ViserUrdf
+
+                self.urdf = ViserUrdf(
+                    target, urdf, root_node_name="/hand",
+                    mesh_color_override=(*COLOURS["hand"], 0.55),
+                )  # fmt: skip
             self.nodes["hand"].append(hand_root)
             actuated = self.urdf.get_actuated_joint_names()
             index = {n: i for i, n in enumerate(joint_names)}
@@ -398,7 +473,11 @@ class SceneLayers:
 
         # Feature edges only (a cylinder's rims, a box's edges): the thin truth outline; the
         # marker outline and the axes show the turn about a symmetry axis.
-        outline = outline_segments(mesh, crease_deg=20.0)
+        outline = (
+            mesh.outline
+            if isinstance(mesh, ObjectGeometry)
+            else outline_segments(mesh, crease_deg=20.0)
+        )
         self.markers = tuple(markers)
         marker_geometry = [marker_meshes(mk) for mk in self.markers]
         axes = dict(axes_length=0.75 * extent, axes_radius=0.012 * scale)
@@ -744,6 +823,31 @@ class SceneLayers:
         """Forget what was last sent (so the next :meth:`apply` sends everything)."""
         self._last_joints = None
         self._last_frame = -2
+
+
+def load_hand_urdf(path: str | Path) -> Any:
+    """A hand URDF loaded once for drawing: a :class:`~workbench.viewer.urdf_light.PrimitiveUrdf`
+    when it is made of primitives (drawn without yourdfpy, trimesh or scipy), else yourdfpy's
+    URDF with its meshes (as ``ViserUrdf`` would load it)."""
+    from .urdf_light import NotPrimitive, parse_primitive_urdf
+
+    p = Path(path)
+    try:
+        return parse_primitive_urdf(p)
+    except NotPrimitive:
+        pass
+    from functools import partial
+
+    import yourdfpy
+
+    return yourdfpy.URDF.load(
+        p,
+        build_scene_graph=True,
+        build_collision_scene_graph=False,
+        load_meshes=True,
+        load_collision_meshes=False,
+        filename_handler=partial(yourdfpy.filename_handler_magic, dir=p.parent),
+    )
 
 
 def hex_colour(key: str) -> str:

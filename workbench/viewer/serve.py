@@ -208,7 +208,7 @@ def serve_target(
     """
     from pathlib import Path
 
-    from .stream import cache_path_for, first_playback, load_cached, run_options
+    from .stream import cache_path_for, first_playback, load_cached_playback, run_options
     from .worker import ProcessRunStream
 
     t_launch = time.perf_counter()
@@ -227,9 +227,9 @@ def serve_target(
         first = None
         if cached_file:
             assert cache_path is not None
-            cached = load_cached(cache_path)
+            cached = load_cached_playback(cache_path)
             if cached is not None:
-                first, sources = build_playback(cached), tuple(cached.tracks)
+                first, sources = cached, tuple(cached.tracks)
             else:  # unreadable or of another format: compute it again
                 stream = ProcessRunStream(p, options, cache_path=cache_path).start()
         if first is None:

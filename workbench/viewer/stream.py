@@ -106,7 +106,9 @@ class StoredFrames:
 def storable(result: RunResult) -> RunResult | None:
     """``result`` as the cache holds it: frames as their kept JPEG copies
     (:class:`StoredFrames`), the episode's non-data ``meta["hand"]`` (meshes, a ray index,
-    rebuilt from ``hand_urdf`` when needed) left out; None when its frames have no kept
+    rebuilt from ``hand_urdf`` when needed) left out and the object's drawing arrays added
+    (``meta["viewer_geometry"]``, a :class:`~workbench.viewer.layers.ObjectGeometry`) so a
+    cached start needs no trimesh; None when its frames have no kept
     copies (they could not be stored without rendering them again)."""
     frames = result.episode.frames
     stored = None
@@ -123,27 +125,37 @@ def storable(result: RunResult) -> RunResult | None:
                 [kept.get(i) for i in range(len(frames))],
                 np.full(len(frames), np.nan) if vf is None else np.asarray(vf, dtype=float),
             )
+    from .layers import object_geometry
+
     meta = {k: v for k, v in result.episode.meta.items() if k != "hand"}
+    if "viewer_geometry" not in meta:  # drawn from these arrays, without trimesh
+        meta["viewer_geometry"] = object_geometry(result.episode.surface.to_trimesh())
     ep = replace(result.episode, frames=stored, meta=meta)
     return replace(result, episode=ep)
 
 
-def save_cached(result: RunResult, path: Path, *, stored: bool = False) -> int:
+def save_cached(
+    result: RunResult, path: Path, *, stored: bool = False, playback: Playback | None = None
+) -> int:
     """Write a finished run (frames as the kept JPEG copies) to ``path``; returns bytes
-    (0: not cached, see :func:`storable`). ``stored``: ``result`` is already storable."""
+    (0: not cached, see :func:`storable`). ``stored``: ``result`` is already storable.
+    ``playback``: its :func:`build_playback` of the stored result, kept beside it so that a
+    cached start lays nothing out again."""
     out = result if stored else storable(result)
     if out is None:
         return 0
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
+    data: dict[str, Any] = {"format": CACHE_FORMAT, "result": out}
+    if playback is not None:
+        data["playback"] = playback
     with open(tmp, "wb") as f:
-        pickle.dump({"format": CACHE_FORMAT, "result": out}, f, protocol=pickle.HIGHEST_PROTOCOL)
+        pickle.dump(data, f, protocol=pickle.HIGHEST_PROTOCOL)
     tmp.replace(path)
     return path.stat().st_size
 
 
-def load_cached(path: Path) -> RunResult | None:
-    """The run cached at ``path``, or None (missing, another format, unreadable)."""
+def _load(path: Path) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
@@ -153,8 +165,25 @@ def load_cached(path: Path) -> RunResult | None:
         return None
     if not isinstance(data, dict) or data.get("format") != CACHE_FORMAT:
         return None
-    result = data.get("result")
-    return result if isinstance(result, RunResult) else None
+    if not isinstance(data.get("result"), RunResult):
+        return None
+    return data
+
+
+def load_cached(path: Path) -> RunResult | None:
+    """The run cached at ``path``, or None (missing, another format, unreadable)."""
+    data = _load(path)
+    return None if data is None else data["result"]
+
+
+def load_cached_playback(path: Path) -> Playback | None:
+    """The playback of the run cached at ``path`` (laid out when it was cached, else now),
+    or None (missing, another format, unreadable)."""
+    data = _load(path)
+    if data is None:
+        return None
+    pb = data.get("playback")
+    return pb if isinstance(pb, Playback) else build_playback(data["result"])
 
 
 # --------------------------------------------------------------------------- skeleton
@@ -491,7 +520,8 @@ class RunStream:
         if r is None:
             return None
         if self.state == "done":
-            return build_playback(r)
+            final = getattr(self, "final_playback", None)
+            return final if final is not None else build_playback(r)
         tracks = dict(r.tracks)
         for name in sources:
             if name not in tracks:
@@ -581,9 +611,9 @@ def prepare(
     options = run_options(estimators, mode=mode, vision=vision, fused=fused, noise=noise, seed=seed)
     cache_path = cache_path_for(p, options)
     if cache_path is not None and use_cache:
-        cached = load_cached(cache_path)
+        cached = load_cached_playback(cache_path)
         if cached is not None:
-            return build_playback(cached), None, tuple(cached.tracks), "cache"
+            return cached, None, tuple(cached.tracks), "cache"
 
     first, sources, session = first_playback(p, options)
     stream: RunStream

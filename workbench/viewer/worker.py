@@ -12,8 +12,9 @@ inherited) and the parent only receives:
   calls, each update reduced to the plain fields the viewer shows (:func:`slim_update`);
 - ``("frame", i, jpeg, visible_fraction)`` for every camera frame rendered (the shrunk JPEG
   copy :class:`~workbench.viewer.frames.RecordingFrames` keeps);
-- ``("done", RunResult)`` (frames as :class:`~workbench.viewer.stream.StoredFrames`, what the
-  cache holds; the child writes the cache file itself) or ``("failed", error)``.
+- ``("done", RunResult, bytes cached, Playback)`` (frames as
+  :class:`~workbench.viewer.stream.StoredFrames`, what the cache holds; the child writes the
+  cache file and lays out the playback itself) or ``("failed", error)``.
 
 The parent collects these exactly as the in-process :class:`~workbench.viewer.stream.RunStream`
 collects its ``on_update`` calls, so the viewer sees the same partial playbacks.
@@ -158,14 +159,18 @@ def _child(conn: Any, target: str, options: dict[str, Any], cache_path: str | No
             recorded=True,
         )  # fmt: skip
         flush()
+        from .playback import build_playback
+
         out = storable(result)
+        final = out if out is not None else result
+        playback = build_playback(final)  # laid out here, not in the viewer's process
         size = 0
         if cache_path is not None and out is not None:
             try:
-                size = save_cached(out, Path(cache_path), stored=True)
+                size = save_cached(out, Path(cache_path), stored=True, playback=playback)
             except Exception as e:  # a cache that cannot be written is no error of the run
                 print(f"workbench viewer: could not cache the run: {type(e).__name__}: {e}")
-        conn.send(("done", out if out is not None else result, size))
+        conn.send(("done", final, size, playback))
     except BaseException as e:
         try:
             conn.send(("failed", e))
@@ -256,6 +261,7 @@ class ProcessRunStream(RunStream):
                     with self._lock:
                         self.result = msg[1]
                         self.cache_bytes = int(msg[2])
+                        self.final_playback = msg[3]
                         self.ready_s = time.perf_counter() - self.started
                         self.state = "done"
                         self._version += 1
