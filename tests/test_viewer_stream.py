@@ -140,3 +140,51 @@ def test_cache_key_follows_the_scene_and_the_options(tmp_path):
     assert a != cache_key(scene, {"estimators": ("paper",)})
     scene.write_text(scene.read_text().replace("pause = 0.2", "pause = 0.3"))
     assert a != cache_key(scene, {"estimators": ("rigid",)})
+
+
+def test_serve_target_draws_the_scene_file_first_then_the_childs_run(tmp_path, cache):
+    """``demo``/``view`` on a scene file: the URL's server draws the skeleton the child made
+    from the scene file (nothing simulated: the object at its initial pose, every source
+    empty) before the run is done, and then the child's run, equal to the pipeline's."""
+    from workbench.pipeline import run_episode
+    from workbench.scene import load_scene
+    from workbench.viewer.bench import _DrainingClient
+    from workbench.viewer.runs import load_episode
+    from workbench.viewer.serve import serve_target
+
+    scene = _short_scene(tmp_path)
+    server, viewer = serve_target(
+        scene, estimators=("rigid",), vision=False, fused=False, port=0, quiet=True,
+        block=False, autoplay=False,
+    )  # fmt: skip
+    client = None
+    try:
+        first = viewer.playback
+        assert first.progress == 0.0 and not first.complete
+        m0 = first.moment(0)
+        assert m0.poses["tactile_rigid"] is None
+        np.testing.assert_allclose(m0.poses["ground_truth"], load_scene(scene).T_palm_object)
+        client = _DrainingClient(f"ws://127.0.0.1:{server.get_port()}")
+        assert client.wait_for(b"data-progress=", timeout=60.0), "no skeleton drawn"
+        assert wait_for_complete(viewer, 180.0), "the child's run never completed"
+        ref = run_episode(load_episode(scene), estimators=("rigid",), vision=False)
+        got = viewer.playback.tracks["tactile_rigid"]
+        exp = ref.tracks["tactile_rigid"]
+        np.testing.assert_allclose(
+            got.Ts_palm_object[got.ok], exp.Ts_palm_object[exp.ok], atol=1e-12
+        )
+        assert any(cache.glob("*.pkl"))  # the child cached it
+    finally:
+        if client is not None:
+            client.close()
+        viewer.close()
+        server.stop()
+
+
+def wait_for_complete(viewer, timeout: float) -> bool:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if viewer.playback.complete:
+            return True
+        time.sleep(0.1)
+    return False

@@ -202,9 +202,10 @@ def serve_target(
     """``workbench demo`` / ``view``: a scene file or a session folder served from launch.
 
     In this order: the run starts in a child process (unless an identical run is cached),
-    the server comes up and its URL is printed, then the first playback is made (the cached
-    run, or the skeleton from the scene file alone: hand at rest, object at its initial
-    pose, camera) and served; results stream in from the child as they are computed.
+    the server comes up and its URL is printed, then the first playback is served: the
+    cached run, or the skeleton the child makes from the scene file alone before simulating
+    (hand at rest, object at its initial pose, camera), or a session folder read here;
+    results stream in from the child as they are computed.
     """
     from pathlib import Path
 
@@ -232,6 +233,8 @@ def serve_target(
                 first, sources = cached, tuple(cached.tracks)
             else:  # unreadable or of another format: compute it again
                 stream = ProcessRunStream(p, options, cache_path=cache_path).start()
+        if first is None and stream is not None:  # a scene file: its child draws first
+            first, sources = stream.wait_skeleton(timeout=600.0)
         if first is None:
             first, sources, session = first_playback(p, options)
             if stream is None:

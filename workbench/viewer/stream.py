@@ -210,12 +210,13 @@ def _empty_track(name: str) -> EstimateTrack:
     return EstimateTrack(source=name, t=np.zeros(0), Ts_palm_object=np.zeros((0, 4, 4)), status=())
 
 
-def skeleton_from_scene(scene_path: str | Path) -> tuple[Episode, Array]:
+def skeleton_from_scene(scene_path: str | Path, *, scene: Any = None) -> tuple[Episode, Array]:
     """The episode to draw before the simulation: object, initial pose (the only truth known
-    yet), camera, marker, hand (at rest), and the scene's tactile time base."""
+    yet), camera, marker, hand (at rest), and the scene's tactile time base. ``scene``: the
+    file already loaded (:func:`workbench.scene.load_scene`)."""
     from ..scene import load_scene
 
-    sc = load_scene(scene_path)
+    sc = scene if scene is not None else load_scene(scene_path)
     try:
         t = np.asarray(sc.motion.tactile_times(), dtype=float)
     except Exception:

@@ -6,6 +6,9 @@ that connects waits seconds for its scene). :class:`ProcessRunStream` runs it in
 process (``multiprocessing`` *spawn*, so nothing of the parent's threads or OpenGL state is
 inherited) and the parent only receives:
 
+- ``("skeleton", Playback, sources)`` for a scene file, before anything is simulated: the
+  first picture (hand at rest, object at its initial pose, camera, every source listed),
+  laid out in the child so that the viewer's process imports nothing heavy to draw it;
 - ``("episode", Episode)`` once the scene is simulated (or the session read), its frames
   replaced by a :class:`ReceivedFrames` placeholder (times only);
 - ``("updates", [(source, index, t, fields), ...])`` batches of the pipeline's ``on_update``
@@ -37,9 +40,6 @@ from .stream import RunStream
 #: Flush a batch of updates at this many, or this often [s], whichever comes first.
 BATCH_UPDATES = 200
 BATCH_SECONDS = 0.1
-
-#: How much lower the child's scheduling priority is than the viewer's (``os.nice``).
-CHILD_NICE = 5
 
 #: The fields of an update the viewer shows (see RunStream._on_update).
 _FIELDS = ("status", "T_palm_object", "latency_s", "fitting_error", "correction", "ps_object")
@@ -106,20 +106,36 @@ def slim_update(source: str, u: Any) -> dict[str, Any] | None:
 def _child(conn: Any, target: str, options: dict[str, Any], cache_path: str | None) -> None:
     """The child process: simulate (or read), run, stream everything back, cache the result.
 
-    It runs at a lower priority than the viewer (``nice`` +:data:`CHILD_NICE`): on a busy
-    machine the server answering a tab comes first, the computation after."""
-    try:
-        import os
-
-        os.nice(CHILD_NICE)
-    except (AttributeError, OSError):
-        pass
+    It runs at the viewer's priority: it makes the first picture too, and a lower one
+    (tried: ``nice`` +5) starved it behind other work on a busy machine (a 13 s test run
+    took 106 s) while the viewer's process, which only serves, needs little CPU."""
     try:
         from .frames import RecordingFrames
         from .runs import load_episode, run_for_viewer, with_recorded_frames
         from .stream import save_cached, storable
 
-        ep = load_episode(target, noise=options["noise"], seed=options["seed"])
+        p = Path(target)
+        if p.is_file() and p.suffix.lower() == ".toml":
+            # The first picture from the scene file alone, before anything is simulated,
+            # laid out here so that the viewer's process imports nothing heavy for it.
+            from ..scene import load_scene
+            from ..sim import simulate
+            from .layers import object_geometry
+            from .stream import expected_sources, skeleton_from_scene, skeleton_playback
+
+            sc = load_scene(p)
+            skel, t_base = skeleton_from_scene(p, scene=sc)
+            geometry = object_geometry(skel.surface.to_trimesh())
+            skel = replace(skel, meta={"viewer_geometry": geometry})
+            sources = expected_sources(
+                options["estimators"], vision=options["vision"], fused=options["fused"],
+                episode=skel,
+            )  # fmt: skip
+            conn.send(("skeleton", skeleton_playback(skel, sources, t_base=t_base), sources))
+            ep = simulate(sc, noise_percent=options["noise"], seed=options["seed"])
+            ep = replace(ep, meta={**ep.meta, "viewer_geometry": geometry})
+        else:
+            ep = load_episode(target, noise=options["noise"], seed=options["seed"])
         ep = with_recorded_frames(ep, vision=options["vision"])
         rec = ep.frames if isinstance(ep.frames, RecordingFrames) else None
         shown = replace(ep, frames=ReceivedFrames(rec.times) if rec is not None else None)
@@ -205,6 +221,19 @@ class ProcessRunStream(RunStream):
         self.fallback_frames = fallback_frames
         self._proc: Any = None
         self._conn: Any = None
+        #: ``(Playback, sources)`` of the scene file alone, once the child has sent it
+        self.skeleton: tuple[Any, tuple[str, ...]] | None = None
+        self._skeleton_event = threading.Event()
+
+    def wait_skeleton(self, timeout: float | None = None) -> tuple[Any, tuple[str, ...]]:
+        """The skeleton playback and sources the child makes from the scene file first;
+        raises the child's error when it failed before (a bad scene file)."""
+        self._skeleton_event.wait(timeout)
+        if self.skeleton is not None:
+            return self.skeleton
+        if self.error is not None:
+            raise self.error
+        raise RunProcessError(f"no first picture of {self.target} after {timeout} s")
 
     def start(self) -> ProcessRunStream:
         import multiprocessing as mp
@@ -239,7 +268,10 @@ class ProcessRunStream(RunStream):
                 except EOFError:
                     break
                 kind = msg[0]
-                if kind == "episode":
+                if kind == "skeleton":
+                    self.skeleton = (msg[1], tuple(msg[2]))
+                    self._skeleton_event.set()
+                elif kind == "episode":
                     ep = msg[1]
                     if ep.frames is None and self.fallback_frames is not None:
                         ep = replace(ep, frames=self.fallback_frames)
@@ -279,6 +311,7 @@ class ProcessRunStream(RunStream):
             return
         finally:
             conn.close()
+            self._skeleton_event.set()  # nobody waits for a skeleton that cannot come
         if self._proc is not None:
             self._proc.join(5.0)
         code = None if self._proc is None else self._proc.exitcode
