@@ -146,6 +146,35 @@ def new_tab(viewer, page):
     return tab
 
 
+#: The shared tab's page while it is open (see ``_freeze_the_shared_page``).
+_SHARED: dict[str, object] = {}
+
+
+def set_frozen(page, frozen: bool) -> None:
+    """Freeze a page (no rendering, no script: Chromium's page lifecycle, over CDP) or wake
+    it. The viewer's page renders WebGL in software every animation frame; an idle one
+    left running takes CPU from the page and the server a test is using."""
+    cdp = page.context.new_cdp_session(page)
+    try:
+        cdp.send("Page.setWebLifecycleState", {"state": "frozen" if frozen else "active"})
+    finally:
+        cdp.detach()
+
+
+@pytest.fixture(autouse=True)
+def _freeze_the_shared_page(request):
+    """Tests that do not use the shared tab run with it frozen (it keeps its state)."""
+    page = _SHARED.get("page")
+    if page is None or "viewer_page" in request.fixturenames:
+        yield
+        return
+    set_frozen(page, True)
+    try:
+        yield
+    finally:
+        set_frozen(page, False)
+
+
 @pytest.fixture(scope="module")
 def viewer_page(browser, viewer):
     """One tab on the viewer, shared by the tests below (a page load costs seconds in
@@ -159,7 +188,9 @@ def viewer_page(browser, viewer):
     # The first frame compiles every shader (tens of seconds in SwiftShader on a loaded
     # machine): pay it once here.
     page.screenshot(timeout=180_000)
+    _SHARED["page"] = page
     yield page, tab
+    _SHARED.pop("page", None)
     context.close()
 
 
@@ -313,7 +344,11 @@ def test_two_tabs_hold_different_times(viewer, viewer_page, browser, artifacts):
     try:
         page_b = ctx.new_page()
         page_b.set_default_timeout(120_000)
-        tab_b = new_tab(viewer, page_b)
+        set_frozen(page_a, True)  # A idle while B loads (its state is kept)
+        try:
+            tab_b = new_tab(viewer, page_b)
+        finally:
+            set_frozen(page_a, False)
         seek(viewer, tab_a, page_a, 0.5)
         # tab B: its own time, set from its own page's timeline box
         with viewer._lock:
