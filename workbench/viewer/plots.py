@@ -161,18 +161,37 @@ class PlayheadPlot:
             axes.append({"label": self.second_axis, "scale": "eps", "side": 1, "size": 44})
         return axes
 
+    def _prepare(self) -> None:
+        """What every playhead move reuses (the data changes only in :meth:`update`): the
+        series stacked (K, N), and the wire lists (x, and each series with None for NaN)."""
+        self._stack = np.array([np.asarray(s.values, dtype=float) for s in self.series])
+        self._stack = self._stack.reshape(len(self.series), len(self.x))
+        self._wire_x = self.x.tolist()
+        self._wire_series = [_column(v) for v in self._stack]
+        self._prepared = (self.x, self.series)
+
     def _data(self, t: float) -> tuple[Array, ...]:
         """The columns with the playhead at ``t``: x, every series, the playhead (NaN: none)."""
+        prep = getattr(self, "_prepared", None)
+        if prep is None or prep[0] is not self.x or prep[1] is not self.series:
+            self._prepare()
         pos = int(np.searchsorted(self.x, t))
         x = np.insert(self.x, pos, [t, t])
-        cols = [x]
-        for s in self.series:
-            cols.append(np.insert(np.asarray(s.values, dtype=float), pos, [np.nan, np.nan]))
+        ys = np.insert(self._stack, [pos, pos], np.nan, axis=1)
         lo, hi = self.ranges[self._head_scale]
         head = np.full(len(x), np.nan)
         head[pos], head[pos + 1] = lo, hi
-        cols.append(head)
-        return tuple(cols)
+        return (x, *ys, head)
+
+    def _wire(self, t: float, pos: int) -> tuple[list[Any], ...]:
+        """The same columns as lists for the wire, null where NaN (spliced from the lists
+        made once per data update: a playhead move costs no per-value conversion)."""
+        lo, hi = self.ranges[self._head_scale]
+        x = self._wire_x[:pos] + [t, t] + self._wire_x[pos:]
+        cols = [v[:pos] + [None, None] + v[pos:] for v in self._wire_series]
+        head: list[Any] = [None] * len(x)
+        head[pos], head[pos + 1] = float(lo), float(hi)
+        return (x, *cols, head)
 
     def _send(self, t: float) -> None:
         """Send the columns with gaps as null. viser's prop setter casts every column to a
@@ -181,8 +200,9 @@ class PlayheadPlot:
         goes out with lists (null where NaN)."""
         cols = self._data(t)
         self.handle._impl.props.data = cols
-        wire = (cols[0], *(_column(c) for c in cols[1:]))
-        self.handle._queue_update("data", wire)
+        pos = int(np.searchsorted(self.x, t))
+        wire = self._wire(t, pos)
+        self.handle._queue_update("data", (cols[0], *wire[1:]))
 
     def column(self, label: str) -> Array:
         """The values of the series ``label`` on :attr:`x` (NaN in gaps)."""
