@@ -188,3 +188,58 @@ def wait_for_complete(viewer, timeout: float) -> bool:
             return True
         time.sleep(0.1)
     return False
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_the_run_process_ends_when_the_viewer_is_killed(tmp_path, cache):
+    """A viewer killed outright (no Ctrl-C, no cleanup) leaves no run computing behind: the
+    demo's child is killed while it simulates the 19 s scene (it sends nothing then, so only
+    its watchdog can notice), and must be gone within 3 s."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from workbench.viewer.runs import default_scene_path
+
+    scene = default_scene_path()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "workbench.cli", "view", str(scene), "--port", "0",
+         "--no-cache", "--no-vision", "--paused"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if "http://127.0.0.1:" in line:
+                break
+        deadline = time.time() + 60
+        kids: list[int] = []
+        while time.time() < deadline and not kids:
+            kids = _children(proc.pid)
+            time.sleep(0.1)
+        assert kids, "no run process was started"
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    time.sleep(3.0)
+    alive = [
+        k
+        for k in kids
+        if Path(f"/proc/{k}/stat").exists()
+        and Path(f"/proc/{k}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    ]
+    assert not alive, f"run process(es) {alive} still running after the viewer was killed"

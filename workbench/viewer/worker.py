@@ -103,12 +103,30 @@ def slim_update(source: str, u: Any) -> dict[str, Any] | None:
     return out
 
 
+def _exit_with_parent(period_s: float = 0.5) -> None:
+    """End this process as soon as its parent is gone (it is re-parented: the pid changes)."""
+    import os
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(period_s)
+            if os.getppid() != parent:
+                os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
 def _child(conn: Any, target: str, options: dict[str, Any], cache_path: str | None) -> None:
     """The child process: simulate (or read), run, stream everything back, cache the result.
 
     It runs at the viewer's priority: it makes the first picture too, and a lower one
     (tried: ``nice`` +5) starved it behind other work on a busy machine (a 13 s test run
-    took 106 s) while the viewer's process, which only serves, needs little CPU."""
+    took 106 s) while the viewer's process, which only serves, needs little CPU. It ends
+    when the viewer's process does (however that ends: Ctrl-C, a kill), not at its next
+    message: a watchdog thread compares the parent's pid."""
+    _exit_with_parent()
     try:
         from .frames import RecordingFrames
         from .runs import load_episode, run_for_viewer, with_recorded_frames
