@@ -25,6 +25,10 @@ from workbench.viewer.layers import COLOURS
 
 DURATION = 2.0
 
+# The shared page's first load and screenshot (software WebGL compiling every shader) is
+# billed to the first test that uses it: minutes on a loaded 2-core machine.
+pytestmark = pytest.mark.timeout(900)
+
 
 def turn_deg(t):
     """The synthetic scene's turn about the cylinder axis [deg] (its construction)."""
@@ -392,6 +396,7 @@ def exported(result, tmp_path):
     httpd.server_close()
 
 
+@pytest.mark.slow  # a page of its own: the longest browser test (~4 min on a loaded machine)
 def test_exported_html_plays_with_its_plots_table_and_switch(exported, page, artifacts):
     page.goto(exported)
     page.wait_for_selector("canvas", timeout=120_000)
@@ -459,6 +464,7 @@ def _video(path, n: int, fps: float) -> None:
     w.release()
 
 
+@pytest.mark.slow  # a page of its own and a 4 s video played at its rate
 def test_live_viewer_draws_before_its_first_message_and_paces_a_video(
     result, browser, tmp_path, artifacts
 ):
