@@ -202,6 +202,7 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+@pytest.mark.slow  # a demo viewer started and killed in a subprocess (~25 s loaded)
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_the_run_process_ends_when_the_viewer_is_killed(tmp_path, cache):
     """A viewer killed outright (no Ctrl-C, no cleanup) leaves no run computing behind: the

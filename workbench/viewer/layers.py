@@ -432,7 +432,7 @@ class SceneLayers:
         palm = scene.add_frame("/palm", axes_length=0.05, axes_radius=0.0015)
         self.nodes["palm axes"].append(palm)
 
-        self.urdf = None
+        self.urdf: Any = None
         self._joint_map: NDArray[np.int64] | None = None
         if urdf is not None:
             from .urdf_light import PrimitiveUrdf, PrimitiveUrdfDrawer
@@ -523,7 +523,7 @@ class SceneLayers:
                     outside_i += 1
                     d, opacity = outside_i * self.shell_step, 0.3
                 self.shell_offset[name] = d
-                surface = [
+                surface: list[Any] = [
                     scene.add_mesh_simple(
                         f"/objects/{name}/mesh", offset_shell(V, normals, d), F, color=colour,
                         side="double", opacity=opacity,

@@ -74,6 +74,8 @@ class ReceivedFrames:
         if data is None:
             return None
         bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:  # not a JPEG after all: no frame rather than a crash
+            return None
         return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
 
 
