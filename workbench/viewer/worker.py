@@ -261,12 +261,18 @@ class ProcessRunStream(RunStream):
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe(duplex=False)
         cache = str(self.cache_path) if self.cache_path is not None else None
+        # Not a daemon: the run may start processes of its own (a render pool), which a
+        # daemonic process may not. It ends with this process all the same: close() at exit
+        # (atexit, Ctrl-C), else its watchdog (a kill).
         self._proc = ctx.Process(
             target=_child, args=(child, self.target, self.options, cache),
-            name="workbench-run", daemon=True,
+            name="workbench-run", daemon=False,
         )  # fmt: skip
         self.state = "preparing"
         self._proc.start()
+        import atexit
+
+        atexit.register(self.close)
         child.close()
         self._conn = parent
         self._thread = threading.Thread(target=self._receive, name="run-receiver", daemon=True)
