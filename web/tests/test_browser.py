@@ -25,6 +25,10 @@ from workbench.viewer.layers import COLOURS
 
 DURATION = 2.0
 
+# The shared page's first load and screenshot (software WebGL compiling every shader) is
+# billed to the first test that uses it: minutes on a loaded 2-core machine.
+pytestmark = pytest.mark.timeout(900)
+
 
 def turn_deg(t):
     """The synthetic scene's turn about the cylinder axis [deg] (its construction)."""
@@ -146,6 +150,35 @@ def new_tab(viewer, page):
     return tab
 
 
+#: The shared tab's page while it is open (see ``_freeze_the_shared_page``).
+_SHARED: dict[str, object] = {}
+
+
+def set_frozen(page, frozen: bool) -> None:
+    """Freeze a page (no rendering, no script: Chromium's page lifecycle, over CDP) or wake
+    it. The viewer's page renders WebGL in software every animation frame; an idle one
+    left running takes CPU from the page and the server a test is using."""
+    cdp = page.context.new_cdp_session(page)
+    try:
+        cdp.send("Page.setWebLifecycleState", {"state": "frozen" if frozen else "active"})
+    finally:
+        cdp.detach()
+
+
+@pytest.fixture(autouse=True)
+def _freeze_the_shared_page(request):
+    """Tests that do not use the shared tab run with it frozen (it keeps its state)."""
+    page = _SHARED.get("page")
+    if page is None or "viewer_page" in request.fixturenames:
+        yield
+        return
+    set_frozen(page, True)
+    try:
+        yield
+    finally:
+        set_frozen(page, False)
+
+
 @pytest.fixture(scope="module")
 def viewer_page(browser, viewer):
     """One tab on the viewer, shared by the tests below (a page load costs seconds in
@@ -159,7 +192,9 @@ def viewer_page(browser, viewer):
     # The first frame compiles every shader (tens of seconds in SwiftShader on a loaded
     # machine): pay it once here.
     page.screenshot(timeout=180_000)
+    _SHARED["page"] = page
     yield page, tab
+    _SHARED.pop("page", None)
     context.close()
 
 
@@ -313,7 +348,11 @@ def test_two_tabs_hold_different_times(viewer, viewer_page, browser, artifacts):
     try:
         page_b = ctx.new_page()
         page_b.set_default_timeout(120_000)
-        tab_b = new_tab(viewer, page_b)
+        set_frozen(page_a, True)  # A idle while B loads (its state is kept)
+        try:
+            tab_b = new_tab(viewer, page_b)
+        finally:
+            set_frozen(page_a, False)
         seek(viewer, tab_a, page_a, 0.5)
         # tab B: its own time, set from its own page's timeline box
         with viewer._lock:
@@ -357,6 +396,7 @@ def exported(result, tmp_path):
     httpd.server_close()
 
 
+@pytest.mark.slow  # a page of its own: the longest browser test (~4 min on a loaded machine)
 def test_exported_html_plays_with_its_plots_table_and_switch(exported, page, artifacts):
     page.goto(exported)
     page.wait_for_selector("canvas", timeout=120_000)
@@ -424,6 +464,7 @@ def _video(path, n: int, fps: float) -> None:
     w.release()
 
 
+@pytest.mark.slow  # a page of its own and a 4 s video played at its rate
 def test_live_viewer_draws_before_its_first_message_and_paces_a_video(
     result, browser, tmp_path, artifacts
 ):

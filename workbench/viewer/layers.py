@@ -26,6 +26,7 @@ says.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -33,7 +34,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..episode import CameraSpec
-from ..geometry import R_to_quat_wxyz, quat_wxyz_to_R
 from .playback import Moment
 
 if TYPE_CHECKING:
@@ -85,6 +85,51 @@ NORMAL_LENGTH = 0.015
 MARKER_LIFT = 0.0004
 
 
+def R_to_quat_wxyz(R: Any) -> Array:
+    """Rotation matrix (3, 3) -> unit quaternion (w, x, y, z), w >= 0, in numpy alone
+    (Shepperd's method: the largest of the four squared components decides the branch).
+    The same result as :func:`workbench.geometry.R_to_quat_wxyz` (scipy), which the viewer
+    does not import: scipy.spatial costs seconds of a start on a busy machine."""
+    m = np.asarray(R, dtype=float)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    d = (tr, m[0, 0], m[1, 1], m[2, 2])
+    i = int(np.argmax(d))
+    if i == 0:
+        s = 2.0 * np.sqrt(max(1.0 + tr, 0.0))
+        q = np.array(
+            [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+        )
+    elif i == 1:
+        s = 2.0 * np.sqrt(max(1.0 + m[0, 0] - m[1, 1] - m[2, 2], 0.0))
+        q = np.array(
+            [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+        )
+    elif i == 2:
+        s = 2.0 * np.sqrt(max(1.0 - m[0, 0] + m[1, 1] - m[2, 2], 0.0))
+        q = np.array(
+            [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+        )
+    else:
+        s = 2.0 * np.sqrt(max(1.0 - m[0, 0] - m[1, 1] + m[2, 2], 0.0))
+        q = np.array(
+            [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+        )
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def quat_wxyz_to_R(q: Any) -> Array:
+    """Unit quaternion (w, x, y, z) -> rotation matrix (3, 3), in numpy alone (normalized)."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
 def _hex(rgb: Sequence[int]) -> str:
     return "#{:02x}{:02x}{:02x}".format(*rgb)
 
@@ -130,6 +175,28 @@ def outline_segments(mesh: Any, *, crease_deg: float = 1.0, max_segments: int = 
     return np.asarray(mesh.vertices, dtype=np.float32)[edges]
 
 
+@dataclass(frozen=True)
+class ObjectGeometry:
+    """What the viewer draws of an object model, as plain arrays (no trimesh needed to draw
+    it): vertices (V, 3) float32 [m], faces (F, 3) uint32, and the feature-edge outline
+    (M, 2, 3) float32 of :func:`outline_segments` (20 deg creases)."""
+
+    vertices: NDArray[np.float32]
+    faces: NDArray[np.uint32]
+    outline: NDArray[np.float32]
+
+
+def object_geometry(mesh: Any) -> ObjectGeometry:
+    """An object model (a trimesh, or an ObjectGeometry already) as an :class:`ObjectGeometry`."""
+    if isinstance(mesh, ObjectGeometry):
+        return mesh
+    return ObjectGeometry(
+        np.asarray(mesh.vertices, dtype=np.float32),
+        np.asarray(mesh.faces, dtype=np.uint32),
+        np.asarray(outline_segments(mesh, crease_deg=20.0), dtype=np.float32),
+    )
+
+
 def marker_texture(marker: Any) -> NDArray[np.uint8]:
     """RGB image of a marker (its black square only, as ``marker.size`` measures it)."""
     from ..markers import marker_image
@@ -165,15 +232,67 @@ def marker_meshes(marker: Any, *, margin_modules: float = 1.0) -> tuple[Any, Any
     return Vw, Fw, Vb, Fb
 
 
-def _shell(V: NDArray[np.float32], centre: NDArray[np.float32], s: float) -> NDArray[np.float32]:
-    return (centre + s * (V - centre)).astype(np.float32)
+#: Least distance between two nested source shells [m] (see :func:`shell_step`).
+SHELL_STEP_MIN = 4e-4
 
 
-def _scale_T(T: Array, centre: Array, s: float, lift: float) -> Array:
-    """A pose on the model (e.g. ``T_object_marker``) moved onto the shell scaled by ``s``
-    about ``centre`` and lifted ``lift`` [m] along its own z."""
+def shell_step(extent: float) -> float:
+    """Distance [m] between two nested source shells of an object ``extent`` [m] across:
+    0.4 % of its size and at least :data:`SHELL_STEP_MIN`, several times the depth
+    resolution of a 16-bit depth buffer (software WebGL) at arm's length (~0.1 mm at 0.3 m
+    with the viewer's 1 cm near plane), so that coincident shells never fight."""
+    return max(SHELL_STEP_MIN, 0.004 * float(extent))
+
+
+def vertex_normals(V: NDArray[np.floating], F: NDArray[np.integer]) -> Array:
+    """Outward offset directions (V, 3) of a triangle mesh's vertices: the angle-weighted mean
+    of the adjacent face normals (summed over every vertex at the same position, so a mesh
+    whose seams duplicate vertices, a cylinder's rims, moves as one piece and opens no
+    crack), lengthened by ``1 / min(n . f)`` over the adjacent face normals ``f`` (a mitre,
+    at most x2) so that moving a vertex by ``d`` along it moves every adjacent face's plane by
+    at least ``d``; flipped when the mesh is wound inside out (negative signed volume). Zero
+    where undefined (an isolated vertex)."""
+    V = np.asarray(V, dtype=float)
+    F = np.asarray(F, dtype=np.int64)
+    if len(V) == 0 or len(F) == 0:
+        return np.zeros_like(V)
+    _, merged = np.unique(np.round(V / 1e-7).astype(np.int64), axis=0, return_inverse=True)
+    merged = merged.reshape(-1)
+    P = V[F]  # (F, 3, 3)
+    fn = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    fnorm = np.linalg.norm(fn, axis=1, keepdims=True)
+    fn = np.divide(fn, fnorm, out=np.zeros_like(fn), where=fnorm > 0)
+    if np.einsum("ij,ij->i", P[:, 0], np.cross(P[:, 1], P[:, 2])).sum() < 0:  # 6 x volume
+        fn = -fn
+    M = int(merged.max()) + 1
+    acc = np.zeros((M, 3))
+    for k in range(3):
+        e1 = P[:, (k + 1) % 3] - P[:, k]
+        e2 = P[:, (k + 2) % 3] - P[:, k]
+        cos = np.einsum("ij,ij->i", e1, e2) / np.maximum(
+            np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-30
+        )
+        angle = np.arccos(np.clip(cos, -1.0, 1.0))
+        np.add.at(acc, merged[F[:, k]], angle[:, None] * fn)
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    n = np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
+    least = np.ones(M)
+    for k in range(3):
+        np.minimum.at(least, merged[F[:, k]], np.einsum("ij,ij->i", n[merged[F[:, k]]], fn))
+    n = n / np.clip(least, 0.5, 1.0)[:, None]
+    return n[merged]
+
+
+def offset_shell(V: NDArray[np.floating], normals: Array, distance: float) -> NDArray[np.float32]:
+    """The mesh moved ``distance`` [m] along :func:`vertex_normals` (negative: inward)."""
+    return (np.asarray(V, dtype=float) + distance * normals).astype(np.float32)
+
+
+def _lift_T(T: Array, lift: float) -> Array:
+    """A pose on the model (e.g. ``T_object_marker``) moved ``lift`` [m] along its own z (out
+    of the face it sits on)."""
     out = np.array(T, dtype=float)
-    out[:3, 3] = centre + s * (out[:3, 3] - centre) + lift * out[:3, 2]
+    out[:3, 3] = out[:3, 3] + lift * out[:3, 2]
     return out
 
 
@@ -269,7 +388,7 @@ class SceneLayers:
 
     Args:
         target: the viser server (a scene every tab shares) or one tab's ClientHandle.
-        mesh: the object model in the object frame.
+        mesh: the object model in the object frame (a trimesh, or an :class:`ObjectGeometry`).
         urdf: the hand URDF (a path, or a loaded ``yourdfpy.URDF``), or None for no hand.
         joint_names: names of the joints a Moment's ``joints`` array holds, in order.
         camera: the camera, or None.
@@ -283,7 +402,7 @@ class SceneLayers:
     def __init__(
         self,
         target: viser.ViserServer | viser.ClientHandle,
-        mesh: trimesh.Trimesh,
+        mesh: trimesh.Trimesh | ObjectGeometry,
         *,
         urdf: Any = None,
         joint_names: Sequence[str] = (),
@@ -313,18 +432,26 @@ class SceneLayers:
         palm = scene.add_frame("/palm", axes_length=0.05, axes_radius=0.0015)
         self.nodes["palm axes"].append(palm)
 
-        self.urdf = None
+        self.urdf: Any = None
         self._joint_map: NDArray[np.int64] | None = None
         if urdf is not None:
-            from viser.extras import ViserUrdf
+            from .urdf_light import PrimitiveUrdf, PrimitiveUrdfDrawer
 
             hand_root = scene.add_frame("/hand", show_axes=False)
-            self.urdf = ViserUrdf(
-                target,
-                urdf if not isinstance(urdf, str | Path) else Path(urdf),
-                root_node_name="/hand",
-                mesh_color_override=(*COLOURS["hand"], 0.55),
-            )
+            if isinstance(urdf, str | Path):
+                urdf = load_hand_urdf(urdf)
+            if isinstance(urdf, PrimitiveUrdf):  # no yourdfpy / trimesh import
+                self.urdf = PrimitiveUrdfDrawer(
+                    target, urdf, root_node_name="/hand",
+                    mesh_color_override=(*COLOURS["hand"], 0.55),
+                )  # fmt: skip
+            else:
+                from viser.extras import ViserUrdf
+
+                self.urdf = ViserUrdf(
+                    target, urdf, root_node_name="/hand",
+                    mesh_color_override=(*COLOURS["hand"], 0.55),
+                )  # fmt: skip
             self.nodes["hand"].append(hand_root)
             actuated = self.urdf.get_actuated_joint_names()
             index = {n: i for i, n in enumerate(joint_names)}
@@ -346,12 +473,26 @@ class SceneLayers:
 
         # Feature edges only (a cylinder's rims, a box's edges): the thin truth outline; the
         # marker outline and the axes show the turn about a symmetry axis.
-        outline = outline_segments(mesh, crease_deg=20.0)
+        outline = (
+            mesh.outline
+            if isinstance(mesh, ObjectGeometry)
+            else outline_segments(mesh, crease_deg=20.0)
+        )
         self.markers = tuple(markers)
         marker_geometry = [marker_meshes(mk) for mk in self.markers]
         axes = dict(axes_length=0.75 * extent, axes_radius=0.012 * scale)
         self.objects: dict[str, Any] = {}
         self.truth_copies: dict[str, Any] = {}
+        # Nested shells: each solid (touch) source one step further inside the truth outline,
+        # each translucent one one step further outside, so no two surfaces coincide.
+        self.shell_step = shell_step(extent)
+        normals = vertex_normals(V, F)
+        #: signed offset [m] of each source's surface from the model's (negative: inside)
+        self.shell_offset: dict[str, float] = {}
+        #: the nodes drawing each solid source's surface (mesh and markers, not its axes)
+        self.surface_nodes: dict[str, list[Any]] = {}
+        #: the farthest a model point lies from the object frame's origin [m]
+        self._reach = float(np.linalg.norm(V, axis=1).max()) if len(V) else scale
         tactile_i = 0
         outside_i = 0
         for name in self.sources:
@@ -359,7 +500,7 @@ class SceneLayers:
             colour = source_colour(name)
             frame = scene.add_frame(f"/objects/{name}", visible=False, **axes)  # type: ignore[arg-type]
             if style == "outline":
-                s = 1.0
+                self.shell_offset[name] = 0.0
                 scene.add_line_segments(
                     f"/objects/{name}/outline", outline, colors=colour, thickness=1.5,
                     thickness_units="screen",
@@ -367,7 +508,7 @@ class SceneLayers:
                 for j, mk in enumerate(self.markers):
                     from ..markers import marker_corners_marker
 
-                    T = _scale_T(mk.T_object_marker, self._centre, s, MARKER_LIFT)
+                    T = _lift_T(mk.T_object_marker, MARKER_LIFT)
                     c = marker_corners_marker(mk.size) @ T[:3, :3].T + T[:3, 3]
                     seg = np.stack([c, np.roll(c, -1, axis=0)], axis=1).astype(np.float32)
                     scene.add_line_segments(
@@ -376,19 +517,22 @@ class SceneLayers:
                     )  # fmt: skip
             else:
                 if style == "solid":
-                    s, opacity = 0.99 - 0.006 * tactile_i, None
                     tactile_i += 1
+                    d, opacity = -tactile_i * self.shell_step, None
                 else:
-                    s, opacity = 1.012 + 0.012 * outside_i, 0.3
                     outside_i += 1
-                scene.add_mesh_simple(
-                    f"/objects/{name}/mesh", _shell(V, self._centre, s), F, color=colour,
-                    side="double", opacity=opacity,
-                )  # fmt: skip
+                    d, opacity = outside_i * self.shell_step, 0.3
+                self.shell_offset[name] = d
+                surface: list[Any] = [
+                    scene.add_mesh_simple(
+                        f"/objects/{name}/mesh", offset_shell(V, normals, d), F, color=colour,
+                        side="double", opacity=opacity,
+                    )
+                ]  # fmt: skip
                 for j, (mk, (Vw, Fw, Vb, Fb)) in enumerate(
                     zip(self.markers, marker_geometry, strict=True)
                 ):
-                    T = _scale_T(mk.T_object_marker, self._centre, s, MARKER_LIFT)
+                    T = _lift_T(mk.T_object_marker, d + MARKER_LIFT)
                     node = scene.add_frame(
                         f"/objects/{name}/marker{j}", show_axes=False,
                         wxyz=R_to_quat_wxyz(T[:3, :3]), position=T[:3, 3],
@@ -402,7 +546,9 @@ class SceneLayers:
                         color=(15, 15, 15), side="double", cast_shadow=False,
                         receive_shadow=False,
                     )  # fmt: skip
-                    del node
+                    surface.append(node)
+                if style == "solid":
+                    self.surface_nodes[name] = surface
                 # the truth's outline beside this source, shown with the ghost offset only
                 self.truth_copies[name] = scene.add_line_segments(
                     f"/objects/{name}_truth", outline, colors=COLOURS["ground_truth"],
@@ -410,6 +556,8 @@ class SceneLayers:
                 )  # fmt: skip
             self.objects[name] = frame
             self.nodes[name].append(frame)
+        #: solid sources whose surface is hidden now: enclosed in an outer one (same pose)
+        self.enclosed: set[str] = set()
 
         # Gaps: a greyed outline at the last valid pose and a label naming the state.
         self.gaps: dict[str, Any] = {}
@@ -579,6 +727,8 @@ class SceneLayers:
                     self._place(node, cands[i], off)
                 self._show(node, name, has)
 
+        self._hide_enclosed(poses)
+
         n = len(m.ps_palm)
         if n:
             self.palm_points.points = m.ps_palm.astype(np.float32)
@@ -624,6 +774,36 @@ class SceneLayers:
             self.frustum.image = frame
             self._last_frame = frame_index
 
+    def _hide_enclosed(self, poses: Mapping[str, Array | None]) -> None:
+        """Hide the surface of a solid source lying wholly inside another shown solid's
+        (poses equal to within the gap between their shells): it could not be seen anyway,
+        and two nearly coincident surfaces would fight for the depth buffer. The pose that
+        moves every model point by less than the gap: ``|dt| + theta * reach < gap``
+        (``theta`` the relative rotation angle, ``reach`` the model's farthest point from the
+        object origin)."""
+        shown = [
+            (n, poses.get(n))
+            for n in self.surface_nodes
+            if self.layer_on[n] and poses.get(n) is not None and self.ghost <= 0
+        ]
+        enclosed: set[str] = set()
+        for i, (inner, Ti) in enumerate(shown):
+            assert Ti is not None
+            for outer, To in shown[:i]:  # outer: earlier, so nearer the truth's surface
+                assert To is not None
+                gap = abs(self.shell_offset[inner]) - abs(self.shell_offset[outer])
+                dR = Ti[:3, :3].T @ To[:3, :3]
+                theta = float(np.arccos(np.clip(0.5 * (np.trace(dR) - 1.0), -1.0, 1.0)))
+                move = float(np.linalg.norm(Ti[:3, 3] - To[:3, 3])) + theta * self._reach
+                if move < gap:
+                    enclosed.add(inner)
+                    break
+        if enclosed != self.enclosed:
+            for name, nodes in self.surface_nodes.items():
+                for node in nodes:
+                    node.visible = name not in enclosed
+            self.enclosed = enclosed
+
     @property
     def actuated_joint_names(self) -> tuple[str, ...]:
         """The hand's actuated joints (URDF order), or () without a hand."""
@@ -643,6 +823,31 @@ class SceneLayers:
         """Forget what was last sent (so the next :meth:`apply` sends everything)."""
         self._last_joints = None
         self._last_frame = -2
+
+
+def load_hand_urdf(path: str | Path) -> Any:
+    """A hand URDF loaded once for drawing: a :class:`~workbench.viewer.urdf_light.PrimitiveUrdf`
+    when it is made of primitives (drawn without yourdfpy, trimesh or scipy), else yourdfpy's
+    URDF with its meshes (as ``ViserUrdf`` would load it)."""
+    from .urdf_light import NotPrimitive, parse_primitive_urdf
+
+    p = Path(path)
+    try:
+        return parse_primitive_urdf(p)
+    except NotPrimitive:
+        pass
+    from functools import partial
+
+    import yourdfpy
+
+    return yourdfpy.URDF.load(
+        p,
+        build_scene_graph=True,
+        build_collision_scene_graph=False,
+        load_meshes=True,
+        load_collision_meshes=False,
+        filename_handler=partial(yourdfpy.filename_handler_magic, dir=p.parent),
+    )
 
 
 def hex_colour(key: str) -> str:
