@@ -152,7 +152,12 @@ def _child(conn: Any, target: str, options: dict[str, Any], cache_path: str | No
                 episode=skel,
             )  # fmt: skip
             conn.send(("skeleton", skeleton_playback(skel, sources, t_base=t_base), sources))
-            ep = simulate(sc, noise_percent=options["noise"], seed=options["seed"])
+            if options["vision"]:  # the camera frames render beside the simulation
+                from ..render.ahead import simulate_rendering
+
+                ep = simulate_rendering(sc, noise_percent=options["noise"], seed=options["seed"])
+            else:
+                ep = simulate(sc, noise_percent=options["noise"], seed=options["seed"])
             ep = replace(ep, meta={**ep.meta, "viewer_geometry": geometry})
         else:
             ep = load_episode(target, noise=options["noise"], seed=options["seed"])
