@@ -358,7 +358,8 @@ def test_covariance_matches_the_spread_of_noisy_fits():
     used = [0, 1, 2]  # the markers facing the camera (-y face and the sides)
     for _ in range(300):
         noisy = {k: uv[k] + rng.normal(0, 0.3, (4, 2)) for k in used}
-        T_est, C, _ = est._joint(used, [T], found_c=noisy)
+        f = est._joint(used, [T], found_c=noisy)
+        T_est, C = f.T_palm_object, est._cov_of(f)
         dth = Rotation.from_matrix(T_est[:3, :3] @ T[:3, :3].T).as_rotvec()
         errs.append(np.concatenate([dth, T_est[:3, 3] - T[:3, 3]]))
         covs.append(C)

@@ -56,6 +56,7 @@ calibration card, not these objects, and is not used here.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -76,9 +77,8 @@ from .aruco import (
     check_marker,
     choose_candidate,
     corner_sigma_px,
-    depth_sigma_m,
+    detect_markers,
     estimate_noise,
-    ippe_candidates,
     make_detector,
 )
 
@@ -153,26 +153,31 @@ def board(markers: Sequence[MarkerSpec]) -> Any:
     return cv2.aruco.Board(pts, aruco_dictionary(next(iter(dicts))), ids)
 
 
-def _box(shape: tuple[int, ...], c: Array, margin: float) -> tuple[int, int, int, int]:
-    """Pixel box (x0, y0, x1, y1) around corners ``c`` (4, 2), grown by ``margin`` sides + 8 px
-    (as the single-marker estimator's noise window)."""
-    lo, hi = c.min(axis=0), c.max(axis=0)
-    m = margin * float(np.max(hi - lo)) + 8.0
-    return (
-        max(int(lo[0] - m), 0),
-        max(int(lo[1] - m), 0),
-        min(int(hi[0] + m) + 1, shape[1]),
-        min(int(hi[1] + m) + 1, shape[0]),
-    )
+@dataclass(frozen=True)
+class _JointFit:
+    """One minimum of the joint fit: the pose, the squared error and RMS [px] of the corners,
+    every marker's RMS [px], the edge offset [m], the Jacobian at it (for the covariance) and,
+    from :meth:`MarkerSetEstimator._joint` with ``second``, the best other minimum."""
+
+    T_palm_object: Array
+    ssr: float
+    rms_px: float
+    per_marker_rms_px: Array
+    edge_offset_m: float
+    J: Array
+    n_par: int
+    w2: float
+    alt: _JointFit | None = None
 
 
-def _Rt_to_T(rvec: Any, tvec: Any) -> Array:
-    import cv2
-
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
-    T[:3, 3] = np.asarray(tvec, dtype=np.float64).ravel()
-    return T
+def _rodrigues(v: Array) -> Array:
+    """The rotation matrix (3, 3) of the rotation vector ``v`` (3,) [rad]."""
+    th = math.sqrt(float(v @ v))
+    if th < 1e-12:
+        return np.eye(3)
+    k = v / th
+    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
 
 
 class MarkerSetEstimator:
@@ -194,6 +199,8 @@ class MarkerSetEstimator:
         prior: Array | None = None,
         outlier_px: float = 1.5,
         min_sigma_px: float = 0.05,
+        edge_offset: bool = True,
+        edge_offset_sigma_m: float = 0.25e-3,
         roi: bool = True,
         roi_margin: float = 0.5,
         **marker_options: Any,
@@ -220,14 +227,32 @@ class MarkerSetEstimator:
                 self._detectors[m.dictionary] = make_detector(m.dictionary, refine=refine)
                 self._index[m.dictionary] = {}
             self._index[m.dictionary][int(m.id)] = k
+        # the same detectors for windows, whose smallest perimeter is set per window
+        self._win: dict[str, tuple[Any, Any, float]] = {}
+        for name in self._detectors:
+            det = make_detector(name, refine=refine)
+            params = det.getDetectorParameters()
+            self._win[name] = (det, params, float(params.minMarkerPerimeterRate))
         self._X = set_corners_object(ms)  # (M, 4, 3)
+        centres = self._X.mean(axis=1, keepdims=True)
+        # each corner's direction of growth in the object frame: the black square grown by an
+        # edge offset b moves its corners by b D (D = (+-1, +-1, 0) in marker axes)
+        self._D = (self._X - centres) / np.array([0.5 * m.size for m in ms])[:, None, None]
         # the whole labels (quiet zone included) in the object frame, for the detection view
-        self._labels = self._X * 1.6 - 0.6 * self._X.mean(axis=1, keepdims=True)
+        self._labels = self._X * 1.6 - 0.6 * centres
+        self._label_centres = centres[:, 0]
+        self._label_radius = np.linalg.norm(self._labels[:, 0] - centres[:, 0], axis=1)
         self._normals = np.array([m.T_object_marker[:3, 2] for m in ms])
+        self._T_marker_object = [inv_T(m.T_object_marker) for m in ms]
         self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
-        self._dist = np.ascontiguousarray(camera.dist, dtype=np.float64)
+        self._fxy = (self._K[0, 0], self._K[1, 1], self._K[0, 2], self._K[1, 2])
         self._T_palm_camera = camera.T_palm_camera
         self._T_camera_palm = inv_T(camera.T_palm_camera)
+        self._B_palm_camera = np.kron(np.eye(2), camera.T_palm_camera[:3, :3])
+        # the edge offset's prior, as a residual row in pixels: corners of 0.1 px sigma
+        self._edge_w = (0.1 / float(edge_offset_sigma_m)) if edge_offset else None
+        self._n_ok = 0  # trusted set poses so far, and which one every marker was told
+        self._ref_n = [0] * len(ms)
         ref = self._per[0]
         self.max_jump_rad = ref.max_jump_rad
         self.max_jump_m = ref.max_jump_m
@@ -249,6 +274,7 @@ class MarkerSetEstimator:
         self._last_T = None
         self._last_t = -math.inf
         self._state = "lost"
+        self._ref_n = [0] * len(self.markers)
         if prior is not None:
             self._prior = check_transform(prior, name="prior")
         for e in self._per:
@@ -261,24 +287,26 @@ class MarkerSetEstimator:
         if self._last_T is None:
             return None
         T_co = self._T_camera_palm @ self._last_T
-        labels = self._labels @ T_co[:3, :3].T + T_co[:3, 3]  # (M, 4, 3) camera frame
-        centre = labels.mean(axis=1)
-        normal = self._normals @ T_co[:3, :3].T
+        R, p = T_co[:3, :3], T_co[:3, 3]
+        centre = self._label_centres @ R.T + p  # (M, 3) camera frame
         # labels turned towards the camera (more than 15 deg from edge-on): the others are
         # not detectable, and their outline would only widen the window
-        cos = -np.einsum("ij,ij->i", normal, centre) / np.linalg.norm(centre, axis=1)
-        facing = cos > 0.26
+        cos = -np.einsum("ij,ij->i", self._normals @ R.T, centre)
+        facing = cos > 0.26 * np.sqrt(np.einsum("ij,ij->i", centre, centre))
         if not facing.any():
             return None
-        ps = labels[facing].reshape(-1, 3)
-        if np.any(ps[:, 2] <= 1e-3):
+        ps = self._labels[facing].reshape(-1, 3) @ R.T + p
+        z = ps[:, 2]
+        if z.min() <= 1e-3:
             return None
-        uv = ps[:, :2] / ps[:, 2:3] * (self._K[0, 0], self._K[1, 1]) + self._K[:2, 2]
-        lo, hi = uv.min(axis=0), uv.max(axis=0)
-        side = float(np.max(np.ptp(uv.reshape(-1, 4, 2), axis=1)))
+        K = self._K
+        u = ps[:, 0] / z * K[0, 0] + K[0, 2]
+        v = ps[:, 1] / z * K[1, 1] + K[1, 2]
+        # margin: roi_margin sides of the largest label in view (its diagonal / sqrt 2)
+        side = float((self._label_radius[facing] / centre[facing, 2]).max()) * K[0, 0] * 1.4142
         m = self.roi_margin * side + 8.0
-        x0, y0 = max(int(lo[0] - m), 0), max(int(lo[1] - m), 0)
-        x1, y1 = min(int(hi[0] + m) + 1, shape[1]), min(int(hi[1] + m) + 1, shape[0])
+        x0, y0 = max(int(u.min() - m), 0), max(int(v.min() - m), 0)
+        x1, y1 = min(int(u.max() + m) + 1, shape[1]), min(int(v.max() + m) + 1, shape[0])
         if x1 - x0 < 16 or y1 - y0 < 16:
             return None
         return x0, y0, x1, y1
@@ -286,60 +314,71 @@ class MarkerSetEstimator:
     def _detect(
         self, image: NDArray[np.uint8], box: tuple[int, int, int, int] | None
     ) -> tuple[dict[int, Array], set[int]]:
-        """Detected corners per set index (full-image px) and the indices seen twice."""
-        if box is None:
-            view, dx, dy = image, 0, 0
-        else:
-            x0, y0, x1, y1 = box
-            view, dx, dy = image[y0:y1, x0:x1], x0, y0
+        """Detected corners per set index (full-image px) and the indices seen twice, with
+        :func:`~workbench.vision.aruco.detect_markers`. In a window the detector keeps the
+        whole image's smallest marker perimeter (OpenCV scales it with the image it is given:
+        in a small window every bit of a marker would become a candidate to decode)."""
         found: dict[int, Array] = {}
         dup: set[int] = set()
         for name, det in self._detectors.items():
-            corners, ids, _ = det.detectMarkers(view)
-            if ids is None or len(corners) == 0:  # OpenCV 5: ids may be set, corners empty
-                continue
+            if box is not None:
+                det = self._window_detector(name, box, image.shape)
+            ids, corners = detect_markers(det, image, box)
             index = self._index[name]
-            for c, i in zip(corners, ids.ravel(), strict=False):
-                k = index.get(int(i))
+            for i, c in zip(ids.tolist(), corners, strict=True):
+                k = index.get(i)
                 if k is None:
                     continue
                 if k in found:
                     dup.add(k)
-                cc = c.reshape(4, 2).astype(np.float64)
-                if dx or dy:
-                    cc += (dx, dy)
-                found[k] = cc
+                found[k] = c
         for k in dup:
             found.pop(k, None)
         return found, dup
 
-    # ------------------------------------------------------------------ main entry
+    def _window_detector(
+        self, name: str, box: tuple[int, int, int, int], shape: tuple[int, ...]
+    ) -> Any:
+        det, params, rate = self._win[name]
+        x0, y0, x1, y1 = box
+        r = min(
+            rate * max(shape[0], shape[1]) / max(x1 - x0, y1 - y0),
+            0.9 * params.maxMarkerPerimeterRate,
+        )
+        r = round(r, 2)  # a new value only when the window's size changes noticeably
+        if r != params.minMarkerPerimeterRate:
+            params.minMarkerPerimeterRate = r
+            det.setDetectorParameters(params)
+        return det
+
+    # ------------------------------------------------------------------ per marker
     def _marker_step(
-        self,
-        image: NDArray[np.uint8],
-        k: int,
-        c: Array,
-        t: float,
-        R_reference: Array | None,
-        noise: float,
-    ) -> tuple[VisionEstimate, Array | None, Array]:
-        """Marker ``k``'s own step on its detected corners (4, 2), with the functions of
-        :mod:`workbench.vision.aruco` (edge-line fit, noise-aware trust checks, IPPE
-        candidates, the reference's choice): its estimate, its undistorted corners (None when
-        rejected) and both IPPE solutions as T_palm_object (n, 4, 4). ``noise``: the image
-        noise [grey levels], measured once per frame (around the largest marker in view)."""
+        self, image: NDArray[np.uint8], k: int, c: Array, t: float, noise: float
+    ) -> tuple[VisionEstimate, Array | None]:
+        """Marker ``k``'s own step on its detected corners (4, 2): the single-marker
+        estimator's (its :class:`~workbench.vision.aruco.EdgeFitter`,
+        :func:`~workbench.vision.aruco.check_marker` on this frame's ``noise`` [grey levels],
+        then its IPPE candidates, reference choice and checks, ``ArucoEstimator._from_corners``,
+        with the set's last pose as its reference and jump limit). Its estimate and its
+        undistorted corners, None when they are not to be trusted (edges, border,
+        reprojection); a marker "uncertain" alone, or whose own pose jumps from the set's,
+        still gives its corners to the joint fit."""
         t0 = time.perf_counter()
         est = self._per[k]
-        th = est.thresholds
-        none = np.zeros((0, 4, 4))
+        if self._last_T is not None and self._ref_n[k] != self._n_ok:
+            # its own last pose is not the set's last one (it was not trusted then): the
+            # set's last pose is its reference and jump limit
+            est.set_reference(self._last_T, self._last_t)
         extra: dict[str, Any] = {}
         sigma = 0.0
         contrast = math.nan
         if est.refine == "edges":
             fit = est.fitter.fit(image, c)
             if fit is None:
-                return VisionEstimate(t, "lost", "edges", corners_px=c), None, none
-            reason, limit = check_marker(fit, image.shape, noise_levels=noise, thresholds=th)
+                return VisionEstimate(t, "lost", "edges", corners_px=c), None
+            reason, limit = check_marker(
+                fit, image.shape, noise_levels=noise, thresholds=est.thresholds
+            )
             c, c_ideal, contrast = fit.corners_px, fit.corners_ideal, fit.contrast
             extra = {
                 "edge_residual_px": fit.residual_px,
@@ -349,67 +388,25 @@ class MarkerSetEstimator:
                 "edge_contrast": contrast,
             }
             if reason != "ok":
-                return VisionEstimate(t, "lost", reason, corners_px=c, **extra), None, none
+                return VisionEstimate(t, "lost", reason, corners_px=c, **extra), None
             sigma = corner_sigma_px(fit)
         else:
             c_ideal = est.lens.undistort(c)
-            H, W = image.shape[:2]
-            b = th.border_px
-            if c.min() < b or c[:, 0].max() > W - 1 - b or c[:, 1].max() > H - 1 - b:
-                return VisionEstimate(t, "lost", "border", corners_px=c), None, none
-        # the corners' standard deviation, never below what sub-pixel corners achieve on real
-        # images (the single-marker estimator's floor, more with blurred edges)
-        w = float(extra.get("edge_width_px", math.nan))
-        blur = 0.1 * max(0.0, w - 0.5) if math.isfinite(w) else 0.0
-        sigma_amb = max(sigma, est.ambiguity_sigma_floor_px + blur)  # (as the single's)
-        sigma = max(sigma, th.corner_sigma_floor_px + blur)
-        Ts_cm, errs = ippe_candidates(est._obj, c_ideal, self._K, None)
-        if len(errs) < 1:
-            return VisionEstimate(t, "lost", "reprojection", corners_px=c, **extra), None, none
-        Ts_po = np.array([self._T_palm_camera @ T @ est._T_marker_object for T in Ts_cm])
-        R_ref_cm = (
-            None if R_reference is None else est._R_camera_palm @ R_reference @ est._R_object_marker
-        )
-        j, near_equal, ratio = choose_candidate(
-            Ts_cm[:, :3, :3],
-            errs,
-            R_reference=R_ref_cm,
-            corner_sigma_px=sigma_amb,
-            ambiguity_ratio=est.ambiguity_ratio,
-            sep_deg=est.ambiguity_sep_deg,
-            margin_deg=est.ambiguity_margin_deg,
-            reference_deg=est.ambiguity_reference_deg,
-        )
-        jj = 0 if j is None else j
-        T_cm = Ts_cm[jj]
-        tv = T_cm[:3, 3]
-        dist = math.sqrt(float(tv @ tv))
-        cos_view = abs(float(T_cm[:3, 2] @ tv)) / dist if dist > 0.0 else 1.0
-        common: dict[str, Any] = {
-            "corners_px": c,
-            "T_camera_marker": T_cm,
-            "reprojection_error_px": float(errs[jj]),
-            "ambiguity_ratio": ratio,
-            "ambiguous": bool(near_equal),
-            "view_angle_deg": math.degrees(math.acos(min(1.0, cos_view))),
-            "latency_s": time.perf_counter() - t0,
-            **extra,
-        }
-        common.setdefault("edge_contrast", contrast)
-        common["depth_sigma_m"] = depth_sigma_m(dist, self._side(c_ideal), sigma)
-        if errs[jj] > th.reprojection_limit_px(self._side(c_ideal), sigma):
-            return VisionEstimate(t, "lost", "reprojection", **common), None, none
-        if j is None:
-            common["T_camera_marker"] = None
-            v = VisionEstimate(
-                t, "ambiguous", "ambiguous", Ts_palm_object_candidates=Ts_po[:2], **common
-            )
-            return v, c_ideal, Ts_po
-        return VisionEstimate(t, "ok", "ok", T_palm_object=Ts_po[j], **common), c_ideal, Ts_po
+        v = est._from_corners(image, c, c_ideal, t, t0, contrast, sigma, extra)
+        if v.status == "ok":
+            self._ref_n[k] = self._n_ok + 1  # (the set's next pose, when this one is trusted)
+        usable = v.status != "lost" or v.reason in ("uncertain", "jump")
+        return v, (c_ideal if usable else None)
 
-    @staticmethod
-    def _side(c: Array) -> float:
-        return 0.25 * float(np.sum(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
+    def _marker_seeds(self, k: int, v: VisionEstimate) -> list[Array]:
+        """Marker ``k``'s own pose(s) T_palm_object as seeds of the joint fit."""
+        if v.T_palm_object is not None:
+            return [v.T_palm_object]
+        if v.Ts_palm_object_candidates is not None:
+            return list(v.Ts_palm_object_candidates)
+        if v.T_camera_marker is not None:
+            return [self._T_palm_camera @ v.T_camera_marker @ self._T_marker_object[k]]
+        return []
 
     def estimate(self, image: NDArray[np.uint8], t: float = math.nan) -> MarkerSetEstimate:
         """Estimate from one image (RGB (H, W, 3) or gray (H, W) uint8) taken at ``t`` [s]."""
@@ -429,18 +426,18 @@ class MarkerSetEstimator:
         R_ref = None if ref is None else ref[:3, :3]
         per: list[tuple[int, VisionEstimate]] = []
         ideal: dict[int, Array] = {}
-        cands: dict[int, Array] = {}
+        seeds_of: dict[int, list[Array]] = {}
         noise = math.nan
         if found and self._per[0].refine == "edges":
             # on the window the single estimator uses, around the largest marker in view
-            big = max(found.values(), key=lambda c: float(np.ptp(c, axis=0).prod()))
-            noise = estimate_noise(image, _box(image.shape, big, 0.25))
+            kb = max(found, key=lambda k: float(np.ptp(found[k], axis=0).prod()))
+            noise = estimate_noise(image, self._per[kb]._roi_box(image.shape, found[kb], 0.25))
         for k in sorted(found):
-            v, c_ideal, Ts = self._marker_step(image, k, found[k], t, R_ref, noise)
+            v, c_ideal = self._marker_step(image, k, found[k], t, noise)
             per.append((k, v))
             if c_ideal is not None:
                 ideal[k] = c_ideal
-                cands[k] = Ts
+                seeds_of[k] = self._marker_seeds(k, v)
         seen = tuple(int(self.markers[k].id) for k, _ in per)
         corners_all = np.array([v.corners_px for _, v in per]) if per else np.zeros((0, 4, 2))
         common: dict[str, Any] = {
@@ -456,27 +453,28 @@ class MarkerSetEstimator:
             reason = max(sorted(set(reasons)), key=reasons.count) if reasons else "not_found"
             return self._lost(t, reason, t0, **common)
         dropped: list[int] = []
-        alt: Any = None
-        T_po = cov = None
-        rms = math.nan
+        fit: _JointFit | None = None
         while len(used) > 1:
-            # the best-fitting candidates first: the LM runs from them, the others only
+            # the best-fitting candidates first: the solve runs from them, the others only
             # when they come close (see _joint)
             seeds = [
                 T
                 for k in sorted(used, key=lambda k: vmap[k].reprojection_error_px)
-                for T in cands[k]
+                for T in seeds_of[k]
             ]
             if self._last_T is not None:
                 seeds.insert(0, self._last_T)
-            T_po, cov, rms, alt = self._joint(used, seeds, found_c=ideal, second=True)
-            r = self._per_marker_rms(used, T_po, ideal)
+            fit = self._joint(used, seeds, found_c=ideal, second=True)
+            r = fit.per_marker_rms_px
             worst = int(np.argmax(r))
             if r[worst] <= self.outlier_px:
                 break
             if len(used) == 2 and R_ref is not None:
                 # two that disagree: keep the one nearer the reference pose
-                d = [min(_angle_between(R_ref, T[:3, :3]) for T in cands[k]) for k in used]
+                d = [
+                    min((_angle_between(R_ref, T[:3, :3]) for T in seeds_of[k]), default=math.pi)
+                    for k in used
+                ]
                 worst = int(np.argmax(d))
             dropped.append(used.pop(worst))
         ids_dropped = tuple(int(self.markers[k].id) for k in dropped)
@@ -490,7 +488,8 @@ class MarkerSetEstimator:
             "markers_dropped": ids_dropped,
         }
         if len(used) == 1:
-            # one marker: its own IPPE pose (or its ambiguity), as the single estimator
+            # one marker: its own IPPE pose (or its ambiguity, or why it is lost), as the
+            # single estimator
             v1 = vmap[used[0]]
             out_kw.update(
                 ambiguity_ratio=v1.ambiguity_ratio,
@@ -499,18 +498,29 @@ class MarkerSetEstimator:
             )
             if v1.status == "ambiguous":
                 return self._ambiguous(t, t0, v1.Ts_palm_object_candidates, used, common, out_kw)
+            if v1.status != "ok" or v1.T_palm_object is None:
+                return self._lost(t, v1.reason, t0, **common, **out_kw)
             T_po = v1.T_palm_object
             cov = self._covariance(T_po, self._X[used[0]], 4.0 * v1.reprojection_error_px**2)
         else:
+            assert fit is not None
+            T_po, rms = fit.T_palm_object, fit.rms_px
             # a second local minimum as good as the best (coplanar markers close together,
             # seen head-on): the reference decides as for one marker, else "ambiguous"
-            ratio = math.inf if alt is None else alt[0] / max(rms, 1e-9)
-            out_kw.update(ambiguity_ratio=ratio, ambiguous=False, reprojection_error_px=rms)
+            alt = fit.alt
+            ratio = math.inf if alt is None else alt.rms_px / max(rms, 1e-9)
+            out_kw.update(
+                ambiguity_ratio=ratio,
+                ambiguous=False,
+                reprojection_error_px=rms,
+                extra={"edge_offset_m": fit.edge_offset_m},
+            )
+            chosen = fit
             if alt is not None:
                 est = self._per[used[0]]
                 j, near_equal, _ = choose_candidate(
-                    np.array([T_po[:3, :3], alt[1][:3, :3]]),
-                    np.array([rms, alt[0]]),
+                    np.array([T_po[:3, :3], alt.T_palm_object[:3, :3]]),
+                    np.array([rms, alt.rms_px]),
                     R_reference=R_ref,
                     ambiguity_ratio=est.ambiguity_ratio,
                     sep_deg=est.ambiguity_sep_deg,
@@ -519,10 +529,13 @@ class MarkerSetEstimator:
                 )
                 out_kw["ambiguous"] = bool(near_equal)
                 if j is None:
-                    return self._ambiguous(t, t0, np.array([T_po, alt[1]]), used, common, out_kw)
+                    cands = np.array([T_po, alt.T_palm_object])
+                    return self._ambiguous(t, t0, cands, used, common, out_kw)
                 if j == 1:
-                    T_po, out_kw["reprojection_error_px"] = alt[1], alt[0]
-                    cov = self._covariance(alt[1], alt[2], alt[3])
+                    chosen = alt
+                    T_po, out_kw["reprojection_error_px"] = alt.T_palm_object, alt.rms_px
+                    out_kw["extra"] = {"edge_offset_m": alt.edge_offset_m}
+            cov = self._cov_of(chosen)
         ids_used = tuple(int(self.markers[k].id) for k in used)
         # too uncertain (a marker too small for its distance, as the single estimator's
         # "uncertain"): 3 sigma of the position along the worst direction over the limit
@@ -538,6 +551,7 @@ class MarkerSetEstimator:
         self._last_T = T_po
         self._last_t = t if math.isfinite(t) else self._last_t
         self._state = "ok"
+        self._n_ok += 1
         return MarkerSetEstimate(
             t=t,
             status="ok",
@@ -577,19 +591,8 @@ class MarkerSetEstimator:
             t=t, status="lost", reason=reason, latency_s=time.perf_counter() - t0, **kw
         )
 
-    def _jumped(self, T_po: Array, t: float) -> bool:
-        if self._last_T is None or not (math.isfinite(t) and math.isfinite(self._last_t)):
-            return False
-        dt = t - self._last_t
-        if dt > self.jump_window_s:
-            return False
-        dt = max(dt, 0.0)
-        ang = _angle_between(self._last_T[:3, :3], T_po[:3, :3])
-        dist = float(np.linalg.norm(T_po[:3, 3] - self._last_T[:3, 3]))
-        return bool(
-            ang > self.max_jump_rad + self.max_speed_rad_s * dt
-            or dist > self.max_jump_m + self.max_speed_m_s * dt
-        )
+    #: the single marker's jump check, on the set's pose against the set's last one
+    _jumped = ArucoEstimator._jumped
 
     # ------------------------------------------------------------------ joint fit
     def _joint(
@@ -599,97 +602,184 @@ class MarkerSetEstimator:
         *,
         found_c: dict[int, Array],
         second: bool = False,
-    ) -> Any:
-        """LM over the corners of markers ``used`` from the seeds T_palm_object; the best
-        (T_palm_object, covariance (6, 6), RMS [px]), and with ``second`` also the best other
-        local minimum (more than 1 deg away) as (RMS, T_palm_object, covariance), or None.
+    ) -> _JointFit:
+        """The joint fit over the corners of markers ``used`` from the seeds T_palm_object
+        (:meth:`_solve` from each): the best minimum, and with ``second`` also the best other
+        local minimum (more than 1 deg away) in ``alt``, or None.
 
-        LM runs from the first seed, then only from seeds more than 1 deg from every seed
-        already run whose raw squared error is within ``25x`` that of the best minimum so far
-        (plus 4 px^2 a corner): a seed that far off (e.g. a marker's wrong IPPE branch, which
-        the other markers contradict) cannot end in a minimum that rivals the best one, and
-        skipping it saves the LM (the cost that matters at 30 fps)."""
-        cv2 = self._cv2
-        X = np.ascontiguousarray(self._X[list(used)].reshape(-1, 3))
-        x = np.ascontiguousarray(np.concatenate([found_c[k] for k in used]).reshape(-1, 2))
+        The solve runs from the first seed, then only from seeds more than 1 deg from every
+        seed already run whose raw squared error is within ``25x`` that of the best minimum so
+        far (plus 4 px^2 a corner): a seed that far off (e.g. a marker's wrong IPPE branch,
+        which the other markers contradict) cannot end in a minimum that rivals the best one,
+        and skipping it saves the solve (the cost that matters at 30 fps)."""
+        idx = list(used)
+        X = self._X[idx].reshape(-1, 3)
+        D = self._D[idx].reshape(-1, 3)
+        x = np.concatenate([found_c[k] for k in idx]).reshape(-1, 2)
         n = len(X)
-        minima: list[tuple[float, Array]] = []
+        minima: list[_JointFit] = []
         tried: list[Array] = []
         close = math.radians(1.0)
-        R_cp, t_cp = self._T_camera_palm[:3, :3], self._T_camera_palm[:3, 3]
+        K = self._K
         for T_seed in seeds:
             if any(_angle_between(T_seed[:3, :3], R) < close for R in tried):
                 continue
-            R_co = R_cp @ T_seed[:3, :3]
-            t_co = R_cp @ T_seed[:3, 3] + t_cp
             if minima:
-                pc = X @ R_co.T + t_co
-                if np.any(pc[:, 2] <= 1e-6):
+                T_co = self._T_camera_palm @ T_seed
+                pc = X @ T_co[:3, :3].T + T_co[:3, 3]
+                if pc[:, 2].min() <= 1e-6:
                     continue
-                uv = pc[:, :2] / pc[:, 2:3] * (self._K[0, 0], self._K[1, 1]) + self._K[:2, 2]
+                uv = pc[:, :2] / pc[:, 2:3] * (K[0, 0], K[1, 1]) + K[:2, 2]
                 raw = float(np.sum((uv - x) ** 2))
-                if raw > 25.0 * minima[0][0] + 4.0 * n:
+                if raw > 25.0 * minima[0].ssr + 4.0 * n:
                     continue
             tried.append(T_seed[:3, :3])
-            rvec = cv2.Rodrigues(np.ascontiguousarray(R_co))[0]
-            tvec = t_co.reshape(3, 1).copy()
-            rvec, tvec = cv2.solvePnPRefineLM(X, x, self._K, None, rvec, tvec)
-            proj, _ = cv2.projectPoints(X, rvec, tvec, self._K, None)
-            ssr = float(np.sum((proj.reshape(-1, 2) - x) ** 2))
-            minima.append((ssr, self._T_palm_camera @ _Rt_to_T(rvec, tvec)))
-            minima.sort(key=lambda m: m[0])
-        ssr, T_po = minima[0]
-        best = (T_po, self._covariance(T_po, X, ssr), math.sqrt(ssr / n))
-        if not second:
-            return best
-        alt = None
-        for ssr2, T2 in minima[1:]:
-            if _angle_between(T2[:3, :3], T_po[:3, :3]) > close:
-                alt = (math.sqrt(ssr2 / n), T2, X, ssr2)  # covariance only when chosen
-                break
-        return (*best, alt)
+            f = self._solve(X, D, x, T_seed, n_markers=len(idx))
+            if f is not None:
+                minima.append(f)
+                minima.sort(key=lambda m: m.ssr)
+        if not minima:
+            raise VisionError(
+                f"the joint fit of markers {idx} found no pose in front of the camera"
+            )
+        best = minima[0]
+        if second:
+            for f in minima[1:]:
+                if _angle_between(f.T_palm_object[:3, :3], best.T_palm_object[:3, :3]) > close:
+                    best = dataclasses.replace(best, alt=f)
+                    break
+        return best
 
-    def _covariance(self, T_po: Array, X: Array, ssr: float) -> Array:
-        """``s^2 (J^T J)^-1`` (6, 6) at ``T_po`` for object points ``X`` (N, 3)."""
-        dof = max(2 * len(X) - 6, 1)
-        s2 = max(ssr / dof, self.min_sigma_px**2)
-        J = self._jacobian(T_po, X)
+    def _residuals(
+        self, R: Array, t: Array, b: float, X: Array, D: Array, x: Array, n_par: int
+    ) -> tuple[Array, Array] | None:
+        """Reprojection residuals (2N,) [px] of object corners ``X`` (N, 3) moved ``b`` [m]
+        along ``D`` (N, 3) at ``T_camera_object`` = (R, t), and their Jacobian (2N, n_par)
+        with respect to (rotation vector in camera axes about the object origin [rad],
+        translation [m], and with ``n_par`` 7 the edge offset ``b``); None when a corner is
+        behind the camera. Pinhole ``K`` on undistorted corners."""
+        q = (X + b * D) @ R.T if n_par == 7 else X @ R.T  # camera axes, about the object origin
+        Xc = q + t
+        z = Xc[:, 2]
+        if z.min() <= 1e-6:
+            return None
+        iz = 1.0 / z
+        xn, yn = Xc[:, 0] * iz, Xc[:, 1] * iz
+        fx, fy, cx, cy = self._fxy
+        r = np.empty((len(X), 2))
+        r[:, 0] = fx * xn + cx - x[:, 0]
+        r[:, 1] = fy * yn + cy - x[:, 1]
+        # d(u, v) = a . dXc with a = (fx/z, 0, -fx x/z^2), (0, fy/z, -fy y/z^2), and
+        # dXc = dtheta x q + dt (+ b' R D): a . (dtheta x q) = dtheta . (q x a)
+        fz, gz = fx * iz, fy * iz
+        qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
+        J = np.zeros((len(X), 2, n_par))
+        Ju, Jv = J[:, 0], J[:, 1]
+        Ju[:, 0] = -fz * qy * xn
+        Ju[:, 1] = fz * (qz + qx * xn)
+        Ju[:, 2] = -fz * qy
+        Ju[:, 3] = fz
+        Ju[:, 5] = -fz * xn
+        Jv[:, 0] = -gz * (qz + qy * yn)
+        Jv[:, 1] = gz * qx * yn
+        Jv[:, 2] = gz * qx
+        Jv[:, 4] = gz
+        Jv[:, 5] = -gz * yn
+        if n_par == 7:
+            RD = D @ R.T
+            Ju[:, 6] = fz * (RD[:, 0] - xn * RD[:, 2])
+            Jv[:, 6] = gz * (RD[:, 1] - yn * RD[:, 2])
+        return r.reshape(-1), J.reshape(-1, n_par)
+
+    def _solve(
+        self, X: Array, D: Array, x: Array, T0: Array, *, n_markers: int
+    ) -> _JointFit | None:
+        """Levenberg-Marquardt on the reprojection error of the corners from ``T0``
+        (T_palm_object), with the edge offset ``b`` (one for every marker, Gaussian prior of
+        ``edge_offset_sigma_m``) when two or more markers are fitted and ``edge_offset`` is
+        on; the covariance from the final Jacobian (:meth:`_cov_of`)."""
+        n_par = 7 if (self._edge_w is not None and n_markers > 1) else 6
+        w2 = 0.0 if n_par == 6 else float(self._edge_w) ** 2
+        T_co = self._T_camera_palm @ T0
+        R, p, b = T_co[:3, :3], T_co[:3, 3], 0.0
+        out = self._residuals(R, p, b, X, D, x, n_par)
+        if out is None:
+            return None
+        r, J = out
+        cost = float(r @ r) + w2 * b * b
+        lam = 1e-6
+        diag = np.diag_indices(n_par)
+        for _ in range(20):
+            H = J.T @ J
+            g = J.T @ r
+            if n_par == 7:
+                H[6, 6] += w2
+                g[6] += w2 * b
+            H[diag] *= 1.0 + lam
+            try:
+                step = -np.linalg.solve(H, g)
+            except np.linalg.LinAlgError:
+                return None
+            small = float(np.abs(step[:6]).max()) < 1e-7  # [rad, m]
+            if small and lam < 1e-3:
+                break  # converged (the next step would change the pose by less)
+            R2 = _rodrigues(step[:3]) @ R
+            p2 = p + step[3:6]
+            b2 = b + float(step[6]) if n_par == 7 else 0.0
+            out = self._residuals(R2, p2, b2, X, D, x, n_par)
+            c2 = math.inf if out is None else float(out[0] @ out[0]) + w2 * b2 * b2
+            if c2 <= cost:
+                done = small or cost - c2 <= 1e-10 * cost
+                R, p, b, cost = R2, p2, b2, c2
+                r, J = out  # type: ignore[misc]
+                lam = max(lam * 0.1, 1e-9)
+                if done:
+                    break
+            else:
+                lam *= 10.0
+                if lam > 1e4:
+                    break
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, p
+        T = self._T_palm_camera @ T
+        ssr = float(r @ r)
+        return _JointFit(
+            T_palm_object=T,
+            ssr=ssr,
+            rms_px=math.sqrt(ssr / len(X)),
+            per_marker_rms_px=np.sqrt((r.reshape(n_markers, 8) ** 2).sum(axis=1) / 4.0),
+            edge_offset_m=b,
+            J=J,
+            n_par=n_par,
+            w2=w2,
+        )
+
+    def _cov_of(self, f: _JointFit) -> Array:
+        """``s^2 (J^T J)^-1`` (6, 6) of a fit (the pose's block; with the edge offset as a 7th
+        parameter its prior enters ``J^T J`` and it is marginalised), ``s^2`` the residual
+        variance ``SSR / (2N - n_par)`` floored at ``min_sigma_px^2``."""
+        dof = max(len(f.J) - f.n_par, 1)
+        s2 = max(f.ssr / dof, self.min_sigma_px**2)
+        H = f.J.T @ f.J
+        if f.n_par == 7:
+            H[6, 6] += f.w2
         try:
-            return s2 * np.linalg.inv(J.T @ J)
+            C = s2 * np.linalg.inv(H)[:6, :6]
         except np.linalg.LinAlgError:
             return np.full((6, 6), np.inf)
+        # camera axes -> palm axes (rotation about the object origin, translation)
+        B = self._B_palm_camera
+        return B @ C @ B.T
 
-    def _jacobian(self, T_po: Array, X: Array) -> Array:
-        """d(pixels) / d(rotation vector in palm axes about the object origin, translation
-        [m]) of ``T_palm_object``; (2N, 6). Pinhole (distortion ignored in the derivative)."""
-        R_cp = self._T_camera_palm[:3, :3]
-        q = X @ T_po[:3, :3].T  # object points rotated into palm axes (about the origin)
-        Xc = (q + T_po[:3, 3]) @ R_cp.T + self._T_camera_palm[:3, 3]
-        fx, fy = self._K[0, 0], self._K[1, 1]
-        z = Xc[:, 2]
-        n = len(X)
-        dproj = np.zeros((n, 2, 3))
-        dproj[:, 0, 0] = fx / z
-        dproj[:, 0, 2] = -fx * Xc[:, 0] / z**2
-        dproj[:, 1, 1] = fy / z
-        dproj[:, 1, 2] = -fy * Xc[:, 1] / z**2
-        # dX_palm = dtheta x q + dp, dX_cam = R_cp dX_palm: a row a of dproj R_cp gives
-        # a . (dtheta x q) = dtheta . (q x a) for the rotation and a for the translation
-        A = dproj @ R_cp  # (n, 2, 3)
-        J = np.empty((n, 2, 6))
-        J[:, :, :3] = np.cross(q[:, None, :], A)
-        J[:, :, 3:] = A
-        return J.reshape(2 * n, 6)
-
-    def _per_marker_rms(self, used: Sequence[int], T_po: Array, corners: dict[int, Array]) -> Array:
-        cv2 = self._cv2
+    def _covariance(self, T_po: Array, X: Array, ssr: float) -> Array:
+        """``s^2 (J^T J)^-1`` (6, 6) at ``T_po`` for object points ``X`` (N, 3) (no edge
+        offset: one marker)."""
         T_co = self._T_camera_palm @ T_po
-        rvec = cv2.Rodrigues(np.ascontiguousarray(T_co[:3, :3]))[0]
-        tvec = T_co[:3, 3].reshape(3, 1)
-        X = np.ascontiguousarray(self._X[list(used)].reshape(-1, 3))
-        proj, _ = cv2.projectPoints(X, rvec, tvec, self._K, None)
-        d = proj.reshape(len(used), 4, 2) - np.array([corners[k] for k in used])
-        return np.sqrt((d**2).sum(axis=2).mean(axis=1))
+        out = self._residuals(T_co[:3, :3], T_co[:3, 3], 0.0, X, X, np.zeros((len(X), 2)), 6)
+        if out is None:
+            return np.full((6, 6), np.inf)
+        J = out[1]
+        return self._cov_of(_JointFit(T_po, ssr, math.nan, np.zeros(1), 0.0, J, 6, 0.0))
 
 
 # --------------------------------------------------------------------------- pipeline
