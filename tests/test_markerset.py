@@ -369,6 +369,77 @@ def test_covariance_matches_the_spread_of_noisy_fits():
     assert np.all((ratio > 0.7) & (ratio < 1.4)), ratio
 
 
+def _project(cam, T, X):
+    T_co = inv_T(cam.T_palm_camera) @ T
+    ps = X.reshape(-1, 3) @ T_co[:3, :3].T + T_co[:3, 3]
+    uv = ps @ cam.K.T
+    return (uv[:, :2] / uv[:, 2:3]).reshape(X.shape[:-1] + (2,))
+
+
+def test_joint_fit_jacobian_matches_finite_differences():
+    """The joint fit's analytic Jacobian (rotation in camera axes about the object origin,
+    translation, edge offset) against central differences of the same residuals."""
+    from workbench.vision.markerset import MarkerSetEstimator, _rodrigues
+
+    surf, ms = _box_set()
+    cam = _camera()
+    est = MarkerSetEstimator(cam, ms)
+    X, D = est._X[:3].reshape(-1, 3), est._D[:3].reshape(-1, 3)
+    T = make_T(rot_z(np.radians(30)) @ rot_x(np.radians(-15)), [0.004, 0.0, 0.01])
+    x = _project(cam, T, est._X[:3]).reshape(-1, 2) + 0.3
+    T_co = inv_T(cam.T_palm_camera) @ T
+    R, t, b = T_co[:3, :3], T_co[:3, 3], 2e-4
+    r0, J = est._residuals(R, t, b, X, D, x, 7)
+    h = 1e-7
+    num = np.empty_like(J)
+    for j in range(7):
+        e = np.zeros(7)
+        e[j] = h
+        rp = est._residuals(_rodrigues(e[:3]) @ R, t + e[3:6], b + e[6], X, D, x, 7)[0]
+        rm = est._residuals(_rodrigues(-e[:3]) @ R, t - e[3:6], b - e[6], X, D, x, 7)[0]
+        num[:, j] = (rp - rm) / (2 * h)
+    np.testing.assert_allclose(J, num, rtol=1e-5, atol=1e-4 * np.abs(J).max())
+
+
+def test_edge_offset_keeps_a_uniform_edge_shift_out_of_the_tilt():
+    """Two coplanar labels seen near head-on whose black squares all look 0.08 px smaller
+    (what gamma-encoded images and ink spread do to every edge alike): without the edge
+    offset the joint fit turns the shift into a tilt about the line joining the labels; with
+    it the pose stays within the noise of the truth (scipy Rotation as the reference)."""
+    from scipy.spatial.transform import Rotation
+
+    from workbench.markers import MarkerDefinition, place_marker
+    from workbench.tactile.surfaces import Box
+    from workbench.vision.markerset import MarkerSetEstimator, set_corners_object
+
+    surf = Box((0.04, 0.04, 0.10))
+    ms = tuple(
+        place_marker(
+            MarkerDefinition(
+                f"m{i}", "DICT_4X4_50", i, 0.024, placement={"face": "-y", "offset": [0, z]}
+            ),
+            surf,
+        )
+        for i, z in ((1, 0.032), (2, -0.032))
+    )
+    cam = _camera(0.4)
+    X = set_corners_object(ms)
+    errs = {True: [], False: []}
+    for a, c in [(20, 0), (15, 10), (25, -8), (18, 4)]:
+        T = make_T(rot_x(np.radians(a)) @ rot_z(np.radians(c)), [0.01, 0.0, 0.005])
+        uv = _project(cam, T, X)
+        centre = uv.mean(axis=1, keepdims=True)
+        d = (uv - centre) / np.linalg.norm(uv - centre, axis=2, keepdims=True)
+        shrunk = uv - 0.08 * d  # every corner 0.08 px towards its marker's centre
+        for on in (True, False):
+            est = MarkerSetEstimator(cam, ms, edge_offset=on)
+            f = est._joint([0, 1], [T], found_c={0: shrunk[0], 1: shrunk[1]})
+            R_err = Rotation.from_matrix(f.T_palm_object[:3, :3] @ T[:3, :3].T)
+            errs[on].append(np.degrees(R_err.magnitude()))
+    assert max(errs[True]) < 0.05, errs
+    assert min(errs[False]) > 0.15, errs  # the tilt the edge offset removes
+
+
 @pytest.mark.render
 @pytest.mark.parametrize("dictionary", ["DICT_APRILTAG_36h11", "DICT_APRILTAG_25h9"])
 def test_apriltag_marker_detected_and_posed_on_a_rendered_frame(dictionary):
@@ -459,10 +530,14 @@ def test_fig5_on_marker_set_scenes_meets_the_targets(name, tmp_path):
     )
     write_outputs(res, tmp_path)
     assert (tmp_path / "fig5.png").is_file()
+    # on the frames both visions see (the same moments), the set is at least as good
+    both = s["vision"]["error_on_frames_both_visions_see_deg"]
+    assert both["mean"] <= s["vision_single"]["error_on_frames_both_visions_see_deg"]["mean"]
     if name == "box_markers":
-        # measured (12:27, 15 Dec): set 0.47 deg mean vs the single marker's 0.22 while seen
-        # (0.31 vs 0.22 on the frames both see): the box's two front labels are coplanar and
-        # seen near head-on, where the aliased renders' sub-pixel corner twist turns into tilt
+        # measured (15 Dec): set 0.36 deg mean while seen vs the single marker's 0.22 (0.17 vs
+        # 0.22 on the frames both see): while the paper's label is under the little finger
+        # (the +25 deg pose), the set sees only its neighbour on the same face, near head-on
+        # (about 1 deg off), frames the single marker is lost on and does not count
         pytest.xfail("target missed on box_markers: set mean error while seen > single's")
     assert (
         s["vision"]["error_while_seen_deg"]["mean"]

@@ -729,7 +729,11 @@ class MarkerSetEstimator:
             out = self._residuals(R2, p2, b2, X, D, x, n_par)
             c2 = math.inf if out is None else float(out[0] @ out[0]) + w2 * b2 * b2
             if c2 <= cost:
-                done = small or cost - c2 <= 1e-10 * cost
+                # Gauss-Newton converges quadratically here: after a step of 1e-6 [rad, m]
+                # the next would move the pose by about its square
+                done = (lam < 1e-3 and float(np.abs(step[:6]).max()) < 1e-6) or (
+                    cost - c2 <= 1e-10 * cost
+                )
                 R, p, b, cost = R2, p2, b2, c2
                 r, J = out  # type: ignore[misc]
                 lam = max(lam * 0.1, 1e-9)
