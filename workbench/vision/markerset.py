@@ -4,43 +4,55 @@ The paper puts one ArUco marker on the object; :class:`MarkerSetEstimator` takes
 whole set (``Episode.markers``, scene ``[[markers]]``) and per camera frame:
 
 1. detection: one ``cv2.aruco.ArucoDetector.detectMarkers`` per dictionary in the set (ArUco
-   and AprilTag families, ``DICT_APRILTAG_*``, alike); while the set is tracked, only on a view
-   around the projection of every label at the last pose (every marker is on the object, so a
-   marker that comes into view shows there), on the whole image when nothing is found there;
-2. per marker, the single-marker step, built on the functions of
-   :mod:`workbench.vision.aruco` (:class:`~workbench.vision.aruco.EdgeFitter`,
-   :func:`~workbench.vision.aruco.estimate_noise`, :func:`~workbench.vision.aruco.check_marker`,
-   :func:`~workbench.vision.aruco.ippe_candidates`,
-   :func:`~workbench.vision.aruco.choose_candidate`) with each marker's thresholds: edge-line
-   corners in undistorted pixels, the noise-aware straightness, contrast, border and
-   reprojection checks, both IPPE solutions, and the set's last pose (or the prior) as the
-   reference that picks between them;
-3. one PnP over all corners of all trusted markers: ``cv2.solvePnPRefineLM`` (Levenberg-
-   Marquardt on the reprojection error of the 4M undistorted corners against the object-frame
-   corners ``T_object_marker @ corner``, pinhole ``K``) from every trusted marker's
-   seeds (both IPPE solutions of every trusted marker, and the last pose); the seed that
-   converges to the smallest error wins. Two markers on different faces fix the tilt that one
-   small square seen head-on leaves ambiguous: the other IPPE branch then converges to a far
-   worse minimum (``ambiguity_ratio``: its RMS over the best's, inf when every seed ends in
-   the same minimum), and the estimate is not ``ambiguous``. Coplanar markers close together
-   seen head-on can still leave two near-equal minima (ratio below the single marker's
+   and AprilTag families, ``DICT_APRILTAG_*``, alike) through
+   :func:`~workbench.vision.aruco.detect_markers`; while the set is tracked, only on a view
+   around the projection of every label that faces the camera at the last pose (every marker
+   is on the object, so a marker that comes into view shows there), with the whole image's
+   smallest marker perimeter (OpenCV scales that limit with the image it is given), and on
+   the whole image when nothing is found there;
+2. per marker, the single marker's own step with its thresholds: the image noise
+   (:func:`~workbench.vision.aruco.estimate_noise`, once a frame, on the window the single
+   estimator uses around the largest marker in view), its
+   :class:`~workbench.vision.aruco.EdgeFitter` (edge-line corners in undistorted pixels) and
+   :func:`~workbench.vision.aruco.check_marker` (noise-aware straightness, contrast, border),
+   then ``ArucoEstimator._from_corners`` (both IPPE solutions, the reference's choice, the
+   reprojection, distance and jump checks), with the set's last pose as that marker's
+   reference and jump limit (``ArucoEstimator.set_reference``). A marker rejected for its
+   corners (edges, border, reprojection) is left out; one that is only "uncertain" alone, or
+   whose own pose jumps (a wrong IPPE branch), still gives its corners to the joint fit;
+3. one fit over all corners of all trusted markers: Levenberg-Marquardt on the reprojection
+   error of the 4M undistorted corners against the object-frame corners ``T_object_marker @
+   corner`` (pinhole ``K``), over the pose and, with ``edge_offset`` (default), one **edge
+   offset** ``b`` [m] shared by every marker: each black square's corners move by ``b`` along
+   both its axes (the square's side grows by ``2 b``), with a Gaussian prior of
+   ``edge_offset_sigma_m`` (0.25 mm). Every black-to-white edge of an image moves the same way
+   when the camera's response is not linear (sRGB gamma, saturation) or the print's ink
+   spreads: the squares look smaller or larger by a fraction of a pixel while their layout
+   stays right. One marker absorbs that in its distance; two coplanar labels seen near
+   head-on, whose sizes and separation disagree by it, absorbed it in a tilt about the line
+   joining them (0.45 deg on ``box_markers`` for a 0.07 px shrink). The fit runs from the last
+   pose and every trusted marker's IPPE solutions; the seed that converges to the smallest
+   error wins. Two markers on different faces fix the tilt that one small square seen
+   head-on leaves ambiguous: the other IPPE branch then converges to a far worse minimum
+   (``ambiguity_ratio``: its RMS over the best's, inf when every seed ends in the same
+   minimum), and the estimate is not ``ambiguous``. Coplanar markers close together seen
+   head-on can still leave two near-equal minima (ratio below the single marker's
    ``ambiguity_ratio``): then the reference pose picks as for one marker
    (:func:`~workbench.vision.aruco.choose_candidate`), and when it cannot the status is
    ``"ambiguous"`` with both poses in ``Ts_palm_object_candidates`` (as the single marker's);
 4. outliers: a marker whose corners stay more than ``outlier_px`` (RMS) off the joint fit is
    dropped and the fit redone (of two markers that disagree, the one nearer the reference pose
    is kept);
-5. covariance of the pose from the fit (Gauss-Newton): ``s^2 (J^T J)^-1`` with ``J`` the
-   Jacobian of the 2 x 4M reprojection residuals with respect to a perturbation of
-   ``T_palm_object`` (rotation vector in palm axes about the object origin [rad], then
-   translation [m]; 6 x 6) and ``s^2`` the residual variance ``SSR / (2 * 4M - 6)`` (floored at
-   ``min_sigma_px^2``);
+5. covariance of the pose from the fit's own final Jacobian (Gauss-Newton): ``s^2 (J^T J)^-1``
+   with ``J`` the Jacobian of the 2 x 4M reprojection residuals with respect to a
+   perturbation of the pose (and the edge offset, whose prior adds to ``J^T J`` and which is
+   then marginalised), given for ``T_palm_object`` (rotation vector in palm axes about the
+   object origin [rad], then translation [m]; 6 x 6), and ``s^2`` the residual variance
+   ``SSR / (2 * 4M - n_parameters)`` (floored at ``min_sigma_px^2``);
 6. "uncertain" (no pose) when three standard deviations of the position (the covariance's
    worst direction; with one marker, the single estimator's distance sigma) exceed the single
-   marker's ``max_depth_error_m``; the jump check (the single marker's limits) on the set's
-   pose against its last pose (a
-   marker's own pose is not jump-checked: a wrong IPPE branch of one marker is no reason to
-   drop its corners, the joint fit sorts it out).
+   marker's ``max_depth_error_m``; the single marker's jump check (its limits) on the set's
+   pose against the set's last pose.
 
 ``T_palm_object = T_palm_camera T_camera_object``. With one trusted marker the result is that
 marker's own (including its ``ambiguous`` flag). :func:`make_vision_estimators` builds what
@@ -187,6 +199,8 @@ class MarkerSetEstimator:
     dictionary); ``prior``: a T_palm_object (4, 4) for the first frames (the known initial
     pose). ``outlier_px``: a marker whose corners are off the joint fit by more than this RMS
     [px] is dropped; ``min_sigma_px``: floor of the residual sigma in the covariance [px];
+    ``edge_offset``: fit one edge offset shared by the markers (step 3 of the module
+    docstring; two or more markers), with a Gaussian prior of ``edge_offset_sigma_m`` [m];
     ``roi``: detect around the set's last pose. Other keywords (thresholds, ``refine``) go to
     every marker's :class:`ArucoEstimator` and its jump limits are the set's too.
     """
@@ -803,7 +817,7 @@ def make_vision_estimators(
         raise VisionError(f"episode {episode.name!r} has no camera or no marker for vision")
     opts = dict(options or {})
     prior = episode.T_palm_object_initial
-    set_only = {"outlier_px", "min_sigma_px"}
+    set_only = {"outlier_px", "min_sigma_px", "edge_offset", "edge_offset_sigma_m"}
     single_opts = {k: v for k, v in opts.items() if k not in set_only}
     if len(episode.markers) == 1:
         return ArucoEstimator(episode.camera, episode.markers[0], prior=prior, **single_opts), None
