@@ -251,8 +251,9 @@ def bench_marker_set(*, quick: bool = False) -> list[Row]:
     """The whole marker-set estimate (:class:`workbench.vision.markerset.MarkerSetEstimator`:
     detection, every marker's checks, the joint LM PnP, outliers, covariance) per frame of
     the shipped marker-set scenes, against bare ``detectMarkers`` (OpenCV defaults, whole
-    image) on the same frames, timed alternately frame by frame (target <= 1.5x); and the
-    paper's single marker (:class:`ArucoEstimator`) on the same frames beside it."""
+    image) on the same frames, timed alternately frame by frame, each frame's median over the
+    repeats (target <= 1.5x); and the paper's single marker (:class:`ArucoEstimator`) on the
+    same frames beside it."""
     import cv2
 
     from ..markers import aruco_dictionary
@@ -278,7 +279,10 @@ def bench_marker_set(*, quick: bool = False) -> list[Row]:
         )
         for img in frames:
             bare.detectMarkers(img)
-        t_bare = t_set = t_one = 0.0
+        # per frame and repeat, each call's time; the figure is the sum over the frames of
+        # each frame's median over the repeats (a machine shared with other jobs stalls a few
+        # calls by 10-100x, which a mean over all calls would count)
+        times = np.zeros((repeats, len(frames), 3))
         n_ok = n_one = 0
         for r in range(repeats):
             est = MarkerSetEstimator(ep.camera, ep.markers, prior=ep.T_palm_object_initial)
@@ -290,34 +294,36 @@ def bench_marker_set(*, quick: bool = False) -> list[Row]:
                     a = time.perf_counter()
                     if what == 0:
                         bare.detectMarkers(img)
-                        t_bare += time.perf_counter() - a
                     elif what == 1:
                         e = est.estimate(img, j * dt)
-                        t_set += time.perf_counter() - a
                         n_ok += e.status == "ok"
                     else:
                         e1 = one.estimate(img, j * dt)
-                        t_one += time.perf_counter() - a
                         n_one += e1.status == "ok"
+                    times[r, j, what] = time.perf_counter() - a
+        med = np.median(times, axis=0).mean(axis=0)  # per frame: median over the repeats
+        mean = times.mean(axis=(0, 1))
+        t_bare, t_set, t_one = med
         m = repeats * len(frames)
         rows.append(
             {
                 "name": f"marker-set estimate per frame, {name} ({len(ep.markers)} markers)",
-                "value": 1000 * t_set / m,
+                "value": 1000 * t_set,
                 "unit": "ms",
                 "baseline_name": "bare detectMarkers, same frames",
-                "baseline_value": 1000 * t_bare / m,
+                "baseline_value": 1000 * t_bare,
                 "target": "<= 1.5x",
-                "note": f"{len(frames)} frames x {repeats}, pose in {100 * n_ok / m:.0f} %",
+                "note": f"{len(frames)} frames x {repeats}, each frame's median; pose in "
+                f"{100 * n_ok / m:.0f} %; means over all calls {mean[1] / mean[0]:.2f}x",
             }
         )
         rows.append(
             {
                 "name": f"  the paper's single marker on the same frames ({name})",
-                "value": 1000 * t_one / m,
+                "value": 1000 * t_one,
                 "unit": "ms",
                 "baseline_name": "bare detectMarkers, same frames",
-                "baseline_value": 1000 * t_bare / m,
+                "baseline_value": 1000 * t_bare,
                 "target": "",
                 "note": f"pose in {100 * n_one / m:.0f} %",
             }
