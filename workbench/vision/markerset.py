@@ -182,7 +182,7 @@ class _JointFit:
     alt: _JointFit | None = None
 
 
-def _rodrigues(v: Array) -> Array:
+def _rodrigues(v: NDArray[np.floating[Any]]) -> Array:
     """The rotation matrix (3, 3) of the rotation vector ``v`` (3,) [rad]."""
     th = math.sqrt(float(v @ v))
     if th < 1e-12:
@@ -605,8 +605,10 @@ class MarkerSetEstimator:
             t=t, status="lost", reason=reason, latency_s=time.perf_counter() - t0, **kw
         )
 
-    #: the single marker's jump check, on the set's pose against the set's last one
-    _jumped = ArucoEstimator._jumped
+    def _jumped(self, T_po: Array, t: float) -> bool:
+        """The single marker's jump check (``ArucoEstimator._jumped``, with its limits) on the
+        set's pose against the set's last one."""
+        return ArucoEstimator._jumped(self, T_po, t)  # type: ignore[arg-type]
 
     # ------------------------------------------------------------------ joint fit
     def _joint(
@@ -713,7 +715,7 @@ class MarkerSetEstimator:
         ``edge_offset_sigma_m``) when two or more markers are fitted and ``edge_offset`` is
         on; the covariance from the final Jacobian (:meth:`_cov_of`)."""
         n_par = 7 if (self._edge_w is not None and n_markers > 1) else 6
-        w2 = 0.0 if n_par == 6 else float(self._edge_w) ** 2
+        w2 = 0.0 if (n_par == 6 or self._edge_w is None) else self._edge_w**2
         T_co = self._T_camera_palm @ T0
         R, p, b = T_co[:3, :3], T_co[:3, 3], 0.0
         out = self._residuals(R, p, b, X, D, x, n_par)
