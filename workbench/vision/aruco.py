@@ -309,7 +309,11 @@ class EdgeFit:
     ``contrast`` the worst profile's step (quiet zone minus border) over the smooth light model
     fitted to all profiles; ``contrast_levels`` the median
     contrast [grey levels]; ``module_px`` the smallest module across an edge [px];
-    ``width_px`` the median edge width (gradient spread, blur) [px].
+    ``width_px`` the median edge width (gradient spread, blur) [px]; ``border_shift_px`` how far
+    the black border's edges moved into the black [px] (measured from the border's width where
+    the bit inside it is white, see :meth:`EdgeFitter.fit`; the corners are already corrected by
+    it; NaN when not measured) and ``border_spread_px`` the largest difference of that shift
+    between two edges [px] (an edge that is not the marker's: a finger's outline).
     """
 
     corners_px: Array
@@ -320,6 +324,8 @@ class EdgeFit:
     contrast_levels: float
     module_px: float
     width_px: float
+    border_shift_px: float = math.nan
+    border_spread_px: float = math.nan
 
 
 class EdgeFitter:
@@ -327,7 +333,14 @@ class EdgeFitter:
     in the undistorted coordinates of ``lens``. ``min_contrast_levels``: a median edge contrast
     below this [grey levels] is no marker border."""
 
-    def __init__(self, bits: int, lens: Lens, *, min_contrast_levels: float = 20.0) -> None:
+    def __init__(
+        self,
+        bits: int,
+        lens: Lens,
+        *,
+        min_contrast_levels: float = 20.0,
+        pattern: NDArray[np.integer] | None = None,
+    ) -> None:
         import cv2
 
         self._cv2 = cv2
@@ -336,12 +349,106 @@ class EdgeFitter:
         self.min_contrast_levels = float(min_contrast_levels)
         self._line_s = np.linspace(0.15, 0.85, 12)
         self._line_offs = np.linspace(-0.6, 0.6, 13)
+        self._line_offs_inner = np.linspace(-0.45, 0.45, 10)
         self._line_mid = 0.5 * (self._line_offs[1:] + self._line_offs[:-1])
         self._next = np.array([1, 2, 3, 0])
         self._prev = np.array([3, 0, 1, 2])
         self._next2 = np.array([2, 3, 0, 1])
         self._flip = np.array([1.0, -1.0])
         self._gray_weights = np.array([0.299, 0.587, 0.114])
+        self._inner: list[tuple[Array, Array]] | None = None
+        if pattern is not None:
+            self._inner = self._inner_samples(np.asarray(pattern))
+
+    def _inner_samples(self, pattern: NDArray[np.integer]) -> list[tuple[Array, Array]]:
+        """Per edge, the marker-plane points (module units, square (0, 0)-(n, n), y down) of
+        the profiles across the *inner* edge of the black border, where the bit inside is
+        white and the profile is at least 0.2 module from the bit's neighbours along the edge:
+        ``(points (k, P, 2), offsets (P,))`` laid from the border (black) into the bit."""
+        b = self.bits
+        n = b + 2
+        if pattern.shape != (b, b):
+            raise VisionError(f"marker pattern must be {b}x{b} bits, got {pattern.shape}")
+        starts = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]])
+        along = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+        inward = np.array([[0.0, 1.0], [-1.0, 0.0], [0.0, -1.0], [1.0, 0.0]])
+        s = np.linspace(0.05, 0.95, 19)
+        out = []
+        for k in range(4):
+            p = starts[k] + (s * n)[:, None] * along[k]
+            u = s * n
+            frac = u - np.floor(u)
+            cell = p + 1.5 * inward[k]
+            col = np.floor(cell[:, 0]).astype(int) - 1
+            row = np.floor(cell[:, 1]).astype(int) - 1
+            ok = (frac >= 0.2) & (frac <= 0.8) & (col >= 0) & (col < b) & (row >= 0) & (row < b)
+            ok[ok] &= pattern[row[ok], col[ok]] > 0
+            v = 1.0 + self._line_offs_inner
+            pts = p[ok][:, None, :] + v[None, :, None] * inward[k]
+            out.append((pts, v))
+        return out
+
+    def _border_shift(
+        self, image: NDArray[np.uint8], out: Array, nrm: Array
+    ) -> tuple[float, float, Array] | None:
+        """How far each edge line sits inside the marker's true edge [px] (4,), from the black
+        border's width: its inner edge (towards a white bit) is found like the outer one and
+        compared with where the fitted corners' homography puts it (one module in). Blur whose
+        response is not linear (white saturated by the exposure, a gamma) moves every black-white
+        edge into the black by the same ``delta``: the outer edges inward, the inner edges
+        outward, so the border looks ``2 delta`` thinner while the module pitch stays right.
+        ``(mean delta, max - min over the edges, per-edge delta)`` [px]; None without enough
+        samples (a marker with no white bit along two edges)."""
+        if self._inner is None:
+            return None
+        n = self.bits + 2
+        Hm = self._cv2.getPerspectiveTransform(
+            np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32), out.astype(np.float32)
+        )
+        allp = [pts for pts, _ in self._inner if len(pts)]
+        if len(allp) < 2:
+            return None
+        counts = [len(pts) for pts, _ in self._inner]
+        P = np.concatenate(allp)  # (m, P, 2)
+        m, npf = P.shape[:2]
+        hom = P.reshape(-1, 2) @ Hm[:, :2].T + Hm[:, 2]
+        w = hom[:, 2:3]
+        if not np.all(w > 1e-9):
+            return None
+        ideal = (hom[:, :2] / w).reshape(m, npf, 2)
+        prof = self._cv2.remap(
+            image,
+            self.lens.distort(ideal).astype(np.float32),
+            None,
+            self._cv2.INTER_LINEAR,
+        )
+        prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
+        g = prof[:, 1:] - prof[:, :-1]
+        np.maximum(g, 0.0, out=g)
+        ws = g.sum(axis=1)
+        mid = 0.5 * (self._line_offs_inner[1:] + self._line_offs_inner[:-1])
+        loc = (g @ mid) / np.maximum(ws, 1e-9)  # module units, + into the bit
+        step = prof[:, -1] - prof[:, 0]
+        # the module across the inner edge [px] (the profile spans 1.2 modules)
+        span = np.linalg.norm(ideal[:, -1] - ideal[:, 0], axis=1) / (
+            self._line_offs_inner[-1] - self._line_offs_inner[0]
+        )
+        good = (ws > 1e-9) & (step > 0.0)
+        # the inner edge seen ``loc`` modules further in than predicted: it moved into the
+        # bit... predicted from corners already ``delta`` inside: measured - predicted =
+        # -2 delta (1 - 1/n) (the homography's module is (L - 2 delta) / n)
+        dv = -loc * span / (2.0 * (1.0 - 1.0 / n))
+        per = np.full(4, np.nan)
+        i = 0
+        for k, c in enumerate(counts):
+            sel = good[i : i + c]
+            if sel.sum() >= 2:
+                per[k] = float(np.median(dv[i : i + c][sel]))
+            i += c
+        fin = per[np.isfinite(per)]
+        if len(fin) < 2:
+            return None
+        return float(np.median(fin)), float(fin.max() - fin.min()), per
 
     def fit(self, image: NDArray[np.uint8], corners_px: Array) -> EdgeFit | None:
         """Fit the four edges around detected corners (4, 2) [image px]; None when an edge
@@ -433,6 +540,19 @@ class EdgeFitter:
         out[:, 1] = cen[pv, 1] + s1 * uy[pv]
         if np.abs(out - c).max() > 0.5 * float(module.min()) + 2.0:
             return None  # the fit wandered: not the square the detector found
+        shift, spread = math.nan, math.nan
+        bs = self._border_shift(image, out, nrm)
+        if bs is not None:
+            shift, spread, _ = bs
+            # move every line out by the common shift (lines k-1 and k through corner k)
+            lim = 0.25 * float(module.min())
+            dl = min(max(shift, -lim), lim)
+            cen = cen + dl * nrm
+            w = cen - cen[pv]
+            s1 = (w[:, 0] * uy - w[:, 1] * ux) / cross
+            out = np.empty((4, 2))
+            out[:, 0] = cen[pv, 0] + s1 * ux[pv]
+            out[:, 1] = cen[pv, 1] + s1 * uy[pv]
         return EdgeFit(
             corners_px=lens.distort(out),
             corners_ideal=out,
@@ -442,6 +562,8 @@ class EdgeFitter:
             contrast_levels=float(med),
             module_px=float(across.min()),
             width_px=width,
+            border_shift_px=shift,
+            border_spread_px=spread,
         )
 
 
@@ -466,6 +588,8 @@ class TrustThresholds:
     border_px: float = 2.0
     max_depth_error_m: float = 0.01
     corner_sigma_floor_px: float = 0.06
+    max_border_spread_px: float = 0.4
+    border_blur_k: float = 0.25
 
     def edge_limit_px(self, fit: EdgeFit, noise_levels: float) -> float:
         """The allowed worst-edge RMS residual [px] for this fit on an image with this noise."""
@@ -473,6 +597,15 @@ class TrustThresholds:
         sigma_loc = 0.33 * m * max(noise_levels, 0.0) / max(fit.contrast_levels, 1e-6)
         blur = self.edge_blur_k * max(0.0, fit.width_px - 0.5) * fit.width_px / m
         return math.hypot(self.max_edge_residual_px, self.edge_noise_k * sigma_loc) + blur
+
+    def border_spread_limit_px(self, fit: EdgeFit, noise_levels: float) -> float:
+        """The allowed difference [px] between two edges' border shifts
+        (:attr:`EdgeFit.border_spread_px`) for this fit on an image with this noise: the
+        floor, the edge points' localisation noise, and more for blurred edges."""
+        m = max(fit.module_px, 1e-6)
+        sigma_loc = 0.33 * m * max(noise_levels, 0.0) / max(fit.contrast_levels, 1e-6)
+        blur = self.border_blur_k * max(0.0, fit.width_px - 0.5)
+        return math.hypot(self.max_border_spread_px, self.edge_noise_k * sigma_loc) + blur
 
     def reprojection_limit_px(self, side_px: float, corner_sigma_px: float) -> float:
         """The allowed RMS reprojection error [px] of a marker ``side_px`` a side whose corners
@@ -510,6 +643,8 @@ def check_marker(
     th = thresholds or TrustThresholds()
     limit = th.edge_limit_px(fit, noise_levels)
     if fit.residual_px > limit or not fit.contrast >= th.min_edge_contrast:
+        return "edges", limit
+    if fit.border_spread_px > th.border_spread_limit_px(fit, noise_levels):
         return "edges", limit
     H, W = image_shape[:2]
     b = th.border_px
@@ -663,6 +798,8 @@ class ArucoEstimator:
         border_px: float = 2.0,
         max_depth_error_m: float = 0.01,
         corner_sigma_floor_px: float = 0.06,
+        max_border_spread_px: float = 0.4,
+        border_blur_k: float = 0.25,
         max_jump_deg: float = 8.0,
         max_jump_m: float = 0.02,
         max_speed_deg_s: float = 180.0,
@@ -685,7 +822,11 @@ class ArucoEstimator:
         self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
         self._dist = np.ascontiguousarray(camera.dist, dtype=np.float64)
         self.lens = Lens(self._K, self._dist)
-        self.fitter = EdgeFitter(self._bits, self.lens, min_contrast_levels=min_contrast_levels)
+        dic = aruco_dictionary(marker.dictionary)
+        pattern = dic.getBitsFromByteList(dic.bytesList[marker.id : marker.id + 1], self._bits)
+        self.fitter = EdgeFitter(
+            self._bits, self.lens, min_contrast_levels=min_contrast_levels, pattern=pattern
+        )
         self.thresholds = TrustThresholds(
             max_edge_residual_px=float(max_edge_residual_px),
             edge_noise_k=float(edge_noise_k),
@@ -697,6 +838,8 @@ class ArucoEstimator:
             border_px=float(border_px),
             max_depth_error_m=float(max_depth_error_m),
             corner_sigma_floor_px=float(corner_sigma_floor_px),
+            max_border_spread_px=float(max_border_spread_px),
+            border_blur_k=float(border_blur_k),
         )
         self._T_palm_camera = camera.T_palm_camera
         self._T_marker_object = inv_T(marker.T_object_marker)
