@@ -700,6 +700,8 @@ def choose_candidate(
     margin_deg: float = 2.0,
     reference_deg: float = 45.0,
     R_recent: Array | None = None,
+    reference_sigma_deg: float | None = None,
+    min_log_odds: float = 2.0,
 ) -> tuple[int | None, bool, float]:
     """Which IPPE solution to take: ``(index or None when ambiguous, near_equal, ratio)``.
 
@@ -711,6 +713,14 @@ def choose_candidate(
     otherwise the reference decides when one solution is within ``reference_deg`` of it and
     nearer by more than ``margin_deg`` and a quarter of the two's separation; else None
     (ambiguous).
+
+    With ``reference_sigma_deg`` (the reference's own standard deviation [deg], e.g. grown
+    by extrapolation) the reference and the errors are weighed together instead: the log
+    odds of solution 0 over 1 are ``2 (e2^2 - e1^2) / sigma_c^2`` (four corners, Gaussian
+    corner noise ``corner_sigma_px``) plus ``(d1^2 - d0^2) / (2 sigma_ref^2)`` (``d`` the
+    angles to the reference); a solution is taken when its log odds exceed
+    ``min_log_odds`` (and it is within ``reference_deg`` of the reference), else None. A
+    stale or noisy reference then cannot overrule corners that prefer the other solution.
     """
     n = len(errors_px)
     if n < 2:
@@ -729,12 +739,33 @@ def choose_candidate(
             return 0, True, ratio
         dc = [_angle_between(R_close, Rs_camera_marker[k]) for k in range(2)]
         return (0 if dc[0] <= dc[1] else 1), True, ratio
+    if d is not None and reference_sigma_deg is not None:
+        sc = max(corner_sigma_px, 1e-9)
+        sr = math.radians(max(reference_sigma_deg, 1e-6))
+        lo = 2.0 * (e2 * e2 - e1 * e1) / (sc * sc) + (d[1] ** 2 - d[0] ** 2) / (2.0 * sr * sr)
+        k = 0 if lo >= 0.0 else 1
+        if abs(lo) > min_log_odds and math.degrees(d[k]) <= reference_deg:
+            return k, True, ratio
+        return None, True, ratio
     if d is not None:
         k = 0 if d[0] <= d[1] else 1
         near, far = math.degrees(d[k]), math.degrees(d[1 - k])
         if near <= reference_deg and far - near > max(margin_deg, 0.25 * sep):
             return k, True, ratio
     return None, True, ratio
+
+
+def _midpoint_T(Ta: Array, Tb: Array) -> Array:
+    """The pose halfway between ``Ta`` and ``Tb`` (4, 4): rotation halfway along the geodesic,
+    mean translation."""
+    import cv2
+
+    Ra = Ta[:3, :3]
+    rv = cv2.Rodrigues(np.ascontiguousarray(Ra.T @ Tb[:3, :3]))[0]
+    T = np.eye(4)
+    T[:3, :3] = Ra @ cv2.Rodrigues(0.5 * rv)[0]
+    T[:3, 3] = 0.5 * (Ta[:3, 3] + Tb[:3, 3])
+    return T
 
 
 def bare_opencv_pose(
@@ -806,6 +837,9 @@ class ArucoEstimator:
         max_speed_m_s: float = 0.5,
         jump_window_s: float = 0.5,
         reference_window_s: float = 1.0,
+        reference_sigma_deg: float = 3.0,
+        ambiguity_min_log_odds: float = 2.0,
+        ambiguity_midpoint_deg: float = 12.0,
         roi: bool = True,
         roi_margin: float = 1.0,
     ) -> None:
@@ -864,6 +898,9 @@ class ArucoEstimator:
         self._hist: list[tuple[float, Array]] = []
         self._ref_hist: list[tuple[float, Array]] = []
         self.reference_window_s = float(reference_window_s)
+        self.reference_sigma_deg = float(reference_sigma_deg)
+        self.ambiguity_min_log_odds = float(ambiguity_min_log_odds)
+        self.ambiguity_midpoint_deg = float(ambiguity_midpoint_deg)
         self._last_corners: Array | None = None
         self._state = "lost"
         self._cv2 = cv2
@@ -1021,6 +1058,23 @@ class ArucoEstimator:
                 R = R @ rodrigues(rv * ((t - t1) / (t1 - t0)))[0]
         return self._R_camera_palm @ R @ self._R_object_marker
 
+    def _reference_sigma_deg(self, t: float) -> float | None:
+        """The standard deviation [deg] of :meth:`_reference_R` from decided poses (None for
+        the prior, which decides by the margin rule): each decided pose is off by
+        ``reference_sigma_deg`` (a single marker's orientation, measured on the vision sweep),
+        and extrapolating at the angular velocity of two poses ``t1 - t0`` apart over
+        ``t - t1`` multiplies their difference's error by ``(t - t1) / (t1 - t0)``."""
+        if not self._ref_hist:
+            return None
+        s0 = self.reference_sigma_deg
+        t1 = self._ref_hist[-1][0]
+        gap = 0.0
+        if len(self._ref_hist) > 1 and math.isfinite(t) and math.isfinite(t1):
+            t0 = self._ref_hist[-2][0]
+            if math.isfinite(t0) and 0.0 < t1 - t0 <= self.reference_window_s:
+                gap = max(t - t1, 0.0) / (t1 - t0)
+        return s0 * math.sqrt(1.0 + 2.0 * gap * gap)
+
     def _recent_R(self, t: float) -> Array | None:
         """The orientation the decided poses predict (:meth:`_reference_R`, without the
         prior), else the last pose given (any) while at most ``jump_window_s`` old."""
@@ -1081,7 +1135,13 @@ class ArucoEstimator:
         R_ref = None if decisive else self._reference_R(t)
         R_rec = None if decisive else self._recent_R(t)
         k, near_equal, ratio = choose_candidate(
-            Ts[:, :3, :3], errs, R_reference=R_ref, R_recent=R_rec, **opts
+            Ts[:, :3, :3],
+            errs,
+            R_reference=R_ref,
+            R_recent=R_rec,
+            reference_sigma_deg=None if decisive else self._reference_sigma_deg(t),
+            min_log_odds=self.ambiguity_min_log_odds,
+            **opts,
         )
         if k is None and R_ref is None and not decisive:
             # no recent decided pose: the priors left (the known initial pose, the last
@@ -1099,6 +1159,16 @@ class ArucoEstimator:
             }
             if len(picks) == 1 and None not in picks:
                 k = picks.pop()
+        midpoint = False
+        if k is None and len(errs) > 1:
+            sep = math.degrees(_angle_between(Ts[0, :3, :3], Ts[1, :3, :3]))
+            if sep < self.ambiguity_midpoint_deg:
+                # two near-equal solutions a small flip apart (seen almost head-on): the pose
+                # halfway between them is within sep / 2 of both, whichever is the true one
+                midpoint = True
+                Ts = np.concatenate([Ts[:2], _midpoint_T(Ts[0], Ts[1])[None]])
+                errs = np.concatenate([errs[:2], [max(float(errs[0]), float(errs[1]))]])
+                k = 2
         T_cm = Ts[0 if k is None else k]
         rms = float(errs[0 if k is None else k])
         tv = T_cm[:3, 3]
@@ -1144,7 +1214,7 @@ class ArucoEstimator:
             return self._lost(t, "jump", t0, **common)
         self._last_T = T_po
         self._last_t = t if math.isfinite(t) else self._last_t
-        provisional = (
+        provisional = midpoint or (
             near_equal
             and math.degrees(_angle_between(Ts[0, :3, :3], Ts[1, :3, :3])) < self.ambiguity_sep_deg
         )
