@@ -489,3 +489,94 @@ def test_undistorted_fit_helpers_round_trip():
     rng = np.random.default_rng(0)
     px = rng.uniform([20, 20], [620, 460], (50, 2))
     np.testing.assert_allclose(lens.distort(lens.undistort(px)), px, atol=1e-4)
+
+
+# --------------------------------------------------------------------------- border width
+
+
+def _saturated_view(T, *, gain, blur_sigma=1.0, cover=None):
+    """A synthetic view (independent of the renderer), blurred, then over-exposed: the white
+    clips at 255 as a real sensor's does. ``cover``: (x0, x1) columns painted a finger's grey
+    (the image's full height)."""
+    import cv2
+    from test_vision import _camera, _marker, synthetic_view
+
+    cam, mk = _camera(0.35), _marker()
+    img = synthetic_view(cam, mk, T, bg=200).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), blur_sigma)
+    if cover is not None:
+        img[:, cover[0] : cover[1]] = 170.0
+    out = np.clip(np.rint(img * gain), 0, 255).astype(np.uint8)
+    return cam, mk, out
+
+
+def test_saturated_white_does_not_shrink_the_marker():
+    """Over-exposed, blurred frames: every black-white edge looks moved into the black (the
+    white side clips), so a plain edge fit makes the marker short and the pose too far. The
+    black border's measured width undoes it: the side within 0.1 px of the truth and the
+    distance within 1 mm, where the uncorrected fit is short by more than 0.3 px."""
+    from test_vision import _true_corners
+
+    T = make_T(rot_z(np.radians(25.0)) @ rot_x(np.radians(10.0)), [0.01, 0.0, 0.005])
+    cam, mk, img = _saturated_view(T, gain=1.7)
+    truth = _true_corners(cam, mk, T)
+    side_true = np.linalg.norm(truth - np.roll(truth, 1, axis=0), axis=1)
+    est = ArucoEstimator(cam, mk, prior=T)
+    e = est.estimate(img, t=0.0)
+    assert e.status == "ok", e.reason
+    side = np.linalg.norm(e.corners_px - np.roll(e.corners_px, 1, axis=0), axis=1)
+    assert abs(float(np.mean(side - side_true))) < 0.1, side - side_true
+    assert np.linalg.norm(e.T_palm_object[:3, 3] - T[:3, 3]) < 1e-3
+    plain = ArucoEstimator(cam, mk, prior=T)
+    plain.fitter._inner = None  # the fit without the border-width measurement
+    p = plain.estimate(img, t=0.0)
+    side_p = np.linalg.norm(p.corners_px - np.roll(p.corners_px, 1, axis=0), axis=1)
+    assert float(np.mean(side_p - side_true)) < -0.3, side_p - side_true
+
+
+def test_a_finger_outline_taken_for_an_edge_is_rejected():
+    """A grey finger over one edge's quiet zone and a strip of the black border: the detector
+    takes the finger's straight outline for the marker's edge (straight, with a dark-to-light
+    step), but that edge's black border is then thinner than the others': rejected
+    ("edges"), never a pose. Without the finger the same view is posed."""
+    from test_vision import _true_corners
+
+    T = make_T(rot_z(np.radians(10.0)), [0.0, 0.0, 0.0])
+    cam, mk, clean = _saturated_view(T, gain=1.0)
+    truth = _true_corners(cam, mk, T)
+    assert ArucoEstimator(cam, mk, prior=T).estimate(clean, t=0.0).status == "ok"
+    right = float(truth[:, 0].max())
+    module = float(np.ptp(truth[:, 0])) / 6.0
+    x0 = int(round(right - 0.2 * module))  # a fifth of the border hidden: straight, still found
+    _, _, img = _saturated_view(T, gain=1.0, cover=(x0, x0 + 60))
+    e = ArucoEstimator(cam, mk, prior=T).estimate(img, t=0.0)
+    assert e.status == "lost" and e.reason == "edges", (e.status, e.reason)
+
+
+def test_reference_weighed_against_the_corners_errors():
+    """``choose_candidate`` with a reference's sigma: the log odds of the two IPPE solutions
+    are the corners' (``2 (e2^2 - e1^2) / sigma_c^2``) plus the reference's (``(d1^2 - d0^2) /
+    (2 sigma_ref^2)``), computed here by hand from scipy rotations."""
+    from scipy.spatial.transform import Rotation
+
+    from workbench.vision.aruco import choose_candidate
+
+    R0 = Rotation.from_euler("xyz", [8.0, 0.0, 0.0], degrees=True).as_matrix()
+    R1 = Rotation.from_euler("xyz", [-8.0, 0.0, 0.0], degrees=True).as_matrix()
+    Rs = np.array([R0, R1])
+    errs = np.array([0.02, 0.12])  # near-equal below 3 x sigma_c = 0.3 px
+    ref = Rotation.from_euler("xyz", [-4.0, 0.0, 0.0], degrees=True).as_matrix()
+
+    def odds(sr_deg):
+        d0, d1 = np.radians(12.0), np.radians(4.0)
+        return 2 * (0.12**2 - 0.02**2) / 0.1**2 + (d1**2 - d0**2) / (2 * np.radians(sr_deg) ** 2)
+
+    for sr in (2.0, 5.0, 30.0):
+        k, near, _ = choose_candidate(
+            Rs, errs, R_reference=ref, corner_sigma_px=0.1, reference_sigma_deg=sr
+        )
+        lo = odds(sr)
+        want = None if abs(lo) <= 2.0 else (0 if lo > 0 else 1)
+        assert near and k == want, (sr, lo, k)
+    # a sharp reference (2 deg) overrules the corners; a stale one (30 deg) does not
+    assert odds(2.0) < -2.0 and odds(30.0) > 2.0

@@ -169,6 +169,13 @@ def make_detector(dictionary: str, *, refine: bool | str = True) -> Any:
     return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
 
 
+def _median(a: Array) -> float:
+    """The median of a small 1-D array (np.median's checks cost more than the sort)."""
+    v = np.sort(a)
+    k = len(v)
+    return float(0.5 * (v[(k - 1) // 2] + v[k // 2]))
+
+
 def _angle_between(Ra: Array, Rb: Array) -> float:
     """Geodesic angle [rad] between two rotation matrices (3, 3)."""
     c = 0.5 * (float(np.sum(Ra * Rb)) - 1.0)  # trace(Ra^T Rb) = sum of elementwise products
@@ -359,6 +366,21 @@ class EdgeFitter:
         self._inner: list[tuple[Array, Array]] | None = None
         if pattern is not None:
             self._inner = self._inner_samples(np.asarray(pattern))
+            pts = [p for p, _ in self._inner if len(p)]
+            self._inner_counts = [len(p) for p, _ in self._inner]
+            if len(pts) >= 2:
+                P = np.concatenate(pts)
+                self._inner_shape = P.shape[:2]
+                self._inner_hom = np.column_stack([P.reshape(-1, 2), np.ones(P.size // 2)])
+                cnt = self._inner_counts
+                self._inner_edge = np.repeat(np.arange(4), cnt)
+                self._inner_pos = np.concatenate([np.arange(c) for c in cnt])
+                self._inner_pad = np.full((4, max(cnt)), np.nan)
+                mid = 0.5 * (self._line_offs_inner[1:] + self._line_offs_inner[:-1])
+                self._inner_mid = mid
+                self._inner_span = 1.0 / (self._line_offs_inner[-1] - self._line_offs_inner[0])
+                n = self.bits + 2
+                self._inner_square = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32)
 
     def _inner_samples(self, pattern: NDArray[np.integer]) -> list[tuple[Array, Array]]:
         """Per edge, the marker-plane points (module units, square (0, 0)-(n, n), y down) of
@@ -389,7 +411,7 @@ class EdgeFitter:
         return out
 
     def _border_shift(
-        self, image: NDArray[np.uint8], out: Array, nrm: Array
+        self, image: NDArray[np.uint8], out: Array
     ) -> tuple[float, float, Array] | None:
         """How far each edge line sits inside the marker's true edge [px] (4,), from the black
         border's width: its inner edge (towards a white bit) is found like the outer one and
@@ -399,56 +421,41 @@ class EdgeFitter:
         outward, so the border looks ``2 delta`` thinner while the module pitch stays right.
         ``(mean delta, max - min over the edges, per-edge delta)`` [px]; None without enough
         samples (a marker with no white bit along two edges)."""
-        if self._inner is None:
+        if self._inner is None or not hasattr(self, "_inner_hom"):
             return None
         n = self.bits + 2
-        Hm = self._cv2.getPerspectiveTransform(
-            np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32), out.astype(np.float32)
-        )
-        allp = [pts for pts, _ in self._inner if len(pts)]
-        if len(allp) < 2:
-            return None
-        counts = [len(pts) for pts, _ in self._inner]
-        P = np.concatenate(allp)  # (m, P, 2)
-        m, npf = P.shape[:2]
-        hom = P.reshape(-1, 2) @ Hm[:, :2].T + Hm[:, 2]
+        Hm = self._cv2.getPerspectiveTransform(self._inner_square, out.astype(np.float32))
+        m, npf = self._inner_shape
+        hom = self._inner_hom @ Hm.T
         w = hom[:, 2:3]
         if not np.all(w > 1e-9):
             return None
         ideal = (hom[:, :2] / w).reshape(m, npf, 2)
         prof = self._cv2.remap(
-            image,
-            self.lens.distort(ideal).astype(np.float32),
-            None,
-            self._cv2.INTER_LINEAR,
+            image, self.lens.distort(ideal).astype(np.float32), None, self._cv2.INTER_LINEAR
         )
         prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-        g = prof[:, 1:] - prof[:, :-1]
+        g = prof[:, 1:] - prof[:, :-1]  # dark border -> white bit: positive into the bit
         np.maximum(g, 0.0, out=g)
         ws = g.sum(axis=1)
-        mid = 0.5 * (self._line_offs_inner[1:] + self._line_offs_inner[:-1])
-        loc = (g @ mid) / np.maximum(ws, 1e-9)  # module units, + into the bit
-        step = prof[:, -1] - prof[:, 0]
-        # the module across the inner edge [px] (the profile spans 1.2 modules)
-        span = np.linalg.norm(ideal[:, -1] - ideal[:, 0], axis=1) / (
-            self._line_offs_inner[-1] - self._line_offs_inner[0]
-        )
-        good = (ws > 1e-9) & (step > 0.0)
-        # the inner edge seen ``loc`` modules further in than predicted: it moved into the
-        # bit... predicted from corners already ``delta`` inside: measured - predicted =
-        # -2 delta (1 - 1/n) (the homography's module is (L - 2 delta) / n)
-        dv = -loc * span / (2.0 * (1.0 - 1.0 / n))
-        per = np.full(4, np.nan)
-        i = 0
-        for k, c in enumerate(counts):
-            sel = good[i : i + c]
-            if sel.sum() >= 2:
-                per[k] = float(np.median(dv[i : i + c][sel]))
-            i += c
+        loc = (g @ self._inner_mid) / np.maximum(ws, 1e-9)  # module units, + into the bit
+        dd = ideal[:, -1] - ideal[:, 0]
+        span = np.sqrt((dd * dd).sum(axis=1)) * self._inner_span  # module across [px]
+        good = (ws > 1e-9) & (prof[:, -1] > prof[:, 0])
+        # measured - predicted (by the fitted corners, already delta inside, whose module is
+        # (L - 2 delta) / n) = -2 delta (1 - 1/n)
+        dv = np.where(good, -loc * span / (2.0 * (1.0 - 1.0 / n)), np.nan)
+        pad = self._inner_pad.copy()
+        pad[self._inner_edge, self._inner_pos] = dv
+        pad.sort(axis=1)  # NaN last
+        cnt = np.count_nonzero(np.isfinite(pad), axis=1)
+        rows = np.arange(4)
+        per = 0.5 * (pad[rows, np.maximum(cnt - 1, 0) // 2] + pad[rows, cnt // 2])
+        per[cnt < 2] = np.nan
         fin = per[np.isfinite(per)]
         if len(fin) < 2:
             return None
-        return float(np.median(fin)), float(fin.max() - fin.min()), per
+        return _median(fin), float(fin.max() - fin.min()), per
 
     def fit(self, image: NDArray[np.uint8], corners_px: Array) -> EdgeFit | None:
         """Fit the four edges around detected corners (4, 2) [image px]; None when an edge
@@ -541,7 +548,7 @@ class EdgeFitter:
         if np.abs(out - c).max() > 0.5 * float(module.min()) + 2.0:
             return None  # the fit wandered: not the square the detector found
         shift, spread = math.nan, math.nan
-        bs = self._border_shift(image, out, nrm)
+        bs = self._border_shift(image, out)
         if bs is not None:
             shift, spread, _ = bs
             # move every line out by the common shift (lines k-1 and k through corner k)
