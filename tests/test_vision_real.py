@@ -461,14 +461,12 @@ def test_vision_sweep_cli_small(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.render
-@pytest.mark.xfail(
-    reason="issue 10's targets are not met yet: 12 false acceptances of 1707 poses and 5.3 % "
-    "false rejections were measured on the full sweep (targets 0 and <= 5 %)",
-    strict=False,
-)
 def test_vision_sweep_full_targets(tmp_path):
     """The full sweep: no false acceptance by the workbench in any cell, false rejections
-    <= 5 % of the full-view frames over the corpus (bare OpenCV's figures in the same rows)."""
+    <= 5 % of the full-view frames over the corpus. A full-view frame given no pose counts as
+    a false rejection whatever the reason, ``uncertain`` (a 15 px marker too small for its
+    distance) and ``ambiguous`` included. Bare OpenCV's rows come from the same frames: its
+    flips show the false-acceptance count does count."""
     from pathlib import Path
 
     from workbench.vision.sweep import load_vision_sweep, run_vision_sweep
@@ -476,9 +474,12 @@ def test_vision_sweep_full_targets(tmp_path):
     spec = load_vision_sweep(Path(__file__).resolve().parents[1] / "scenes" / "vision_sweep.toml")
     rows = run_vision_sweep(spec)
     ours = [r for r in rows if r["method"] == "workbench"]
+    bare = [r for r in rows if r["method"] == "opencv"]
+    assert len(ours) == len(bare) == len(spec.cells)
     assert sum(r["false_acceptances"] for r in ours) == 0, ours
     fr = sum(r["false_rejections"] for r in ours) / sum(r["full_view"] for r in ours)
     assert fr <= 0.05, fr
+    assert sum(r["false_acceptances"] for r in bare) > 0
 
 
 def test_undistorted_fit_helpers_round_trip():
@@ -580,3 +581,68 @@ def test_reference_weighed_against_the_corners_errors():
         assert near and k == want, (sr, lo, k)
     # a sharp reference (2 deg) overrules the corners; a stale one (30 deg) does not
     assert odds(2.0) < -2.0 and odds(30.0) > 2.0
+
+
+def _half_level_crossings(gray, corners):
+    """Independent edge points of a marker in a real photo: along the normal of each edge
+    (through ``corners`` (4, 2), at 7 points), where the raw pixels (bilinear) cross halfway
+    between the black border's level (0.7-1.2 px inside) and the paper's (1.8-2.6 px outside).
+    Returns [(edge k, point (2,), outward normal (2,))]."""
+    import cv2
+
+    cen = corners.mean(axis=0)
+    t = np.arange(-1.2, 2.61, 0.05)
+    out = []
+    for k in range(4):
+        a, b = corners[k], corners[(k + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([d[1], -d[0]])
+        n = n if n @ (a - cen) > 0 else -n
+        for s in np.linspace(0.2, 0.8, 7):
+            pts = (a + s * (b - a) + t[:, None] * n).astype(np.float32)
+            v = cv2.remap(gray, pts[:, None, 0].copy(), pts[:, None, 1].copy(), cv2.INTER_LINEAR)
+            v = v.ravel()
+            level = 0.5 * (np.median(v[t <= -0.7]) + np.median(v[t >= 1.8]))
+            j = np.flatnonzero((v[:-1] < level) & (v[1:] >= level))
+            if len(j):
+                j = int(j[0])
+                out.append(
+                    (k, a + s * (b - a) + (t[j] + 0.05 * (level - v[j]) / (v[j + 1] - v[j])) * n, n)
+                )
+    return out
+
+
+def test_real_photo_edges_lie_on_the_half_level_crossings(shared_dir):
+    """Why some corners of the real photo are more than 1 px from bare OpenCV's: measured on
+    the raw pixels (the half-level crossing across each edge, a locator independent of the
+    estimator's gradient centroids), the edge-line corners' edges pass within 0.3 px of the
+    crossings (mean offset within 0.1 px), while bare OpenCV's contour edges lie inward of
+    them by 0.2-0.45 px on average (up to about 1 px)."""
+    import cv2
+
+    from workbench.vision.aruco import bare_opencv_pose
+
+    rgb, cam = _photo(shared_dir)
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    bare = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250), cv2.aruco.DetectorParameters()
+    )
+
+    def offsets(c, crossings):  # + : the crossing lies outward of the line through c
+        r = []
+        for k, q, n in crossings:
+            a, b = c[k], c[(k + 1) % 4]
+            d = (b - a) / np.linalg.norm(b - a)
+            nn = np.array([d[1], -d[0]])
+            r.append(float((q - a) @ (nn if nn @ n > 0 else -nn)))
+        return np.array(r)
+
+    for marker_id in GOLD_CORNERS:
+        mk = MarkerSpec("DICT_6X6_250", marker_id, 0.05, np.eye(4))
+        e = ArucoEstimator(cam, mk).estimate(rgb, t=0.0)
+        c_bare, _ = bare_opencv_pose(bare, rgb, mk, cam)
+        cr = _half_level_crossings(gray, c_bare)
+        assert len(cr) >= 24
+        ours, theirs = offsets(e.corners_px, cr), offsets(c_bare, cr)
+        assert abs(ours.mean()) < 0.1 and np.abs(ours).max() < 0.3, (marker_id, ours)
+        assert 0.15 < theirs.mean() < 0.5, (marker_id, theirs)
