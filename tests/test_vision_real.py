@@ -461,6 +461,7 @@ def test_vision_sweep_cli_small(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.render
+@pytest.mark.timeout(3600)  # 24 cells x 90 frames rendered and estimated twice, on a shared box
 def test_vision_sweep_full_targets(tmp_path):
     """The full sweep: no false acceptance by the workbench in any cell, false rejections
     <= 5 % of the full-view frames over the corpus. A full-view frame given no pose counts as

@@ -13,13 +13,22 @@
    image and mapped through the camera's distortion (``dist``) to sample the real image, so a
    lens that bends the edges (phone and webcam lenses) does not bend the fit. OpenCV's
    ``CORNER_REFINE_SUBPIX`` assumes a right-angled corner and is off by 0.5-1.5 px on a marker
-   seen obliquely; the line fit is within ~0.1 px. ``"subpix"`` and ``"none"`` select OpenCV's;
+   seen obliquely; the line fit is within ~0.1 px. Then the black border's width is measured
+   where the bit inside it is white (its inner edge located the same way, on profiles laid
+   by the fitted corners' homography): blur followed by a non-linear response (white clipped
+   by the exposure, gamma, sharpening) moves every black-white edge into the black by the
+   same amount, which makes the border thinner by twice that while the module pitch stays;
+   the edges are moved back out by it (``EdgeFit.border_shift_px``). ``"subpix"`` and
+   ``"none"`` select OpenCV's;
 3. trust (:func:`check_marker`): a marker partly under a finger can still be "found" with a
    corner pulled onto the finger's outline. Such a detection is rejected ("lost") when an edge
    is not straight, or the border profile across an edge lacks the marker's own black-to-white
    step (below ``min_edge_contrast`` of what an affine model of the light over the marker,
    fitted robustly to all 48 profiles, predicts there: shading, vignetting and exposure vary
-   smoothly, a finger does not). The straightness limit
+   smoothly, a finger does not), or when the four edges' border shifts disagree by more than
+   ``max_border_spread_px`` (plus noise and blur terms): an edge that is a finger's outline
+   lying over the border is straight and steps from dark to light, but its border is thinner
+   than the others'. The straightness limit
    scales with the image: the image noise ``sigma`` [grey levels] is measured on the marker's
    window (Immerkaer 1996) and the edge width ``w`` [px] (blur) on the profiles, and the
    allowed RMS residual is ``hypot(max_edge_residual_px, edge_noise_k * 0.33 * m * sigma / C)
@@ -41,16 +50,22 @@
    corners' standard deviation (the line fit's, at least ``ambiguity_sigma_floor_px`` + 0.1 x
    the edge width beyond 0.5 px: a ratio of two errors far below the corner noise decides
    nothing). Then two solutions less than ``ambiguity_sep_deg`` apart are no flip (the one
-   nearer the motion predicts is taken); otherwise a reference decides when one solution is
-   within ``ambiguity_reference_deg`` of it and nearer by more than ``ambiguity_margin_deg``
-   and a quarter of the two's separation. The reference is the orientation predicted at
+   nearer the motion predicts is taken); otherwise a reference is weighed against the
+   corners: the log odds of the two solutions are the errors' ``2 (e2^2 - e1^2) / sigma_c^2``
+   plus the reference's ``(d2^2 - d1^2) / (2 sigma_ref^2)`` (``sigma_ref`` is
+   ``reference_sigma_deg`` grown by the extrapolation), and one is taken when they exceed
+   ``ambiguity_min_log_odds`` (and it is within ``ambiguity_reference_deg`` of the
+   reference). The reference is the orientation predicted at
    constant angular velocity from the last two *decided* poses (decided by their errors or by
    a reference, never a pick between close solutions: a chain of such picks can lock onto the
    mirrored branch where the object turns through head-on), while the last is at most
    ``reference_window_s`` old; before any, the ``prior`` (e.g. the episode's known initial
    pose, the paper's A5); once the decided poses are older, the prior and the last decided
-   pose decide only when each of them decides and they agree. Else the status is
-   ``"ambiguous"``: no pose, both candidates in
+   pose decide only when each of them decides and they agree (by the margin rule: nearer by
+   more than ``ambiguity_margin_deg`` and a quarter of the separation). Else two solutions
+   less than ``ambiguity_midpoint_deg`` apart (seen almost head-on) give the pose halfway
+   between them, within half their separation of either (never a reference); farther apart
+   the status is ``"ambiguous"``: no pose, both candidates in
    ``VisionEstimate.Ts_palm_object_candidates`` (fusion takes the one consistent with touch);
 5. ``T_palm_object = T_palm_camera T_camera_marker inv(T_object_marker)``; a pose that jumps
    from the last trusted one by more than ``max_jump_deg`` / ``max_jump_m`` plus
@@ -515,8 +530,7 @@ class EdgeFitter:
             icpt = np.where(ok, (sy - slope * sx) / np.maximum(n, 1.0), med)
             model = np.maximum(icpt[:, None] + slope[:, None] * x[None, :], 0.25 * med)
             keep = (y > 0.75 * model).astype(np.float64)
-        model = model.ravel()
-        ratio_min = float(np.min(step / model))
+        ratio_min = float(np.min(step / model.ravel()))
         g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
         np.maximum(g, 0.0, out=g)
         wsum = np.maximum(g.sum(axis=1), 1e-9)
