@@ -13,13 +13,22 @@
    image and mapped through the camera's distortion (``dist``) to sample the real image, so a
    lens that bends the edges (phone and webcam lenses) does not bend the fit. OpenCV's
    ``CORNER_REFINE_SUBPIX`` assumes a right-angled corner and is off by 0.5-1.5 px on a marker
-   seen obliquely; the line fit is within ~0.1 px. ``"subpix"`` and ``"none"`` select OpenCV's;
+   seen obliquely; the line fit is within ~0.1 px. Then the black border's width is measured
+   where the bit inside it is white (its inner edge located the same way, on profiles laid
+   by the fitted corners' homography): blur followed by a non-linear response (white clipped
+   by the exposure, gamma, sharpening) moves every black-white edge into the black by the
+   same amount, which makes the border thinner by twice that while the module pitch stays;
+   the edges are moved back out by it (``EdgeFit.border_shift_px``). ``"subpix"`` and
+   ``"none"`` select OpenCV's;
 3. trust (:func:`check_marker`): a marker partly under a finger can still be "found" with a
    corner pulled onto the finger's outline. Such a detection is rejected ("lost") when an edge
    is not straight, or the border profile across an edge lacks the marker's own black-to-white
    step (below ``min_edge_contrast`` of what an affine model of the light over the marker,
    fitted robustly to all 48 profiles, predicts there: shading, vignetting and exposure vary
-   smoothly, a finger does not). The straightness limit
+   smoothly, a finger does not), or when the four edges' border shifts disagree by more than
+   ``max_border_spread_px`` (plus noise and blur terms): an edge that is a finger's outline
+   lying over the border is straight and steps from dark to light, but its border is thinner
+   than the others'. The straightness limit
    scales with the image: the image noise ``sigma`` [grey levels] is measured on the marker's
    window (Immerkaer 1996) and the edge width ``w`` [px] (blur) on the profiles, and the
    allowed RMS residual is ``hypot(max_edge_residual_px, edge_noise_k * 0.33 * m * sigma / C)
@@ -41,16 +50,22 @@
    corners' standard deviation (the line fit's, at least ``ambiguity_sigma_floor_px`` + 0.1 x
    the edge width beyond 0.5 px: a ratio of two errors far below the corner noise decides
    nothing). Then two solutions less than ``ambiguity_sep_deg`` apart are no flip (the one
-   nearer the motion predicts is taken); otherwise a reference decides when one solution is
-   within ``ambiguity_reference_deg`` of it and nearer by more than ``ambiguity_margin_deg``
-   and a quarter of the two's separation. The reference is the orientation predicted at
+   nearer the motion predicts is taken); otherwise a reference is weighed against the
+   corners: the log odds of the two solutions are the errors' ``2 (e2^2 - e1^2) / sigma_c^2``
+   plus the reference's ``(d2^2 - d1^2) / (2 sigma_ref^2)`` (``sigma_ref`` is
+   ``reference_sigma_deg`` grown by the extrapolation), and one is taken when they exceed
+   ``ambiguity_min_log_odds`` (and it is within ``ambiguity_reference_deg`` of the
+   reference). The reference is the orientation predicted at
    constant angular velocity from the last two *decided* poses (decided by their errors or by
    a reference, never a pick between close solutions: a chain of such picks can lock onto the
    mirrored branch where the object turns through head-on), while the last is at most
    ``reference_window_s`` old; before any, the ``prior`` (e.g. the episode's known initial
    pose, the paper's A5); once the decided poses are older, the prior and the last decided
-   pose decide only when each of them decides and they agree. Else the status is
-   ``"ambiguous"``: no pose, both candidates in
+   pose decide only when each of them decides and they agree (by the margin rule: nearer by
+   more than ``ambiguity_margin_deg`` and a quarter of the separation). Else two solutions
+   less than ``ambiguity_midpoint_deg`` apart (seen almost head-on) give the pose halfway
+   between them, within half their separation of either (never a reference); farther apart
+   the status is ``"ambiguous"``: no pose, both candidates in
    ``VisionEstimate.Ts_palm_object_candidates`` (fusion takes the one consistent with touch);
 5. ``T_palm_object = T_palm_camera T_camera_marker inv(T_object_marker)``; a pose that jumps
    from the last trusted one by more than ``max_jump_deg`` / ``max_jump_m`` plus
@@ -167,6 +182,13 @@ def make_detector(dictionary: str, *, refine: bool | str = True) -> Any:
     elif refine not in (False, "none", "edges"):
         raise ValueError(f"refine must be 'edges', 'subpix' or 'none', got {refine!r}")
     return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
+
+
+def _median(a: Array) -> float:
+    """The median of a small 1-D array (np.median's checks cost more than the sort)."""
+    v = np.sort(a)
+    k = len(v)
+    return float(0.5 * (v[(k - 1) // 2] + v[k // 2]))
 
 
 def _angle_between(Ra: Array, Rb: Array) -> float:
@@ -309,7 +331,11 @@ class EdgeFit:
     ``contrast`` the worst profile's step (quiet zone minus border) over the smooth light model
     fitted to all profiles; ``contrast_levels`` the median
     contrast [grey levels]; ``module_px`` the smallest module across an edge [px];
-    ``width_px`` the median edge width (gradient spread, blur) [px].
+    ``width_px`` the median edge width (gradient spread, blur) [px]; ``border_shift_px`` how far
+    the black border's edges moved into the black [px] (measured from the border's width where
+    the bit inside it is white, see :meth:`EdgeFitter.fit`; the corners are already corrected by
+    it; NaN when not measured) and ``border_spread_px`` the largest difference of that shift
+    between two edges [px] (an edge that is not the marker's: a finger's outline).
     """
 
     corners_px: Array
@@ -320,6 +346,8 @@ class EdgeFit:
     contrast_levels: float
     module_px: float
     width_px: float
+    border_shift_px: float = math.nan
+    border_spread_px: float = math.nan
 
 
 class EdgeFitter:
@@ -327,7 +355,14 @@ class EdgeFitter:
     in the undistorted coordinates of ``lens``. ``min_contrast_levels``: a median edge contrast
     below this [grey levels] is no marker border."""
 
-    def __init__(self, bits: int, lens: Lens, *, min_contrast_levels: float = 20.0) -> None:
+    def __init__(
+        self,
+        bits: int,
+        lens: Lens,
+        *,
+        min_contrast_levels: float = 20.0,
+        pattern: NDArray[np.integer] | None = None,
+    ) -> None:
         import cv2
 
         self._cv2 = cv2
@@ -336,12 +371,106 @@ class EdgeFitter:
         self.min_contrast_levels = float(min_contrast_levels)
         self._line_s = np.linspace(0.15, 0.85, 12)
         self._line_offs = np.linspace(-0.6, 0.6, 13)
+        self._line_offs_inner = np.linspace(-0.45, 0.45, 10)
         self._line_mid = 0.5 * (self._line_offs[1:] + self._line_offs[:-1])
         self._next = np.array([1, 2, 3, 0])
         self._prev = np.array([3, 0, 1, 2])
         self._next2 = np.array([2, 3, 0, 1])
         self._flip = np.array([1.0, -1.0])
         self._gray_weights = np.array([0.299, 0.587, 0.114])
+        self._inner: list[tuple[Array, Array]] | None = None
+        if pattern is not None:
+            self._inner = self._inner_samples(np.asarray(pattern))
+            pts = [p for p, _ in self._inner if len(p)]
+            self._inner_counts = [len(p) for p, _ in self._inner]
+            if len(pts) >= 2:
+                P = np.concatenate(pts)
+                self._inner_shape = P.shape[:2]
+                self._inner_hom = np.column_stack([P.reshape(-1, 2), np.ones(P.size // 2)])
+                cnt = self._inner_counts
+                self._inner_edge = np.repeat(np.arange(4), cnt)
+                self._inner_pos = np.concatenate([np.arange(c) for c in cnt])
+                self._inner_pad = np.full((4, max(cnt)), np.nan)
+                mid = 0.5 * (self._line_offs_inner[1:] + self._line_offs_inner[:-1])
+                self._inner_mid = mid
+                self._inner_span = 1.0 / (self._line_offs_inner[-1] - self._line_offs_inner[0])
+                n = self.bits + 2
+                self._inner_square = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32)
+
+    def _inner_samples(self, pattern: NDArray[np.integer]) -> list[tuple[Array, Array]]:
+        """Per edge, the marker-plane points (module units, square (0, 0)-(n, n), y down) of
+        the profiles across the *inner* edge of the black border, where the bit inside is
+        white and the profile is at least 0.2 module from the bit's neighbours along the edge:
+        ``(points (k, P, 2), offsets (P,))`` laid from the border (black) into the bit."""
+        b = self.bits
+        n = b + 2
+        if pattern.shape != (b, b):
+            raise VisionError(f"marker pattern must be {b}x{b} bits, got {pattern.shape}")
+        starts = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]])
+        along = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+        inward = np.array([[0.0, 1.0], [-1.0, 0.0], [0.0, -1.0], [1.0, 0.0]])
+        s = np.linspace(0.05, 0.95, 19)
+        out = []
+        for k in range(4):
+            p = starts[k] + (s * n)[:, None] * along[k]
+            u = s * n
+            frac = u - np.floor(u)
+            cell = p + 1.5 * inward[k]
+            col = np.floor(cell[:, 0]).astype(int) - 1
+            row = np.floor(cell[:, 1]).astype(int) - 1
+            ok = (frac >= 0.2) & (frac <= 0.8) & (col >= 0) & (col < b) & (row >= 0) & (row < b)
+            ok[ok] &= pattern[row[ok], col[ok]] > 0
+            v = 1.0 + self._line_offs_inner
+            pts = p[ok][:, None, :] + v[None, :, None] * inward[k]
+            out.append((pts, v))
+        return out
+
+    def _border_shift(
+        self, image: NDArray[np.uint8], out: Array
+    ) -> tuple[float, float, Array] | None:
+        """How far each edge line sits inside the marker's true edge [px] (4,), from the black
+        border's width: its inner edge (towards a white bit) is found like the outer one and
+        compared with where the fitted corners' homography puts it (one module in). Blur whose
+        response is not linear (white saturated by the exposure, a gamma) moves every black-white
+        edge into the black by the same ``delta``: the outer edges inward, the inner edges
+        outward, so the border looks ``2 delta`` thinner while the module pitch stays right.
+        ``(mean delta, max - min over the edges, per-edge delta)`` [px]; None without enough
+        samples (a marker with no white bit along two edges)."""
+        if self._inner is None or not hasattr(self, "_inner_hom"):
+            return None
+        n = self.bits + 2
+        Hm = self._cv2.getPerspectiveTransform(self._inner_square, out.astype(np.float32))
+        m, npf = self._inner_shape
+        hom = self._inner_hom @ Hm.T
+        w = hom[:, 2:3]
+        if not np.all(w > 1e-9):
+            return None
+        ideal = (hom[:, :2] / w).reshape(m, npf, 2)
+        prof = self._cv2.remap(
+            image, self.lens.distort(ideal).astype(np.float32), None, self._cv2.INTER_LINEAR
+        )
+        prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
+        g = prof[:, 1:] - prof[:, :-1]  # dark border -> white bit: positive into the bit
+        np.maximum(g, 0.0, out=g)
+        ws = g.sum(axis=1)
+        loc = (g @ self._inner_mid) / np.maximum(ws, 1e-9)  # module units, + into the bit
+        dd = ideal[:, -1] - ideal[:, 0]
+        span = np.sqrt((dd * dd).sum(axis=1)) * self._inner_span  # module across [px]
+        good = (ws > 1e-9) & (prof[:, -1] > prof[:, 0])
+        # measured - predicted (by the fitted corners, already delta inside, whose module is
+        # (L - 2 delta) / n) = -2 delta (1 - 1/n)
+        dv = np.where(good, -loc * span / (2.0 * (1.0 - 1.0 / n)), np.nan)
+        pad = self._inner_pad.copy()
+        pad[self._inner_edge, self._inner_pos] = dv
+        pad.sort(axis=1)  # NaN last
+        cnt = np.count_nonzero(np.isfinite(pad), axis=1)
+        rows = np.arange(4)
+        per = 0.5 * (pad[rows, np.maximum(cnt - 1, 0) // 2] + pad[rows, cnt // 2])
+        per[cnt < 2] = np.nan
+        fin = per[np.isfinite(per)]
+        if len(fin) < 2:
+            return None
+        return _median(fin), float(fin.max() - fin.min()), per
 
     def fit(self, image: NDArray[np.uint8], corners_px: Array) -> EdgeFit | None:
         """Fit the four edges around detected corners (4, 2) [image px]; None when an edge
@@ -401,8 +530,7 @@ class EdgeFitter:
             icpt = np.where(ok, (sy - slope * sx) / np.maximum(n, 1.0), med)
             model = np.maximum(icpt[:, None] + slope[:, None] * x[None, :], 0.25 * med)
             keep = (y > 0.75 * model).astype(np.float64)
-        model = model.ravel()
-        ratio_min = float(np.min(step / model))
+        ratio_min = float(np.min(step / model.ravel()))
         g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
         np.maximum(g, 0.0, out=g)
         wsum = np.maximum(g.sum(axis=1), 1e-9)
@@ -433,6 +561,19 @@ class EdgeFitter:
         out[:, 1] = cen[pv, 1] + s1 * uy[pv]
         if np.abs(out - c).max() > 0.5 * float(module.min()) + 2.0:
             return None  # the fit wandered: not the square the detector found
+        shift, spread = math.nan, math.nan
+        bs = self._border_shift(image, out)
+        if bs is not None:
+            shift, spread, _ = bs
+            # move every line out by the common shift (lines k-1 and k through corner k)
+            lim = 0.25 * float(module.min())
+            dl = min(max(shift, -lim), lim)
+            cen = cen + dl * nrm
+            w = cen - cen[pv]
+            s1 = (w[:, 0] * uy - w[:, 1] * ux) / cross
+            out = np.empty((4, 2))
+            out[:, 0] = cen[pv, 0] + s1 * ux[pv]
+            out[:, 1] = cen[pv, 1] + s1 * uy[pv]
         return EdgeFit(
             corners_px=lens.distort(out),
             corners_ideal=out,
@@ -442,6 +583,8 @@ class EdgeFitter:
             contrast_levels=float(med),
             module_px=float(across.min()),
             width_px=width,
+            border_shift_px=shift,
+            border_spread_px=spread,
         )
 
 
@@ -466,6 +609,8 @@ class TrustThresholds:
     border_px: float = 2.0
     max_depth_error_m: float = 0.01
     corner_sigma_floor_px: float = 0.06
+    max_border_spread_px: float = 0.4
+    border_blur_k: float = 0.25
 
     def edge_limit_px(self, fit: EdgeFit, noise_levels: float) -> float:
         """The allowed worst-edge RMS residual [px] for this fit on an image with this noise."""
@@ -473,6 +618,15 @@ class TrustThresholds:
         sigma_loc = 0.33 * m * max(noise_levels, 0.0) / max(fit.contrast_levels, 1e-6)
         blur = self.edge_blur_k * max(0.0, fit.width_px - 0.5) * fit.width_px / m
         return math.hypot(self.max_edge_residual_px, self.edge_noise_k * sigma_loc) + blur
+
+    def border_spread_limit_px(self, fit: EdgeFit, noise_levels: float) -> float:
+        """The allowed difference [px] between two edges' border shifts
+        (:attr:`EdgeFit.border_spread_px`) for this fit on an image with this noise: the
+        floor, the edge points' localisation noise, and more for blurred edges."""
+        m = max(fit.module_px, 1e-6)
+        sigma_loc = 0.33 * m * max(noise_levels, 0.0) / max(fit.contrast_levels, 1e-6)
+        blur = self.border_blur_k * max(0.0, fit.width_px - 0.5)
+        return math.hypot(self.max_border_spread_px, self.edge_noise_k * sigma_loc) + blur
 
     def reprojection_limit_px(self, side_px: float, corner_sigma_px: float) -> float:
         """The allowed RMS reprojection error [px] of a marker ``side_px`` a side whose corners
@@ -510,6 +664,8 @@ def check_marker(
     th = thresholds or TrustThresholds()
     limit = th.edge_limit_px(fit, noise_levels)
     if fit.residual_px > limit or not fit.contrast >= th.min_edge_contrast:
+        return "edges", limit
+    if fit.border_spread_px > th.border_spread_limit_px(fit, noise_levels):
         return "edges", limit
     H, W = image_shape[:2]
     b = th.border_px
@@ -565,6 +721,8 @@ def choose_candidate(
     margin_deg: float = 2.0,
     reference_deg: float = 45.0,
     R_recent: Array | None = None,
+    reference_sigma_deg: float | None = None,
+    min_log_odds: float = 2.0,
 ) -> tuple[int | None, bool, float]:
     """Which IPPE solution to take: ``(index or None when ambiguous, near_equal, ratio)``.
 
@@ -576,6 +734,14 @@ def choose_candidate(
     otherwise the reference decides when one solution is within ``reference_deg`` of it and
     nearer by more than ``margin_deg`` and a quarter of the two's separation; else None
     (ambiguous).
+
+    With ``reference_sigma_deg`` (the reference's own standard deviation [deg], e.g. grown
+    by extrapolation) the reference and the errors are weighed together instead: the log
+    odds of solution 0 over 1 are ``2 (e2^2 - e1^2) / sigma_c^2`` (four corners, Gaussian
+    corner noise ``corner_sigma_px``) plus ``(d1^2 - d0^2) / (2 sigma_ref^2)`` (``d`` the
+    angles to the reference); a solution is taken when its log odds exceed
+    ``min_log_odds`` (and it is within ``reference_deg`` of the reference), else None. A
+    stale or noisy reference then cannot overrule corners that prefer the other solution.
     """
     n = len(errors_px)
     if n < 2:
@@ -594,12 +760,33 @@ def choose_candidate(
             return 0, True, ratio
         dc = [_angle_between(R_close, Rs_camera_marker[k]) for k in range(2)]
         return (0 if dc[0] <= dc[1] else 1), True, ratio
+    if d is not None and reference_sigma_deg is not None:
+        sc = max(corner_sigma_px, 1e-9)
+        sr = math.radians(max(reference_sigma_deg, 1e-6))
+        lo = 2.0 * (e2 * e2 - e1 * e1) / (sc * sc) + (d[1] ** 2 - d[0] ** 2) / (2.0 * sr * sr)
+        k = 0 if lo >= 0.0 else 1
+        if abs(lo) > min_log_odds and math.degrees(d[k]) <= reference_deg:
+            return k, True, ratio
+        return None, True, ratio
     if d is not None:
         k = 0 if d[0] <= d[1] else 1
         near, far = math.degrees(d[k]), math.degrees(d[1 - k])
         if near <= reference_deg and far - near > max(margin_deg, 0.25 * sep):
             return k, True, ratio
     return None, True, ratio
+
+
+def _midpoint_T(Ta: Array, Tb: Array) -> Array:
+    """The pose halfway between ``Ta`` and ``Tb`` (4, 4): rotation halfway along the geodesic,
+    mean translation."""
+    import cv2
+
+    Ra = Ta[:3, :3]
+    rv = cv2.Rodrigues(np.ascontiguousarray(Ra.T @ Tb[:3, :3]))[0]
+    T = np.eye(4)
+    T[:3, :3] = Ra @ cv2.Rodrigues(0.5 * rv)[0]
+    T[:3, 3] = 0.5 * (Ta[:3, 3] + Tb[:3, 3])
+    return T
 
 
 def bare_opencv_pose(
@@ -663,12 +850,17 @@ class ArucoEstimator:
         border_px: float = 2.0,
         max_depth_error_m: float = 0.01,
         corner_sigma_floor_px: float = 0.06,
+        max_border_spread_px: float = 0.4,
+        border_blur_k: float = 0.25,
         max_jump_deg: float = 8.0,
         max_jump_m: float = 0.02,
         max_speed_deg_s: float = 180.0,
         max_speed_m_s: float = 0.5,
         jump_window_s: float = 0.5,
         reference_window_s: float = 1.0,
+        reference_sigma_deg: float = 3.0,
+        ambiguity_min_log_odds: float = 2.0,
+        ambiguity_midpoint_deg: float = 12.0,
         roi: bool = True,
         roi_margin: float = 1.0,
     ) -> None:
@@ -685,7 +877,11 @@ class ArucoEstimator:
         self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
         self._dist = np.ascontiguousarray(camera.dist, dtype=np.float64)
         self.lens = Lens(self._K, self._dist)
-        self.fitter = EdgeFitter(self._bits, self.lens, min_contrast_levels=min_contrast_levels)
+        dic = aruco_dictionary(marker.dictionary)
+        pattern = dic.getBitsFromByteList(dic.bytesList[marker.id : marker.id + 1], self._bits)
+        self.fitter = EdgeFitter(
+            self._bits, self.lens, min_contrast_levels=min_contrast_levels, pattern=pattern
+        )
         self.thresholds = TrustThresholds(
             max_edge_residual_px=float(max_edge_residual_px),
             edge_noise_k=float(edge_noise_k),
@@ -697,6 +893,8 @@ class ArucoEstimator:
             border_px=float(border_px),
             max_depth_error_m=float(max_depth_error_m),
             corner_sigma_floor_px=float(corner_sigma_floor_px),
+            max_border_spread_px=float(max_border_spread_px),
+            border_blur_k=float(border_blur_k),
         )
         self._T_palm_camera = camera.T_palm_camera
         self._T_marker_object = inv_T(marker.T_object_marker)
@@ -721,6 +919,9 @@ class ArucoEstimator:
         self._hist: list[tuple[float, Array]] = []
         self._ref_hist: list[tuple[float, Array]] = []
         self.reference_window_s = float(reference_window_s)
+        self.reference_sigma_deg = float(reference_sigma_deg)
+        self.ambiguity_min_log_odds = float(ambiguity_min_log_odds)
+        self.ambiguity_midpoint_deg = float(ambiguity_midpoint_deg)
         self._last_corners: Array | None = None
         self._state = "lost"
         self._cv2 = cv2
@@ -878,6 +1079,23 @@ class ArucoEstimator:
                 R = R @ rodrigues(rv * ((t - t1) / (t1 - t0)))[0]
         return self._R_camera_palm @ R @ self._R_object_marker
 
+    def _reference_sigma_deg(self, t: float) -> float | None:
+        """The standard deviation [deg] of :meth:`_reference_R` from decided poses (None for
+        the prior, which decides by the margin rule): each decided pose is off by
+        ``reference_sigma_deg`` (a single marker's orientation, measured on the vision sweep),
+        and extrapolating at the angular velocity of two poses ``t1 - t0`` apart over
+        ``t - t1`` multiplies their difference's error by ``(t - t1) / (t1 - t0)``."""
+        if not self._ref_hist:
+            return None
+        s0 = self.reference_sigma_deg
+        t1 = self._ref_hist[-1][0]
+        gap = 0.0
+        if len(self._ref_hist) > 1 and math.isfinite(t) and math.isfinite(t1):
+            t0 = self._ref_hist[-2][0]
+            if math.isfinite(t0) and 0.0 < t1 - t0 <= self.reference_window_s:
+                gap = max(t - t1, 0.0) / (t1 - t0)
+        return s0 * math.sqrt(1.0 + 2.0 * gap * gap)
+
     def _recent_R(self, t: float) -> Array | None:
         """The orientation the decided poses predict (:meth:`_reference_R`, without the
         prior), else the last pose given (any) while at most ``jump_window_s`` old."""
@@ -938,7 +1156,13 @@ class ArucoEstimator:
         R_ref = None if decisive else self._reference_R(t)
         R_rec = None if decisive else self._recent_R(t)
         k, near_equal, ratio = choose_candidate(
-            Ts[:, :3, :3], errs, R_reference=R_ref, R_recent=R_rec, **opts
+            Ts[:, :3, :3],
+            errs,
+            R_reference=R_ref,
+            R_recent=R_rec,
+            reference_sigma_deg=None if decisive else self._reference_sigma_deg(t),
+            min_log_odds=self.ambiguity_min_log_odds,
+            **opts,
         )
         if k is None and R_ref is None and not decisive:
             # no recent decided pose: the priors left (the known initial pose, the last
@@ -956,6 +1180,16 @@ class ArucoEstimator:
             }
             if len(picks) == 1 and None not in picks:
                 k = picks.pop()
+        midpoint = False
+        if k is None and len(errs) > 1:
+            sep = math.degrees(_angle_between(Ts[0, :3, :3], Ts[1, :3, :3]))
+            if sep < self.ambiguity_midpoint_deg:
+                # two near-equal solutions a small flip apart (seen almost head-on): the pose
+                # halfway between them is within sep / 2 of both, whichever is the true one
+                midpoint = True
+                Ts = np.concatenate([Ts[:2], _midpoint_T(Ts[0], Ts[1])[None]])
+                errs = np.concatenate([errs[:2], [max(float(errs[0]), float(errs[1]))]])
+                k = 2
         T_cm = Ts[0 if k is None else k]
         rms = float(errs[0 if k is None else k])
         tv = T_cm[:3, 3]
@@ -1001,7 +1235,7 @@ class ArucoEstimator:
             return self._lost(t, "jump", t0, **common)
         self._last_T = T_po
         self._last_t = t if math.isfinite(t) else self._last_t
-        provisional = (
+        provisional = midpoint or (
             near_equal
             and math.degrees(_angle_between(Ts[0, :3, :3], Ts[1, :3, :3])) < self.ambiguity_sep_deg
         )
