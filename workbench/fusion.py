@@ -90,6 +90,8 @@ class FusionParams:
     own motion (rotation angle, translation) [1]; 0 turns the motion term off. frontal_ref_deg:
     viewing angle (marker normal to line of sight) below which the vision rotation variance is
     inflated by ``(sin frontal_ref / sin max(angle, frontal_min_deg))^2`` [deg]; 0 turns it off.
+    touch_slip_along_motion: the motion term grows the variance about touch's turn axis and
+    along its move only (3x3 variances), not about every axis; False: isotropic.
     """
 
     touch_drift_deg: float = 0.5
@@ -104,6 +106,7 @@ class FusionParams:
     gate_sigma: float = 3.0
     initial_sigma_deg: float = 0.5
     initial_sigma_m: float = 0.0005
+    touch_slip_along_motion: bool = True
 
     def __post_init__(self) -> None:
         for name in (
@@ -227,6 +230,27 @@ class FusedEstimator:
             self._M_t += _psd_part(S_t - self._cov_prev[1])
         self._cov_prev = (S_r, S_t)
 
+    def _grow_along_motion(self, T_new: Array, s_r: float, s_t: float) -> None:
+        """Grow the correction's standard deviation by ``s_r`` about touch's turn axis and by
+        ``s_t`` along its move (object frame), not about every axis: contacts that slip or
+        creep while the object turns about ``u`` put their error into the turn about ``u``
+        (and the move), while the directions the contacts' surfaces pin (a face's tilt) keep
+        their certainty. Switches the correction to 3x3 variances."""
+        if self._M_r is None or self._M_t is None:
+            self._M_r = self._P_r * np.eye(3)
+            self._M_t = self._P_t * np.eye(3)
+        R_old = self._T_touch[:3, :3]
+        for M, v, s in (
+            (self._M_r, _log_R(R_old.T @ T_new[:3, :3]), s_r),
+            (self._M_t, T_new[:3, :3].T @ (T_new[:3, 3] - self._T_touch[:3, 3]), s_t),
+        ):
+            n = float(np.linalg.norm(v))
+            if n <= 0.0 or s <= 0.0:
+                continue
+            u = v / n
+            p = max(float(u @ M @ u), 0.0)
+            M += ((math.sqrt(p) + s) ** 2 - p) * np.outer(u, u)
+
     def touch(
         self,
         t: float,
@@ -248,7 +272,9 @@ class FusedEstimator:
         if f > 0.0:
             turn = float(rotation_angle(self._T_touch[:3, :3].T @ T_new[:3, :3]))
             move = float(np.linalg.norm(T_new[:3, 3] - self._T_touch[:3, 3]))
-            if self._M_r is not None:
+            if self.params.touch_slip_along_motion and (turn > 0.0 or move > 0.0):
+                self._grow_along_motion(T_new, f * turn, f * move)
+            elif self._M_r is not None:
                 p_r = float(np.trace(self._M_r)) / 3.0
                 p_t = float(np.trace(self._M_t)) / 3.0  # type: ignore[arg-type]
                 self._grow(

@@ -131,8 +131,11 @@ class ContactFilter:
         fingers = sample.fingers
         # prediction: the object follows the held contacts
         turn = move = 0.0
-        held, dT = held_motion(self._q_prev, fingers, Q)
-        if self.process == "fingers" and dT is not None:
+        if self.process == "fingers":
+            held, dT = held_motion(self._q_prev, fingers, Q)
+        else:  # a constant-pose model needs no fit of the fingers' motion
+            held, dT = [i for i, f in enumerate(fingers) if f in self._q_prev], None
+        if dT is not None:
             Qp = np.array([self._q_prev[fingers[i]] for i in held])
             self._T = dT @ self._T
             turn = rotation_angle(dT[:3, :3])

@@ -44,8 +44,9 @@ from numpy.typing import ArrayLike
 from ..episode import TactileSample
 from ..errors import DegenerateContacts
 from ._filter import left_update, log_so3, map_update
+from ._smallfit import rigid_fit_small
 from .ekf import ContactFilter
-from .estimate import Array
+from .estimate import COLLINEAR_RATIO, DUPLICATE_TOL, Array
 from .protocol import check_options
 from .rigid import solve_rigid
 from .surfaces import Surface
@@ -135,10 +136,11 @@ class SlipTracker(ContactFilter):
         st = self.q_trans * self.q_trans * dt
         # tips that slid last update may turn/move the object unseen by their travel
         travel = 0.0
-        for i in held:
-            f = sample.fingers[i]
-            if f in self._slipping:
-                travel = max(travel, float(np.linalg.norm(sample.ps_palm[i] - self._q_prev[f])))
+        if self._slipping:
+            for i in held:
+                f = sample.fingers[i]
+                if f in self._slipping:
+                    travel = max(travel, math.dist(sample.ps_palm[i].tolist(), self._q_prev[f]))
         if travel > 0.0:
             lever = max(0.5 * self._size, 1e-3)
             sr += (self.slide_fraction * travel / lever) ** 2
@@ -178,26 +180,22 @@ class SlipTracker(ContactFilter):
         n = len(fingers)
         if n == 0:
             return self._T, self._P, {"extras": self._extras(0, 0, 0)}
-        A_roll = np.array([self._anchors[f] for f in fingers])
-        A_fix = np.array([self._fixed[f] for f in fingers])
+        anchors, fixed = self._anchors, self._fixed
+        Ql = Q.tolist()
+        Ar = [anchors[f].tolist() for f in fingers]
+        Af = [fixed[f].tolist() for f in fingers]
+        moved = [a != b for a, b in zip(Ar, Af, strict=True)]
         know_mu = self.mu is not None or self.mu_hat is not None
-        ratio, cone_slip = self._force_slip(sample) if know_mu else (None, np.zeros(n, bool))
+        ratio, cone_slip = self._force_slip(sample) if know_mu else (None, None)
         thr = self.gate * self.sigma_anchor
         # the pose under each reading for all fingers; each fit's residual, smoothed over time
         # (the evidence between the readings builds up with the sensor displacement), decides
         # with hysteresis; each finger then takes whichever of its anchors lies closer
         T_best = self._T
         if self.mode == "anchored" and n >= 3:
-            fits: list[tuple[float, Array]] = []
-            differ = bool(np.any(A_roll != A_fix))
-            for A in (A_roll, A_fix) if differ else (A_roll,):
-                try:
-                    est = solve_rigid(A, Q)
-                    fits.append((est.fitting_error, est.T_palm_object))
-                except DegenerateContacts:
-                    fits.append((math.inf, self._T))
-            if not differ:
-                fits.append(fits[0])
+            differ = any(moved)
+            fits = [_fit(Ar, Ql)]
+            fits.append(_fit(Af, Ql) if differ else fits[0])
             a = self.evidence_rate
             er = (1 - a) * self._ev[0] + a * min(fits[0][0], 1.0) ** 2
             ef = (1 - a) * self._ev[1] + a * min(fits[1][0], 1.0) ** 2
@@ -206,37 +204,59 @@ class SlipTracker(ContactFilter):
                 self._fix_reading = False
             elif not self._fix_reading and ef < self.hysteresis * er:
                 self._fix_reading = True
-            T_best = fits[1 if self._fix_reading else 0][1]
-        R, d = T_best[:3, :3], T_best[:3, 3]
-        e_roll = np.linalg.norm(A_roll @ R.T + d - Q, axis=1)
-        e_fix = np.linalg.norm(A_fix @ R.T + d - Q, axis=1)
-        choice = e_fix < e_roll
-        e = np.where(choice, e_fix, e_roll)
-        slip = (e > thr) | cone_slip
+            fit = fits[1 if self._fix_reading else 0]
+            if fit[1] is not None:
+                T_best = fit[1]
+        # per finger: the residual of each reading under the chosen pose (Python floats: a
+        # handful of contacts)
+        (r00, r01, r02, d0), (r10, r11, r12, d1), (r20, r21, r22, d2) = T_best[:3].tolist()
+        choice: list[bool] = []
+        e: list[float] = []
+        e_roll: list[float] = []
+        e_fix: list[float] = []
+        for k in range(n):
+            qx, qy, qz = Ql[k]
+            best = []
+            for px, py, pz in (Ar[k], Af[k]):
+                ex = r00 * px + r01 * py + r02 * pz + d0 - qx
+                ey = r10 * px + r11 * py + r12 * pz + d1 - qy
+                ez = r20 * px + r21 * py + r22 * pz + d2 - qz
+                best.append(math.sqrt(ex * ex + ey * ey + ez * ez))
+            e_roll.append(best[0])
+            e_fix.append(best[1])
+            choice.append(best[1] < best[0])
+            e.append(best[1] if best[1] < best[0] else best[0])
+        far = [x > thr for x in e]
         if self.mode == "reproject":
-            slip[:] = True
-        if ratio is None and not know_mu and np.any(e > thr):
-            ratio, _ = self._force_slip(sample)
-        if ratio is not None:
-            for i in np.flatnonzero((e > thr) & np.isfinite(ratio)):
-                self._mu_samples.append(float(ratio[i]))
-            if len(self._mu_samples) > 500:
-                del self._mu_samples[:-500]
-        keep = np.flatnonzero(~slip)
-        sl = np.flatnonzero(slip)
-        A = np.where(choice[:, None], A_fix, A_roll)
+            slip = [True] * n
+        elif cone_slip is not None:
+            slip = [a or bool(b) for a, b in zip(far, cone_slip.tolist(), strict=True)]
+        else:
+            slip = far
+        if any(far):
+            if ratio is None:
+                ratio, _ = self._force_slip(sample)
+            if ratio is not None:
+                for i in range(n):
+                    if far[i] and math.isfinite(ratio[i]):
+                        self._mu_samples.append(float(ratio[i]))
+                if len(self._mu_samples) > 500:
+                    del self._mu_samples[:-500]
+        A_list = [Af[k] if choice[k] else Ar[k] for k in range(n)]
         # Sticking and rolling contacts: point terms (their anchors lie on the surface);
         # slipping ones: plane terms. Gauss-Newton from the fit's pose: with point terms only
         # the cost is exactly quadratic in the translation and nearly so in the rotation, one
         # step converges.
         fit_ok = T_best is not self._T
-        if fit_ok and len(sl) == 0:
+        if fit_ok and not any(slip):
             # every contact sticks or rolls: the fit's pose minimizes the (equally weighted)
             # point terms, so their gradient vanishes there and the MAP pose is one step
             # from it towards the prediction, in closed form
-            T, P = _fuse_fit(T_best, A, self._T, self._P, self.sigma_anchor)
+            T, P = _fuse_fit(T_best, A_list, self._T, self._P, self.sigma_anchor)
         else:
-            T, P = self._map(A, Q, keep, sl, T_best if fit_ok else None)
+            keep = np.array([k for k in range(n) if not slip[k]], dtype=int)
+            sl = np.array([k for k in range(n) if slip[k]], dtype=int)
+            T, P = self._map(np.array(A_list), Q, keep, sl, T_best if fit_ok else None)
         # both readings keep their history while both are plausible (the evidence between
         # them accumulates with the sensor displacement); a reading the contact clearly
         # contradicts restarts from the other; slipping fingers are re-anchored at the new pose
@@ -244,21 +264,20 @@ class SlipTracker(ContactFilter):
             if slip[k]:
                 continue
             if choice[k] and e_roll[k] > thr:
-                self._anchors[f] = A_fix[k].copy()
+                anchors[f] = fixed[f].copy()
             elif not choice[k] and e_fix[k] > thr:
-                self._fixed[f] = A_roll[k].copy()
+                fixed[f] = anchors[f].copy()
         slipping = [k for k in range(n) if slip[k]]
         if slipping:
             self._anchor(fingers, Q, slipping, T, None)
         self._slipping = {fingers[k] for k in slipping}
-        moved = np.any(A_roll != A_fix, axis=1)
-        n_roll = int(np.sum(~slip & ~choice & moved))
-        n_stick = int(np.sum(~slip)) - n_roll
+        n_roll = sum(1 for k in range(n) if not slip[k] and not choice[k] and moved[k])
+        n_stick = n - len(slipping) - n_roll
         return (
             T,
             P,
             {
-                "fitting_error": float(np.sqrt(np.mean(e**2))),
+                "fitting_error": math.sqrt(sum(x * x for x in e) / n),
                 "dropped": [fingers[k] for k in slipping],
                 "extras": self._extras(len(slipping), n_roll, n_stick, P),
             },
@@ -292,27 +311,72 @@ class SlipTracker(ContactFilter):
         }
 
 
+def _fit(Al: list[list[float]], Ql: list[list[float]]) -> tuple[float, Array | None]:
+    """The rigid fit (Kabsch, :func:`~workbench.tactile.rigid.solve_rigid`) of anchors ``Al``
+    onto contacts ``Ql`` (Python floats): ``(RMS residual [m], T (4, 4))``, or ``(inf, None)``
+    when the contacts cannot fix a pose."""
+    fit = rigid_fit_small(Al, Ql, None, dup_tol=DUPLICATE_TOL, collinear_ratio=COLLINEAR_RATIO)
+    if isinstance(fit, str):
+        return math.inf, None
+    if fit is None:  # ill-posed quaternion form: the SVD
+        try:
+            est = solve_rigid(np.array(Al), np.array(Ql))
+        except DegenerateContacts:
+            return math.inf, None
+        return est.fitting_error, est.T_palm_object
+    Rl, dl, r = fit
+    T = np.array(
+        [*Rl[0], dl[0], *Rl[1], dl[1], *Rl[2], dl[2], 0.0, 0.0, 0.0, 1.0], dtype=float
+    ).reshape(4, 4)
+    return math.sqrt(sum(x * x for x in r) / len(r)), T
+
+
 def _fuse_fit(
-    T_fit: Array, A: Array, T_pred: Array, P_pred: Array, sigma: float
+    T_fit: Array, A: list[list[float]], T_pred: Array, P_pred: Array, sigma: float
 ) -> tuple[Array, Array]:
     """MAP of the prediction ``(T_pred, P_pred)`` and point terms whose least-squares optimum is
-    ``T_fit`` (anchors ``A``, equal ``sigma``): the point terms' information in closed form
-    (:func:`~workbench.tactile._filter.normal_equations`), one Gauss-Newton step from the fit."""
+    ``T_fit`` (anchors ``A``, equal ``sigma``): the point terms' information ``H`` in closed form
+    (:func:`~workbench.tactile._filter.normal_equations`), one Gauss-Newton step from the fit.
+
+    With the fit's offset ``e`` from the prediction, the posterior ``P = (P_pred^-1 + H)^-1 =
+    (I + P_pred H)^-1 P_pred`` and the step ``-P P_pred^-1 e = -(I + P_pred H)^-1 e`` come from
+    one linear solve (no inverse of ``P_pred``)."""
     w = 1.0 / (sigma * sigma)
-    a = A @ T_fit[:3, :3].T
-    m = a.sum(0)
-    H = np.empty((6, 6))
-    H[:3, :3] = w * (float(np.einsum("ij,ij->", a, a)) * np.eye(3) - a.T @ a)
-    S = w * np.array([[0.0, -m[2], m[1]], [m[2], 0.0, -m[0]], [-m[1], m[0], 0.0]])
-    H[:3, 3:] = S
-    H[3:, :3] = -S
-    H[3:, 3:] = (w * len(A)) * np.eye(3)
-    Pinv = np.linalg.inv(P_pred)
-    P = np.linalg.inv(Pinv + H)
-    e = np.empty(6)
-    e[:3] = log_so3(T_fit[:3, :3] @ T_pred[:3, :3].T)
-    e[3:] = T_fit[:3, 3] - T_pred[:3, 3]
-    T = left_update(T_fit, -(P @ (Pinv @ e)))
+    (r00, r01, r02, _), (r10, r11, r12, _), (r20, r21, r22, _) = T_fit[:3].tolist()
+    sxx = sxy = sxz = syy = syz = szz = mx = my = mz = 0.0
+    for px, py, pz in A:
+        ax = r00 * px + r01 * py + r02 * pz
+        ay = r10 * px + r11 * py + r12 * pz
+        az = r20 * px + r21 * py + r22 * pz
+        sxx += ax * ax
+        sxy += ax * ay
+        sxz += ax * az
+        syy += ay * ay
+        syz += ay * az
+        szz += az * az
+        mx += ax
+        my += ay
+        mz += az
+    tr = sxx + syy + szz
+    H = np.array(
+        [
+            [tr - sxx, -sxy, -sxz, 0.0, -mz, my],
+            [-sxy, tr - syy, -syz, mz, 0.0, -mx],
+            [-sxz, -syz, tr - szz, -my, mx, 0.0],
+            [0.0, mz, -my, len(A), 0.0, 0.0],
+            [-mz, 0.0, mx, 0.0, len(A), 0.0],
+            [my, -mx, 0.0, 0.0, 0.0, len(A)],
+        ]
+    )
+    H *= w
+    e = np.empty((6, 1))
+    e[:3, 0] = log_so3(T_fit[:3, :3] @ T_pred[:3, :3].T)
+    e[3:, 0] = T_fit[:3, 3] - T_pred[:3, 3]
+    M = P_pred @ H
+    M[np.diag_indices(6)] += 1.0
+    X = np.linalg.solve(M, np.hstack((P_pred, e)))
+    P = X[:, :6]
+    T = left_update(T_fit, -X[:, 6])
     return T, 0.5 * (P + P.T)
 
 
