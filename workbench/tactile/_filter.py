@@ -45,21 +45,58 @@ def exp_so3(w: Array) -> Array:
 
 
 def log_so3(R: Array) -> Array:
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s = 0.5 * math.sqrt(float(w @ w))
-    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    return np.array(log_so3_rows(R.tolist()))
+
+
+def log_so3_rows(R: list[list[float]]) -> list[float]:
+    """:func:`log_so3` of a rotation given as rows of Python floats (the hot paths)."""
+    w0 = R[2][1] - R[1][2]
+    w1 = R[0][2] - R[2][0]
+    w2 = R[1][0] - R[0][1]
+    s = 0.5 * math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    c = 0.5 * (R[0][0] + R[1][1] + R[2][2] - 1.0)
     if s < 1e-12:
-        return 0.5 * w
-    return w * (math.atan2(s, c) / (2.0 * s))
+        return [0.5 * w0, 0.5 * w1, 0.5 * w2]
+    k = math.atan2(s, c) / (2.0 * s)
+    return [w0 * k, w1 * k, w2 * k]
 
 
 def left_update(T: Array, x: Array) -> Array:
-    """``(exp([w]) R, d + v)`` for ``x = (w, v)``."""
-    out = np.empty((4, 4))
-    out[:3, :3] = exp_so3(x[:3]) @ T[:3, :3]
-    out[:3, 3] = T[:3, 3] + x[3:]
-    out[3] = (0.0, 0.0, 0.0, 1.0)
-    return out
+    """``(exp([w]) R, d + v)`` for ``x = (w, v)`` (Python floats inside: 4x4 and 6-vectors
+    cost more in numpy calls than in arithmetic)."""
+    w0, w1, w2, v0, v1, v2 = (x.tolist() if isinstance(x, np.ndarray) else list(x))[:6]
+    a = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    if a < 1e-12:
+        E = ((1.0, -w2, w1), (w2, 1.0, -w0), (-w1, w0, 1.0))
+    else:
+        x0, y0, z0 = w0 / a, w1 / a, w2 / a
+        sn, c = math.sin(a), math.cos(a)
+        C = 1.0 - c
+        E = (
+            (c + x0 * x0 * C, x0 * y0 * C - z0 * sn, x0 * z0 * C + y0 * sn),
+            (y0 * x0 * C + z0 * sn, c + y0 * y0 * C, y0 * z0 * C - x0 * sn),
+            (z0 * x0 * C - y0 * sn, z0 * y0 * C + x0 * sn, c + z0 * z0 * C),
+        )
+    (a00, a01, a02, d0), (a10, a11, a12, d1), (a20, a21, a22, d2) = T[:3].tolist()
+    out = []
+    for e0, e1, e2 in E:
+        out.append(e0 * a00 + e1 * a10 + e2 * a20)
+        out.append(e0 * a01 + e1 * a11 + e2 * a21)
+        out.append(e0 * a02 + e1 * a12 + e2 * a22)
+    return np.array(
+        [
+            *out[0:3],
+            d0 + v0,
+            *out[3:6],
+            d1 + v1,
+            *out[6:9],
+            d2 + v2,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        ]
+    ).reshape(4, 4)
 
 
 def skew_rows(P: Array) -> Array:

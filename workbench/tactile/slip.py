@@ -43,7 +43,7 @@ from numpy.typing import ArrayLike
 
 from ..episode import TactileSample
 from ..errors import DegenerateContacts
-from ._filter import left_update, log_so3, map_update
+from ._filter import left_update, log_so3_rows, map_update
 from ._smallfit import rigid_fit_small
 from .ekf import ContactFilter
 from .estimate import COLLINEAR_RATIO, DUPLICATE_TOL, Array
@@ -307,7 +307,7 @@ class SlipTracker(ContactFilter):
             "rolling": n_roll,
             "sticking": n_stick,
             "mu_hat": math.nan if self.mu_hat is None else self.mu_hat,
-            "unobservable_deg": math.degrees(math.sqrt(_max_eig_sym3(P[:3, :3]))),
+            "unobservable_deg": math.degrees(math.sqrt(_max_eig_sym3(P[:3, :3].tolist()))),
         }
 
 
@@ -342,7 +342,7 @@ def _fuse_fit(
     (I + P_pred H)^-1 P_pred`` and the step ``-P P_pred^-1 e = -(I + P_pred H)^-1 e`` come from
     one linear solve (no inverse of ``P_pred``)."""
     w = 1.0 / (sigma * sigma)
-    (r00, r01, r02, _), (r10, r11, r12, _), (r20, r21, r22, _) = T_fit[:3].tolist()
+    (r00, r01, r02, f0), (r10, r11, r12, f1), (r20, r21, r22, f2) = T_fit[:3].tolist()
     sxx = sxy = sxz = syy = syz = szz = mx = my = mz = 0.0
     for px, py, pz in A:
         ax = r00 * px + r01 * py + r02 * pz
@@ -369,9 +369,16 @@ def _fuse_fit(
         ]
     )
     H *= w
-    e = np.empty((6, 1))
-    e[:3, 0] = log_so3(T_fit[:3, :3] @ T_pred[:3, :3].T)
-    e[3:, 0] = T_fit[:3, 3] - T_pred[:3, 3]
+    (p00, p01, p02, t0), (p10, p11, p12, t1), (p20, p21, p22, t2) = T_pred[:3].tolist()
+    rel = [  # R_fit R_pred^T
+        [r00 * p00 + r01 * p01 + r02 * p02, r00 * p10 + r01 * p11 + r02 * p12,
+         r00 * p20 + r01 * p21 + r02 * p22],
+        [r10 * p00 + r11 * p01 + r12 * p02, r10 * p10 + r11 * p11 + r12 * p12,
+         r10 * p20 + r11 * p21 + r12 * p22],
+        [r20 * p00 + r21 * p01 + r22 * p02, r20 * p10 + r21 * p11 + r22 * p12,
+         r20 * p20 + r21 * p21 + r22 * p22],
+    ]  # fmt: skip
+    e = np.array([[x] for x in (*log_so3_rows(rel), f0 - t0, f1 - t1, f2 - t2)])
     M = P_pred @ H
     M[np.diag_indices(6)] += 1.0
     X = np.linalg.solve(M, np.hstack((P_pred, e)))
@@ -380,10 +387,10 @@ def _fuse_fit(
     return T, 0.5 * (P + P.T)
 
 
-def _max_eig_sym3(M: Array) -> float:
-    """Largest eigenvalue of a symmetric 3x3 (closed form, Smith 1961), >= 0."""
-    a, b, c = float(M[0, 0]), float(M[1, 1]), float(M[2, 2])
-    d, e, f = float(M[0, 1]), float(M[1, 2]), float(M[0, 2])
+def _max_eig_sym3(M: list[list[float]]) -> float:
+    """Largest eigenvalue of a symmetric 3x3 given as rows (closed form, Smith 1961), >= 0."""
+    a, b, c = M[0][0], M[1][1], M[2][2]
+    d, e, f = M[0][1], M[1][2], M[0][2]
     p1 = d * d + e * e + f * f
     q = (a + b + c) / 3.0
     if p1 <= 1e-30 * max(q * q, 1e-300):
