@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from workbench.episode import TactileSample
 from workbench.fusion import FusedEstimator
-from workbench.geometry import make_T, rot_z, transform_points
+from workbench.geometry import make_T, rot_z, rotation_error_deg, transform_points
 from workbench.tactile.registry import make_estimator
 from workbench.tactile.surfaces import Box, Cylinder
 
@@ -171,3 +171,52 @@ def test_axis_covariance_grows_when_tips_slide_round_a_cylinder_and_fused_follow
     assert e_touch[-1] > 15.0  # it cannot see the turn...
     assert max(e_fused[30:]) < 3.0  # ...and fused takes vision's word
     assert np.mean(e_fused[30:]) < 1.5
+
+
+def test_left_update_and_log_so3_match_scipy():
+    """The float paths of the filters' SE(3) helpers against scipy's Rotation."""
+    from workbench.tactile._filter import left_update, log_so3, log_so3_rows
+
+    rng = np.random.default_rng(3)
+    for scale in (1e-14, 1e-6, 0.3, 2.5):
+        T = make_T(Rotation.random(random_state=rng).as_matrix(), rng.normal(size=3))
+        x = np.r_[rng.normal(size=3) * scale, rng.normal(size=3)]
+        out = left_update(T, x)
+        R_ref = Rotation.from_rotvec(x[:3]).as_matrix() @ T[:3, :3]
+        assert np.allclose(out[:3, :3], R_ref, atol=1e-12)
+        assert np.allclose(out[:3, 3], T[:3, 3] + x[3:]) and np.array_equal(out[3], [0, 0, 0, 1])
+        w = Rotation.from_rotvec(x[:3]).as_matrix()
+        for v in (log_so3(w), np.array(log_so3_rows(w.tolist()))):
+            assert np.linalg.norm(v) <= np.pi + 1e-12
+            assert np.allclose(Rotation.from_rotvec(v).as_matrix(), w, atol=1e-9)
+            if np.linalg.norm(x[:3]) < 3.0:
+                assert np.allclose(v, x[:3], atol=1e-9)
+
+
+def test_slip_closed_form_step_equals_the_iterated_map_update():
+    """slip's one-step MAP from the fit's pose (point terms only, one linear solve) against the
+    general iterated Gauss-Newton of the filters (map_update) on the same terms."""
+    from workbench.tactile._filter import map_update
+    from workbench.tactile.slip import _fuse_fit
+
+    rng = np.random.default_rng(5)
+    cyl = Cylinder(radius=0.03, height=0.12)
+    A = cyl.closest_points(rng.normal(size=(4, 3)) * 0.03)[0]
+    T_fit = make_T(rot_z(0.2), [0.01, -0.02, 0.1])
+    Q = transform_points(T_fit, A)  # the fit's pose is the point terms' optimum
+    T_pred = make_T(
+        Rotation.from_rotvec([0.01, -0.02, 0.015]).as_matrix() @ rot_z(0.2), [0.011, -0.019, 0.1]
+    )
+    L = rng.normal(size=(6, 6)) * 1e-3
+    P_pred = L @ L.T + np.diag([1e-4] * 3 + [1e-6] * 3)
+    T1, P1 = _fuse_fit(T_fit, A.tolist(), T_pred, P_pred, 5e-4)
+    T2, P2, _, _ = map_update(
+        cyl, T_pred, P_pred, P_point=A, Q_point=Q, sigma_point=np.full(4, 5e-4),
+        Q_plane=np.zeros((0, 3)), sigma_plane=np.zeros(0), iterations=20, tol=1e-14,
+    )  # fmt: skip
+    # one Gauss-Newton step against the converged optimum: the rotation's nonlinearity leaves
+    # well under a micrometre here (offsets of ~1 deg and 1 mm from the fit)
+    assert rotation_error_deg(T1[:3, :3], T2[:3, :3]) < 1e-3
+    assert np.linalg.norm(T1[:3, 3] - T2[:3, 3]) < 2e-6
+    # the information is taken at the fit's pose, the iterations' at theirs: within 2 %
+    assert np.linalg.norm(P1 - P2) < 0.02 * np.linalg.norm(P2)

@@ -150,3 +150,36 @@ def test_head_on_vision_pose_is_trusted_less_in_rotation():
     ratio = (np.sin(np.radians(20.0)) / np.sin(np.radians(1.0))) ** 2
     assert got[1.0].gain_rotation == pytest.approx(1.0 / (1.0 + ratio), rel=1e-9)
     assert got[1.0].gain_translation == got[30.0].gain_translation
+
+
+def test_touch_motion_grows_the_variance_about_the_turn_axis_only():
+    """Touch's motion term goes about its turn axis (contacts that creep while the object turns
+    about z put their error into the turn about z), so after a 30 deg turn about z a vision pose
+    6 deg off about z is taken with the scalar gain of that axis, one 6 deg off about x (a tilt
+    the contacts' faces pin) with the gain of the random walk alone; ``touch_slip_along_motion =
+    False`` keeps the isotropic growth (the same gain on both)."""
+    from workbench.geometry import rot_x
+
+    T0 = _truth(0.0)
+    gains: dict = {}
+    for along in (True, False):
+        for axis, rot in (("z", rot_z), ("x", rot_x)):
+            f = FusedEstimator(T0, params=FusionParams(touch_slip_along_motion=along))
+            for k in range(1, 101):  # 1 s at 100 Hz, 30 deg about the object's z
+                f.touch(0.01 * k, T0 @ make_T(rot_z(np.radians(30.0) * k / 100), [0, 0, 0]))
+            u = f.vision(1.0, f.T_palm_object @ make_T(rot(np.radians(6.0)), [0, 0, 0]))
+            assert u.accepted
+            gains[along, axis] = u.gain_rotation
+    # the largest gain is reported (about z in both cases when along): compare the gain the x
+    # innovation actually got through the correction it made
+    P_rw = 0.25 * 1.99  # deg^2: the initial 0.5 deg and 0.99 s of 0.5 deg/sqrt(s)
+    lo, hi = 3.5**2 / (3.5**2 + 16.0), 4.0**2 / (4.0**2 + 16.0)
+    assert lo <= gains[True, "z"] <= hi
+    assert lo <= gains[False, "z"] <= hi and lo <= gains[False, "x"] <= hi
+    f = FusedEstimator(T0)
+    for k in range(1, 101):
+        f.touch(0.01 * k, T0 @ make_T(rot_z(np.radians(30.0) * k / 100), [0, 0, 0]))
+    T_before = f.T_palm_object
+    f.vision(1.0, T_before @ make_T(rot_x(np.radians(6.0)), [0, 0, 0]))
+    moved = rotation_error_deg(f.T_palm_object[:3, :3], T_before[:3, :3])
+    assert moved == pytest.approx(6.0 * P_rw / (P_rw + 16.0), rel=1e-6)
