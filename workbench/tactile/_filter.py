@@ -291,7 +291,7 @@ def begin_update(
     if t_last is not None and not sample.t > t_last:
         raise ValueError(f"sample time must increase: got t={sample.t} after t={t_last}")
     Q = sample.ps_palm
-    if not np.isfinite(Q).all():
+    if not math.isfinite(sum(Q.ravel().tolist())):  # one pass on floats (inf - inf is NaN)
         bad = [f for f, p in zip(sample.fingers, Q, strict=True) if not np.isfinite(p).all()]
         raise DegenerateContacts(f"palm contacts must be finite at t={sample.t}: {bad}")
     for f in [f for f in anchors if f not in sample.fingers]:

@@ -141,7 +141,8 @@ class ContactFilter:
             turn = rotation_angle(dT[:3, :3])
             move = float(np.linalg.norm(dT[:3, 3] + dT[:3, :3] @ Qp.mean(0) - Qp.mean(0)))
         self._P = self._P + self._process(dt, turn, move, sample, held)
-        self._q_prev = {f: Q[i].copy() for i, f in enumerate(fingers)}
+        Qc = Q.copy()
+        self._q_prev = {f: Qc[i] for i, f in enumerate(fingers)}
         # rolling: anchors move by the contact's displacement on the fingertip sensor
         if sample.ps_sensor is not None and sample.Rs_palm_sensor is not None:
             self._roll(sample)

@@ -380,8 +380,8 @@ def _fuse_fit(
     ]  # fmt: skip
     e = np.array([[x] for x in (*log_so3_rows(rel), f0 - t0, f1 - t1, f2 - t2)])
     M = P_pred @ H
-    M[np.diag_indices(6)] += 1.0
-    X = np.linalg.solve(M, np.hstack((P_pred, e)))
+    M.flat[::7] += 1.0  # I + P_pred H
+    X = np.linalg.solve(M, np.concatenate((P_pred, e), axis=1))
     P = X[:, :6]
     T = left_update(T_fit, -X[:, 6])
     return T, 0.5 * (P + P.T)
