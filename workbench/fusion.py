@@ -22,7 +22,12 @@ for rotation ``P_r`` [rad^2] and one for translation ``P_t`` [m^2] (isotropic pe
   model gets wrong, put an error into touch in proportion to how far it turns and moves the
   object, the same way along one motion (systematic, not a random walk). So at every touch
   update the standard deviation grows by ``touch_slip_fraction`` of the touch motion:
-  ``sqrt(P_r) += f * |angle(R_prev^T R_new)|`` and ``sqrt(P_t) += f * |d_new - d_prev|``;
+  ``sqrt(P_r) += f * |angle(R_prev^T R_new)|`` and ``sqrt(P_t) += f * |d_new - d_prev|``,
+  about the turn's own axis and along the move's own direction (object frame; the variances
+  then become 3x3): contacts that creep or slip while the object turns about ``u`` corrupt the
+  turn about ``u``, not the tilts the contacts' faces pin (``touch_slip_along_motion``; False:
+  about every axis). On ``physics_box_lowfriction`` this keeps touch's word on the tilt vision
+  gets 2.6 deg wrong at the +25 deg hold: fused 2.04 -> 1.20 deg max;
 - update with a trusted vision pose ``T_v``: the innovation ``D = inv(T_touch C) T_v`` as a
   rotation vector ``w`` and a translation ``e`` (object frame); the weight of vision is the
   scalar Kalman gain ``K = P / (P + R)`` with ``R`` the vision variance (``vision_sigma_deg``,
