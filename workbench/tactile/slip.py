@@ -119,6 +119,7 @@ class SlipTracker(ContactFilter):
         self._fixed: dict[str, Array] = {}
         self._fix_reading = False
         self._ev = (0.0, 0.0)
+        self._ev_fix_slow = 0.0
         self.evidence_rate = float(evidence_rate)
         self.hysteresis = float(hysteresis)
         self._slipping: set[str] = set()
@@ -200,9 +201,14 @@ class SlipTracker(ContactFilter):
             er = (1 - a) * self._ev[0] + a * min(fits[0][0], 1.0) ** 2
             ef = (1 - a) * self._ev[1] + a * min(fits[1][0], 1.0) ** 2
             self._ev = (er, ef)
+            # the fixed reading's evidence over a 5x longer memory: it is taken only once it has
+            # explained the contacts for a while, not as they pass back by their touch-down
+            # points at the end of a turn (the foreign box: a 0.06 mm against 0.11 mm moment)
+            b = 0.2 * a
+            self._ev_fix_slow = (1 - b) * self._ev_fix_slow + b * min(fits[1][0], 1.0) ** 2
             if self._fix_reading and er < self.hysteresis * ef:
                 self._fix_reading = False
-            elif not self._fix_reading and ef < self.hysteresis * er:
+            elif not self._fix_reading and max(ef, self._ev_fix_slow) < self.hysteresis * er:
                 self._fix_reading = True
             fit = fits[1 if self._fix_reading else 0]
             if fit[1] is not None:
