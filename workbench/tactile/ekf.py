@@ -131,14 +131,18 @@ class ContactFilter:
         fingers = sample.fingers
         # prediction: the object follows the held contacts
         turn = move = 0.0
-        held, dT = held_motion(self._q_prev, fingers, Q)
-        if self.process == "fingers" and dT is not None:
+        if self.process == "fingers":
+            held, dT = held_motion(self._q_prev, fingers, Q)
+        else:  # a constant-pose model needs no fit of the fingers' motion
+            held, dT = [i for i, f in enumerate(fingers) if f in self._q_prev], None
+        if dT is not None:
             Qp = np.array([self._q_prev[fingers[i]] for i in held])
             self._T = dT @ self._T
             turn = rotation_angle(dT[:3, :3])
             move = float(np.linalg.norm(dT[:3, 3] + dT[:3, :3] @ Qp.mean(0) - Qp.mean(0)))
         self._P = self._P + self._process(dt, turn, move, sample, held)
-        self._q_prev = {f: Q[i].copy() for i, f in enumerate(fingers)}
+        Qc = Q.copy()
+        self._q_prev = {f: Qc[i] for i, f in enumerate(fingers)}
         # rolling: anchors move by the contact's displacement on the fingertip sensor
         if sample.ps_sensor is not None and sample.Rs_palm_sensor is not None:
             self._roll(sample)
