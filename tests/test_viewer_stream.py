@@ -16,14 +16,14 @@ import numpy as np
 import pytest
 
 
-def _short_scene(tmp_path: Path) -> Path:
+def _short_scene(tmp_path: Path, pause: float = 0.2) -> Path:
     from workbench.viewer.runs import default_scene_path
 
     src = default_scene_path()
     text = src.read_text()
     text = re.sub(r"angles_deg = \[[^\]]*\]", "angles_deg = [30.0]", text)
     text = re.sub(r"move_time = [0-9.]+", "move_time = 0.6", text)
-    text = re.sub(r"(?m)^pause = [0-9.]+", "pause = 0.2", text)
+    text = re.sub(r"(?m)^pause = [0-9.]+", f"pause = {pause}", text)
     text = re.sub(r"start_pause = [0-9.]+", "start_pause = 0.1", text)
     text = text.replace('urdf = "../hands/', f'urdf = "{src.parent.parent}/hands/')
     out = tmp_path / "short.toml"
@@ -64,7 +64,7 @@ def test_stream_grows_to_the_pipeline_result_and_the_second_start_is_cached(
     from workbench.viewer.runs import load_episode
     from workbench.viewer.stream import prepare
 
-    scene = _short_scene(tmp_path)
+    scene = _short_scene(tmp_path, pause=1.5)  # >= 3 batches of 200 updates from the child
     first, stream, sources, how = prepare(
         scene, estimators=("paper", "rigid"), vision=False, process=process
     )
@@ -93,7 +93,11 @@ def test_stream_grows_to_the_pipeline_result_and_the_second_start_is_cached(
         a, b = ref.tracks[name], stream.result.tracks[name]
         np.testing.assert_allclose(a.Ts_palm_object, b.Ts_palm_object, atol=1e-12, equal_nan=True)
         # a partial shows exactly the samples computed so far, and nothing after them
-        p = partials[len(partials) // 2]
+        # (a partial seen in the run's last instant may already hold every step: take one
+        # from before it; a short run may stream only a few)
+        early = [q for q in partials if q.available_until < final.t[-1]]
+        assert early, "no partial playback before the last step was seen"
+        p = early[len(early) // 2]
         view = p.tracks[name]
         k = p.last_step
         assert p.available_until < final.t[-1]

@@ -136,6 +136,12 @@ def serve_stream(
                     last_print = time.perf_counter()
                     say(f"computing: {100 * stream.progress:.0f}%", quiet=quiet)
             if stream.done:
+                # the run may have finished after this pass read its version: draw the last
+                # state too (else the viewer could keep a partial run for good)
+                if stream.version != seen:
+                    pb = stream.playback(sources)
+                    if pb is not None:
+                        viewer.set_playback(pb)
                 if stream.state == "failed":
                     err = stream.error
                     say(
