@@ -156,7 +156,7 @@ def test_serve_target_draws_the_scene_file_first_then_the_childs_run(tmp_path, c
     from workbench.viewer.runs import load_episode
     from workbench.viewer.serve import serve_target
 
-    scene = _short_scene(tmp_path)
+    scene = _short_scene(tmp_path, pause=4.0)  # a run that outlasts the client's connect
     server, viewer = serve_target(
         scene, estimators=("rigid",), vision=False, fused=False, port=0, quiet=True,
         block=False, autoplay=False,
