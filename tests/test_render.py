@@ -28,6 +28,15 @@ def _camera(distance=0.4, **kw):
     return CameraSpec.kinect_like(make_T(R_PALM_CAMERA, [0.0, -distance, 0.0]), **kw)
 
 
+def _looking_at(eye, target):
+    """A Kinect-like camera at ``eye`` looking at ``target`` (palm frame), image up ~ palm +z."""
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, -1.0])
+    x /= np.linalg.norm(x)
+    return CameraSpec.kinect_like(make_T(np.column_stack([x, np.cross(z, x), z]), eye))
+
+
 def _box_and_marker(size=0.03):
     from workbench.markers import placement_T_object_marker
     from workbench.tactile.surfaces import Box
@@ -221,12 +230,7 @@ def test_skinned_hand_matches_one_node_per_link():
 
     hand = Hand.from_urdf(Path(__file__).resolve().parents[1] / "scenes/hands/shadow_like.urdf")
     links = [(name, mesh) for name, mesh, _ in hand.link_meshes()]
-    eye = np.array([0.02, -0.3, 0.35])
-    target = np.array([0.0, -0.05, 0.1])
-    z = (target - eye) / np.linalg.norm(target - eye)
-    x = np.cross(z, [0.0, 0.0, -1.0])
-    x /= np.linalg.norm(x)
-    cam = CameraSpec.kinect_like(make_T(np.column_stack([x, np.cross(z, x), z]), eye))
+    cam = _looking_at([0.02, -0.3, 0.35], [0.0, -0.05, 0.1])
     cyl = Cylinder(0.02, 0.08)
     T_obj = make_T(rot_y(np.pi / 2), [0.01, -0.07, 0.12])
     images = {}
@@ -280,12 +284,7 @@ def test_cropped_frames_are_the_full_frames():
 
     hand = Hand.from_urdf(Path(__file__).resolve().parents[1] / "scenes/hands/shadow_like.urdf")
     links = [(name, mesh) for name, mesh, _ in hand.link_meshes()]
-    eye = np.array([0.02, -0.45, 0.35])
-    target = np.array([0.0, -0.05, 0.1])
-    z = (target - eye) / np.linalg.norm(target - eye)
-    x = np.cross(z, [0.0, 0.0, -1.0])
-    x /= np.linalg.norm(x)
-    cam = CameraSpec.kinect_like(make_T(np.column_stack([x, np.cross(z, x), z]), eye))
+    cam = _looking_at([0.02, -0.45, 0.35], [0.0, -0.05, 0.1])
     cyl = Cylinder(0.02, 0.08)
     marker = MarkerSpec(
         "DICT_4X4_50", 7, 0.02, placement_T_object_marker({"direction": [0.0, -1.0, 0.0]}, cyl)

@@ -20,6 +20,42 @@ import os
 import tempfile
 from typing import Any
 
+#: GLSL shared by the vertex shader (the skinned hand, lit per vertex) and the fragment shader
+#: (everything else): pyrender's light and material uniforms, and the lighting itself.
+_LIGHTING = """struct DirectionalLight {
+    vec3 color;
+    float intensity;
+    vec3 direction;
+};
+struct Material {
+    vec3 emissive_factor;
+#ifdef USE_METALLIC_MATERIAL
+    vec4 base_color_factor;
+    float metallic_factor;
+    float roughness_factor;
+#endif
+#ifdef HAS_BASE_COLOR_TEX
+    sampler2D base_color_texture;
+#endif
+};
+uniform Material material;
+uniform DirectionalLight directional_lights[MAX_DIRECTIONAL_LIGHTS];
+uniform int n_directional_lights;
+uniform vec3 ambient_light;
+const float PI = 3.141592653589793;
+// ambient plus a Lambert term per directional light (the diffuse part of pyrender's BRDF
+// without its specular lobe), with pyrender's output gamma
+vec4 lambert(vec4 base, vec3 n)
+{
+    vec3 c_diff = base.rgb * (1.0 - 0.04);
+    vec3 color = base.rgb * ambient_light;
+    for (int i = 0; i < n_directional_lights; i++) {
+        float nl = clamp(dot(n, -directional_lights[i].direction), 0.0, 1.0);
+        color += c_diff / PI * directional_lights[i].intensity * directional_lights[i].color * nl;
+    }
+    return clamp(vec4(pow(color, vec3(1.0 / 2.2)), base.a), 0.0, 1.0);
+}"""
+
 VERT = """#version 330 core
 layout(location = 0) in vec3 position;
 #ifdef NORMAL_LOC
@@ -37,23 +73,7 @@ uniform mat4 link_poses[MAX_SKIN_LINKS];
 // The skinned hand is flat shaded (every face's vertices carry its normal) and untextured:
 // its Lambert colour is constant over a face, so it is lit here, per vertex, instead of for
 // every sample of every covered pixel (llvmpipe shades each of the 4 MSAA samples).
-struct DirectionalLight {
-    vec3 color;
-    float intensity;
-    vec3 direction;
-};
-struct Material {
-    vec3 emissive_factor;
-#ifdef USE_METALLIC_MATERIAL
-    vec4 base_color_factor;
-    float metallic_factor;
-    float roughness_factor;
-#endif
-};
-uniform Material material;
-uniform DirectionalLight directional_lights[MAX_DIRECTIONAL_LIGHTS];
-uniform int n_directional_lights;
-uniform vec3 ambient_light;
+%LIGHTING%
 out vec4 lit_color;
 #endif
 layout(location = INST_M_LOC) in mat4 inst_m;
@@ -61,7 +81,6 @@ uniform mat4 M;
 uniform mat4 V;
 uniform mat4 P;
 out vec3 frag_position;
-const float PI = 3.141592653589793;
 #ifdef NORMAL_LOC
 out vec3 frag_normal;
 #endif
@@ -104,13 +123,7 @@ void main()
 #else
     vec3 n = vec3(0.0, 0.0, 1.0);
 #endif
-    vec3 c_diff = base.rgb * (1.0 - 0.04);
-    vec3 color = base.rgb * ambient_light;
-    for (int i = 0; i < n_directional_lights; i++) {
-        float nl = clamp(dot(n, -directional_lights[i].direction), 0.0, 1.0);
-        color += c_diff / PI * directional_lights[i].intensity * directional_lights[i].color * nl;
-    }
-    lit_color = clamp(vec4(pow(color, vec3(1.0 / 2.2)), base.a), 0.0, 1.0);
+    lit_color = lambert(base, n);
 #endif
 }
 """
@@ -135,31 +148,13 @@ void main()
 }
 """
 
+VERT = VERT.replace("%LIGHTING%", _LIGHTING)
+
 #: Most hand links one skinned mesh can carry (uniform storage: 4 vec4 per link).
 MAX_SKIN_LINKS = 48
 
 FRAG = """#version 330 core
-struct DirectionalLight {
-    vec3 color;
-    float intensity;
-    vec3 direction;
-};
-struct Material {
-    vec3 emissive_factor;
-#ifdef USE_METALLIC_MATERIAL
-    vec4 base_color_factor;
-    float metallic_factor;
-    float roughness_factor;
-#endif
-#ifdef HAS_BASE_COLOR_TEX
-    sampler2D base_color_texture;
-#endif
-};
-uniform Material material;
-uniform DirectionalLight directional_lights[MAX_DIRECTIONAL_LIGHTS];
-uniform int n_directional_lights;
-uniform vec3 ambient_light;
-in vec3 frag_position;
+%LIGHTING%in vec3 frag_position;
 #ifdef NORMAL_LOC
 in vec3 frag_normal;
 #endif
@@ -173,7 +168,6 @@ out vec4 frag_color;
 #ifdef TEXCOORD_1_LOC
 in vec4 lit_color;
 #endif
-const float PI = 3.141592653589793;
 vec4 srgb_to_linear(vec4 srgb)
 {
     vec3 b_less = step(vec3(0.04045), srgb.xyz);
@@ -204,15 +198,11 @@ void main()
 #else
     vec3 n = vec3(0.0, 0.0, 1.0);
 #endif
-    vec3 c_diff = base.rgb * (1.0 - 0.04);
-    vec3 color = base.rgb * ambient_light;
-    for (int i = 0; i < n_directional_lights; i++) {
-        float nl = clamp(dot(n, -directional_lights[i].direction), 0.0, 1.0);
-        color += c_diff / PI * directional_lights[i].intensity * directional_lights[i].color * nl;
-    }
-    frag_color = clamp(vec4(pow(color, vec3(1.0 / 2.2)), base.a), 0.0, 1.0);
+    frag_color = lambert(base, n);
 }
 """
+
+FRAG = FRAG.replace("%LIGHTING%", _LIGHTING)
 
 _DIR: str | None = None
 
