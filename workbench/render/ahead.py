@@ -214,12 +214,7 @@ class AheadFrames:
                     i, q = self._todo.popleft()
                 assert self._stub is not None and self._stub.Ts_palm_object_gt is not None
                 T = self._stub.ground_truth_at(float(self._src.times[i]))
-                link_poses = None
-                if self._hand is not None:
-                    link_poses = self._hand.link_transforms(
-                        {n: float(v) for n, v in zip(self._names, q, strict=True)}
-                    )
-                f = self._src.render_at(i, T, link_poses)
+                f = self._src.render_at(i, T, _link_poses(self._hand, self._names, q))
                 with self._cond:
                     self._held[i] = f.rgb
                     self._done.add(i)
@@ -273,6 +268,14 @@ class AheadFrames:
             self._src.close()
 
 
+def _link_poses(hand: Any, names: list[str], q: NDArray[np.float64]) -> Any:
+    """The hand's link poses at joint vector ``q`` (``names`` its joints), None without a hand:
+    what :meth:`RenderedFrameSource.render` takes from the episode's joints."""
+    if hand is None:
+        return None
+    return hand.link_transforms({n: float(v) for n, v in zip(names, q, strict=True)})
+
+
 def _worker(conn: Any, payload: bytes) -> None:
     """The child process: render each ``(i, T_palm_object, q)`` received, send the frame's
     occlusion record and then its pixels; ``None`` ends it."""
@@ -292,12 +295,7 @@ def _worker(conn: Any, payload: bytes) -> None:
             if msg is None:
                 break
             i, T, q = msg
-            link_poses = None
-            if hand is not None:
-                link_poses = hand.link_transforms(
-                    {n: float(v) for n, v in zip(names, q, strict=True)}
-                )
-            f = src.render_at(i, T, link_poses)
+            f = src.render_at(i, T, _link_poses(hand, names, q))
             conn.send(
                 (
                     i,
