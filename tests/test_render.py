@@ -162,6 +162,46 @@ def test_depth_and_segmentation_occlusion_agree_with_fingers():
     np.testing.assert_allclose(fractions["depth"], fractions["segmentation"], atol=0.03)
 
 
+def test_segmentation_skips_the_hand_pass_only_where_the_hand_cannot_reach_the_label(
+    monkeypatch,
+):
+    """Fingers near and far from the label: the visible fractions with the second
+    segmentation pass skipped (no link's projected box overlaps a label's) equal those from
+    both passes on every frame, and both cases occur."""
+    import trimesh
+
+    from workbench.render import SceneRenderer, offscreen
+
+    cam = _camera()
+    box, marker = _box_and_marker(size=0.04)
+    links = [(f"finger{k}", trimesh.creation.capsule(height=0.05, radius=0.008)) for k in range(2)]
+    rng = np.random.default_rng(5)
+    poses = []
+    for _ in range(10):
+        x = rng.uniform(-0.09, 0.09, size=2)  # over the label, beside it or well away
+        poses.append(
+            {f"finger{k}": make_T(rot_y(0.3), [x[k], -0.04 - 0.01 * k, 0.0]) for k in range(2)}
+        )
+    check = offscreen.SceneRenderer._hand_may_cover_markers
+    skipped = []
+
+    def spy(self):
+        out = check(self)
+        skipped.append(not out)
+        return out
+
+    results = {}
+    for name, fn in (("both passes", lambda self: True), ("with the check", spy)):
+        monkeypatch.setattr(offscreen.SceneRenderer, "_hand_may_cover_markers", fn)
+        with SceneRenderer(cam, box, marker, hand_links=links, occlusion="segmentation") as r:
+            results[name] = np.array(
+                [r.render(np.eye(4), link_poses=p).visible_fraction for p in poses]
+            )
+    np.testing.assert_array_equal(results["with the check"], results["both passes"])
+    assert any(skipped) and not all(skipped)
+    assert results["both passes"].min() < 0.9  # some frames have the label partly hidden
+
+
 def test_marker_facing_away_is_not_visible():
     from workbench.render import SceneRenderer
 

@@ -97,3 +97,47 @@ def test_scenes_without_a_hand_are_simulated_as_usual():
     s2 = _short("cylinder_rotate", 0.5)
     s2 = dataclasses.replace(s2, marker=None, markers=())
     assert simulate_rendering(s2).frames is None
+
+
+@pytest.mark.parametrize("children", [1, 2])
+def test_a_mujoco_scene_s_frames_render_after_it_in_processes_as_in_the_pipeline(children):
+    """A scene the simulation has no per-step hook for (MuJoCo's) is simulated, then its frames
+    render in render processes beside the reader: the same pixels and occlusion records as the
+    pipeline's own renderer, split over ``children`` processes."""
+    from workbench.render import RenderedFrameSource
+    from workbench.render.ahead import AheadFrames, simulate_rendering
+    from workbench.sim import simulate
+
+    s = load_scene(SCENES / "physics_box.toml")
+    s = dataclasses.replace(s, motion=dataclasses.replace(s.motion, duration=1.0))
+    ep = simulate_rendering(s, process=True, children=children)
+    assert isinstance(ep.frames, AheadFrames) and ep.frames.process
+    assert len(ep.frames._children) == children
+    ref = RenderedFrameSource(simulate(s))
+    assert len(ep.frames) == len(ref) > 20
+    for i in range(len(ref)):
+        np.testing.assert_array_equal(ep.frames.get(i), ref.get(i), err_msg=f"frame {i}")
+    np.testing.assert_array_equal(ep.frames.visible_fraction, ref.visible_fraction)
+    np.testing.assert_array_equal(ep.frames.corners_px, ref.corners_px)
+    ep.frames.close()
+    ref.close()
+
+
+def test_prestarted_render_processes_are_taken_and_give_the_same_frames():
+    """Render processes started before the scene is known (``prestart``) are the ones the next
+    episode uses, and render what an in-process renderer renders."""
+    from workbench.render import RenderedFrameSource
+    from workbench.render import ahead
+    from workbench.sim import simulate
+
+    ahead.prestart(1)
+    assert len(ahead._WARM) == 1
+    warm_pid = ahead._WARM[0][0].pid
+    scene = _short("cylinder_rotate", 0.8)
+    ep = ahead.simulate_rendering(scene, process=True, children=1)
+    assert ep.frames._proc.pid == warm_pid and not ahead._WARM
+    ref = RenderedFrameSource(simulate(scene))
+    for i in range(len(ref)):
+        np.testing.assert_array_equal(ep.frames.get(i), ref.get(i), err_msg=f"frame {i}")
+    ep.frames.close()
+    ref.close()

@@ -196,6 +196,18 @@ def _run_stream(args: argparse.Namespace) -> int:
     return 0
 
 
+def _renders(path: Path) -> bool:
+    """Whether the scene file has a camera and a marker (a quick look before it is loaded, to
+    start the render processes early; the loader checks the file properly)."""
+    import tomllib
+
+    try:
+        t = tomllib.loads(path.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return "camera" in t and ("marker" in t or "markers" in t)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.frames is not None or args.live is not None:
         if args.scene is not None:
@@ -206,16 +218,15 @@ def run(args: argparse.Namespace) -> int:
     from . import check_out_dir
 
     check_out_dir(args.out)
+    from ..render.ahead import prestart, quick_handoff, simulate_rendering
+
+    if not args.no_vision and _renders(Path(args.scene)):
+        prestart()  # the render processes start up while the scene loads and simulates
     from ..pipeline import run_episode, write_outputs
     from ..scene import load_scene
     from ..sim import simulate
 
     scene = load_scene(args.scene)
-    if not args.no_vision and scene.camera is not None and scene.marker is not None:
-        from ..render.pool import warm_up
-
-        warm_up()  # the render workers start up while the scene is simulated
-    from ..render.ahead import quick_handoff, simulate_rendering
 
     progress = not args.quiet and sys.stderr.isatty()
     with quick_handoff():  # frames render in a thread beside the simulation and the estimators

@@ -620,6 +620,45 @@ class SceneRenderer:
             img = np.clip(noise, 0, 255, out=noise).astype(np.uint8)
         return img
 
+    def _hand_may_cover_markers(self) -> bool:
+        """Whether any hand link's projected box (at the links' last poses) overlaps any
+        label's projected box: when none does, the hand cannot hide a label's pixel and the
+        segmentation pass with the hand equals the one without it."""
+        if not self._hand_nodes:
+            return False
+        if not len(self._link_names):
+            return True  # links we have no boxes for
+        T_cp = inv_T(self.camera.T_palm_camera)
+        K = self.camera.K
+
+        def rect(P: Array) -> Array | None:
+            if not np.all(np.isfinite(P)) or P[..., 2].min() <= 1e-6:
+                return None
+            u = K[0, 0] * P[..., 0] / P[..., 2] + K[0, 2]
+            v = K[1, 1] * P[..., 1] / P[..., 2] + K[1, 2]
+            return np.stack([u.min(-1), v.min(-1), u.max(-1), v.max(-1)], axis=-1)
+
+        T_po = self._scene.get_pose(self._object_node)
+        T_co = T_cp @ T_po
+        labels = self._object_box[8:]  # the labels' corners (after the object's box)
+        if not len(labels):
+            return False
+        m = rect(labels @ T_co[:3, :3].T + T_co[:3, 3])
+        T_cl = np.einsum("ij,ljk->lik", T_cp, self._link_T)
+        P = np.einsum("lij,lkj->lki", T_cl[:, :3, :3], self._link_boxes) + T_cl[:, None, :3, 3]
+        links = rect(P)
+        if m is None or links is None:
+            return True  # something behind the camera: no safe answer
+        pad = 2.0
+        return bool(
+            np.any(
+                (links[:, 0] <= m[2] + pad)
+                & (links[:, 2] >= m[0] - pad)
+                & (links[:, 1] <= m[3] + pad)
+                & (links[:, 3] >= m[1] - pad)
+            )
+        )
+
     def _marker_visibility(
         self, T_camera_marker: Array, depth: NDArray[np.float32], show_hand: bool, k: int = 0
     ) -> tuple[Array, int, int]:
@@ -651,11 +690,12 @@ class SceneRenderer:
         inside = mask.astype(bool)
         if self.occlusion == "segmentation":
             if self._seg_cache is None:  # two passes per frame, shared by every marker
-                pr = self._pyrender
-                seg_with = self._seg_with if show_hand else self._seg_without
-                flags = pr.RenderFlags.SEG
-                seg_a, _ = self._pass(flags, seg_with)
+                flags = self._pyrender.RenderFlags.SEG
                 seg_b, _ = self._pass(flags, self._seg_without)
+                if show_hand and self._hand_may_cover_markers():
+                    seg_a, _ = self._pass(flags, self._seg_with)
+                else:  # nothing of the hand can reach a label: the same pass
+                    seg_a = seg_b
                 self._seg_cache = (seg_a, seg_b)
             seg_a, seg_b = self._seg_cache
             a = seg_a[y0:y1, x0:x1]
