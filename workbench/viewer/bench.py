@@ -1,7 +1,8 @@
 """Benchmark of the viewer: scene updates per second with the full scene.
 
 ``bench_viewer()`` starts a viewer on a free localhost port with the synthetic run and the
-packaged Shadow-like hand (22 joints, all moving; the object three times, four contacts with
+packaged Shadow-like hand at the demo's size (19 s, 100 Hz touch, 30 Hz frames; 22 joints, all
+moving; the object three times, four contacts with
 projections, normals and force arrows, the camera frustum with a new frame on every update,
 the status panel and three plots with their playhead), connects one websocket client that
 reads and decodes everything the server sends (as a browser tab would), and times updates
@@ -198,7 +199,9 @@ def bench_viewer(*, steps: int = 150, quick: bool = False) -> list[dict[str, Any
 
     if quick:
         steps = max(30, steps // 3)
-    result = _with_shadow_hand(synthetic_result(duration=4.0, rate=50.0, fps=15.0))
+    # the demo's size (19 s of 100 Hz touch and 30 Hz frames): the plots' data, resent as
+    # the results stream in, grows with it
+    result = _with_shadow_hand(synthetic_result(duration=19.0, rate=100.0, fps=30.0))
     playback = build_playback(result)
     server = make_server(port=0)
     viewer = ReplayViewer(server, playback, start_thread=False)
