@@ -3,11 +3,17 @@
 ``workbench run`` used to simulate a scene, then render its frames while the estimators ran:
 on 2 cores the simulation (Python, one core) left the other idle, and the rendering (Mesa's
 llvmpipe, on the CPU) then set the pace of the rest. :func:`simulate_rendering` overlaps them:
-the simulation hands each camera step's joint angles to a background thread, which renders
-that frame at once (the GL work runs outside the interpreter lock, beside the simulation) and
-keeps it until the pipeline reads it. The frames, their noise (drawn from the episode's seed
-and the frame index alone) and their occlusion are exactly those the pipeline would render
-itself (:class:`workbench.render.RenderedFrameSource`, the same instance; a test compares them).
+the simulation hands each camera step's joint angles to a render process (spawned, its own
+interpreter and GL context), which renders that frame at once and writes it into shared
+memory, where it waits until the pipeline reads it. Scenes the simulation has no per-step hook
+for (MuJoCo's) are simulated first and their frames then rendered the same way, beside the
+pipeline. :func:`prestart` starts the render processes before the scene is even loaded (their
+start-up, about 1.5 s of CPU, then overlaps the loading). The frames, their noise (drawn from
+the episode's seed and the frame index alone) and their occlusion are exactly those the
+pipeline would render itself (:class:`workbench.render.RenderedFrameSource`; tests compare
+them pixel for pixel). A daemonic process (a Dask worker), which may not have children,
+renders in a thread instead; frames a render process did not send back before it died are
+rendered in-process.
 
 The result is the simulated :class:`workbench.episode.Episode` with ``frames`` set to a
 :class:`AheadFrames`, a frame source: ``get(i)`` waits for frame ``i``, hands it over and
