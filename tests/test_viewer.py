@@ -632,6 +632,19 @@ def test_bench_viewer_reports_rates():
     assert all(r["value"] > 0 and r["unit"] in ("updates/s", "s") for r in rows)
 
 
+def test_bench_live_latency_matches_every_drawn_update_it_receives():
+    """The live bench stamps each message as the client receives it and matches the status
+    counts it carries to the send times: a positive median (a count drawn before its message
+    was sent would be a matching error), at most the 95th percentile, and the 30 Hz ticks
+    matched (the old poller of a 16-message window missed most of them)."""
+    from workbench.viewer.bench import bench_live_latency
+
+    rows = bench_live_latency(messages=60, quick=True)
+    median, p95, server = rows
+    assert 0 < median["value"] <= p95["value"]
+    assert server["baseline_value"] >= 10  # updates matched (~30 Hz ticks over 0.6 s)
+
+
 def test_serve_replay_prints_the_url_before_computing(result, capsys):
     from workbench.viewer.serve import serve_replay
 

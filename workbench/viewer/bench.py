@@ -33,6 +33,9 @@ class _DrainingClient:
         self.url = url
         self.bytes = 0
         self.recent: collections.deque[bytes] = collections.deque(maxlen=16)
+        #: every message's (arrival time, decoded metadata) when ``record`` is set
+        self.record = False
+        self.log: list[tuple[float, bytes]] = []
         self.seen = threading.Condition()
         self.connected = threading.Event()
         self._stop = threading.Event()
@@ -70,6 +73,8 @@ class _DrainingClient:
                 with self.seen:
                     self.bytes += len(data)
                     self.recent.append(meta)
+                    if self.record:
+                        self.log.append((time.perf_counter(), meta))
                     self.seen.notify_all()
 
     def wait_for(self, token: bytes, timeout: float = 5.0) -> bool:
@@ -290,6 +295,7 @@ def bench_live_latency(
     try:
         time.sleep(1.0)
         sent: list[float] = []
+        client.record = True  # arrival times stamped by the client's thread, every message
         with StreamSender(session.contacts_address) as tx:
             for k in range(min(messages, len(ep.tactile))):
                 sent.append(time.perf_counter())
@@ -300,13 +306,11 @@ def bench_live_latency(
         pat = __import__("re").compile(rb'data-messages="(\d+)"')
         while time.time() < deadline and (not seen or max(seen) < n):
             with client.seen:
-                recent = list(client.recent)
-            now = time.perf_counter()
-            for meta in recent:
+                log = list(client.log)
+            for t_arrival, meta in log:
                 for mm in pat.finditer(meta):
-                    c = int(mm.group(1))
-                    seen.setdefault(c, now)
-            time.sleep(0.002)
+                    seen.setdefault(int(mm.group(1)), t_arrival)
+            time.sleep(0.01)
         for c, t_recv in seen.items():
             if 1 <= c <= n:
                 lat.append(t_recv - sent[c - 1])
