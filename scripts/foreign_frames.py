@@ -1,4 +1,4 @@
-"""Camera frames of a marked box rendered by "another engine": MuJoCo's own renderer, no workbench code.
+"""Frames of a marked box rendered by "another engine": MuJoCo's own renderer, no workbench code.
 
 A box (40 x 40 x 100 mm) carries an ArUco label (DICT_4X4_50 id 2, 24 mm black square, one
 module of white quiet zone: the box scene's ``box_side`` marker, markers/markers.toml) on its
@@ -184,7 +184,8 @@ def build_xml(
     x_axis, up_axis = R[:, 0], -R[:, 1]
     fovy = math.degrees(2.0 * math.atan(0.5 * H / FY))
     xml = f"""<mujoco model="foreign_frames">
-<visual><global offwidth="{W}" offheight="{H}"/><quality shadowsize="2048" offsamples="{int(samples)}"/>
+<visual><global offwidth="{W}" offheight="{H}"/>
+<quality shadowsize="2048" offsamples="{int(samples)}"/>
 <headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/></visual>
 <asset>
 <texture name="aruco" type="2d" file="{texture_png}"/>
@@ -202,21 +203,24 @@ def build_xml(
 <geom name="floor" type="plane" pos="0 0.25 -0.12" size="1 1 0.01" material="floor"
  contype="0" conaffinity="0"/>
 <camera name="cam" pos="{eye[0]:.6f} {eye[1]:.6f} {eye[2]:.6f}"
- xyaxes="{x_axis[0]:.9f} {x_axis[1]:.9f} {x_axis[2]:.9f} {up_axis[0]:.9f} {up_axis[1]:.9f} {up_axis[2]:.9f}"
+ xyaxes="{" ".join(f"{v:.9f}" for v in (*x_axis, *up_axis))}"
  fovy="{fovy:.9f}"/>
 <body name="box">
 <joint name="turn" type="hinge" axis="1 0 0"/>
-<geom name="box" type="box" size="{hb[0]} {hb[1]} {hb[2]}" material="card" contype="0" conaffinity="0"/>
+<geom name="box" type="box" size="{hb[0]} {hb[1]} {hb[2]}" material="card" contype="0"
+ conaffinity="0"/>
 <geom name="label" type="mesh" mesh="label" material="label" contype="0" conaffinity="0"
  mass="0.001"/>
-<site name="marker" group="5" pos="{LABEL_U} {y_face - GAP} 0" quat="0.7071067811865476 0.7071067811865476 0 0"/>
+<site name="marker" group="5" pos="{LABEL_U} {y_face - GAP} 0"
+ quat="0.7071067811865476 0.7071067811865476 0 0"/>
 </body>
 <body name="capsule" mocap="true">
 <geom name="capsule" type="capsule" fromto="0 0 0 0 0.07 0" size="{FINGER_R}" material="skin"
  group="2" contype="0" conaffinity="0"/>
 </body>
 <body name="tip" mocap="true">
-<geom name="tip" type="sphere" size="{TIP_R}" material="skin" group="2" contype="0" conaffinity="0"/>
+<geom name="tip" type="sphere" size="{TIP_R}" material="skin" group="2" contype="0"
+ conaffinity="0"/>
 <geom name="tip_link" type="capsule" fromto="0 0 0 0 0.035 0" size="{TIP_R * 0.85}"
  material="skin" group="2" contype="0" conaffinity="0"/>
 </body>
@@ -337,7 +341,9 @@ def record(
         renderer.disable_segmentation_rendering()
         if foot_n == 0 or not np.any(seg == box_g):
             raise RuntimeError(f"frame {i}: the box or its label is not in the segmentation")
-        view = math.degrees(math.acos(min(1.0, abs(float(R_cm[:, 2] @ p_cm)) / np.linalg.norm(p_cm))))
+        view = math.degrees(
+            math.acos(min(1.0, abs(float(R_cm[:, 2] @ p_cm)) / np.linalg.norm(p_cm)))
+        )
         name = f"{i:06d}.png"
         cv2.imwrite(str(out / "frames" / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         frames_csv.append(f"{t:.6f},{name}")
@@ -394,8 +400,14 @@ def main(argv: list[str] | None = None) -> int:
         return subprocess.call([sys.executable, __file__, *sys.argv[1:]], env=env)
     if gl in ("egl", "osmesa"):
         os.environ["PYOPENGL_PLATFORM"] = gl  # mujoco's backend and PyOpenGL's must agree
-    out = record(args.out, small=args.small, fps=args.fps, lighting=not args.no_lighting,
-                 samples=args.samples, distance=args.distance)
+    out = record(
+        args.out,
+        small=args.small,
+        fps=args.fps,
+        lighting=not args.no_lighting,
+        samples=args.samples,
+        distance=args.distance,
+    )
     print(f"{out}: frames rendered by MuJoCo ({gl})")
     return 0
 

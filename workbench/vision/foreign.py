@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -104,7 +103,9 @@ def load_corpus(folder: str | Path) -> ForeignCorpus:
             raise VisionError(f"{p}: not found; expected a corpus of scripts/foreign_frames.py")
     info = json.loads(mj.read_text())
     try:
-        marker = MarkerSpec(str(info["dictionary"]), int(info["id"]), float(info["size"]), np.eye(4))
+        marker = MarkerSpec(
+            str(info["dictionary"]), int(info["id"]), float(info["size"]), np.eye(4)
+        )
     except KeyError as e:
         raise VisionError(f"{mj}: missing key {e.args[0]!r}") from None
     with open(gt, newline="") as f:
@@ -139,7 +140,7 @@ def _score(
     rot = np.full(len(res), np.nan)
     trans = np.full(len(res), np.nan)
     reasons: dict[str, int] = {}
-    for i, (status, reason, T, _) in enumerate(res):
+    for i, (_, reason, T, _) in enumerate(res):
         if T is None:
             reasons[reason] = reasons.get(reason, 0) + 1
             continue
@@ -188,9 +189,7 @@ def evaluate_foreign_frames(
     marker = corpus.marker
     ests = {"workbench": ArucoEstimator(camera, marker)}  # as workbench run --frames
     if prior:
-        ests["workbench+prior"] = ArucoEstimator(
-            camera, marker, prior=corpus.Ts_camera_marker[0]
-        )
+        ests["workbench+prior"] = ArucoEstimator(camera, marker, prior=corpus.Ts_camera_marker[0])
     results: dict[str, list[tuple[str, str, Array | None, Array | None]]] = {
         k: [] for k in [*ests, "opencv"]
     }
