@@ -34,7 +34,7 @@ Output folder:
 
 Without ``MUJOCO_GL`` set, the script tries ``egl`` then ``osmesa`` (each in a child process, so
 a backend that fails to load cannot poison this one) and uses the first that renders.
-``--small``: a 3.6 s protocol (108 frames at 30 Hz) for tests.
+``--small``: a 3.8 s protocol (0.5 s moves, 0.3 s pauses; 115 frames at 30 Hz) for tests.
 """
 
 from __future__ import annotations
@@ -384,7 +384,7 @@ def _rot_to(R_site: np.ndarray, axis_label: np.ndarray) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--small", action="store_true", help="a 3.6 s protocol (tests)")
+    ap.add_argument("--small", action="store_true", help="a 3.8 s protocol (tests)")
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--no-lighting", action="store_true", help="keep the light constant")
     ap.add_argument("--samples", type=int, default=4, help="multisampling (0: aliased edges)")

@@ -22,7 +22,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("dirs", nargs="*", type=Path)
     ap.add_argument("--make", type=Path, help="render a corpus into this folder first")
-    ap.add_argument("--small", action="store_true", help="with --make: the 3.6 s protocol")
+    ap.add_argument("--small", action="store_true", help="with --make: the 3.8 s protocol")
     args, extra = ap.parse_known_args(argv)
     dirs = list(args.dirs)
     if args.make is not None:
