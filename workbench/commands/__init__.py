@@ -2,7 +2,31 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
+
+
+def estimator_list(text: str) -> tuple[str, ...]:
+    """``--estimators``: a comma-separated list of registered estimator names."""
+    from ..tactile.registry import UnknownEstimator, parse_estimator_names
+
+    try:
+        return parse_estimator_names(text)
+    except UnknownEstimator as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def add_estimators(p: argparse.ArgumentParser, default: tuple[str, ...]) -> None:
+    """The ``--estimators`` option, with ``default`` and every registered name in its help."""
+    from ..tactile.registry import estimator_names
+
+    p.add_argument(
+        "--estimators",
+        type=estimator_list,
+        default=default,
+        help="tactile estimators, comma-separated registered names: "
+        f"{','.join(estimator_names())} (default: {','.join(default)})",
+    )
 
 
 def check_out_dir(path: Path, *, flag: str = "--out") -> Path:

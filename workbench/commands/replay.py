@@ -12,21 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-
-def _estimators(text: str) -> tuple[str, ...]:
-    """``--estimators``: a comma-separated list of registered estimator names."""
-    from ..tactile.registry import UnknownEstimator, parse_estimator_names
-
-    try:
-        return parse_estimator_names(text)
-    except UnknownEstimator as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def _names() -> tuple[str, ...]:
-    from ..tactile.registry import estimator_names
-
-    return estimator_names()
+from . import add_estimators
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,13 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("session", type=Path, help="session folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument(
-        "--estimators",
-        type=_estimators,
-        default=("paper", "rigid", "robust"),
-        help=f"comma-separated registered names: {','.join(_names())} "
-        "(default: paper,rigid,robust, as view/demo/live)",
-    )
+    add_estimators(p, ("paper", "rigid", "robust"))
     p.add_argument(
         "--mode",
         choices=("anchored", "reproject"),

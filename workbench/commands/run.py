@@ -19,21 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-
-def _estimators(text: str) -> tuple[str, ...]:
-    """``--estimators``: a comma-separated list of registered estimator names."""
-    from ..tactile.registry import UnknownEstimator, parse_estimator_names
-
-    try:
-        return parse_estimator_names(text)
-    except UnknownEstimator as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def _names() -> tuple[str, ...]:
-    from ..tactile.registry import estimator_names
-
-    return estimator_names()
+from . import add_estimators
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -47,13 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "scene", type=Path, nargs="?", help="scene TOML (e.g. scenes/cylinder_rotate.toml)"
     )
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument(
-        "--estimators",
-        type=_estimators,
-        default=("paper", "rigid"),
-        help="tactile estimators, comma-separated registered names: "
-        f"{','.join(_names())} (paper,rigid)",
-    )
+    add_estimators(p, ("paper", "rigid"))
     p.add_argument("--mode", choices=("anchored", "reproject"), default="anchored")
     p.add_argument("--noise", type=float, default=None, help="contact noise [%%] (scene default)")
     p.add_argument("--seed", type=int, default=None, help="random seed (scene default)")

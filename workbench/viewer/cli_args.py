@@ -9,16 +9,6 @@ from pathlib import Path
 ESTIMATORS = ("paper", "rigid", "robust")
 
 
-def estimators(text: str) -> tuple[str, ...]:
-    """``--estimators``: a comma-separated list of registered estimator names."""
-    from ..tactile.registry import UnknownEstimator, parse_estimator_names
-
-    try:
-        return parse_estimator_names(text)
-    except UnknownEstimator as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
 def port(text: str) -> int:
     try:
         p = int(text)
@@ -34,20 +24,10 @@ def add_server(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=port, default=8080, help="port (default 8080; 0: any free)")
 
 
-def _names() -> tuple[str, ...]:
-    from ..tactile.registry import estimator_names
-
-    return estimator_names()
-
-
 def add_run(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--estimators",
-        type=estimators,
-        default=ESTIMATORS,
-        help="tactile estimators, comma-separated registered names: "
-        f"{','.join(_names())} (default: {','.join(ESTIMATORS)})",
-    )
+    from ..commands import add_estimators
+
+    add_estimators(p, ESTIMATORS)
     p.add_argument("--mode", choices=("anchored", "reproject"), default="anchored")
     p.add_argument("--no-vision", action="store_true", help="touch only: no frames, no vision")
     p.add_argument("--noise", type=float, default=None, help="contact noise [%%] (scene default)")
