@@ -150,7 +150,8 @@ def build_mjcf(
     return f"""<mujoco model="{scene.name}">
   <compiler angle="radian"/>
   <option timestep="{ph.timestep:.9g}" gravity="{_fmt(ph.gravity)}" cone="{ph.cone}"
-          impratio="{ph.impratio:.9g}" integrator="implicitfast"/>
+          impratio="{ph.impratio:.9g}" noslip_iterations="{ph.noslip_iterations:d}"
+          integrator="implicitfast"/>
   <default><geom friction="{mu:.9g} 0.005 0.0001" condim="3" solref="{_fmt(ph.solref)}"
                  solimp="{_fmt(ph.solimp)}"/></default>
   <asset>{asset}</asset>
@@ -628,6 +629,11 @@ def _run_engine(
             )
         ),
         "friction": ph.friction,
+        "cone": ph.cone,
+        "impratio": ph.impratio,
+        "noslip_iterations": ph.noslip_iterations,
+        "solref": list(ph.solref),
+        "solimp": list(ph.solimp),
         "squeeze_mm": 1000 * ph.squeeze,
         "grip_force_n": ph.kp * ph.squeeze,
         "timestep_s": dt,

@@ -19,6 +19,9 @@ Keys (units: metres, seconds, newtons, kilograms; palm frame for vectors)::
     tip_mass = 0.03                # [kg] each fingertip body (gravity-compensated)
     cone = "pyramidal"             # or "elliptic" friction cones (MuJoCo option)
     impratio = 1.0                 # MuJoCo option (> 1 with elliptic cones: stiffer friction)
+    noslip_iterations = 10         # MuJoCo option: iterations of the noslip post-solver, which
+                                   # removes the soft contacts' creep inside the friction cone
+                                   # (0: off, MuJoCo's own default: contacts creep under load)
     settle = 0.5                   # [s] the grip closes (gravity ramped in) before t = 0
     plan_rate = 25.0               # [Hz] rate of the kinematic fingertip plan (interpolated)
     standoff = 0.0                 # [m] tips start this far outside the surface (negative: inside)
@@ -66,6 +69,7 @@ class PhysicsSpec:
     tip_mass: float = 0.03
     cone: str = "pyramidal"
     impratio: float = 1.0
+    noslip_iterations: int = 10
     settle: float = 0.5
     plan_rate: float = 25.0
     standoff: float = 0.0
@@ -79,6 +83,13 @@ class PhysicsSpec:
         if "grip_force" in kw and kw["grip_force"] is not None and "squeeze" not in kw:
             kw["squeeze"] = float(kw["grip_force"]) / float(kw.get("kp", self.kp))
         return replace(self, **kw)
+
+
+def _noslip(t: _Table) -> int:
+    n = t.integer("noslip_iterations", 10, lo=0)
+    if n > 1000:
+        t.fail("noslip_iterations", f"an iteration count in [0, 1000], got {n}")
+    return n
 
 
 def physics_from_table(t: _Table | None, file: str) -> PhysicsSpec:
@@ -131,6 +142,7 @@ def physics_from_table(t: _Table | None, file: str) -> PhysicsSpec:
         tip_mass=t.number("tip_mass", 0.03, lo=0.0, lo_open=True, hi=10.0, unit="kg"),
         cone=t.string("cone", "pyramidal", choices=("pyramidal", "elliptic")),
         impratio=t.number("impratio", 1.0, lo=1.0, hi=1000.0),
+        noslip_iterations=_noslip(t),
         settle=t.number("settle", 0.5, lo=0.0, hi=10.0, unit="s"),
         plan_rate=t.number("plan_rate", 25.0, lo=1.0, hi=1000.0, unit="Hz"),
         standoff=t.number("standoff", 0.0, lo=-0.05, hi=0.05, unit="m"),
