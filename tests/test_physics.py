@@ -86,28 +86,67 @@ def test_friction_one_carries_the_box_through_the_turn(box_episode):
 
 
 def test_low_friction_slips_and_sinks():
+    """The whole protocol: the grip is at the friction limit, so the box slips in the turns."""
     from workbench.sim import simulate
 
-    ep = simulate(_short("physics_box_lowfriction", 2.6))
+    s = load_scene(SCENES / "physics_box_lowfriction.toml")
+    ep = simulate(_short("physics_box_lowfriction", s.motion.duration))
     m = ep.meta["physics"]
     assert m["slip_mm_max"] >= 2.0, m
+    assert m["contact_fraction"] == {"ff": 1.0, "mf": 1.0, "rf": 1.0, "th": 1.0}  # still held
     # sink: the drop along gravity of the engine's pose, measured independently here
-    g = np.array(load_scene(SCENES / "physics_box_lowfriction.toml").physics.gravity)
+    g = np.array(s.physics.gravity)
     drop = (ep.Ts_palm_object_gt[-1, :3, 3] - ep.Ts_palm_object_gt[0, :3, 3]) @ (g / 9.81)
-    assert drop > 1e-3
+    assert drop > 2e-3
     assert m["sink_mm"] == pytest.approx(1000 * drop, abs=0.2)
 
 
-@pytest.mark.parametrize("name", ["physics_box", "physics_box_lowfriction"])
-def test_slip_speed_from_constraint_rows_matches_body_velocities(name):
+def _contact_drift_mm(ep):
+    """Per finger: how far the engine's contact moved over the object, end against start (object
+    frame, from the engine's raw contacts and object poses)."""
+    run = ep.meta["physics_run"]
+    out = []
+    for i in range(run.in_contact.shape[1]):
+        k0, k1 = np.flatnonzero(run.in_contact[:, i])[[0, -1]]
+        q = [
+            run.Ts_palm_object[k, :3, :3].T @ (run.ps_palm[k, i] - run.Ts_palm_object[k, :3, 3])
+            for k in (k0, k1)
+        ]
+        out.append(1000 * np.linalg.norm(q[1] - q[0]))
+    return np.array(out)
+
+
+def test_noslip_iterations_reach_the_engine_and_stop_the_creep():
+    """MuJoCo's soft contacts creep inside the friction cone (noslip_iterations = 0); the noslip
+    post-solver (the shipped scenes' 10) holds every contact where it touched down."""
+    import mujoco
+
+    from workbench.physics.engine import build_mjcf, simulate_physics
+
+    s = _short("physics_cylinder", 4.0)
+    assert s.physics.noslip_iterations == 10
+    xml = build_mjcf(s, np.zeros((4, 3)) + [0, 0, 0.5], np.full(4, 0.01))
+    assert mujoco.MjModel.from_xml_string(xml).opt.noslip_iterations == 10
+    soft = simulate_physics(s, physics=s.physics.replace(noslip_iterations=0))
+    hard = simulate_physics(s)
+    d_soft, d_hard = _contact_drift_mm(soft), _contact_drift_mm(hard)
+    assert d_soft.max() > 0.3, d_soft  # the thumb creeps down the cylinder
+    assert d_hard.max() < 0.05, d_hard
+    assert hard.meta["physics"]["noslip_iterations"] == 10
+    assert hard.meta["physics"]["slip_mm_max"] < 0.5 * soft.meta["physics"]["slip_mm_max"]
+
+
+@pytest.mark.parametrize("cone", ["elliptic", "pyramidal"])
+def test_slip_speed_from_constraint_rows_matches_body_velocities(cone):
     """The bulk slip speeds (MuJoCo's efc_vel tangent rows, elliptic and pyramidal cones) against
     an independent reference: the two bodies' velocities at the contact point (mj_objectVelocity),
-    minus the normal part."""
+    minus the normal part. Soft contacts (no noslip post-solver), so that they creep."""
     import mujoco
 
     from workbench.physics.engine import _plan, _setup, _SlipIntegrator
 
-    s = _short(name, duration=1.0)
+    imp = 10.0 if cone == "elliptic" else 1.0
+    s = _short("physics_box", 1.0, cone=cone, impratio=imp, noslip_iterations=0)
     su = _setup(s, s.physics, _plan(s, s.physics))
     model, data = su.model, su.data
     for step in range(1, su.n_settle + 300):  # settle, then into the turn (the tips moving)
@@ -172,10 +211,13 @@ def test_physics_table_needs_the_mujoco_engine():
         scene_from_dict(d, path=SCENES / "x.toml")
 
 
-def test_bad_physics_key_names_it():
+@pytest.mark.parametrize(
+    ("key", "value"), [("friction", -1.0), ("noslip_iterations", -1), ("noslip_iterations", 2.5)]
+)
+def test_bad_physics_key_names_it(key, value):
     d = _data("physics_box")
-    d["physics"]["friction"] = -1.0
-    with pytest.raises(SceneError, match=r"x\.toml: \[physics\] friction"):
+    d["physics"][key] = value
+    with pytest.raises(SceneError, match=rf"x\.toml: \[physics\] {key}"):
         scene_from_dict(d, path=SCENES / "x.toml")
 
 
