@@ -334,7 +334,7 @@ def test_physics_sweep_rows_per_estimator_and_cell(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["physics_box", "physics_cylinder", "physics_ycb"])
+@pytest.mark.parametrize("name", ["physics_box", "physics_cylinder", "physics_ycb", "physics_hand_box"])
 def test_full_scene_carried_and_tracked(name):
     from workbench.pipeline import run_episode
     from workbench.sim import simulate
@@ -345,6 +345,24 @@ def test_full_scene_carried_and_tracked(name):
     assert np.max(np.abs(a - s.motion.angle_deg(ep.gt_t))) < 4.0
     r = run_episode(ep, estimators=("rigid",), vision=False)
     assert r.metrics["sources"]["tactile_rigid"]["rotation_error_deg"]["max"] < 5.0
+
+
+def test_shipped_hand_scene_holds_and_turns_the_box():
+    """physics_hand_box: the hand's own IK fingertip paths drive the engine; the box stays in the
+    cradle with all four tips on it and turns with the plan into the first hold (+25 deg)."""
+    from workbench.sim import simulate
+
+    s = _short("physics_hand_box", 4.0)
+    assert s.physics.tips == "hand"
+    ep = simulate(s)
+    m = ep.meta["physics"]
+    assert m["contact_fraction"] == {"ff": 1.0, "mf": 1.0, "rf": 1.0, "th": 1.0}
+    a = _angles(ep)
+    plan = s.motion.angle_deg(ep.gt_t)
+    assert plan.max() > 24.0
+    assert np.max(np.abs(a - plan)) < 2.0
+    assert m["slip_mm_max"] < 1.0
+    assert ep.joints is not None  # the hand is drawn (its joints at the engine's tips)
 
 
 def test_hand_mode_episode_renders_the_hand_at_the_engine_tips():
