@@ -334,7 +334,9 @@ def test_physics_sweep_rows_per_estimator_and_cell(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["physics_box", "physics_cylinder", "physics_ycb", "physics_hand_box"])
+@pytest.mark.parametrize(
+    "name", ["physics_box", "physics_cylinder", "physics_ycb", "physics_hand_box"]
+)
 def test_full_scene_carried_and_tracked(name):
     from workbench.pipeline import run_episode
     from workbench.sim import simulate

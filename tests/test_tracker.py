@@ -259,3 +259,74 @@ def test_fast_constructors_set_every_field():
                 assert a == b or n == "estimate", n
         with pytest.raises(dataclasses.FrozenInstanceError):
             obj.method = "x"  # type: ignore[misc,union-attr]
+
+
+def _normals_case():
+    """A box at a known pose, contacts on three faces, anchors shifted 2 mm along their faces
+    (what a wrong rolling reading leaves), exact measured normals and 3 N forces."""
+    from scipy.spatial.transform import Rotation
+
+    box = Box((0.04, 0.04, 0.10))
+    T = make_T(Rotation.from_rotvec([0.1, -0.2, 0.4]).as_matrix(), np.array([0.01, -0.05, 0.1]))
+    P_true = np.array([[0.02, 0.005, 0.03], [-0.02, -0.004, -0.02], [0.006, 0.02, 0.01]])
+    n_obj = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0]])
+    shift = np.array([[0, 0.002, 0], [0, 0.0, 0.002], [-0.002, 0, 0]])  # along each face
+    Q = transform_points(T, P_true)
+    n_palm = n_obj @ T[:3, :3].T
+    sample = TactileSample(
+        t=0.0,
+        fingers=("ff", "mf", "th"),
+        ps_palm=Q,
+        normals_palm=n_palm,
+        forces_palm=-3.0 * n_palm,
+    )
+    return box, T, P_true + shift, Q, sample
+
+
+def test_rigid_with_normals_recovers_the_rotation_that_anchor_errors_hide():
+    box, T, P, Q, sample = _normals_case()
+    plain = Tracker(box, np.eye(4))
+    plain._sample = sample
+    err_plain = rotation_error_deg(plain._solve(P, Q).T_palm_object[:3, :3], T[:3, :3])
+    tr = Tracker(box, np.eye(4), normal_sigma_p=0.01, normal_sigma_deg=0.01)
+    tr._sample = sample
+    est = tr._solve(P, Q)
+    err = rotation_error_deg(est.T_palm_object[:3, :3], T[:3, :3])
+    assert err_plain > 1.0  # the shifted anchors turn the plain fit
+    assert err < 0.1 * err_plain and err < 0.2, (err, err_plain)
+    # off (the default), or without measured normals: the plain fit exactly
+    tr0 = Tracker(box, np.eye(4))
+    tr0._sample = sample
+    np.testing.assert_allclose(tr0._solve(P, Q).T_palm_object, plain._solve(P, Q).T_palm_object)
+
+
+def test_rigid_normals_weigh_light_contacts_less():
+    """A light contact's normal (here 0.01 N: sigma_n ~ 18 deg at the default force_std) barely
+    counts: a 20 deg wrong normal on it moves the pose far less than on a 3 N contact."""
+    box, T, P, Q, sample = _normals_case()
+    from dataclasses import replace as dreplace
+
+    from scipy.spatial.transform import Rotation
+
+    bad = sample.normals_palm.copy()
+    bad[2] = Rotation.from_rotvec([0.35, 0, 0]).apply(bad[2])
+    errs = []
+    for f in (3.0, 0.01):
+        forces = sample.forces_palm.copy()
+        forces[2] *= f / 3.0
+        tr = Tracker(box, np.eye(4), normal_sigma_p=0.001)
+        tr._sample = dreplace(sample, normals_palm=bad, forces_palm=forces)
+        errs.append(rotation_error_deg(tr._solve(P, Q).T_palm_object[:3, :3], T[:3, :3]))
+    assert errs[1] < 0.5 * errs[0], errs
+
+
+@pytest.mark.parametrize(
+    ("opts", "match"),
+    [
+        ({"normal_sigma_p": -1.0}, "normal_sigma_p"),
+        ({"normal_sigma_p": 0.001, "estimator": "paper"}, "rigid"),
+    ],
+)
+def test_rigid_normal_options_checked(opts, match):
+    with pytest.raises(ValueError, match=match):
+        Tracker(Box((0.04, 0.04, 0.1)), np.eye(4), **opts)

@@ -136,11 +136,10 @@ def _tracker_factory(estimator: str) -> EstimatorFactory:
         from .protocol import check_options
         from .tracker import TrackerEstimator
 
-        check_options(
-            estimator,
-            options,
-            ("mode", "lift", "refine_iterations", "robust_threshold", "perturb_object"),
-        )
+        allowed = ("mode", "lift", "refine_iterations", "robust_threshold", "perturb_object")
+        if estimator == "rigid":
+            allowed += ("normal_sigma_p", "normal_sigma_deg", "force_std")
+        check_options(estimator, options, allowed)
         return TrackerEstimator(surface, T_palm_object_initial, estimator=estimator, **options)
 
     factory.__name__ = f"{estimator}_factory"

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike
 from ..episode import TactileSample
 from ..errors import DegenerateContacts
 from ..geometry import check_transform
-from .estimate import Array, PoseEstimate
+from .estimate import Array, PoseEstimate, make_T
 from .paper import solve_paper
 from .protocol import SourceUpdate
 from .rigid import solve_rigid
@@ -115,6 +115,14 @@ class Tracker:
         lift: ``u`` of Eq 14 [m] for the paper's estimator with three contacts.
         refine_iterations: Eq 12 iterations for the paper's estimator.
         robust_threshold: outlier residual [m] for the robust estimator.
+        normal_sigma_p: the ``rigid`` fit also aligns the surface normals at the anchors with the
+            measured contact normals (``normals_palm``) when > 0 [m]: the contacts' point error
+            this weighs them against (0: off, the default). Each normal pair enters the
+            cross-covariance with weight ``normal_sigma_p**2 / sigma_n**2``, ``sigma_n**2 =
+            normal_sigma_deg**2 + (force_std / |F|)**2`` [rad^2] (a light contact's normal,
+            from Eq 18 under F/T noise, is less sure; ``|F|`` from ``forces_palm``).
+        normal_sigma_deg: the surface model's normal error [deg] (``normal_sigma_p`` > 0).
+        force_std: the F/T force noise [N] the normals' weights assume.
         perturb_object: optional ``f(finger, p_object) -> p_object`` applied to every
             object-frame point the tracker obtains by projection (simulation of the Eq 16
             projection noise); None in normal use.
@@ -127,10 +135,14 @@ class Tracker:
     lift: float = 0.01
     refine_iterations: int = 80
     robust_threshold: float = DEFAULT_THRESHOLD
+    normal_sigma_p: float = 0.0
+    normal_sigma_deg: float = 1.0
+    force_std: float = 0.003125
     perturb_object: Callable[[str, Array], Array] | None = None
     _T: Array = field(init=False, repr=False)
     _anchors: dict[str, _Anchor] = field(init=False, repr=False, default_factory=dict)
     _t: float | None = field(init=False, repr=False, default=None)
+    _sample: TactileSample | None = field(init=False, repr=False, default=None)
     # the stacked anchors of the last update's fingers, valid until an anchor changes
     _stack: tuple[tuple[str, ...], Array] | None = field(init=False, repr=False, default=None)
 
@@ -139,6 +151,12 @@ class Tracker:
             raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        for k in ("normal_sigma_p", "normal_sigma_deg", "force_std"):
+            v = getattr(self, k)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{k} must be a finite number >= 0, got {v!r}")
+        if self.normal_sigma_p > 0 and self.estimator != "rigid":
+            raise ValueError("normal_sigma_p is an option of the rigid estimator only")
         self._T = check_transform(self.T_palm_object_initial, name="T_palm_object_initial")
 
     @property
@@ -168,10 +186,47 @@ class Tracker:
 
     def _solve(self, P: Array, Q: Array) -> PoseEstimate:
         if self.estimator == "rigid":
+            s = self._sample
+            if (
+                self.normal_sigma_p > 0
+                and s is not None
+                and s.normals_palm is not None
+                and len(P) == len(s.fingers)
+            ):
+                return self._solve_with_normals(P, Q, s)
             return solve_rigid(P, Q)
         if self.estimator == "paper":
             return solve_paper(P, Q, lift=self.lift, refine_iterations=self.refine_iterations)
         return solve_robust(P, Q, threshold=self.robust_threshold)
+
+    def _solve_with_normals(self, P: Array, Q: Array, s: TactileSample) -> PoseEstimate:
+        """The rigid fit with the normals (``normal_sigma_p``): Kabsch on the cross-covariance
+        of the centred points plus the weighted normal pairs (surface normal at the anchor,
+        measured contact normal); the translation from the centroids."""
+        est = solve_rigid(P, Q)  # the checks (degenerate contacts raise) and the other fields
+        _, No = self.surface.closest_points(P)
+        Nm = np.asarray(s.normals_palm, dtype=float)
+        F = (
+            np.linalg.norm(np.asarray(s.forces_palm, dtype=float), axis=1)
+            if s.forces_palm is not None
+            else np.full(len(P), np.inf)
+        )
+        with np.errstate(divide="ignore"):
+            sn2 = math.radians(self.normal_sigma_deg) ** 2 + np.square(self.force_std / F)
+        w = np.where(sn2 > 0, self.normal_sigma_p**2 / np.maximum(sn2, 1e-300), 0.0)
+        co, cp = P.mean(axis=0), Q.mean(axis=0)
+        H = (P - co).T @ (Q - cp) + (No * w[:, None]).T @ Nm
+        U, _, Vt = np.linalg.svd(H)
+        D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T))) or 1.0])
+        R = Vt.T @ D @ U.T
+        T = make_T(R, cp - R @ co)
+        r = P @ R.T + T[:3, 3] - Q
+        return replace(
+            est,
+            T_palm_object=T,
+            fitting_error=float(np.sqrt(np.mean(np.sum(r * r, axis=1)))),
+            residuals=np.linalg.norm(r, axis=1),
+        )
 
     def update(
         self,
@@ -207,6 +262,7 @@ class Tracker:
             ]
             raise DegenerateContacts(f"palm contacts must be finite at t={sample.t}: {bad}")
         self._t = sample.t
+        self._sample = sample
         fingers = list(sample.fingers)
         Q = sample.ps_palm
         anchors = self._anchors
