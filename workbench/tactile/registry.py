@@ -136,7 +136,13 @@ def _tracker_factory(estimator: str) -> EstimatorFactory:
         from .protocol import check_options
         from .tracker import TrackerEstimator
 
-        allowed = ("mode", "lift", "refine_iterations", "robust_threshold", "perturb_object")
+        allowed: tuple[str, ...] = (
+            "mode",
+            "lift",
+            "refine_iterations",
+            "robust_threshold",
+            "perturb_object",
+        )
         if estimator == "rigid":
             allowed += ("normal_sigma_p", "normal_sigma_deg", "force_std")
         check_options(estimator, options, allowed)
