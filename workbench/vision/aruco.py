@@ -85,6 +85,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -109,6 +110,7 @@ __all__ = [
     "choose_candidate",
     "detect_markers",
     "estimate_noise",
+    "fit_edges",
     "ippe_candidates",
     "make_detector",
 ]
@@ -588,6 +590,212 @@ class EdgeFitter:
         )
 
 
+def fit_edges(
+    fitters: Sequence[EdgeFitter], image: NDArray[np.uint8], corners_px: Array
+) -> list[EdgeFit | None]:
+    """:meth:`EdgeFitter.fit` of several markers in one image at once: ``fitters[k]`` on the
+    detected corners ``corners_px[k]`` (M, 4, 2). The same arithmetic as ``fit``, marker by
+    marker, but every array operation (and the two ``remap`` calls) runs once over all the
+    markers, which is what a frame with several markers in view costs (the per-marker fit is
+    dominated by the fixed cost of its ~150 small array operations). Fitters must share the
+    bit count, lens and contrast limit (one dictionary, one camera); otherwise, and for one
+    marker, each ``fit`` runs alone."""
+    M = len(fitters)
+    cs = np.asarray(corners_px, dtype=np.float64).reshape(M, 4, 2)
+    if M == 0:
+        return []
+    f0 = fitters[0]
+    if M == 1 or any(
+        f.bits != f0.bits
+        or f.min_contrast_levels != f0.min_contrast_levels
+        or not (
+            f.lens is f0.lens
+            or (np.array_equal(f.lens.K, f0.lens.K) and np.array_equal(f.lens.dist, f0.lens.dist))
+        )
+        for f in fitters[1:]
+    ):
+        return [f.fit(image, c) for f, c in zip(fitters, cs, strict=True)]
+    cv2 = f0._cv2
+    lens = f0.lens
+    nx, pv, nx2 = f0._next, f0._prev, f0._next2
+    out_fits: list[EdgeFit | None] = [None] * M
+    c = lens.undistort(cs.reshape(-1, 2)).reshape(M, 4, 2)
+    d = c[:, nx] - c
+    L = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)  # (M, 4)
+    ok = L.min(axis=1) >= 4.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d /= L[..., None]
+    nrm = d[..., ::-1] * f0._flip
+    n_mod = 1.0 / (f0.bits + 2)
+    module = L * n_mod
+    e_prev = c - c[:, pv]
+    e_next = c[:, nx2] - c[:, nx]
+    across = (
+        0.5 * (np.abs((e_prev * nrm).sum(axis=2)) + np.abs((e_next * nrm).sum(axis=2))) * n_mod
+    )
+    ok &= across.min(axis=1) >= 0.5
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0:
+        return out_fits
+    if len(idx) < M:
+        c, d, L, nrm, module, across = (a[idx] for a in (c, d, L, nrm, module, across))
+    m = len(idx)
+    ls, lo, mid = f0._line_s, f0._line_offs, f0._line_mid
+    ns, npf = len(ls), len(lo)
+    pts = c[:, :, None, :] + (ls[None, None, :, None] * L[:, :, None, None]) * d[:, :, None, :]
+    off = lo[None, None, :] * across[:, :, None]  # (m, 4, P) px
+    grid = pts[:, :, :, None, :] + off[:, :, None, :, None] * nrm[:, :, None, None, :]
+    grid_img = lens.distort(grid)
+    prof = cv2.remap(
+        image,
+        grid_img.reshape(m * 4 * ns, npf, 2).astype(np.float32),
+        None,
+        cv2.INTER_LINEAR,
+    )
+    prof = prof @ f0._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
+    prof = prof.reshape(m, 4 * ns, npf)
+    step = prof[:, :, -1] - prof[:, :, 0]  # (m, 4 ns)
+    srt = np.sort(step, axis=1)
+    K = srt.shape[1]
+    med = 0.5 * (srt[:, (K - 1) // 2] + srt[:, K // 2])  # (m,)
+    x = ls - 0.5
+    y = step.reshape(m, 4, ns)
+    keep = (y > 0.5 * med[:, None, None]).astype(np.float64)
+    model = np.broadcast_to(med[:, None, None], (m, 4, ns))
+    for _ in range(2):
+        n = keep.sum(axis=2)
+        sx, sy = keep @ x, (keep * y).sum(axis=2)
+        sxx, sxy = keep @ (x * x), (keep * y) @ x
+        den = n * sxx - sx * sx
+        okm = (n >= 6) & (np.abs(den) > 1e-12)
+        slope = np.where(okm, (n * sxy - sx * sy) / np.where(okm, den, 1.0), 0.0)
+        icpt = np.where(okm, (sy - slope * sx) / np.maximum(n, 1.0), med[:, None])
+        model = np.maximum(
+            icpt[:, :, None] + slope[:, :, None] * x[None, None, :], 0.25 * med[:, None, None]
+        )
+        keep = (y > 0.75 * model).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio_min = np.min((y / model).reshape(m, -1), axis=1)
+    g = prof[:, :, 1:] - prof[:, :, :-1]
+    np.maximum(g, 0.0, out=g)
+    wsum = np.maximum(g.sum(axis=2), 1e-9)  # (m, 4 ns)
+    loc = (g @ mid) / wsum
+    spread = (g @ (mid**2)) / wsum - loc**2
+    sd = np.sqrt(np.maximum(spread, 0.0)).reshape(m, 4, ns) * across[:, :, None]
+    sd = np.sort(sd.reshape(m, -1), axis=1)
+    width = 0.5 * (sd[:, (K - 1) // 2] + sd[:, K // 2])
+    loc = loc.reshape(m, 4, ns) * across[:, :, None]
+    p = pts + loc[..., None] * nrm[:, :, None, :]  # (m, 4, ns, 2)
+    cen = p.mean(axis=2)
+    q = p - cen[:, :, None, :]
+    qx, qy = q[..., 0], q[..., 1]
+    sxx = (qx * qx).sum(axis=2)
+    syy = (qy * qy).sum(axis=2)
+    sxy = (qx * qy).sum(axis=2)
+    ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    ux, uy = np.cos(ang), np.sin(ang)  # (m, 4)
+    resid = qy * ux[..., None] - qx * uy[..., None]
+    per_edge = np.sqrt((resid * resid).mean(axis=2))  # (m, 4)
+    cross = ux[:, pv] * uy - uy[:, pv] * ux
+    good = (med >= f0.min_contrast_levels) & (np.abs(cross).min(axis=1) >= 1e-3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = cen - cen[:, pv]
+        s1 = (w[..., 0] * uy - w[..., 1] * ux) / cross
+        out = np.empty((m, 4, 2))
+        out[..., 0] = cen[:, pv, 0] + s1 * ux[:, pv]
+        out[..., 1] = cen[:, pv, 1] + s1 * uy[:, pv]
+        good &= np.abs(out - c).max(axis=(1, 2)) <= 0.5 * module.min(axis=1) + 2.0
+    sel = np.flatnonzero(good)
+    if len(sel) == 0:
+        return out_fits
+    shifts = _border_shifts([fitters[int(idx[j])] for j in sel], image, out[sel])
+    for s, j in enumerate(sel):
+        shift, spread_b = math.nan, math.nan
+        o = out[j]
+        bs = shifts[s]
+        if bs is not None:
+            shift, spread_b = bs
+            lim = 0.25 * float(module[j].min())
+            dl = min(max(shift, -lim), lim)
+            cj = cen[j] + dl * nrm[j]
+            wj = cj - cj[pv]
+            s1j = (wj[:, 0] * uy[j] - wj[:, 1] * ux[j]) / cross[j]
+            o = np.empty((4, 2))
+            o[:, 0] = cj[pv, 0] + s1j * ux[j, pv]
+            o[:, 1] = cj[pv, 1] + s1j * uy[j, pv]
+        out_fits[int(idx[j])] = EdgeFit(
+            corners_px=lens.distort(o),
+            corners_ideal=o,
+            residual_px=float(per_edge[j].max()),
+            mean_residual_px=float(per_edge[j].mean()),
+            contrast=float(ratio_min[j]),
+            contrast_levels=float(med[j]),
+            module_px=float(across[j].min()),
+            width_px=float(width[j]),
+            border_shift_px=shift,
+            border_spread_px=spread_b,
+        )
+    return out_fits
+
+
+def _border_shifts(
+    fitters: Sequence[EdgeFitter], image: NDArray[np.uint8], corners_ideal: Array
+) -> list[tuple[float, float] | None]:
+    """:meth:`EdgeFitter._border_shift` (mean shift, spread) of several markers at once (one
+    ``remap``), fitters sharing the bit count and lens; None for a marker without it."""
+    res: list[tuple[float, float] | None] = [None] * len(fitters)
+    have = [k for k, f in enumerate(fitters) if f._inner is not None and hasattr(f, "_inner_hom")]
+    if not have:
+        return res
+    f0 = fitters[have[0]]
+    cv2 = f0._cv2
+    homs, counts = [], []
+    for k in have:
+        f = fitters[k]
+        Hm = cv2.getPerspectiveTransform(f._inner_square, corners_ideal[k].astype(np.float32))
+        homs.append(f._inner_hom @ Hm.T)
+        counts.append(f._inner_shape[0])
+    hom = np.concatenate(homs)
+    w = hom[:, 2:3]
+    wpos = w[:, 0] > 1e-9
+    npf = f0._inner_shape[1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ideal = (hom[:, :2] / w).reshape(-1, npf, 2)
+    bad_w = np.add.reduceat(~wpos, np.cumsum([0, *counts[:-1]]) * npf) > 0
+    mapxy = f0.lens.distort(np.where(np.isfinite(ideal), ideal, -1e4)).astype(np.float32)
+    prof = cv2.remap(image, mapxy, None, cv2.INTER_LINEAR)
+    prof = prof @ f0._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
+    g = prof[:, 1:] - prof[:, :-1]
+    np.maximum(g, 0.0, out=g)
+    ws = g.sum(axis=1)
+    loc = (g @ f0._inner_mid) / np.maximum(ws, 1e-9)
+    dd = ideal[:, -1] - ideal[:, 0]
+    span = np.sqrt((dd * dd).sum(axis=1)) * f0._inner_span
+    good = (ws > 1e-9) & (prof[:, -1] > prof[:, 0])
+    n = f0.bits + 2
+    dv = np.where(good, -loc * span / (2.0 * (1.0 - 1.0 / n)), np.nan)
+    start = 0
+    for j, k in enumerate(have):
+        f = fitters[k]
+        cnt_k = counts[j]
+        if bad_w[j]:
+            start += cnt_k
+            continue
+        pad = f._inner_pad.copy()
+        pad[f._inner_edge, f._inner_pos] = dv[start : start + cnt_k]
+        start += cnt_k
+        pad.sort(axis=1)
+        cnt = np.count_nonzero(np.isfinite(pad), axis=1)
+        rows = np.arange(4)
+        per = 0.5 * (pad[rows, np.maximum(cnt - 1, 0) // 2] + pad[rows, cnt // 2])
+        per[cnt < 2] = np.nan
+        fin = per[np.isfinite(per)]
+        if len(fin) < 2:
+            continue
+        res[k] = (_median(fin), float(fin.max() - fin.min()))
+    return res
+
+
 # --------------------------------------------------------------------------- trust checks
 
 
@@ -974,7 +1182,12 @@ class ArucoEstimator:
     def set_reference(self, T_palm_object: Array, t: float) -> None:
         """Take ``T_palm_object`` (e.g. fusion's choice between ambiguous candidates) as the
         last trusted pose at ``t`` [s], for later ambiguity decisions and jump checks."""
-        self._last_T = check_transform(T_palm_object, name="T_palm_object")
+        self._take_reference(check_transform(T_palm_object, name="T_palm_object"), t)
+
+    def _take_reference(self, T_palm_object: Array, t: float) -> None:
+        """:meth:`set_reference` of a pose already known to be a rigid (4, 4) float transform
+        (e.g. the marker set's own last pose): no check."""
+        self._last_T = T_palm_object
         if math.isfinite(t):
             self._last_t = t
         self._hist = [*self._hist[-1:], (t, self._last_T)]

@@ -84,6 +84,7 @@ from ..geometry import check_transform, inv_T
 from ..markers import marker_corners_marker
 from .aruco import (
     ArucoEstimator,
+    EdgeFit,
     VisionEstimate,
     _angle_between,
     check_marker,
@@ -91,6 +92,7 @@ from .aruco import (
     corner_sigma_px,
     detect_markers,
     estimate_noise,
+    fit_edges,
     make_detector,
 )
 
@@ -233,6 +235,10 @@ class MarkerSetEstimator:
         self.roi_margin = float(roi_margin)
         opts = {k: v for k, v in marker_options.items() if k not in ("roi", "roi_margin")}
         self._per = [ArucoEstimator(camera, m, prior=prior, roi=False, **opts) for m in ms]
+        # one lens (the camera's) for every marker's edge fit: fit_edges batches fitters that
+        # share it
+        for e in self._per[1:]:
+            e.lens = e.fitter.lens = self._per[0].lens
         refine = opts.get("refine", "edges")
         self._detectors: dict[str, Any] = {}
         self._index: dict[str, dict[int, int]] = {}
@@ -367,7 +373,13 @@ class MarkerSetEstimator:
 
     # ------------------------------------------------------------------ per marker
     def _marker_step(
-        self, image: NDArray[np.uint8], k: int, c: Array, t: float, noise: float
+        self,
+        image: NDArray[np.uint8],
+        k: int,
+        c: Array,
+        t: float,
+        noise: float,
+        fit: EdgeFit | None | Literal[False] = False,
     ) -> tuple[VisionEstimate, Array | None]:
         """Marker ``k``'s own step on its detected corners (4, 2): the single-marker
         estimator's (its :class:`~workbench.vision.aruco.EdgeFitter`,
@@ -376,18 +388,21 @@ class MarkerSetEstimator:
         with the set's last pose as its reference and jump limit). Its estimate and its
         undistorted corners, None when they are not to be trusted (edges, border,
         reprojection); a marker "uncertain" alone, or whose own pose jumps from the set's,
-        still gives its corners to the joint fit."""
+        still gives its corners to the joint fit. ``fit``: its edge fit when already made
+        (:func:`~workbench.vision.aruco.fit_edges` over the frame's markers), False to make
+        it here."""
         t0 = time.perf_counter()
         est = self._per[k]
         if self._last_T is not None and self._ref_n[k] != self._n_ok:
             # its own last pose is not the set's last one (it was not trusted then): the
             # set's last pose is its reference and jump limit
-            est.set_reference(self._last_T, self._last_t)
+            est._take_reference(self._last_T, self._last_t)
         extra: dict[str, Any] = {}
         sigma = 0.0
         contrast = math.nan
         if est.refine == "edges":
-            fit = est.fitter.fit(image, c)
+            if fit is False:
+                fit = est.fitter.fit(image, c)
             if fit is None:
                 return VisionEstimate(t, "lost", "edges", corners_px=c), None
             reason, limit = check_marker(
@@ -446,8 +461,15 @@ class MarkerSetEstimator:
             # on the window the single estimator uses, around the largest marker in view
             kb = max(found, key=lambda k: float(np.ptp(found[k], axis=0).prod()))
             noise = estimate_noise(image, self._per[kb]._roi_box(image.shape, found[kb], 0.25))
-        for k in sorted(found):
-            v, c_ideal = self._marker_step(image, k, found[k], t, noise)
+        order = sorted(found)
+        fits: list[Any] = [False] * len(order)
+        if len(order) > 1 and self._per[0].refine == "edges":
+            # every marker's edge fit in one go (the same fit, its array work shared)
+            fits = fit_edges(
+                [self._per[k].fitter for k in order], image, np.array([found[k] for k in order])
+            )
+        for k, fit_k in zip(order, fits, strict=True):
+            v, c_ideal = self._marker_step(image, k, found[k], t, noise, fit_k)
             per.append((k, v))
             if c_ideal is not None:
                 ideal[k] = c_ideal
