@@ -708,62 +708,90 @@ def fit_edges(
     sel = np.flatnonzero(good)
     if len(sel) == 0:
         return out_fits
-    shifts = _border_shifts([fitters[int(idx[j])] for j in sel], image, out[sel])
-    for s, j in enumerate(sel):
-        shift, spread_b = math.nan, math.nan
-        o = out[j]
-        bs = shifts[s]
-        if bs is not None:
-            shift, spread_b = bs
-            lim = 0.25 * float(module[j].min())
-            dl = min(max(shift, -lim), lim)
-            cj = cen[j] + dl * nrm[j]
-            wj = cj - cj[pv]
-            s1j = (wj[:, 0] * uy[j] - wj[:, 1] * ux[j]) / cross[j]
-            o = np.empty((4, 2))
-            o[:, 0] = cj[pv, 0] + s1j * ux[j, pv]
-            o[:, 1] = cj[pv, 1] + s1j * uy[j, pv]
+    shift, spread_b = _border_shifts([fitters[int(idx[j])] for j in sel], image, out[sel])
+    # move every line out by its marker's common shift (lines k-1 and k through corner k)
+    has = np.isfinite(shift)
+    lim = 0.25 * module[sel].min(axis=1)
+    dl = np.where(has, np.minimum(np.maximum(np.where(has, shift, 0.0), -lim), lim), 0.0)
+    cs2 = cen[sel] + dl[:, None, None] * nrm[sel]
+    uxs, uys, crs = ux[sel], uy[sel], cross[sel]
+    w2 = cs2 - cs2[:, pv]
+    s2 = (w2[..., 0] * uys - w2[..., 1] * uxs) / crs
+    o2 = np.empty((len(sel), 4, 2))
+    o2[..., 0] = cs2[:, pv, 0] + s2 * uxs[:, pv]
+    o2[..., 1] = cs2[:, pv, 1] + s2 * uys[:, pv]
+    o2[~has] = out[sel][~has]
+    res_max, res_mean = per_edge.max(axis=1), per_edge.mean(axis=1)
+    mod_min = across.min(axis=1)
+    for s_, j in enumerate(sel.tolist()):
+        o = o2[s_]
         out_fits[int(idx[j])] = EdgeFit(
             corners_px=lens.distort(o),
             corners_ideal=o,
-            residual_px=float(per_edge[j].max()),
-            mean_residual_px=float(per_edge[j].mean()),
+            residual_px=float(res_max[j]),
+            mean_residual_px=float(res_mean[j]),
             contrast=float(ratio_min[j]),
             contrast_levels=float(med[j]),
-            module_px=float(across[j].min()),
+            module_px=float(mod_min[j]),
             width_px=float(width[j]),
-            border_shift_px=shift,
-            border_spread_px=spread_b,
+            border_shift_px=float(shift[s_]),
+            border_spread_px=float(spread_b[s_]),
         )
     return out_fits
 
 
+#: Per set of fitters (their ids, and the fitters kept so the ids stay theirs): their inner
+#: border samples concatenated, for :func:`_border_shifts`.
+_INNER_CACHE: dict[tuple[int, ...], tuple[Any, ...]] = {}
+
+
+def _inner_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
+    key = tuple(id(f) for f in fitters)
+    got = _INNER_CACHE.get(key)
+    if got is not None:
+        return got
+    hom = np.concatenate([f._inner_hom for f in fitters])
+    npf = fitters[0]._inner_shape[1]
+    rows = np.concatenate([np.full(f._inner_shape[0], k) for k, f in enumerate(fitters)])
+    edge = np.concatenate([f._inner_edge for f in fitters])
+    pos = np.concatenate([f._inner_pos for f in fitters])
+    width = max(f._inner_pad.shape[1] for f in fitters)
+    got = (list(fitters), hom, np.repeat(rows, npf), rows, edge, pos, width, npf)
+    if len(_INNER_CACHE) > 256:
+        _INNER_CACHE.clear()
+    _INNER_CACHE[key] = got
+    return got
+
+
 def _border_shifts(
     fitters: Sequence[EdgeFitter], image: NDArray[np.uint8], corners_ideal: Array
-) -> list[tuple[float, float] | None]:
-    """:meth:`EdgeFitter._border_shift` (mean shift, spread) of several markers at once (one
-    ``remap``), fitters sharing the bit count and lens; None for a marker without it."""
-    res: list[tuple[float, float] | None] = [None] * len(fitters)
+) -> tuple[Array, Array]:
+    """:meth:`EdgeFitter._border_shift` of several markers at once (one ``remap``), fitters
+    sharing the bit count and lens: per marker (mean shift, spread) [px], NaN for a marker
+    without it."""
+    M = len(fitters)
+    shift, spread = np.full(M, np.nan), np.full(M, np.nan)
     have = [k for k, f in enumerate(fitters) if f._inner is not None and hasattr(f, "_inner_hom")]
     if not have:
-        return res
-    f0 = fitters[have[0]]
+        return shift, spread
+    F = [fitters[k] for k in have]
+    f0 = F[0]
     cv2 = f0._cv2
-    homs, counts = [], []
-    for k in have:
-        f = fitters[k]
-        Hm = cv2.getPerspectiveTransform(f._inner_square, corners_ideal[k].astype(np.float32))
-        homs.append(f._inner_hom @ Hm.T)
-        counts.append(f._inner_shape[0])
-    hom = np.concatenate(homs)
-    w = hom[:, 2:3]
-    wpos = w[:, 0] > 1e-9
-    npf = f0._inner_shape[1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ideal = (hom[:, :2] / w).reshape(-1, npf, 2)
-    bad_w = np.add.reduceat(~wpos, np.cumsum([0, *counts[:-1]]) * npf) > 0
-    mapxy = f0.lens.distort(np.where(np.isfinite(ideal), ideal, -1e4)).astype(np.float32)
-    prof = cv2.remap(image, mapxy, None, cv2.INTER_LINEAR)
+    _, inner_hom, point_marker, row_marker, edge, pos, width, npf = _inner_layout(F)
+    h = len(F)
+    # OpenCV's own homographies (a solve of our own differs by 1e-8 px, which can move a
+    # bilinear sample across remap's 1/32 px grid)
+    sq = f0._inner_square
+    Hm = np.array(
+        [cv2.getPerspectiveTransform(sq, corners_ideal[k].astype(np.float32)) for k in have]
+    )
+    hom = np.einsum("nj,nij->ni", inner_hom, Hm[point_marker])
+    w = hom[:, 2]
+    bad = np.zeros(h, dtype=bool)
+    np.logical_or.at(bad, point_marker, ~(w > 1e-9))
+    w = np.where(w > 1e-9, w, 1.0)
+    ideal = (hom[:, :2] / w[:, None]).reshape(-1, npf, 2)
+    prof = cv2.remap(image, f0.lens.distort(ideal).astype(np.float32), None, cv2.INTER_LINEAR)
     prof = prof @ f0._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
     g = prof[:, 1:] - prof[:, :-1]
     np.maximum(g, 0.0, out=g)
@@ -774,26 +802,23 @@ def _border_shifts(
     good = (ws > 1e-9) & (prof[:, -1] > prof[:, 0])
     n = f0.bits + 2
     dv = np.where(good, -loc * span / (2.0 * (1.0 - 1.0 / n)), np.nan)
-    start = 0
-    for j, k in enumerate(have):
-        f = fitters[k]
-        cnt_k = counts[j]
-        if bad_w[j]:
-            start += cnt_k
-            continue
-        pad = f._inner_pad.copy()
-        pad[f._inner_edge, f._inner_pos] = dv[start : start + cnt_k]
-        start += cnt_k
-        pad.sort(axis=1)
-        cnt = np.count_nonzero(np.isfinite(pad), axis=1)
-        rows = np.arange(4)
-        per = 0.5 * (pad[rows, np.maximum(cnt - 1, 0) // 2] + pad[rows, cnt // 2])
-        per[cnt < 2] = np.nan
-        fin = per[np.isfinite(per)]
-        if len(fin) < 2:
-            continue
-        res[k] = (_median(fin), float(fin.max() - fin.min()))
-    return res
+    pad = np.full((h, 4, width), np.nan)
+    pad[row_marker, edge, pos] = dv
+    pad.sort(axis=2)  # NaN last
+    cnt = np.count_nonzero(np.isfinite(pad), axis=2)  # (h, 4)
+    hi_, ei_ = np.indices((h, 4))
+    per = 0.5 * (pad[hi_, ei_, np.maximum(cnt - 1, 0) // 2] + pad[hi_, ei_, cnt // 2])
+    per[cnt < 2] = np.nan
+    per.sort(axis=1)  # NaN last
+    nf = np.count_nonzero(np.isfinite(per), axis=1)  # (h,)
+    r = np.arange(h)
+    med = 0.5 * (per[r, np.maximum(nf - 1, 0) // 2] + per[r, nf // 2])
+    rng = per[r, np.maximum(nf - 1, 0)] - per[:, 0]
+    ok = (nf >= 2) & ~bad
+    hv = np.array(have)
+    shift[hv[ok]] = med[ok]
+    spread[hv[ok]] = rng[ok]
+    return shift, spread
 
 
 # --------------------------------------------------------------------------- trust checks
