@@ -186,6 +186,10 @@ def make_detector(dictionary: str, *, refine: bool | str = True) -> Any:
     return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
 
 
+#: corner k-1 of each corner k (np.roll(corners, 1, axis=0) without its cost)
+_ROLL1 = np.array([3, 0, 1, 2])
+
+
 def _median(a: Array) -> float:
     """The median of a small 1-D array (np.median's checks cost more than the sort)."""
     v = np.sort(a)
@@ -935,8 +939,12 @@ def ippe_candidates(
     if n < 1:
         return np.zeros((0, 4, 4)), np.zeros(0)
     e = np.asarray(errs, dtype=float).ravel()[:n]
-    order = np.argsort(e, kind="stable")
-    Ts = np.tile(np.eye(4), (n, 1, 1))
+    if n > 2:
+        order = np.argsort(e, kind="stable").tolist()
+    else:  # IPPE's one or two: the same order, without argsort's cost
+        order = [1, 0] if (n == 2 and e[1] < e[0]) else list(range(n))
+    Ts = np.zeros((n, 4, 4))
+    Ts[:, 3, 3] = 1.0
     for j, k in enumerate(order):
         Ts[j, :3, :3] = cv2.Rodrigues(rvecs[k])[0]
         Ts[j, :3, 3] = np.asarray(tvecs[k]).ravel()
@@ -1442,7 +1450,8 @@ class ArucoEstimator:
             "view_angle_deg": math.degrees(math.acos(min(1.0, cos_view))),
             **extra,
         }
-        side = 0.25 * float(np.sum(np.linalg.norm(c_ideal - np.roll(c_ideal, 1, axis=0), axis=1)))
+        dc = c_ideal - c_ideal[_ROLL1]
+        side = 0.25 * float(np.sum(np.sqrt((dc * dc).sum(axis=1))))
         if rms > self.thresholds.reprojection_limit_px(side, corner_sigma):
             return self._lost(t, "reprojection", t0, **common)
         sigma_z = depth_sigma_m(dist, side, sigma_c)
