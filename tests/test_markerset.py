@@ -55,7 +55,7 @@ def _box_set(dictionary="DICT_4X4_50", size=0.02):
 def test_shipped_marker_set_scenes_load_with_the_papers_marker_first():
     for name, single, n in (
         ("cylinder_markers", "cylinder_rotate", 8),
-        ("box_markers", "box_rotate", 7),
+        ("box_markers", "box_rotate", 8),
     ):
         s = load_scene(SCENES / f"{name}.toml")
         ref = load_scene(SCENES / f"{single}.toml")
@@ -72,6 +72,34 @@ def test_shipped_marker_set_scenes_load_with_the_papers_marker_first():
             assert nrm[0] @ m.T_object_marker[:3, 2] > 0.99
 
 
+@pytest.mark.parametrize("name", ["cylinder_markers", "box_markers"])
+def test_shipped_labels_that_share_a_face_do_not_overlap(name):
+    """Two labels (black square plus its one-module quiet zone) in one plane must not overlap:
+    their squares, in the plane's own axes, are apart along one of them."""
+    from workbench.markers import aruco_dictionary
+
+    s = load_scene(SCENES / f"{name}.toml")
+    ms = s.markers
+    pairs = 0
+    for i in range(len(ms)):
+        for j in range(i + 1, len(ms)):
+            Ti, Tj = ms[i].T_object_marker, ms[j].T_object_marker
+            ni, nj = Ti[:3, 2], Tj[:3, 2]
+            coplanar = ni @ nj > 0.9998 and abs(ni @ (Tj[:3, 3] - Ti[:3, 3])) < 1e-4
+            if not coplanar:
+                continue
+            pairs += 1
+            d = Ti[:3, :3].T @ (Tj[:3, 3] - Ti[:3, 3])  # in marker i's axes
+            half = []
+            for m in (ms[i], ms[j]):
+                bits = aruco_dictionary(m.dictionary).markerSize
+                half.append(0.5 * m.size * (bits + 4) / (bits + 2))
+            gap = max(abs(d[0]), abs(d[1])) - (half[0] + half[1])
+            assert gap >= -1e-9, (name, ms[i].id, ms[j].id, gap)
+    if name == "box_markers":
+        assert pairs >= 3  # the three labels on the -y face, and the two on -x
+
+
 def _scene_dict(name="box_markers"):
     path = SCENES / f"{name}.toml"
     d = tomllib.loads(path.read_text())
@@ -84,7 +112,7 @@ def _scene_dict(name="box_markers"):
 
 def test_marker_set_bad_input_is_one_clear_scene_error():
     d = _scene_dict()
-    assert len(scene_from_dict(d, path="x.toml").markers) == 7
+    assert len(scene_from_dict(d, path="x.toml").markers) == 8
     bad = copy.deepcopy(d)
     bad["markers"][3]["id"] = bad["markers"][1]["id"]
     with pytest.raises(
@@ -149,7 +177,7 @@ def test_marker_set_rules():
     surf, _ = _box_set()
     sc = load_scene(SCENES / "box_markers.toml")
     assert dataclasses.replace(sc, marker=None).markers == ()
-    assert len(dataclasses.replace(sc, camera_noise_std=1.0).markers) == 7
+    assert len(dataclasses.replace(sc, camera_noise_std=1.0).markers) == 8
 
 
 def test_session_with_a_marker_set_round_trips_through_a_ros2_bag(tmp_path):
@@ -276,6 +304,46 @@ def test_set_pose_from_several_markers_matches_truth_and_opencvs_board():
 
 
 @pytest.mark.render
+@pytest.mark.render
+def test_batched_edge_fit_is_every_markers_own_fit():
+    """fit_edges (one batch over a frame's markers) gives each marker what EdgeFitter.fit gives
+    it alone, on noisy renders of the box set, also for corners pushed off (the rejections)."""
+    import cv2
+
+    from workbench.vision.aruco import fit_edges
+    from workbench.vision.markerset import MarkerSetEstimator
+
+    surf, ms = _box_set()
+    poses = _poses(6, 5)
+    cam, frames = _render_set(ms, surf, poses, noise_std=2.0)
+    est = MarkerSetEstimator(cam, ms)
+    det = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), cv2.aruco.DetectorParameters()
+    )
+    index = {m.id: k for k, m in enumerate(ms)}
+    rng = np.random.default_rng(3)
+    n_fit = n_none = 0
+    for f in frames:
+        corners, ids, _ = det.detectMarkers(f.rgb)
+        assert ids is not None and len(ids) >= 2
+        fitters = [est._per[index[int(i)]].fitter for i in ids.ravel()]
+        C = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
+        for Ck in (C, C + rng.normal(0.0, 2.0, C.shape)):
+            batch = fit_edges(fitters, f.rgb, Ck)
+            for fitter, c, b in zip(fitters, Ck, batch, strict=True):
+                a = fitter.fit(f.rgb, c)
+                assert (a is None) == (b is None)
+                if a is None:
+                    n_none += 1
+                    continue
+                n_fit += 1
+                for fld in dataclasses.fields(a):
+                    np.testing.assert_allclose(
+                        getattr(b, fld.name), getattr(a, fld.name), rtol=1e-9, atol=1e-9
+                    )
+    assert n_fit >= 12 and n_none >= 1
+
+
 def test_two_markers_end_the_single_markers_ambiguity_and_an_outlier_is_dropped():
     """Head-on, a lone small square has two near-equal IPPE poses; with a second marker on
     another part of the object (here 40 deg further round a cylinder) the set is never
@@ -534,10 +602,11 @@ def test_fig5_on_marker_set_scenes_meets_the_targets(name, tmp_path):
     both = s["vision"]["error_on_frames_both_visions_see_deg"]
     assert both["mean"] <= s["vision_single"]["error_on_frames_both_visions_see_deg"]["mean"]
     if name == "box_markers":
-        # measured (15 Dec): set 0.36 deg mean while seen vs the single marker's 0.22 (0.17 vs
-        # 0.22 on the frames both see): while the paper's label is under the little finger
-        # (the +25 deg pose), the set sees only its neighbour on the same face, near head-on
-        # (about 1 deg off), frames the single marker is lost on and does not count
+        # measured (21 Dec, three labels on the front face): set 0.33 deg mean while seen vs
+        # the single marker's 0.21 (0.17 vs 0.21 on the frames both see): while the paper's
+        # label is under the little finger (the +25 deg pose), the set sees only the other two
+        # labels of the same face, near head-on (0.92 deg off on average), frames the single
+        # marker is lost on and does not count
         pytest.xfail("target missed on box_markers: set mean error while seen > single's")
     assert (
         s["vision"]["error_while_seen_deg"]["mean"]

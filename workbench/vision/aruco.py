@@ -84,8 +84,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -634,9 +634,7 @@ def fit_edges(
     module = L * n_mod
     e_prev = c - c[:, pv]
     e_next = c[:, nx2] - c[:, nx]
-    across = (
-        0.5 * (np.abs((e_prev * nrm).sum(axis=2)) + np.abs((e_next * nrm).sum(axis=2))) * n_mod
-    )
+    across = 0.5 * (np.abs((e_prev * nrm).sum(axis=2)) + np.abs((e_next * nrm).sum(axis=2))) * n_mod
     ok &= across.min(axis=1) >= 0.5
     idx = np.flatnonzero(ok)
     if len(idx) == 0:
