@@ -199,7 +199,7 @@ def _median(a: Array) -> float:
 
 def _angle_between(Ra: Array, Rb: Array) -> float:
     """Geodesic angle [rad] between two rotation matrices (3, 3)."""
-    c = 0.5 * (float(np.sum(Ra * Rb)) - 1.0)  # trace(Ra^T Rb) = sum of elementwise products
+    c = 0.5 * (float((Ra * Rb).sum()) - 1.0)  # trace(Ra^T Rb) = sum of elementwise products
     return math.acos(min(1.0, max(-1.0, c)))
 
 

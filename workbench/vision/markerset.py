@@ -184,14 +184,17 @@ class _JointFit:
     alt: _JointFit | None = None
 
 
+_I3 = np.eye(3)  # (np.eye costs more than the rest of a small rotation)
+
+
 def _rodrigues(v: NDArray[np.floating[Any]]) -> Array:
     """The rotation matrix (3, 3) of the rotation vector ``v`` (3,) [rad]."""
     th = math.sqrt(float(v @ v))
     if th < 1e-12:
-        return np.eye(3)
+        return _I3.copy()
     k = v / th
     Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
+    return _I3 + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
 
 
 class MarkerSetEstimator:
@@ -781,8 +784,8 @@ class MarkerSetEstimator:
                 lam *= 10.0
                 if lam > 1e4:
                     break
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, p
+        T = np.zeros((4, 4))
+        T[:3, :3], T[:3, 3], T[3, 3] = R, p, 1.0
         T = self._T_palm_camera @ T
         ssr = float(r @ r)
         return _JointFit(
