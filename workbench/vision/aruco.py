@@ -84,6 +84,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -109,6 +110,7 @@ __all__ = [
     "choose_candidate",
     "detect_markers",
     "estimate_noise",
+    "fit_edges",
     "ippe_candidates",
     "make_detector",
 ]
@@ -184,6 +186,10 @@ def make_detector(dictionary: str, *, refine: bool | str = True) -> Any:
     return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
 
 
+#: corner k-1 of each corner k (np.roll(corners, 1, axis=0) without its cost)
+_ROLL1 = np.array([3, 0, 1, 2])
+
+
 def _median(a: Array) -> float:
     """The median of a small 1-D array (np.median's checks cost more than the sort)."""
     v = np.sort(a)
@@ -193,7 +199,7 @@ def _median(a: Array) -> float:
 
 def _angle_between(Ra: Array, Rb: Array) -> float:
     """Geodesic angle [rad] between two rotation matrices (3, 3)."""
-    c = 0.5 * (float(np.sum(Ra * Rb)) - 1.0)  # trace(Ra^T Rb) = sum of elementwise products
+    c = 0.5 * (float((Ra * Rb).sum()) - 1.0)  # trace(Ra^T Rb) = sum of elementwise products
     return math.acos(min(1.0, max(-1.0, c)))
 
 
@@ -588,6 +594,235 @@ class EdgeFitter:
         )
 
 
+def fit_edges(
+    fitters: Sequence[EdgeFitter], image: NDArray[np.uint8], corners_px: Array
+) -> list[EdgeFit | None]:
+    """:meth:`EdgeFitter.fit` of several markers in one image at once: ``fitters[k]`` on the
+    detected corners ``corners_px[k]`` (M, 4, 2). The same arithmetic as ``fit``, marker by
+    marker, but every array operation (and the two ``remap`` calls) runs once over all the
+    markers, which is what a frame with several markers in view costs (the per-marker fit is
+    dominated by the fixed cost of its ~150 small array operations). Fitters must share the
+    bit count, lens and contrast limit (one dictionary, one camera); otherwise, and for one
+    marker, each ``fit`` runs alone."""
+    M = len(fitters)
+    cs = np.asarray(corners_px, dtype=np.float64).reshape(M, 4, 2)
+    if M == 0:
+        return []
+    f0 = fitters[0]
+    if M == 1 or any(
+        f.bits != f0.bits
+        or f.min_contrast_levels != f0.min_contrast_levels
+        or not (
+            f.lens is f0.lens
+            or (np.array_equal(f.lens.K, f0.lens.K) and np.array_equal(f.lens.dist, f0.lens.dist))
+        )
+        for f in fitters[1:]
+    ):
+        return [f.fit(image, c) for f, c in zip(fitters, cs, strict=True)]
+    cv2 = f0._cv2
+    lens = f0.lens
+    nx, pv, nx2 = f0._next, f0._prev, f0._next2
+    out_fits: list[EdgeFit | None] = [None] * M
+    c = lens.undistort(cs.reshape(-1, 2)).reshape(M, 4, 2)
+    d = c[:, nx] - c
+    L = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)  # (M, 4)
+    ok = L.min(axis=1) >= 4.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d /= L[..., None]
+    nrm = d[..., ::-1] * f0._flip
+    n_mod = 1.0 / (f0.bits + 2)
+    module = L * n_mod
+    e_prev = c - c[:, pv]
+    e_next = c[:, nx2] - c[:, nx]
+    across = 0.5 * (np.abs((e_prev * nrm).sum(axis=2)) + np.abs((e_next * nrm).sum(axis=2))) * n_mod
+    ok &= across.min(axis=1) >= 0.5
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0:
+        return out_fits
+    if len(idx) < M:
+        c, d, L, nrm, module, across = (a[idx] for a in (c, d, L, nrm, module, across))
+    m = len(idx)
+    ls, lo, mid = f0._line_s, f0._line_offs, f0._line_mid
+    ns, npf = len(ls), len(lo)
+    pts = c[:, :, None, :] + (ls[None, None, :, None] * L[:, :, None, None]) * d[:, :, None, :]
+    off = lo[None, None, :] * across[:, :, None]  # (m, 4, P) px
+    grid = pts[:, :, :, None, :] + off[:, :, None, :, None] * nrm[:, :, None, None, :]
+    grid_img = lens.distort(grid)
+    prof = cv2.remap(
+        image,
+        grid_img.reshape(m * 4 * ns, npf, 2).astype(np.float32),
+        None,
+        cv2.INTER_LINEAR,
+    )
+    prof = prof @ f0._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
+    prof = prof.reshape(m, 4 * ns, npf)
+    step = prof[:, :, -1] - prof[:, :, 0]  # (m, 4 ns)
+    srt = np.sort(step, axis=1)
+    K = srt.shape[1]
+    med = 0.5 * (srt[:, (K - 1) // 2] + srt[:, K // 2])  # (m,)
+    x = ls - 0.5
+    y = step.reshape(m, 4, ns)
+    keep = (y > 0.5 * med[:, None, None]).astype(np.float64)
+    model = np.broadcast_to(med[:, None, None], (m, 4, ns))
+    for _ in range(2):
+        n = keep.sum(axis=2)
+        sx, sy = keep @ x, (keep * y).sum(axis=2)
+        sxx, sxy = keep @ (x * x), (keep * y) @ x
+        den = n * sxx - sx * sx
+        okm = (n >= 6) & (np.abs(den) > 1e-12)
+        slope = np.where(okm, (n * sxy - sx * sy) / np.where(okm, den, 1.0), 0.0)
+        icpt = np.where(okm, (sy - slope * sx) / np.maximum(n, 1.0), med[:, None])
+        model = np.maximum(
+            icpt[:, :, None] + slope[:, :, None] * x[None, None, :], 0.25 * med[:, None, None]
+        )
+        keep = (y > 0.75 * model).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio_min = np.min((y / model).reshape(m, -1), axis=1)
+    g = prof[:, :, 1:] - prof[:, :, :-1]
+    np.maximum(g, 0.0, out=g)
+    wsum = np.maximum(g.sum(axis=2), 1e-9)  # (m, 4 ns)
+    loc = (g @ mid) / wsum
+    spread = (g @ (mid**2)) / wsum - loc**2
+    sd = np.sqrt(np.maximum(spread, 0.0)).reshape(m, 4, ns) * across[:, :, None]
+    sd = np.sort(sd.reshape(m, -1), axis=1)
+    width = 0.5 * (sd[:, (K - 1) // 2] + sd[:, K // 2])
+    loc = loc.reshape(m, 4, ns) * across[:, :, None]
+    p = pts + loc[..., None] * nrm[:, :, None, :]  # (m, 4, ns, 2)
+    cen = p.mean(axis=2)
+    q = p - cen[:, :, None, :]
+    qx, qy = q[..., 0], q[..., 1]
+    sxx = (qx * qx).sum(axis=2)
+    syy = (qy * qy).sum(axis=2)
+    sxy = (qx * qy).sum(axis=2)
+    ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    ux, uy = np.cos(ang), np.sin(ang)  # (m, 4)
+    resid = qy * ux[..., None] - qx * uy[..., None]
+    per_edge = np.sqrt((resid * resid).mean(axis=2))  # (m, 4)
+    cross = ux[:, pv] * uy - uy[:, pv] * ux
+    good = (med >= f0.min_contrast_levels) & (np.abs(cross).min(axis=1) >= 1e-3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = cen - cen[:, pv]
+        s1 = (w[..., 0] * uy - w[..., 1] * ux) / cross
+        out = np.empty((m, 4, 2))
+        out[..., 0] = cen[:, pv, 0] + s1 * ux[:, pv]
+        out[..., 1] = cen[:, pv, 1] + s1 * uy[:, pv]
+        good &= np.abs(out - c).max(axis=(1, 2)) <= 0.5 * module.min(axis=1) + 2.0
+    sel = np.flatnonzero(good)
+    if len(sel) == 0:
+        return out_fits
+    shift, spread_b = _border_shifts([fitters[int(idx[j])] for j in sel], image, out[sel])
+    # move every line out by its marker's common shift (lines k-1 and k through corner k)
+    has = np.isfinite(shift)
+    lim = 0.25 * module[sel].min(axis=1)
+    dl = np.where(has, np.minimum(np.maximum(np.where(has, shift, 0.0), -lim), lim), 0.0)
+    cs2 = cen[sel] + dl[:, None, None] * nrm[sel]
+    uxs, uys, crs = ux[sel], uy[sel], cross[sel]
+    w2 = cs2 - cs2[:, pv]
+    s2 = (w2[..., 0] * uys - w2[..., 1] * uxs) / crs
+    o2 = np.empty((len(sel), 4, 2))
+    o2[..., 0] = cs2[:, pv, 0] + s2 * uxs[:, pv]
+    o2[..., 1] = cs2[:, pv, 1] + s2 * uys[:, pv]
+    o2[~has] = out[sel][~has]
+    res_max, res_mean = per_edge.max(axis=1), per_edge.mean(axis=1)
+    mod_min = across.min(axis=1)
+    for s_, j in enumerate(sel.tolist()):
+        o = o2[s_]
+        out_fits[int(idx[j])] = EdgeFit(
+            corners_px=lens.distort(o),
+            corners_ideal=o,
+            residual_px=float(res_max[j]),
+            mean_residual_px=float(res_mean[j]),
+            contrast=float(ratio_min[j]),
+            contrast_levels=float(med[j]),
+            module_px=float(mod_min[j]),
+            width_px=float(width[j]),
+            border_shift_px=float(shift[s_]),
+            border_spread_px=float(spread_b[s_]),
+        )
+    return out_fits
+
+
+#: Per set of fitters (their ids, and the fitters kept so the ids stay theirs): their inner
+#: border samples concatenated, for :func:`_border_shifts`.
+_INNER_CACHE: dict[tuple[int, ...], tuple[Any, ...]] = {}
+
+
+def _inner_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
+    key = tuple(id(f) for f in fitters)
+    got = _INNER_CACHE.get(key)
+    if got is not None:
+        return got
+    hom = np.concatenate([f._inner_hom for f in fitters])
+    npf = fitters[0]._inner_shape[1]
+    rows = np.concatenate([np.full(f._inner_shape[0], k) for k, f in enumerate(fitters)])
+    edge = np.concatenate([f._inner_edge for f in fitters])
+    pos = np.concatenate([f._inner_pos for f in fitters])
+    width = max(f._inner_pad.shape[1] for f in fitters)
+    got = (list(fitters), hom, np.repeat(rows, npf), rows, edge, pos, width, npf)
+    if len(_INNER_CACHE) > 256:
+        _INNER_CACHE.clear()
+    _INNER_CACHE[key] = got
+    return got
+
+
+def _border_shifts(
+    fitters: Sequence[EdgeFitter], image: NDArray[np.uint8], corners_ideal: Array
+) -> tuple[Array, Array]:
+    """:meth:`EdgeFitter._border_shift` of several markers at once (one ``remap``), fitters
+    sharing the bit count and lens: per marker (mean shift, spread) [px], NaN for a marker
+    without it."""
+    M = len(fitters)
+    shift, spread = np.full(M, np.nan), np.full(M, np.nan)
+    have = [k for k, f in enumerate(fitters) if f._inner is not None and hasattr(f, "_inner_hom")]
+    if not have:
+        return shift, spread
+    F = [fitters[k] for k in have]
+    f0 = F[0]
+    cv2 = f0._cv2
+    _, inner_hom, point_marker, row_marker, edge, pos, width, npf = _inner_layout(F)
+    h = len(F)
+    # OpenCV's own homographies (a solve of our own differs by 1e-8 px, which can move a
+    # bilinear sample across remap's 1/32 px grid)
+    sq = f0._inner_square
+    Hm = np.array(
+        [cv2.getPerspectiveTransform(sq, corners_ideal[k].astype(np.float32)) for k in have]
+    )
+    hom = np.einsum("nj,nij->ni", inner_hom, Hm[point_marker])
+    w = hom[:, 2]
+    bad = np.zeros(h, dtype=bool)
+    np.logical_or.at(bad, point_marker, ~(w > 1e-9))
+    w = np.where(w > 1e-9, w, 1.0)
+    ideal = (hom[:, :2] / w[:, None]).reshape(-1, npf, 2)
+    prof = cv2.remap(image, f0.lens.distort(ideal).astype(np.float32), None, cv2.INTER_LINEAR)
+    prof = prof @ f0._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
+    g = prof[:, 1:] - prof[:, :-1]
+    np.maximum(g, 0.0, out=g)
+    ws = g.sum(axis=1)
+    loc = (g @ f0._inner_mid) / np.maximum(ws, 1e-9)
+    dd = ideal[:, -1] - ideal[:, 0]
+    span = np.sqrt((dd * dd).sum(axis=1)) * f0._inner_span
+    good = (ws > 1e-9) & (prof[:, -1] > prof[:, 0])
+    n = f0.bits + 2
+    dv = np.where(good, -loc * span / (2.0 * (1.0 - 1.0 / n)), np.nan)
+    pad = np.full((h, 4, width), np.nan)
+    pad[row_marker, edge, pos] = dv
+    pad.sort(axis=2)  # NaN last
+    cnt = np.count_nonzero(np.isfinite(pad), axis=2)  # (h, 4)
+    hi_, ei_ = np.indices((h, 4))
+    per = 0.5 * (pad[hi_, ei_, np.maximum(cnt - 1, 0) // 2] + pad[hi_, ei_, cnt // 2])
+    per[cnt < 2] = np.nan
+    per.sort(axis=1)  # NaN last
+    nf = np.count_nonzero(np.isfinite(per), axis=1)  # (h,)
+    r = np.arange(h)
+    med = 0.5 * (per[r, np.maximum(nf - 1, 0) // 2] + per[r, nf // 2])
+    rng = per[r, np.maximum(nf - 1, 0)] - per[:, 0]
+    ok = (nf >= 2) & ~bad
+    hv = np.array(have)
+    shift[hv[ok]] = med[ok]
+    spread[hv[ok]] = rng[ok]
+    return shift, spread
+
+
 # --------------------------------------------------------------------------- trust checks
 
 
@@ -702,8 +937,12 @@ def ippe_candidates(
     if n < 1:
         return np.zeros((0, 4, 4)), np.zeros(0)
     e = np.asarray(errs, dtype=float).ravel()[:n]
-    order = np.argsort(e, kind="stable")
-    Ts = np.tile(np.eye(4), (n, 1, 1))
+    if n > 2:
+        order = np.argsort(e, kind="stable").tolist()
+    else:  # IPPE's one or two: the same order, without argsort's cost
+        order = [1, 0] if (n == 2 and e[1] < e[0]) else list(range(n))
+    Ts = np.zeros((n, 4, 4))
+    Ts[:, 3, 3] = 1.0
     for j, k in enumerate(order):
         Ts[j, :3, :3] = cv2.Rodrigues(rvecs[k])[0]
         Ts[j, :3, 3] = np.asarray(tvecs[k]).ravel()
@@ -974,7 +1213,12 @@ class ArucoEstimator:
     def set_reference(self, T_palm_object: Array, t: float) -> None:
         """Take ``T_palm_object`` (e.g. fusion's choice between ambiguous candidates) as the
         last trusted pose at ``t`` [s], for later ambiguity decisions and jump checks."""
-        self._last_T = check_transform(T_palm_object, name="T_palm_object")
+        self._take_reference(check_transform(T_palm_object, name="T_palm_object"), t)
+
+    def _take_reference(self, T_palm_object: Array, t: float) -> None:
+        """:meth:`set_reference` of a pose already known to be a rigid (4, 4) float transform
+        (e.g. the marker set's own last pose): no check."""
+        self._last_T = T_palm_object
         if math.isfinite(t):
             self._last_t = t
         self._hist = [*self._hist[-1:], (t, self._last_T)]
@@ -1204,7 +1448,8 @@ class ArucoEstimator:
             "view_angle_deg": math.degrees(math.acos(min(1.0, cos_view))),
             **extra,
         }
-        side = 0.25 * float(np.sum(np.linalg.norm(c_ideal - np.roll(c_ideal, 1, axis=0), axis=1)))
+        dc = c_ideal - c_ideal[_ROLL1]
+        side = 0.25 * float(np.sum(np.sqrt((dc * dc).sum(axis=1))))
         if rms > self.thresholds.reprojection_limit_px(side, corner_sigma):
             return self._lost(t, "reprojection", t0, **common)
         sigma_z = depth_sigma_m(dist, side, sigma_c)
