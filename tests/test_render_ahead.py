@@ -141,3 +141,28 @@ def test_prestarted_render_processes_are_taken_and_give_the_same_frames():
         np.testing.assert_array_equal(ep.frames.get(i), ref.get(i), err_msg=f"frame {i}")
     ep.frames.close()
     ref.close()
+
+
+def test_a_second_render_process_starts_when_the_reader_waits(monkeypatch):
+    """With room for two processes, the second starts once the simulation has finished and the
+    reader has waited for frames; every frame is still the in-process renderer's."""
+    from workbench.render import RenderedFrameSource
+    from workbench.render import ahead
+    from workbench.sim import simulate
+
+    monkeypatch.setenv("WORKBENCH_RENDER_AHEAD", "2")
+    monkeypatch.setattr(ahead, "EXTRA_AFTER_WAIT_S", 0.05)
+    monkeypatch.setattr(ahead, "EXTRA_MIN_FRAMES", 5)
+    scene = _short("cylinder_rotate", 3.0)
+    ep = ahead.simulate_rendering(scene, process=True)
+    assert ep.frames.n_children == 2 and ep.frames._lazy
+    got = [ep.frames.get(i) for i in range(len(ep.frames))]  # read as fast as they come
+    assert len(ep.frames._children) == 2  # the reader waited: the second one was started
+    assert all(len(c.outstanding) == 0 for c in ep.frames._children)
+    assert ep.frames._children[1].sent > 0  # and it rendered some of them
+    ref = RenderedFrameSource(simulate(scene))
+    assert len(got) == len(ref)
+    for i in range(len(ref)):
+        np.testing.assert_array_equal(got[i], ref.get(i), err_msg=f"frame {i}")
+    ep.frames.close()
+    ref.close()

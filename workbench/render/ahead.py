@@ -28,6 +28,7 @@ import dataclasses
 import os
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Iterator
 from typing import Any
@@ -46,19 +47,24 @@ MAX_HELD_FRAMES = 1200
 
 
 def ahead_children() -> int:
-    """Render processes per episode: ``WORKBENCH_RENDER_AHEAD`` (>= 1), by default 1. On 2
-    cores a second one (it joins once the simulation has finished) gave no faster
-    ``workbench run`` and used more CPU (docs/run-speed.md); more cores may want more."""
+    """Most render processes per episode: ``WORKBENCH_RENDER_AHEAD`` (>= 1); by default 1 on
+    2 CPUs or fewer, else one less than the CPUs (at most 4). One starts with the episode; the
+    others only once the simulation has finished and the reader has waited for frames
+    (:data:`EXTRA_AFTER_WAIT_S`). On 2 cores a second process gave no faster ``workbench run``
+    and used more CPU (docs/run-speed.md); more cores are untried here."""
     env = os.environ.get("WORKBENCH_RENDER_AHEAD", "").strip()
     if env:
         try:
             n = int(env)
         except ValueError:
-            raise RenderError(f"WORKBENCH_RENDER_AHEAD must be a whole number, got {env!r}") from None
+            raise RenderError(
+                f"WORKBENCH_RENDER_AHEAD must be a whole number, got {env!r}"
+            ) from None
         if n < 1:
             raise RenderError(f"WORKBENCH_RENDER_AHEAD must be at least 1, got {n}")
         return n
-    return 1
+    cpus = os.cpu_count() or 1
+    return 1 if cpus <= 2 else min(cpus - 1, 4)
 
 
 # Render processes started before there is anything to render (:func:`prestart`): they import
@@ -125,6 +131,7 @@ class _Child:
     alive: bool = True
     cpu_s: float = 0.0
     shm: Any = None  # the frames' slots, shared with the process
+    ready: bool = True  # a process started later gets frames once it says it is ready
     sent: int = 0  # requests sent: request r's frame comes back in slot r % SLOTS
 
 
@@ -140,6 +147,11 @@ PER_CHILD_QUEUE = 3
 #: is counted back, so a slot is never written while its frame is unread.
 SLOTS = PER_CHILD_QUEUE + 1
 
+#: Seconds the reader has waited for frames (after the first one, the simulation finished)
+#: before another render process is started, and the fewest frames left that make it worth it.
+EXTRA_AFTER_WAIT_S = 1.0
+EXTRA_MIN_FRAMES = 60
+
 
 class AheadFrames:
     """A frame source filled by render processes (or a thread) as the simulation reaches each
@@ -153,7 +165,13 @@ class AheadFrames:
 
             process = not multiprocessing.current_process().daemon
         self.process = bool(process)
+        #: most render processes; with ``children`` None one starts with the episode and the
+        #: others when the reader waits (:data:`EXTRA_AFTER_WAIT_S`), else all at once
         self.n_children = ahead_children() if children is None else max(1, int(children))
+        self._lazy = children is None
+        self._reader_wait_s = 0.0
+        self._payload_stub: Episode | None = None
+        self._rx: list[threading.Thread] = []
         #: CPU seconds the render processes have used (process mode), for benchmarks
         self.render_cpu_s = float("nan")
         self._children: list[_Child] = []
@@ -237,25 +255,45 @@ class AheadFrames:
         self._thread.start()
 
     def _start_processes(self, stub: Episode) -> None:
-        import pickle
+        self._payload_stub = stub
+        for _ in range(1 if self._lazy else self.n_children):
+            self._children.append(self._new_child())
 
+    def _new_child(self) -> _Child:
+        """A render process (a prestarted one if any) given the episode and its own shared
+        memory for the frames."""
+        import pickle
         from multiprocessing import shared_memory
 
         frame_bytes = int(np.prod(self._shape))
-        for _ in range(self.n_children):
-            shm = shared_memory.SharedMemory(create=True, size=SLOTS * frame_bytes)
-            payload = pickle.dumps((stub, shm.name), protocol=pickle.HIGHEST_PROTOCOL)
-            warm = _take_warm()
-            if warm is None:
+        shm = shared_memory.SharedMemory(create=True, size=SLOTS * frame_bytes)
+        payload = pickle.dumps((self._payload_stub, shm.name), protocol=pickle.HIGHEST_PROTOCOL)
+        warm = _take_warm()
+        if warm is None:
+            proc, conn = _spawn(payload)
+        else:
+            proc, conn = warm
+            try:
+                conn.send_bytes(payload)
+            except (EOFError, OSError):
+                conn.close()
                 proc, conn = _spawn(payload)
-            else:
-                proc, conn = warm
-                try:
-                    conn.send_bytes(payload)
-                except (EOFError, OSError):
-                    conn.close()
-                    proc, conn = _spawn(payload)
-            self._children.append(_Child(proc, conn, shm=shm))
+        return _Child(proc, conn, shm=shm)
+
+    def _start_rx(self, child: _Child) -> None:
+        r = threading.Thread(target=self._take, args=(child,), name="render-ahead-rx", daemon=True)
+        self._rx.append(r)
+        r.start()
+
+    def _want_another(self) -> bool:
+        """(Holding the lock.) Whether to start one more render process now."""
+        return (
+            self._lazy
+            and self._finished
+            and len(self._children) < self.n_children
+            and self._reader_wait_s >= EXTRA_AFTER_WAIT_S
+            and len(self._todo) >= EXTRA_MIN_FRAMES
+        )
 
     def _feed(self) -> None:
         """Process mode: send the queued frames' poses, a few at a time, to whichever render
@@ -263,18 +301,16 @@ class AheadFrames:
         its frames back: one thread doing both deadlocks when each side waits for the other to
         read (a frame is larger than the pipe's buffer)."""
         assert self._stub is not None
-        rx = [
-            threading.Thread(target=self._take, args=(c,), name="render-ahead-rx", daemon=True)
-            for c in self._children
-        ]
-        for r in rx:
-            r.start()
+        for c in self._children:
+            self._start_rx(c)
 
         def free() -> _Child | None:
             # while the simulation runs it has a core: one process renders beside it, and the
             # others join once it has finished (three busy processes on two cores slowed both)
             pool = self._children if self._finished else self._children[:1]
-            alive = [c for c in pool if c.alive] or [c for c in self._children if c.alive]
+            alive = [c for c in pool if c.alive and c.ready] or [
+                c for c in self._children if c.alive and c.ready
+            ]
             if not alive:
                 return None
             c = min(alive, key=lambda c: len(c.outstanding))
@@ -288,12 +324,27 @@ class AheadFrames:
                             break
                         if self._finished and not self._todo:
                             break
+                        if self._want_another():
+                            break
                         held = len(self._held) + sum(len(c.outstanding) for c in self._children)
                         if self._todo and held < MAX_HELD_FRAMES and free() is not None:
                             break
                         self._cond.wait(0.2)
                     if self._closed or (self._finished and not self._todo):
                         break
+                    another = self._want_another()
+                if another:  # the reader is waiting for frames: a second process helps
+                    try:
+                        c = self._new_child()
+                    except Exception:  # cannot start one: go on with those there are
+                        self._lazy = False
+                        continue
+                    c.ready = False
+                    with self._cond:
+                        self._children.append(c)
+                    self._start_rx(c)
+                    continue
+                with self._cond:
                     child = free()
                     if child is None:  # every process is gone: the reader renders the rest
                         self._lost.update(i for i, _ in self._todo)
@@ -318,7 +369,7 @@ class AheadFrames:
             with self._cond:
                 self._fed_all = True
                 self._cond.notify_all()
-        for r in rx:
+        for r in self._rx:
             r.join()
 
     def _drop(self, child: _Child) -> None:
@@ -353,6 +404,11 @@ class AheadFrames:
         msg = conn.recv()
         if msg[0] == "error":
             raise RenderError(f"rendering the frames beside the simulation: {msg[1]}")
+        if msg[0] == "ready":
+            with self._cond:
+                child.ready = True
+                self._cond.notify_all()
+            return
         i, vis, vis_all, mpx, corners, cpu, slot = msg
         n = int(np.prod(self._shape))
         rgb = np.frombuffer(child.shm.buf, dtype=np.uint8, count=n, offset=slot * n)
@@ -434,7 +490,12 @@ class AheadFrames:
                 alive = self._thread is not None and self._thread.is_alive()
                 if i in self._done or i in self._lost or not alive:
                     break
+                t0 = time.perf_counter()
                 self._cond.wait(0.2)
+                if self._finished and self._done:  # waiting on rendering, not on start-up
+                    self._reader_wait_s += time.perf_counter() - t0
+                    if self._want_another():
+                        self._cond.notify_all()
         return self._src.get(i)  # read again, or never queued: render it now
 
     def close(self) -> None:
@@ -491,6 +552,7 @@ def _worker(conn: Any, payload: bytes | None) -> None:
         hand = src.hand if stub.joints is not None else stub.meta.get("hand")
         src.hand = hand
         names = list(hand.joint_names) if hand is not None else []
+        conn.send(("ready",))
         while True:
             msg = conn.recv()
             if msg is None:
