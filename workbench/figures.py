@@ -16,7 +16,7 @@ Here one figure holds, for one run:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -198,105 +198,3 @@ def _comparison_box(ax, comp: dict) -> None:
         ha="left",
         bbox=dict(facecolor="white", alpha=0.8, edgecolor="0.7"),
     )
-
-
-class FigureProcess:
-    """Draws :func:`fig5` in a process of its own, started early (``workbench run`` starts it
-    before loading the scene): its matplotlib import (about 0.5 s) then overlaps the run, and
-    the drawing (about 0.7 s) the writing of the other outputs, instead of both coming after
-    them on the command's critical path. The figure is :func:`fig5` of the same result (the
-    episode without its frame source, which is all the figure reads of it). If the process
-    cannot start or fails, :meth:`draw` draws in this process.
-    """
-
-    def __init__(self) -> None:
-        import multiprocessing
-
-        self._proc: Any = None
-        self._conn: Any = None
-        self._pending: Path | None = None
-        self._result: Any = None
-        if multiprocessing.current_process().daemon:  # may not have children
-            return
-        try:
-            ctx = multiprocessing.get_context("spawn")
-            parent, child = ctx.Pipe(duplex=True)
-            proc = ctx.Process(target=_figure_worker, args=(child,), name="fig5", daemon=True)
-            proc.start()
-            child.close()
-            self._proc, self._conn = proc, parent
-        except Exception:
-            self._proc = self._conn = None
-
-    def start(self, result: RunResult, path: str | Path) -> None:
-        """Begin drawing ``result``'s Fig. 5 to ``path``; :meth:`wait` for it."""
-        import dataclasses
-
-        self._pending, self._result = Path(path), result
-        if self._conn is None:
-            return
-        slim = dataclasses.replace(
-            result, episode=dataclasses.replace(result.episode, frames=None)
-        )
-        try:
-            self._conn.send((slim, str(path)))
-        except Exception:  # cannot be sent (or the process is gone): draw it here
-            self._drop()
-
-    def wait(self, timeout: float = 120.0) -> None:
-        """Until the figure started is written (drawn here if the process failed)."""
-        if self._pending is None:
-            return
-        path, result = self._pending, self._result
-        self._pending = self._result = None
-        if self._conn is not None:
-            try:
-                if self._conn.poll(timeout):
-                    msg = self._conn.recv()
-                    if msg == "done":
-                        return
-            except (EOFError, OSError):
-                pass
-            self._drop()
-        fig5(result, path)
-
-    def _drop(self) -> None:
-        if self._conn is not None:
-            self._conn.close()
-        if self._proc is not None:
-            self._proc.join(timeout=1.0)
-            if self._proc.is_alive():
-                self._proc.terminate()
-        self._proc = self._conn = None
-
-    def close(self) -> None:
-        if self._conn is not None:
-            try:
-                self._conn.send(None)
-            except Exception:
-                pass
-        self._drop()
-
-
-def _figure_worker(conn: Any) -> None:
-    """The figure process: import matplotlib at once, then draw each ``(result, path)``."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot  # noqa: F401
-
-        from . import pipeline  # noqa: F401  (what fig5 imports)
-
-        while True:
-            msg = conn.recv()
-            if msg is None:
-                return
-            result, path = msg
-            try:
-                fig5(result, path)
-                conn.send("done")
-            except Exception as e:  # drawn again by the parent, which raises it as itself
-                conn.send(("error", f"{type(e).__name__}: {e}"))
-    except (EOFError, OSError):
-        return

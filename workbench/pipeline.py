@@ -746,34 +746,22 @@ def write_frames(result: RunResult, out_dir: Path, *, progress: bool = False) ->
 
 
 def write_outputs(
-    result: RunResult,
-    out_dir: str | Path,
-    *,
-    save_frames: bool = False,
-    progress: bool = False,
-    figures: Any = None,
+    result: RunResult, out_dir: str | Path, *, save_frames: bool = False, progress: bool = False
 ) -> None:
     """Write estimates.csv, occlusion.csv, metrics.json and fig5.png to ``out_dir`` (created).
 
     ``save_frames`` also writes the camera frames with the detected corners drawn.
-    ``figures``: a :class:`workbench.figures.FigureProcess` that draws fig5.png beside the
-    rest (else it is drawn here, last).
     """
     from .figures import fig5
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if figures is not None:
-        figures.start(result, out / "fig5.png")
     write_estimates_csv(result, out / "estimates.csv")
     write_occlusion_csv(result, out / "occlusion.csv")
     metrics = dict(result.metrics) if result.metrics else compute_metrics(result)
     with open(out / "metrics.json", "w") as f:
         json.dump(_clean(metrics), f, indent=2, default=_json_default, allow_nan=False)
         f.write("\n")
-    if figures is not None:
-        figures.wait()
-    else:
-        fig5(result, out / "fig5.png")
+    fig5(result, out / "fig5.png")
     if save_frames:
         write_frames(result, out, progress=progress)

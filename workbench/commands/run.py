@@ -202,9 +202,6 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.no_vision and _renders(Path(args.scene)):
         prestart()  # the render processes start up while the scene loads and simulates
-    from ..figures import FigureProcess
-
-    figures = FigureProcess()  # imports matplotlib meanwhile; draws fig5.png beside the rest
     from ..pipeline import run_episode, write_outputs
     from ..scene import load_scene
     from ..sim import simulate
@@ -225,12 +222,7 @@ def run(args: argparse.Namespace) -> int:
             fused=not args.no_fused and not args.no_vision,
             progress=progress,
         )
-    try:
-        write_outputs(
-            result, args.out, save_frames=args.save_frames, progress=progress, figures=figures
-        )
-    finally:
-        figures.close()
+    write_outputs(result, args.out, save_frames=args.save_frames, progress=progress)
     if not args.quiet:
         print(f"ran {episode.name} ({', '.join(result.tracks)}) -> {args.out}")
         print(_summary(result))
