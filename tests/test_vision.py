@@ -422,3 +422,61 @@ def test_load_camera_toml_and_opencv(tmp_path):
         load_camera(bad)
     with pytest.raises(VisionError, match="cannot open camera"):
         LiveCamera(str(tmp_path / "no-such-device"))
+
+
+def test_flip_the_corners_prefer_is_not_taken_against_the_last_decided_pose():
+    """A still marker seen 9 deg from head-on. Two frames with its true corners give decided
+    poses; the third frame's corners are those IPPE's mirrored solution projects (what a
+    fraction of a pixel of corner error does near head-on, as on the clipped-white frames of
+    docs/vision-real-cameras.md), so that solution's reprojection error is ~0 and the true
+    one's large: decisive by the errors alone. With the jump limit wide enough to let it
+    through, the estimator without the flip check takes the mirrored pose; with it the frame is
+    ``ambiguous`` ("flip"), no pose, one candidate at the truth, and the next true frame is
+    posed again. (The candidates are recomputed here with OpenCV; truth is the pose drawn.)"""
+    import cv2
+
+    cam, mk = _camera(), _marker()
+    T = make_T(rot_z(np.radians(9.0)) @ rot_x(np.radians(2.0)), [0.0, 0.0, 0.0])
+    c_true = _true_corners(cam, mk, T)
+    obj = marker_corners_marker(mk.size)
+    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+        obj, c_true, cam.K, cam.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
+    )
+    assert n == 2
+    R_cm_true = (inv_T(cam.T_palm_camera) @ T @ mk.T_object_marker)[:3, :3]
+    k_flip = int(
+        np.argmax([rotation_error_deg(cv2.Rodrigues(r)[0], R_cm_true) for r in rvecs[:2]])
+    )
+    c_flip = cv2.projectPoints(obj, rvecs[k_flip], tvecs[k_flip], cam.K, cam.dist)[0].reshape(4, 2)
+    sep = rotation_error_deg(cv2.Rodrigues(rvecs[k_flip])[0], R_cm_true)
+    assert 12.0 < sep < 30.0, sep  # a flip, not noise; beyond the midpoint rule
+    img = synthetic_view(cam, mk, T, noise=1.0)
+
+    class Fake:
+        corners = c_true
+
+        def detectMarkers(self, image):  # noqa: N802 - OpenCV's name
+            return (self.corners[None].astype(np.float32),), np.array([[7]], np.int32), ()
+
+    def run(**kw):
+        est = ArucoEstimator(cam, mk, refine="none", roi=False, max_jump_deg=40.0, **kw)
+        est.detector = Fake()
+        out = []
+        for i, c in enumerate([c_true, c_true, c_flip, c_true]):
+            est.detector.corners = c
+            out.append(est.estimate(img, t=i / 30.0))
+        return out
+
+    off = run(flip_check=False)
+    on = run()
+    assert [e.status for e in off[:2]] == [e.status for e in on[:2]] == ["ok", "ok"]
+    for e in on[:2]:
+        assert rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]) < 1.0
+    assert off[2].status == "ok" and not off[2].ambiguous  # decisive by the errors
+    assert rotation_error_deg(off[2].T_palm_object[:3, :3], T[:3, :3]) > 10.0
+    e = on[2]
+    assert (e.status, e.reason, e.T_palm_object) == ("ambiguous", "flip", None)
+    errs = [rotation_error_deg(C[:3, :3], T[:3, :3]) for C in e.Ts_palm_object_candidates]
+    assert min(errs) < 1.0 and max(errs) > 10.0, errs
+    assert on[3].status == "ok"
+    assert rotation_error_deg(on[3].T_palm_object[:3, :3], T[:3, :3]) < 1.0

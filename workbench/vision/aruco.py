@@ -123,6 +123,7 @@ Reason = Literal[
     "jump",
     "duplicate",
     "ambiguous",
+    "flip",
 ]
 
 
@@ -863,6 +864,7 @@ class ArucoEstimator:
         ambiguity_midpoint_deg: float = 12.0,
         roi: bool = True,
         roi_margin: float = 1.0,
+        flip_check: bool = True,
     ) -> None:
         import cv2
 
@@ -927,6 +929,7 @@ class ArucoEstimator:
         self._cv2 = cv2
         self.roi = bool(roi)
         self.roi_margin = float(roi_margin)
+        self.flip_check = bool(flip_check)
         # Border samples for refine != "edges", in marker-plane module units (square from
         # (0, 0) to (n, n), y down as in the image, ArUco corner order): 7 per edge, inside
         # (first half) then outside, and one pair on each corner's diagonal.
@@ -1180,6 +1183,11 @@ class ArucoEstimator:
             }
             if len(picks) == 1 and None not in picks:
                 k = picks.pop()
+        flip = False
+        if self.flip_check and k is not None and k < 2 and len(errs) > 1 and self._ref_hist:
+            flip = self._flip_conflict(Ts[k], Ts[1 - k], t)
+            if flip:
+                k = None
         midpoint = False
         if k is None and len(errs) > 1:
             sep = math.degrees(_angle_between(Ts[0, :3, :3], Ts[1, :3, :3]))
@@ -1225,7 +1233,7 @@ class ArucoEstimator:
             return VisionEstimate(
                 t=t,
                 status="ambiguous",
-                reason="ambiguous",
+                reason="flip" if flip else "ambiguous",
                 Ts_palm_object_candidates=cands,
                 latency_s=time.perf_counter() - t0,
                 **common,
@@ -1254,6 +1262,38 @@ class ArucoEstimator:
         )
 
     # ------------------------------------------------------------------ checks
+    def _flip_conflict(self, T_chosen: Array, T_other: Array, t: float) -> bool:
+        """Whether the last decided pose contradicts the IPPE solution chosen (``T_chosen``) and
+        agrees with the other (``T_other``), given the time elapsed and the angular rate the
+        decided poses show: with ``d`` the two solutions' angles to the last decided pose,
+        ``dt`` the time since it (at most ``reference_window_s``) and ``w`` the rate between the
+        last two decided poses (``max_speed_deg_s`` when there is one), the other is within the
+        jump limit (``max_jump_deg + max_speed_deg_s dt``) and nearer by more than
+        ``ambiguity_margin_deg`` or a quarter of the two's separation, plus ``w dt`` (how far the
+        object may have turned since), the separation at least ``ambiguity_sep_deg`` (a flip,
+        not noise). Then the corners and the motion disagree and neither is taken. The corners'
+        errors are not trusted to overrule the motion because their noise is not known well
+        enough: clipped white, e.g., makes it several times the floor they are weighed with."""
+        t1, T1 = self._ref_hist[-1]
+        dt = t - t1 if (math.isfinite(t) and math.isfinite(t1)) else 0.0
+        if dt > self.reference_window_s:
+            return False
+        dt = max(dt, 0.0)
+        w = self.max_speed_rad_s
+        if len(self._ref_hist) > 1:
+            t0, T0 = self._ref_hist[-2]
+            if math.isfinite(t0) and math.isfinite(t1) and 0.0 < t1 - t0 <= self.reference_window_s:
+                w = _angle_between(T0[:3, :3], T1[:3, :3]) / (t1 - t0)
+        R_ref = self._R_camera_palm @ T1[:3, :3] @ self._R_object_marker
+        R0, R1 = T_chosen[:3, :3], T_other[:3, :3]
+        sep = _angle_between(R0, R1)
+        if math.degrees(sep) < self.ambiguity_sep_deg:
+            return False
+        d0, d1 = _angle_between(R_ref, R0), _angle_between(R_ref, R1)
+        limit = self.max_jump_rad + self.max_speed_rad_s * dt
+        margin = max(math.radians(self.ambiguity_margin_deg), 0.25 * sep) + w * dt
+        return bool(d1 <= limit and d0 - d1 > margin)
+
     def _jumped(self, T_po: Array, t: float) -> bool:
         if self._last_T is None or not (math.isfinite(t) and math.isfinite(self._last_t)):
             return False
