@@ -444,9 +444,7 @@ def test_flip_the_corners_prefer_is_not_taken_against_the_last_decided_pose():
     )
     assert n == 2
     R_cm_true = (inv_T(cam.T_palm_camera) @ T @ mk.T_object_marker)[:3, :3]
-    k_flip = int(
-        np.argmax([rotation_error_deg(cv2.Rodrigues(r)[0], R_cm_true) for r in rvecs[:2]])
-    )
+    k_flip = int(np.argmax([rotation_error_deg(cv2.Rodrigues(r)[0], R_cm_true) for r in rvecs[:2]]))
     c_flip = cv2.projectPoints(obj, rvecs[k_flip], tvecs[k_flip], cam.K, cam.dist)[0].reshape(4, 2)
     sep = rotation_error_deg(cv2.Rodrigues(rvecs[k_flip])[0], R_cm_true)
     assert 12.0 < sep < 30.0, sep  # a flip, not noise; beyond the midpoint rule

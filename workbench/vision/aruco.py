@@ -67,6 +67,11 @@
    between them, within half their separation of either (never a reference); farther apart
    the status is ``"ambiguous"``: no pose, both candidates in
    ``VisionEstimate.Ts_palm_object_candidates`` (fusion takes the one consistent with touch);
+   and whichever solution was picked (``flip_check``), when the last decided pose, allowing for
+   the time since and the rate the decided poses show, is nearer the other solution by more
+   than the margin rule's margin, neither is taken (midpoint or ``"ambiguous"``, reason
+   ``"flip"``; :meth:`ArucoEstimator._flip_conflict`): the corners' errors are weighed with a
+   noise floor that clipped white exceeds several times, so they do not overrule the motion;
 5. ``T_palm_object = T_palm_camera T_camera_marker inv(T_object_marker)``; a pose that jumps
    from the last trusted one by more than ``max_jump_deg`` / ``max_jump_m`` plus
    ``max_speed_deg_s`` / ``max_speed_m_s`` times the elapsed time (while the last trusted pose
@@ -134,8 +139,9 @@ class VisionEstimate:
     ``status`` "ok" (``T_palm_object`` (4, 4) given), "lost" (``T_palm_object`` None; ``reason``
     says why: not_found, reprojection, edges, border, uncertain, jump, duplicate) or
     "ambiguous" (the two
-    IPPE solutions are near-equally good and no reference decided: no pose, both in
-    ``Ts_palm_object_candidates`` (2, 4, 4), lowest reprojection error first).
+    IPPE solutions are near-equally good and no reference decided, reason "ambiguous", or the
+    corners picked one and the last decided pose sides with the other, reason "flip": no pose,
+    both in ``Ts_palm_object_candidates`` (2, 4, 4), lowest reprojection error first).
     ``corners_px`` (4, 2) the detected corners (image pixels) when the marker was found (also
     when rejected); ``T_camera_marker`` (4, 4) the chosen PnP solution when there was one;
     ``reprojection_error_px`` RMS [px] of the chosen (or best) solution; ``ambiguity_ratio``
