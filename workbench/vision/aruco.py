@@ -1273,7 +1273,7 @@ class ArucoEstimator:
         agrees with the other (``T_other``), given the time elapsed and the angular rate the
         decided poses show: with ``d`` the two solutions' angles to the last decided pose,
         ``dt`` the time since it (at most ``reference_window_s``) and ``w`` the rate between the
-        last two decided poses (``max_speed_deg_s`` when there is one), the other is within the
+        last two decided poses (``max_speed_deg_s`` when there is only one), the other is within the
         jump limit (``max_jump_deg + max_speed_deg_s dt``) and nearer by more than
         ``ambiguity_margin_deg`` or a quarter of the two's separation, plus ``w dt`` (how far the
         object may have turned since), the separation at least ``ambiguity_sep_deg`` (a flip,
