@@ -166,3 +166,15 @@ def test_a_second_render_process_starts_when_the_reader_waits(monkeypatch):
         np.testing.assert_array_equal(got[i], ref.get(i), err_msg=f"frame {i}")
     ep.frames.close()
     ref.close()
+
+
+@pytest.mark.parametrize("value", ["two", "0", "-1", "1.5"])
+def test_a_bad_render_process_count_is_one_error_naming_the_variable(monkeypatch, value):
+    from workbench.errors import RenderError
+    from workbench.render.ahead import ahead_children
+
+    monkeypatch.setenv("WORKBENCH_RENDER_AHEAD", value)
+    with pytest.raises(RenderError, match="WORKBENCH_RENDER_AHEAD"):
+        ahead_children()
+    monkeypatch.setenv("WORKBENCH_RENDER_AHEAD", "3")
+    assert ahead_children() == 3

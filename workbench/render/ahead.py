@@ -52,16 +52,10 @@ def ahead_children() -> int:
     others only once the simulation has finished and the reader has waited for frames
     (:data:`EXTRA_AFTER_WAIT_S`). On 2 cores a second process gave no faster ``workbench run``
     and used more CPU (docs/run-speed.md); more cores are untried here."""
-    env = os.environ.get("WORKBENCH_RENDER_AHEAD", "").strip()
-    if env:
-        try:
-            n = int(env)
-        except ValueError:
-            raise RenderError(
-                f"WORKBENCH_RENDER_AHEAD must be a whole number, got {env!r}"
-            ) from None
-        if n < 1:
-            raise RenderError(f"WORKBENCH_RENDER_AHEAD must be at least 1, got {n}")
+    from .pool import env_count
+
+    n = env_count("WORKBENCH_RENDER_AHEAD", minimum=1)
+    if n is not None:
         return n
     cpus = os.cpu_count() or 1
     return 1 if cpus <= 2 else min(cpus - 1, 4)

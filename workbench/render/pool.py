@@ -79,18 +79,25 @@ def default_workers() -> int:
 
     if multiprocessing.current_process().daemon:
         return 0
-    env = os.environ.get("WORKBENCH_RENDER_WORKERS", "").strip()
-    if env:
-        try:
-            n = int(env)
-        except ValueError:
-            raise RenderError(
-                f"WORKBENCH_RENDER_WORKERS: expected a whole number of workers, got {env!r}"
-            ) from None
-        if n < 0:
-            raise RenderError(f"WORKBENCH_RENDER_WORKERS: expected >= 0 workers, got {n}")
+    n = env_count("WORKBENCH_RENDER_WORKERS", minimum=0)
+    if n is not None:
         return n
     return max(0, min(4, (os.cpu_count() or 1) - 2))
+
+
+def env_count(name: str, *, minimum: int) -> int | None:
+    """The whole number >= ``minimum`` in environment variable ``name``, None when unset or
+    empty; anything else is a RenderError naming the variable."""
+    env = os.environ.get(name, "").strip()
+    if not env:
+        return None
+    try:
+        n = int(env)
+    except ValueError:
+        raise RenderError(f"{name}: expected a whole number, got {env!r}") from None
+    if n < minimum:
+        raise RenderError(f"{name}: expected >= {minimum}, got {n}")
+    return n
 
 
 # --------------------------------------------------------------------------- worker side
