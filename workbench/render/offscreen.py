@@ -550,13 +550,7 @@ class SceneRenderer:
         T_co = T_cp @ T_palm_object
         pts = [self._object_box @ T_co[:3, :3].T + T_co[:3, 3]]
         if show_hand and len(self._link_names):
-            T_cl = np.einsum("ij,ljk->lik", T_cp, self._link_T)
-            pts.append(
-                (
-                    np.einsum("lij,lkj->lki", T_cl[:, :3, :3], self._link_boxes)
-                    + T_cl[:, None, :3, 3]
-                ).reshape(-1, 3)
-            )
+            pts.append(self._link_box_corners(T_cp).reshape(-1, 3))
         P = np.vstack(pts)
         if not np.all(np.isfinite(P)) or P[:, 2].min() <= 1.05 * self._znear:
             return None  # something reaches behind the camera: no safe box
@@ -620,6 +614,12 @@ class SceneRenderer:
             img = np.clip(noise, 0, 255, out=noise).astype(np.uint8)
         return img
 
+    def _link_box_corners(self, T_camera_palm: Array) -> Array:
+        """Each hand link's box corners (L, 8, 3) in the camera frame, at the links' last
+        poses."""
+        T_cl = np.einsum("ij,ljk->lik", T_camera_palm, self._link_T)
+        return np.einsum("lij,lkj->lki", T_cl[:, :3, :3], self._link_boxes) + T_cl[:, None, :3, 3]
+
     def _hand_may_cover_markers(self) -> bool:
         """Whether any hand link's projected box (at the links' last poses) overlaps any
         label's projected box: when none does, the hand cannot hide a label's pixel and the
@@ -644,9 +644,7 @@ class SceneRenderer:
         if not len(labels):
             return False
         m = rect(labels @ T_co[:3, :3].T + T_co[:3, 3])
-        T_cl = np.einsum("ij,ljk->lik", T_cp, self._link_T)
-        P = np.einsum("lij,lkj->lki", T_cl[:, :3, :3], self._link_boxes) + T_cl[:, None, :3, 3]
-        links = rect(P)
+        links = rect(self._link_box_corners(T_cp))
         if m is None or links is None:
             return True  # something behind the camera: no safe answer
         pad = 2.0
