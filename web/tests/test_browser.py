@@ -76,6 +76,18 @@ def wait_until(pred, timeout: float = 15.0, interval: float = 0.05) -> bool:
     return pred()
 
 
+def screenshot_until(page, pred, timeout: float = 20.0) -> np.ndarray:
+    """Screenshots until ``pred(rgb)`` holds or ``timeout`` [s] passes; the last one. A
+    software-WebGL page can take a moment to draw after its state changed (a white frame
+    was once caught there); the assertion on the shot stays the caller's."""
+    deadline = time.time() + timeout
+    while True:
+        shot = png_to_rgb(page.screenshot(timeout=180_000))
+        if pred(shot) or time.time() > deadline:
+            return shot
+        time.sleep(0.3)
+
+
 # The page's own state, read in the page.
 SCENE_NODE = """name => {
   const st = window.__viserSceneTree && window.__viserSceneTree.getState();
@@ -226,7 +238,7 @@ def test_play_advances_this_tabs_time_and_the_scene_is_drawn(viewer, viewer_page
     page.get_by_role("button", name="Pause").wait_for(timeout=10_000)
     page.get_by_role("button", name="Pause").click()
     assert wait_until(lambda: not tab.playing)
-    shot = png_to_rgb(page.screenshot(timeout=180_000))
+    shot = screenshot_until(page, lambda rgb: orange_pixels(scene_only(rgb)) > 300)
     assert orange_pixels(scene_only(shot)) > 300, "the tactile object is not on screen"
 
 
@@ -589,10 +601,10 @@ def test_a_run_still_computing_is_drawn_and_grows(result, browser, artifacts):
         tab = new_tab(viewer, page)
         page.get_by_text("computing").first.wait_for(timeout=15_000)
         assert not stream.done
-        time.sleep(0.6)
-        shot = png_to_rgb(page.screenshot(timeout=180_000))
+        shot = screenshot_until(page, lambda rgb: orange_pixels(scene_only(rgb)) > 300)
         save_rgb(artifacts / "viewer_computing.png", shot)
         assert orange_pixels(scene_only(shot)) > 300, "nothing drawn while the run computes"
+        assert not stream.done  # (the run waits for the gate: drawn before it finished)
         assert tab.t1 < 0.5 * DURATION  # playback only over what exists
         gate.set()
         assert wait_until(lambda: stream.done, timeout=30.0)
