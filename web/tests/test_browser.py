@@ -41,6 +41,11 @@ def orange_pixels(rgb: np.ndarray) -> int:
     return int(np.count_nonzero((r > 170) & (g > 60) & (g < 205) & (b < 110) & (r - g > 40)))
 
 
+def drawn_pixels(rgb: np.ndarray) -> int:
+    """Pixels that are not the page's white background (anything drawn in the scene)."""
+    return int(np.count_nonzero(np.any(rgb[..., :3] < 235, axis=-1)))
+
+
 def scene_only(rgb: np.ndarray) -> np.ndarray:
     """The 3D view of a viewer screenshot with the panels blanked: the control panel (right),
     the legend (top left) and the camera panel (bottom left) as the viewer floats them, so
@@ -238,8 +243,15 @@ def test_play_advances_this_tabs_time_and_the_scene_is_drawn(viewer, viewer_page
     page.get_by_role("button", name="Pause").wait_for(timeout=10_000)
     page.get_by_role("button", name="Pause").click()
     assert wait_until(lambda: not tab.playing)
-    shot = screenshot_until(page, lambda rgb: orange_pixels(scene_only(rgb)) > 300)
-    assert orange_pixels(scene_only(shot)) > 300, "the tactile object is not on screen"
+    # Wherever it paused, the scene is drawn (the hand and the objects: not a blank page).
+    # How orange the tactile object looks there depends on the moment: the translucent
+    # vision and fused objects cover it while vision is seen (a CI run paused where only
+    # 274 orange pixels showed), so its colour is checked where vision is lost.
+    shot = screenshot_until(page, lambda rgb: drawn_pixels(scene_only(rgb)) > 5000)
+    assert drawn_pixels(scene_only(shot)) > 5000, "the scene is not drawn"
+    seek(viewer, tab, page, 0.5)  # |turn| = 25 deg: vision lost (the scene's construction)
+    shot = screenshot_until(page, lambda rgb: orange_pixels(scene_only(rgb)) > 3000)
+    assert orange_pixels(scene_only(shot)) > 3000, "the tactile object is not on screen"
 
 
 def test_marker_is_drawn_on_the_object_and_turns_with_it(viewer, viewer_page, artifacts):
@@ -601,6 +613,10 @@ def test_a_run_still_computing_is_drawn_and_grows(result, browser, artifacts):
         tab = new_tab(viewer, page)
         page.get_by_text("computing").first.wait_for(timeout=15_000)
         assert not stream.done
+        # a moment of what exists where vision is lost, so that no translucent object
+        # covers the tactile one's colour (see the play test)
+        assert tab.t1 > 0.4
+        seek(viewer, tab, page, 0.4)
         shot = screenshot_until(page, lambda rgb: orange_pixels(scene_only(rgb)) > 300)
         save_rgb(artifacts / "viewer_computing.png", shot)
         assert orange_pixels(scene_only(shot)) > 300, "nothing drawn while the run computes"
