@@ -220,3 +220,37 @@ def test_slip_closed_form_step_equals_the_iterated_map_update():
     assert np.linalg.norm(T1[:3, 3] - T2[:3, 3]) < 2e-6
     # the information is taken at the fit's pose, the iterations' at theirs: within 2 %
     assert np.linalg.norm(P1 - P2) < 0.02 * np.linalg.norm(P2)
+
+
+def _random_T(rng, deg, mm):
+    R = Rotation.from_rotvec(np.radians(deg) * rng.normal(size=3) / np.sqrt(3)).as_matrix()
+    return make_T(R, 1e-3 * mm * rng.normal(size=3) / np.sqrt(3))
+
+
+def test_held_motion_from_the_fingertip_frames_is_the_objects_motion_despite_sensing_noise():
+    """Four fingertips stuck to an object that moves by M: carried by the fingertips' own
+    frames (kinematics, Eq 17), the previous contacts give M exactly, whatever the noise on
+    the sensed contact points (Eq 18); the contacts' palm positions alone do not."""
+    from workbench.tactile._filter import held_motion
+
+    rng = np.random.default_rng(7)
+    fingers = ("th", "ff", "mf", "rf")
+    M = _random_T(rng, 2.0, 1.0)
+    tips0 = {f: _random_T(rng, 60.0, 0.0) for f in fingers}
+    for f in fingers:
+        tips0[f][:3, 3] = rng.uniform(-0.05, 0.05, 3)
+    tips1 = {f: M @ tips0[f] for f in fingers}  # the tips stick: they move with the object
+    s0 = {f: rng.normal(0.0, 0.008, 3) for f in fingers}  # contact on each tip sphere
+    q0 = {f: transform_points(tips0[f], s0[f][None])[0] for f in fingers}
+    # the sensed contact moved over the tip by noise only (0.5 mm): no rolling, no slip
+    Q1 = np.array(
+        [transform_points(tips1[f], (s0[f] + rng.normal(0.0, 5e-4, 3))[None])[0] for f in fingers]
+    )
+    as_frames = {k: {f: (T[:3, :3], T[:3, 3]) for f, T in d.items()} for k, d in
+                 (("0", tips0), ("1", tips1))}  # fmt: skip
+    held, dT = held_motion(q0, fingers, Q1, as_frames["0"], as_frames["1"])
+    assert held == [0, 1, 2, 3]
+    assert rot_err_deg(dT, M) < 1e-9
+    np.testing.assert_allclose(dT[:3, 3], M[:3, 3], atol=1e-12)
+    _, dT_points = held_motion(q0, fingers, Q1)  # without the frames: the noisy points' motion
+    assert rot_err_deg(dT_points, M) > 0.2

@@ -349,14 +349,19 @@ def test_full_scene_carried_and_tracked(name):
     assert r.metrics["sources"]["tactile_rigid"]["rotation_error_deg"]["max"] < 5.0
 
 
-def test_shipped_hand_scene_holds_and_turns_the_box():
-    """physics_hand_box: the hand's own IK fingertip paths drive the engine; the box stays in the
-    cradle with all four tips on it and turns with the plan into the first hold (+25 deg)."""
+@pytest.fixture(scope="module")
+def hand_episode():
     from workbench.sim import simulate
 
     s = _short("physics_hand_box", 4.0)
     assert s.physics.tips == "hand"
-    ep = simulate(s)
+    return s, simulate(s)
+
+
+def test_shipped_hand_scene_holds_and_turns_the_box(hand_episode):
+    """physics_hand_box: the hand's own IK fingertip paths drive the engine; the box stays in the
+    cradle with all four tips on it and turns with the plan into the first hold (+25 deg)."""
+    s, ep = hand_episode
     m = ep.meta["physics"]
     assert m["contact_fraction"] == {"ff": 1.0, "mf": 1.0, "rf": 1.0, "th": 1.0}
     a = _angles(ep)
@@ -365,6 +370,21 @@ def test_shipped_hand_scene_holds_and_turns_the_box():
     assert np.max(np.abs(a - plan)) < 2.0
     assert m["slip_mm_max"] < 1.0
     assert ep.joints is not None  # the hand is drawn (its joints at the engine's tips)
+
+
+def test_filters_follow_the_hand_scenes_box(hand_episode):
+    """The ekf and pf on the hand scene's contacts (the cradle's light contacts carry Eq 18's
+    sensing noise): their prediction carries the object by the fingertips' own frames, so the
+    noise does not accumulate; against the engine's pose. (Predicted from the contact points
+    themselves, they were 0.91 and 1.74 deg off over these 4 s.)"""
+    from workbench.pipeline import run_episode
+
+    _, ep = hand_episode
+    r = run_episode(ep, estimators=("ekf", "pf"), vision=False, fused=False)
+    err = {
+        k: r.metrics["sources"][f"tactile_{k}"]["rotation_error_deg"]["max"] for k in ("ekf", "pf")
+    }
+    assert err["ekf"] < 0.5 and err["pf"] < 1.0, err
 
 
 def test_hand_mode_episode_renders_the_hand_at_the_engine_tips():

@@ -126,8 +126,7 @@ def test_a_mujoco_scene_s_frames_render_after_it_in_processes_as_in_the_pipeline
 def test_prestarted_render_processes_are_taken_and_give_the_same_frames():
     """Render processes started before the scene is known (``prestart``) are the ones the next
     episode uses, and render what an in-process renderer renders."""
-    from workbench.render import RenderedFrameSource
-    from workbench.render import ahead
+    from workbench.render import RenderedFrameSource, ahead
     from workbench.sim import simulate
 
     ahead.prestart(1)
@@ -146,8 +145,7 @@ def test_prestarted_render_processes_are_taken_and_give_the_same_frames():
 def test_a_second_render_process_starts_when_the_reader_waits(monkeypatch):
     """With room for two processes, the second starts once the simulation has finished and the
     reader has waited for frames; every frame is still the in-process renderer's."""
-    from workbench.render import RenderedFrameSource
-    from workbench.render import ahead
+    from workbench.render import RenderedFrameSource, ahead
     from workbench.sim import simulate
 
     monkeypatch.setenv("WORKBENCH_RENDER_AHEAD", "2")

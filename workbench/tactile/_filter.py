@@ -300,13 +300,46 @@ def begin_update(
     return Q, (0.0 if t_last is None else sample.t - t_last)
 
 
+def tip_frames(sample: TactileSample) -> dict[str, tuple[Array, Array]]:
+    """Each contact's fingertip (sensor) frame in the palm, ``finger -> (R, o)``, from the
+    finger kinematics (Eq 17: ``q = R s + o``, so ``o = q - R s``), or ``{}`` when the sample
+    does not carry the sensor-frame contact and orientation."""
+    if sample.ps_sensor is None or sample.Rs_palm_sensor is None:
+        return {}
+    Rs = sample.Rs_palm_sensor
+    os_ = sample.ps_palm - np.einsum("nij,nj->ni", Rs, sample.ps_sensor)
+    return {f: (Rs[i], os_[i]) for i, f in enumerate(sample.fingers)}
+
+
 def held_motion(
-    q_prev: dict[str, Array], fingers: tuple[str, ...], Q: Array
+    q_prev: dict[str, Array],
+    fingers: tuple[str, ...],
+    Q: Array,
+    tips_prev: dict[str, tuple[Array, Array]] | None = None,
+    tips_now: dict[str, tuple[Array, Array]] | None = None,
 ) -> tuple[list[int], Array | None]:
     """The rigid motion (4, 4) of the contacts held since the last sample (indices into
-    ``fingers``), or None with fewer than three or when they cannot fix one."""
+    ``fingers``), or None with fewer than three or when they cannot fix one.
+
+    With the fingertip frames of both samples (:func:`tip_frames`, every held finger), the
+    object's points at the previous contacts are carried by their fingertips' own motion
+    (``R1 R0^T (q0 - o0) + o1``): where a contact sticks or rolls, the object's material point
+    there moves with the fingertip body, while the contact point itself moves over both
+    surfaces as they roll and carries the sensing noise of Eq 18 into every step (odometry
+    drift). Without them, the contacts' own palm positions are used."""
     held = [i for i, f in enumerate(fingers) if f in q_prev]
     if len(held) < 3:
         return held, None
     Qp = np.array([q_prev[fingers[i]] for i in held])
+    if (
+        tips_prev
+        and tips_now
+        and all(fingers[i] in tips_prev and fingers[i] in tips_now for i in held)
+    ):
+        targets = np.empty_like(Qp)
+        for k, i in enumerate(held):
+            R0, o0 = tips_prev[fingers[i]]
+            R1, o1 = tips_now[fingers[i]]
+            targets[k] = R1 @ (R0.T @ (Qp[k] - o0)) + o1
+        return held, contact_motion(Qp, targets)
     return held, contact_motion(Qp, Q[held])

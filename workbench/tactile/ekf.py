@@ -36,7 +36,14 @@ from numpy.typing import ArrayLike
 
 from ..episode import TactileSample
 from ..geometry import check_transform
-from ._filter import begin_update, held_motion, map_update, process_noise, rotation_angle
+from ._filter import (
+    begin_update,
+    held_motion,
+    map_update,
+    process_noise,
+    rotation_angle,
+    tip_frames,
+)
 from .estimate import Array
 from .protocol import SourceUpdate, check_options
 from .surfaces import Surface
@@ -113,6 +120,7 @@ class ContactFilter:
         self._anchors: dict[str, Array] = {}
         self._sensor: dict[str, Array] = {}
         self._q_prev: dict[str, Array] = {}
+        self._tips_prev: dict[str, tuple[Array, Array]] = {}
 
     @property
     def T_palm_object(self) -> Array:
@@ -131,8 +139,9 @@ class ContactFilter:
         fingers = sample.fingers
         # prediction: the object follows the held contacts
         turn = move = 0.0
+        tips = tip_frames(sample)
         if self.process == "fingers":
-            held, dT = held_motion(self._q_prev, fingers, Q)
+            held, dT = held_motion(self._q_prev, fingers, Q, self._tips_prev, tips)
         else:  # a constant-pose model needs no fit of the fingers' motion
             held, dT = [i for i, f in enumerate(fingers) if f in self._q_prev], None
         if dT is not None:
@@ -143,6 +152,7 @@ class ContactFilter:
         self._P = self._P + self._process(dt, turn, move, sample, held)
         Qc = Q.copy()
         self._q_prev = {f: Qc[i] for i, f in enumerate(fingers)}
+        self._tips_prev = tips
         # rolling: anchors move by the contact's displacement on the fingertip sensor
         if sample.ps_sensor is not None and sample.Rs_palm_sensor is not None:
             self._roll(sample)

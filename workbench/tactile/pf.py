@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike
 
 from ..episode import TactileSample
 from ..geometry import check_transform
-from ._filter import begin_update, held_motion, rotation_angle
+from ._filter import begin_update, held_motion, rotation_angle, tip_frames
 from .estimate import Array
 from .protocol import SourceUpdate, check_options
 from .surfaces import Surface
@@ -133,6 +133,7 @@ class ParticleFilter:
         self._T = T0
         self._t: float | None = None
         self._q_prev: dict[str, Array] = {}
+        self._tips_prev: dict[str, tuple[Array, Array]] = {}
         self._anchors: dict[str, Array] = {}
         self._sensor: dict[str, Array] = {}
 
@@ -162,14 +163,17 @@ class ParticleFilter:
         fingers = sample.fingers
         # prediction: move with the held contacts, then diffuse
         turn = move = 0.0
-        held, dT = held_motion(self._q_prev, fingers, Q)
+        tips = tip_frames(sample)
+        held, dT = held_motion(self._q_prev, fingers, Q, self._tips_prev, tips)
         if dT is not None:
             Qp = np.array([self._q_prev[fingers[i]] for i in held])
             self.R = dT[:3, :3][None] @ self.R
             self.d = self.d @ dT[:3, :3].T + dT[:3, 3]
             turn = rotation_angle(dT[:3, :3])
-            move = float(np.linalg.norm(Q[held].mean(0) - Qp.mean(0)))
+            c0 = Qp.mean(0)
+            move = float(np.linalg.norm(dT[:3, :3] @ c0 + dT[:3, 3] - c0))
         self._q_prev = {f: Q[i].copy() for i, f in enumerate(fingers)}
+        self._tips_prev = tips
         sr = math.sqrt(self.q_rot**2 * dt + (self.motion_fraction * turn) ** 2)
         st = math.sqrt(self.q_trans**2 * dt + (self.motion_fraction * move) ** 2)
         if sr > 0 or st > 0:
