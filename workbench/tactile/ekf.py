@@ -6,9 +6,12 @@ features for in-hand object pose estimation" (RA-L 2018), touch part:
 - state: the pose ``T_palm_object`` with a (6, 6) error covariance ``P``
   (:data:`~workbench.tactile.protocol.COVARIANCE_CONVENTION`);
 - process model (``process``): ``"fingers"`` (default) -- the object moves with the fingers in
-  contact, so the prediction is the rigid motion that carries the held palm contacts from the
-  last sample to this one (the kinematic prediction of the paper; with fewer than three held
-  fingers the pose is kept) -- or ``"constant"`` (constant pose). Process noise: a random walk
+  contact, so the prediction is the rigid motion that carries the held contacts from the last
+  sample to this one: the object's points at the previous contacts carried by their
+  fingertips' own frames (finger kinematics, Eq 17) when the sample has them (``ps_sensor``
+  and ``Rs_palm_sensor``), else the palm contacts' own motion (the kinematic prediction of the
+  paper; with fewer than three held fingers the pose is kept) -- or ``"constant"`` (constant
+  pose). Process noise: a random walk
   (``q_rot_deg`` [deg/sqrt(s)], ``q_trans`` [m/sqrt(s)]) plus ``motion_fraction`` of the
   predicted motion as a standard deviation;
 - measurements, per palm contact ``q`` (Eq 17): the contact mapped into the object frame lies on

@@ -7,9 +7,10 @@ frame by that particle, lie on the object surface.
 
 - particles: ``particles`` poses (R_i, d_i) around the initial pose (A5), spread by
   ``initial_sigma_deg`` / ``initial_sigma_m``;
-- prediction: every particle is moved by the rigid motion that carries the held palm contacts
-  from the last sample to this one (the object follows the fingers; kept with fewer than three
-  held fingers), then diffused by a random walk (``q_rot_deg`` [deg/sqrt(s)], ``q_trans``
+- prediction: every particle is moved by the rigid motion that carries the held contacts
+  from the last sample to this one (the object follows the fingers: the previous contacts
+  carried by their fingertips' own frames when the sample has them, else the palm contacts'
+  own motion, as the ekf's; kept with fewer than three held fingers), then diffused by a random walk (``q_rot_deg`` [deg/sqrt(s)], ``q_trans``
   [m/sqrt(s)]) plus ``motion_fraction`` of that motion, as a left perturbation in the palm
   frame; anchors move by rolling as the Tracker's do (the sensor displacement);
 - likelihood: ``exp(-sum_c s_c^2 / (2 sigma_surface^2))`` with ``s_c`` the distance of contact
