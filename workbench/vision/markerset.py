@@ -115,7 +115,9 @@ class MarkerSetEstimate:
     (``reason``: not_found, or the reason most of the seen markers were rejected, uncertain or
     jump).
     ``markers_seen`` ids detected; ``markers_used`` ids in the final fit; ``markers_dropped``
-    ids dropped as outliers; ``per_marker`` every seen marker's own estimate.
+    ids dropped as outliers; ``markers_partial`` ids of partly hidden markers whose trusted
+    corners joined the fit (not in ``markers_used``); ``per_marker`` every seen marker's own
+    estimate.
     ``reprojection_error_px`` RMS over the used corners; ``ambiguity_ratio`` inf with two or
     more markers (no ambiguity), else the single marker's; ``view_angle_deg`` the largest
     viewing angle among the used markers; ``corners_px`` (4, 2) the first used (else seen)
@@ -131,6 +133,7 @@ class MarkerSetEstimate:
     markers_seen: tuple[int, ...] = ()
     markers_used: tuple[int, ...] = ()
     markers_dropped: tuple[int, ...] = ()
+    markers_partial: tuple[int, ...] = ()
     per_marker: tuple[VisionEstimate, ...] = ()
     corners_px: Array | None = None
     corners_all_px: Array | None = None
@@ -197,6 +200,264 @@ def _rodrigues(v: NDArray[np.floating[Any]]) -> Array:
     return _I3 + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
 
 
+def _per_marker_rms(r: Array, n_markers: int, counts: Sequence[int] | None) -> Array:
+    """Every marker's RMS [px] of the residuals ``r`` (2N,): four corners each, or
+    ``counts`` corners per marker in order."""
+    if counts is None:
+        return np.sqrt((r.reshape(n_markers, 8) ** 2).sum(axis=1) / 4.0)
+    c = np.asarray(counts, dtype=int)
+    sq = (r.reshape(-1, 2) ** 2).sum(axis=1)
+    starts = np.concatenate([[0], np.cumsum(c)[:-1]])
+    return np.sqrt(np.add.reduceat(sq, starts) / c)
+
+
+_NEXT4 = np.array([1, 2, 3, 0])
+_PREV4 = np.array([3, 0, 1, 2])
+_NEXT24 = np.array([2, 3, 0, 1])
+
+
+def marker_edge_samples(pattern: NDArray[np.integer]) -> tuple[Array, Array, int]:
+    """Every black-to-white edge of a marker, inner bit edges and the border's outer edge, as
+    sample points: ``(points (S, 2), normals (S, 2), n)`` in module units of the square
+    (0, 0)-(n, n) (y down, ArUco corner order; ``n`` = bits + 2), three points a module of
+    edge (at 1/4, 1/2, 3/4), each with its edge's unit normal from black to white.
+    ``pattern`` (bits, bits): 1 white, 0 black (``Dictionary.getBitsFromByteList``)."""
+    b = int(pattern.shape[0])
+    n = b + 2
+    black = np.zeros((n + 2, n + 2), dtype=bool)  # the white quiet zone around the square
+    black[1:-1, 1:-1] = True
+    black[2:-2, 2:-2] = np.asarray(pattern) == 0
+    fr = np.array([0.25, 0.5, 0.75])
+    pts: list[Array] = []
+    nrm: list[Array] = []
+    for r in range(1, n + 2):  # horizontal edges: y = r - 1, between padded rows r - 1, r
+        for c in range(1, n + 1):
+            up, dn = black[r - 1, c], black[r, c]
+            if up != dn:
+                pts.append(np.column_stack([c - 1 + fr, np.full(3, r - 1.0)]))
+                nrm.append(np.tile([0.0, -1.0] if dn else [0.0, 1.0], (3, 1)))
+    for c in range(1, n + 2):  # vertical edges: x = c - 1
+        for r in range(1, n + 1):
+            lf, rt = black[r, c - 1], black[r, c]
+            if lf != rt:
+                pts.append(np.column_stack([np.full(3, c - 1.0), r - 1 + fr]))
+                nrm.append(np.tile([-1.0, 0.0] if rt else [1.0, 0.0], (3, 1)))
+    return np.concatenate(pts), np.concatenate(nrm), n
+
+
+def _homography_apply(H: Array, m: Array) -> Array:
+    h = m @ H[:, :2].T + H[:, 2]
+    return h[:, :2] / h[:, 2:3]
+
+
+def inner_edge_corners(
+    image: NDArray[np.uint8],
+    corners_ideal: Array,
+    lens: Any,
+    samples: tuple[Array, Array, int],
+    *,
+    rounds: int = 2,
+) -> tuple[Array, float, float, int] | None:
+    """A marker's corners refined on all its black-to-white edges (its bit edges as well as
+    its border's), as a homography with one edge shift: ``(corners (4, 2) undistorted px,
+    delta [px], RMS [px], samples used)``, None with fewer than 16 usable samples.
+
+    From the edge-line corners ``corners_ideal`` (4, 2) the marker-plane homography places
+    every edge sample of ``samples`` (:func:`marker_edge_samples`) in the image; a profile
+    across the edge (+-0.4 module, 9 points, bilinear) locates the edge at the gradient's
+    centroid; profiles whose step is not within 0.5-1.5x the median (an occluder, a
+    neighbouring bit) are left out. The homography (8 parameters) and ``delta``, how far every
+    edge sits towards its black side (the gamma-and-blur shift every black-to-white edge
+    shows, see the module docstring's edge offset), are fitted by Gauss-Newton on the
+    edge points' offsets along their normals; samples more than 4 robust sigmas off are
+    dropped and the profiles taken again around the new homography (``rounds`` times). The
+    corners are the fitted homography's, i.e. the true square's (``delta`` removed). Each
+    edge-line corner rests on the 24 border points of its two edges; the homography on
+    every edge of the marker (about 100-160 points on a 4x4 ArUco marker), whose
+    pixel-phase errors (edges at different sub-pixel positions) partly average out."""
+    import cv2
+
+    M, Nm, n = samples
+    sq = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]])
+    H = cv2.getPerspectiveTransform(
+        sq.astype(np.float32), np.asarray(corners_ideal, dtype=np.float32)
+    ).astype(np.float64)
+    H /= H[2, 2]
+    offs = np.linspace(-0.4, 0.4, 9)
+    mid = 0.5 * (offs[1:] + offs[:-1])
+    keep = np.ones(len(M), dtype=bool)
+    delta = 0.0
+    P = (M[:, None, :] + offs[None, :, None] * Nm[:, None, :]).reshape(-1, 2)
+    x, y = M[:, 0], M[:, 1]
+    rms = math.nan
+    idx = np.zeros(0, dtype=int)
+    for _ in range(int(rounds)):
+        grid = lens.distort(_homography_apply(H, P)).reshape(len(M), len(offs), 2)
+        prof = cv2.remap(image, grid.astype(np.float32), None, cv2.INTER_LINEAR)
+        prof = (
+            prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
+        )
+        step = prof[:, -1] - prof[:, 0]
+        med = float(np.partition(step, len(step) // 2)[len(step) // 2])
+        if not med > 0.0:
+            return None
+        g = np.maximum(prof[:, 1:] - prof[:, :-1], 0.0)
+        oc = (g @ mid) / np.maximum(g.sum(axis=1), 1e-9)  # module units along the normal
+        idx = np.flatnonzero(keep & (step > 0.5 * med) & (step < 1.5 * med))
+        if len(idx) < 16:
+            return None
+        pm = _homography_apply(H, M[idx] + oc[idx, None] * Nm[idx])  # measured edge points
+        a = _homography_apply(H, M[idx] + 0.5 * Nm[idx]) - _homography_apply(
+            H, M[idx] - 0.5 * Nm[idx]
+        )
+        nu = a / np.linalg.norm(a, axis=1)[:, None]  # image normals, black to white
+        h = H.ravel()[:8].copy()
+        xi, yi = x[idx], y[idx]
+        J = np.empty((len(idx), 9))
+        J[:, 8] = -1.0
+        for _it in range(2):  # (nearly linear: the second step moves the corners < 1e-4 px)
+            w = h[6] * xi + h[7] * yi + 1.0
+            u = (h[0] * xi + h[1] * yi + h[2]) / w
+            v = (h[3] * xi + h[4] * yi + h[5]) / w
+            r = nu[:, 0] * (u - pm[:, 0]) + nu[:, 1] * (v - pm[:, 1]) - delta
+            a0, a1 = nu[:, 0] / w, nu[:, 1] / w
+            J[:, 0], J[:, 1], J[:, 2] = a0 * xi, a0 * yi, a0
+            J[:, 3], J[:, 4], J[:, 5] = a1 * xi, a1 * yi, a1
+            c6 = -(a0 * u + a1 * v)
+            J[:, 6], J[:, 7] = c6 * xi, c6 * yi
+            sc = np.sqrt(np.einsum("ij,ij->j", J, J))
+            sc[sc == 0.0] = 1.0
+            Js = J / sc
+            try:  # scaled normal equations (the columns span 1e-4 .. 1e3)
+                st = np.linalg.solve(Js.T @ Js, -(Js.T @ r)) / sc
+            except np.linalg.LinAlgError:
+                return None
+            h += st[:8]
+            delta += float(st[8])
+        w = h[6] * xi + h[7] * yi + 1.0
+        u = (h[0] * xi + h[1] * yi + h[2]) / w
+        v = (h[3] * xi + h[4] * yi + h[5]) / w
+        r = nu[:, 0] * (u - pm[:, 0]) + nu[:, 1] * (v - pm[:, 1]) - delta
+        rms = math.sqrt(float((r * r).mean()))
+        ar = np.abs(r)
+        s_r = max(1.4826 * float(np.partition(ar, len(ar) // 2)[len(ar) // 2]), 0.01)
+        keep[idx[np.abs(r) > 4.0 * s_r]] = False
+        H = np.append(h, 1.0).reshape(3, 3)
+    if not np.all(np.isfinite(H)):
+        return None
+    return _homography_apply(H, sq), delta, rms, len(idx)
+
+
+def partial_corners(
+    image: NDArray[np.uint8],
+    corners_px: Array,
+    lens: Any,
+    bits: int,
+    *,
+    shift_px: float = 0.0,
+    n_samples: int = 24,
+    min_contrast_levels: float = 20.0,
+    sigma_floor_px: float = 0.02,
+) -> tuple[Array, Array] | None:
+    """Edge-line corners of a marker part of whose border is hidden (a fingertip over a
+    corner), with a standard deviation per corner: ``(corners (4, 2) undistorted px, sigma
+    (4,) [px])``, sigma inf for a corner not found; None when the square is too small or
+    shows no marker border.
+
+    The marker's four edges are sampled as :class:`~workbench.vision.aruco.EdgeFitter` does
+    (profiles across each edge from the black border into the quiet zone, the edge at the
+    gradient's centroid), but at ``n_samples`` points along each edge and robustly: a
+    profile whose step (quiet zone minus border) is not within 0.7-1.4x the marker's median
+    step (an occluder on it) or whose edge point is more than 3 robust sigmas off its edge's
+    line is left out, and the line refitted (at least 6 points an edge). Each corner is where
+    its two lines meet, moved out by ``shift_px`` (the border shift the frame's whole markers
+    measured, :attr:`~workbench.vision.aruco.EdgeFit.border_shift_px`, so the corners sit
+    where those markers' do), and its sigma is the two lines' offset uncertainty at the
+    corner (residual RMS, floored at ``sigma_floor_px``, times ``sqrt(1/n + t^2/S_tt)`` for a
+    corner ``t`` along the line from its points' centre) over the sine of their angle: a
+    corner reached only by extrapolating short lines past a finger gets a large sigma. The
+    caller decides which corners to trust (:class:`MarkerSetEstimator` ``partial_*``)."""
+    import cv2
+
+    c = lens.undistort(np.asarray(corners_px, dtype=np.float64))
+    d = c[_NEXT4] - c
+    L = np.hypot(d[:, 0], d[:, 1])
+    if L.min() < 4.0:
+        return None
+    d = d / L[:, None]
+    nrm = d[:, ::-1] * np.array([1.0, -1.0])  # outward (corners clockwise, y down)
+    n_mod = 1.0 / (int(bits) + 2)
+    e_prev = c - c[_PREV4]
+    e_next = c[_NEXT24] - c[_NEXT4]
+    across = 0.5 * (np.abs((e_prev * nrm).sum(1)) + np.abs((e_next * nrm).sum(1))) * n_mod
+    if across.min() < 0.5:
+        return None
+    s = np.linspace(0.08, 0.92, int(n_samples))
+    offs = np.linspace(-0.6, 0.6, 13)
+    mid = 0.5 * (offs[1:] + offs[:-1])
+    pts = c[:, None, :] + (s[None, :, None] * L[:, None, None]) * d[:, None, :]
+    grid = (
+        pts[:, :, None, :]
+        + (offs[None, :] * across[:, None])[:, None, :, None] * nrm[:, None, None, :]
+    )
+    g_img = lens.distort(grid.reshape(-1, 2)).reshape(4 * len(s), len(offs), 2)
+    prof = cv2.remap(image, g_img.astype(np.float32), None, cv2.INTER_LINEAR)
+    prof = prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
+    step = (prof[:, -1] - prof[:, 0]).reshape(4, len(s))
+    med = float(np.median(step))
+    if med < min_contrast_levels:
+        return None
+    g = np.maximum(prof[:, 1:] - prof[:, :-1], 0.0)
+    loc = ((g @ mid) / np.maximum(g.sum(axis=1), 1e-9)).reshape(4, len(s)) * across[:, None]
+    p = pts + loc[:, :, None] * nrm[:, None, :]  # edge points (4, n, 2), undistorted px
+    contrast_ok = (step > 0.7 * med) & (step < 1.4 * med)
+    lines: list[tuple[Array, Array, float, Array] | None] = []
+    for k in range(4):
+        ok = contrast_ok[k].copy()
+        for _ in range(5):
+            if ok.sum() < 6:
+                break
+            cen = p[k][ok].mean(axis=0)
+            q = p[k][ok] - cen
+            u = np.linalg.eigh(q.T @ q)[1][:, 1]
+            r_all = (p[k] - cen) @ np.array([-u[1], u[0]])
+            sig = max(1.4826 * float(np.median(np.abs(r_all[ok]))), sigma_floor_px)
+            new = contrast_ok[k] & (np.abs(r_all) < 3.0 * sig)
+            if np.array_equal(new, ok):
+                break
+            ok = new
+        if ok.sum() < 6:
+            lines.append(None)
+            continue
+        cen = p[k][ok].mean(axis=0)
+        q = p[k][ok] - cen
+        u = np.linalg.eigh(q.T @ q)[1][:, 1]
+        if float(u @ d[k]) < 0.0:
+            u = -u
+        res = q @ np.array([-u[1], u[0]])
+        rms = max(math.sqrt(float((res * res).mean())), sigma_floor_px)
+        lines.append((cen + shift_px * nrm[k], u, rms, q @ u))
+    out = np.full((4, 2), np.nan)
+    sigma = np.full(4, np.inf)
+    for k in range(4):
+        a, b = lines[_PREV4[k]], lines[k]  # corner k: edge k-1 ends there, edge k starts
+        if a is None or b is None:
+            continue
+        cross = float(a[1][0] * b[1][1] - a[1][1] * b[1][0])
+        if abs(cross) < 0.2:
+            continue
+        w = b[0] - a[0]
+        x = a[0] + (w[0] * b[1][1] - w[1] * b[1][0]) / cross * a[1]
+        sl = []
+        for cen, u, rms, t in (a, b):
+            tc = float((x - cen) @ u)
+            stt = float(((t - t.mean()) ** 2).sum())
+            sl.append(rms * math.sqrt(1.0 / len(t) + tc * tc / max(stt, 1e-12)))
+        out[k] = x
+        sigma[k] = math.hypot(sl[0], sl[1]) / abs(cross)
+    return out, sigma
+
+
 class MarkerSetEstimator:
     """Per-frame object pose from every visible marker of a set (see the module docstring).
 
@@ -206,7 +467,11 @@ class MarkerSetEstimator:
     [px] is dropped; ``min_sigma_px``: floor of the residual sigma in the covariance [px];
     ``edge_offset``: fit one edge offset shared by the markers (step 3 of the module
     docstring; two or more markers), with a Gaussian prior of ``edge_offset_sigma_m`` [m];
-    ``roi``: detect around the set's last pose. Other keywords (thresholds, ``refine``) go to
+    ``roi``: detect around the set's last pose. ``partial``: a marker whose edge fit is
+    rejected (a fingertip on its border) still gives the joint fit of two or more whole
+    markers its corners that :func:`partial_corners` finds with a sigma of at most
+    ``partial_max_sigma_px`` and that the whole markers' fit predicts within
+    ``partial_gate_px`` (step 3b of the module docstring). Other keywords (thresholds, ``refine``) go to
     every marker's :class:`ArucoEstimator` and its jump limits are the set's too.
     """
 
@@ -222,6 +487,11 @@ class MarkerSetEstimator:
         edge_offset_sigma_m: float = 0.25e-3,
         roi: bool = True,
         roi_margin: float = 0.5,
+        partial: bool = True,
+        partial_max_sigma_px: float = 0.1,
+        partial_gate_px: float = 0.3,
+        inner_edges: bool = True,
+        inner_max_move_px: float = 0.5,
         **marker_options: Any,
     ) -> None:
         import cv2
@@ -236,6 +506,11 @@ class MarkerSetEstimator:
         self.min_sigma_px = float(min_sigma_px)
         self.roi = bool(roi)
         self.roi_margin = float(roi_margin)
+        self.partial = bool(partial)
+        self.partial_max_sigma_px = float(partial_max_sigma_px)
+        self.partial_gate_px = float(partial_gate_px)
+        self.inner_edges = bool(inner_edges)
+        self.inner_max_move_px = float(inner_max_move_px)
         opts = {k: v for k, v in marker_options.items() if k not in ("roi", "roi_margin")}
         self._per = [ArucoEstimator(camera, m, prior=prior, roi=False, **opts) for m in ms]
         # one lens (the camera's) for every marker's edge fit: fit_edges batches fitters that
@@ -256,6 +531,14 @@ class MarkerSetEstimator:
             det = make_detector(name, refine=refine)
             params = det.getDetectorParameters()
             self._win[name] = (det, params, float(params.minMarkerPerimeterRate))
+        from ..markers import aruco_dictionary
+
+        self._edge_samples = []  # every marker's black-to-white edges (inner_edge_corners)
+        for m in ms:
+            dic = aruco_dictionary(m.dictionary)
+            bits = int(dic.markerSize)
+            pat = dic.getBitsFromByteList(dic.bytesList[int(m.id) : int(m.id) + 1], bits)
+            self._edge_samples.append(marker_edge_samples(np.asarray(pat)))
         self._X = set_corners_object(ms)  # (M, 4, 3)
         centres = self._X.mean(axis=1, keepdims=True)
         # each corner's direction of growth in the object frame: the black square grown by an
@@ -471,12 +754,29 @@ class MarkerSetEstimator:
             fits = fit_edges(
                 [self._per[k].fitter for k in order], image, np.array([found[k] for k in order])
             )
+        shifts: list[float] = []  # the whole markers' border shifts [px]
+        deltas: list[float] = []  # and their edge shifts on all their edges [px]
+        partial: list[int] = []  # markers rejected for their edges (part of a border hidden)
         for k, fit_k in zip(order, fits, strict=True):
             v, c_ideal = self._marker_step(image, k, found[k], t, noise, fit_k)
             per.append((k, v))
             if c_ideal is not None:
-                ideal[k] = c_ideal
                 seeds_of[k] = self._marker_seeds(k, v)
+                if fit_k:
+                    shifts.append(fit_k.border_shift_px)
+                if self.inner_edges and self._per[0].refine == "edges":
+                    # the joint fit takes the corners refined on every edge of the marker
+                    ref_c = inner_edge_corners(
+                        image, c_ideal, self._per[k].lens, self._edge_samples[k]
+                    )
+                    if ref_c is not None and (
+                        float(np.abs(ref_c[0] - c_ideal).max()) <= self.inner_max_move_px
+                    ):
+                        c_ideal = ref_c[0]
+                        deltas.append(ref_c[1])
+                ideal[k] = c_ideal
+            elif v.reason == "edges":
+                partial.append(k)
         seen = tuple(int(self.markers[k].id) for k, _ in per)
         corners_all = np.array([v.corners_px for _, v in per]) if per else np.zeros((0, 4, 2))
         common: dict[str, Any] = {
@@ -574,6 +874,19 @@ class MarkerSetEstimator:
                     chosen = alt
                     T_po, out_kw["reprojection_error_px"] = alt.T_palm_object, alt.rms_px
                     out_kw["extra"] = {"edge_offset_m": alt.edge_offset_m}
+            if partial and self.partial and self._per[0].refine == "edges":
+                aug = self._with_partial(
+                    image, chosen, used, ideal, partial, found, deltas or shifts
+                )
+                if aug is not None:
+                    chosen, used_p = aug
+                    T_po = chosen.T_palm_object
+                    out_kw["reprojection_error_px"] = chosen.rms_px
+                    out_kw["extra"] = {
+                        "edge_offset_m": chosen.edge_offset_m,
+                        "partial_corners": used_p,
+                    }
+                    out_kw["markers_partial"] = tuple(int(self.markers[k].id) for k in used_p)
             cov = self._cov_of(chosen)
         ids_used = tuple(int(self.markers[k].id) for k in used)
         # too uncertain (a marker too small for its distance, as the single estimator's
@@ -602,6 +915,79 @@ class MarkerSetEstimator:
             **common,
             **out_kw,
         )
+
+    def _with_partial(
+        self,
+        image: NDArray[np.uint8],
+        fit: _JointFit,
+        used: Sequence[int],
+        ideal: dict[int, Array],
+        partial: Sequence[int],
+        found: dict[int, Array],
+        shifts: Sequence[float],
+    ) -> tuple[_JointFit, dict[int, tuple[int, ...]]] | None:
+        """The joint fit ``fit`` of the whole markers ``used`` redone with the trusted corners
+        of the partly hidden markers ``partial`` (:func:`partial_corners`, moved out by the
+        whole markers' median border shift): a corner with sigma at most
+        ``partial_max_sigma_px`` that ``fit`` predicts within ``partial_gate_px``, two or more
+        of a marker. The refit runs from ``fit``'s pose; a partial marker whose corners end
+        more than ``partial_gate_px`` (RMS) off it is left out and the fit redone. The new
+        fit and, per partial marker used, its corners (indices 0-3); None when no partial
+        corner is trusted."""
+        fin = [float(v) for v in shifts if math.isfinite(v)]
+        shift = float(np.median(fin)) if fin else 0.0
+        T_co = self._T_camera_palm @ fit.T_palm_object
+        R, p = T_co[:3, :3], T_co[:3, 3]
+        K = self._K
+        extra: dict[int, tuple[Array, Array]] = {}
+        for k in partial:
+            e = self._per[k]
+            got = partial_corners(image, found[k], e.lens, e.fitter.bits, shift_px=shift)
+            if got is None:
+                continue
+            c, sig = got
+            trusted = sig <= self.partial_max_sigma_px
+            if self.inner_edges and int(trusted.sum()) >= 2:
+                # every edge of the marker the finger leaves free, from the trusted corners
+                # (the detector's for the others): the hidden corner from the homography
+                seed = np.where(trusted[:, None], c, e.lens.undistort(found[k]))
+                ref_c = inner_edge_corners(image, seed, e.lens, self._edge_samples[k], rounds=4)
+                n_all = len(self._edge_samples[k][0])
+                if ref_c is not None and ref_c[3] >= 0.5 * n_all:
+                    c, sig = ref_c[0], np.zeros(4)
+            pc = (self._X[k] + fit.edge_offset_m * self._D[k]) @ R.T + p
+            if pc[:, 2].min() <= 1e-6:
+                continue
+            uv = pc[:, :2] / pc[:, 2:3] * (K[0, 0], K[1, 1]) + K[:2, 2]
+            with np.errstate(invalid="ignore"):
+                off = np.linalg.norm(c - uv, axis=1)
+                keep = np.flatnonzero(
+                    (sig <= self.partial_max_sigma_px) & (off <= self.partial_gate_px)
+                )
+            if len(keep) >= 2:
+                extra[k] = (keep, c[keep])
+        while extra:
+            idx = list(used)
+            Xs = [self._X[k] for k in idx] + [self._X[k][kp] for k, (kp, _) in extra.items()]
+            Ds = [self._D[k] for k in idx] + [self._D[k][kp] for k, (kp, _) in extra.items()]
+            xs = [ideal[k] for k in idx] + [c for _, c in extra.values()]
+            counts = [4] * len(idx) + [len(kp) for kp, _ in extra.values()]
+            f = self._solve(
+                np.concatenate(Xs),
+                np.concatenate(Ds),
+                np.concatenate(xs),
+                fit.T_palm_object,
+                n_markers=len(counts),
+                counts=counts,
+            )
+            if f is None:
+                return None
+            r = f.per_marker_rms_px[len(idx) :]
+            worst = int(np.argmax(r))
+            if r[worst] <= self.partial_gate_px and f.per_marker_rms_px.max() <= self.outlier_px:
+                return f, {k: tuple(int(i) for i in kp) for k, (kp, _) in extra.items()}
+            extra.pop(list(extra)[worst])
+        return None
 
     def _ambiguous(
         self,
@@ -733,12 +1119,20 @@ class MarkerSetEstimator:
         return r.reshape(-1), J.reshape(-1, n_par)
 
     def _solve(
-        self, X: Array, D: Array, x: Array, T0: Array, *, n_markers: int
+        self,
+        X: Array,
+        D: Array,
+        x: Array,
+        T0: Array,
+        *,
+        n_markers: int,
+        counts: Sequence[int] | None = None,
     ) -> _JointFit | None:
         """Levenberg-Marquardt on the reprojection error of the corners from ``T0``
         (T_palm_object), with the edge offset ``b`` (one for every marker, Gaussian prior of
         ``edge_offset_sigma_m``) when two or more markers are fitted and ``edge_offset`` is
-        on; the covariance from the final Jacobian (:meth:`_cov_of`)."""
+        on; the covariance from the final Jacobian (:meth:`_cov_of`). ``counts``: corners per
+        marker, in order, when not four each (a partly hidden marker's trusted corners)."""
         n_par = 7 if (self._edge_w is not None and n_markers > 1) else 6
         w2 = 0.0 if (n_par == 6 or self._edge_w is None) else self._edge_w**2
         T_co = self._T_camera_palm @ T0
@@ -792,7 +1186,7 @@ class MarkerSetEstimator:
             T_palm_object=T,
             ssr=ssr,
             rms_px=math.sqrt(ssr / len(X)),
-            per_marker_rms_px=np.sqrt((r.reshape(n_markers, 8) ** 2).sum(axis=1) / 4.0),
+            per_marker_rms_px=_per_marker_rms(r, n_markers, counts),
             edge_offset_m=b,
             J=J,
             n_par=n_par,
@@ -844,7 +1238,17 @@ def make_vision_estimators(
         raise VisionError(f"episode {episode.name!r} has no camera or no marker for vision")
     opts = dict(options or {})
     prior = episode.T_palm_object_initial
-    set_only = {"outlier_px", "min_sigma_px", "edge_offset", "edge_offset_sigma_m"}
+    set_only = {
+        "inner_edges",
+        "inner_max_move_px",
+        "outlier_px",
+        "min_sigma_px",
+        "edge_offset",
+        "edge_offset_sigma_m",
+        "partial",
+        "partial_max_sigma_px",
+        "partial_gate_px",
+    }
     single_opts = {k: v for k, v in opts.items() if k not in set_only}
     if len(episode.markers) == 1:
         return ArucoEstimator(episode.camera, episode.markers[0], prior=prior, **single_opts), None
