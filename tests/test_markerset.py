@@ -601,13 +601,8 @@ def test_fig5_on_marker_set_scenes_meets_the_targets(name, tmp_path):
     # on the frames both visions see (the same moments), the set is at least as good
     both = s["vision"]["error_on_frames_both_visions_see_deg"]
     assert both["mean"] <= s["vision_single"]["error_on_frames_both_visions_see_deg"]["mean"]
-    if name == "box_markers":
-        # measured (21 Dec, three labels on the front face): set 0.33 deg mean while seen vs
-        # the single marker's 0.21 (0.17 vs 0.21 on the frames both see): while the paper's
-        # label is under the little finger (the +25 deg pose), the set sees only the other two
-        # labels of the same face, near head-on (0.92 deg off on average), frames the single
-        # marker is lost on and does not count
-        pytest.xfail("target missed on box_markers: set mean error while seen > single's")
+    # (box_markers: 0.33 vs 0.21 deg before the set's corners came from every edge of each
+    # marker and a fingertip-covered label's free edges joined the fit; 0.15 vs 0.21 after)
     assert (
         s["vision"]["error_while_seen_deg"]["mean"]
         <= s["vision_single"]["error_while_seen_deg"]["mean"]

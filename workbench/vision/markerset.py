@@ -40,6 +40,23 @@ whole set (``Episode.markers``, scene ``[[markers]]``) and per camera frame:
    ``ambiguity_ratio``): then the reference pose picks as for one marker
    (:func:`~workbench.vision.aruco.choose_candidate`), and when it cannot the status is
    ``"ambiguous"`` with both poses in ``Ts_palm_object_candidates`` (as the single marker's);
+   The corners the fit takes are each marker's edge-line corners refined on **every**
+   black-to-white edge of the marker (``inner_edges``, :func:`inner_edge_corners`): its bit
+   edges as well as its border's, one homography and one edge shift fitted to 100-160 edge
+   points, where the edge-line corners rest on the border's 48. On the renders the corners
+   of whole markers come 0.061 -> 0.044 px (RMS) nearer the truth, on MuJoCo's frames (not
+   the workbench's renderer) 0.088 -> 0.043 px: the pixel-phase errors of edges at different
+   sub-pixel positions partly average out, and coplanar labels seen near head-on, whose tilt
+   rests on a few hundredths of a pixel of perspective, gain most;
+3b. partly hidden markers (``partial``): a marker its own checks reject for its edges (a
+   fingertip over part of its border) still helps when two or more whole markers are fitted:
+   :func:`partial_corners` fits its four edge lines robustly (profiles an occluder changes
+   left out) with a sigma per corner; from its corners of sigma <= ``partial_max_sigma_px``
+   (two or more) :func:`inner_edge_corners` takes every edge the occluder leaves free, in
+   rounds that drop the samples it spoils, and gives all four corners (the hidden one from the
+   homography); the corners the whole markers' fit predicts within ``partial_gate_px`` join a
+   refit from that fit's pose (``markers_partial``), and a marker whose corners end more than
+   ``partial_gate_px`` (RMS) off it is left out again;
 4. outliers: a marker whose corners stay more than ``outlier_px`` (RMS) off the joint fit is
    dropped and the fit redone (of two markers that disagree, the one nearer the reference pose
    is kept);
@@ -294,9 +311,7 @@ def inner_edge_corners(
     for _ in range(int(rounds)):
         grid = lens.distort(_homography_apply(H, P)).reshape(len(M), len(offs), 2)
         prof = cv2.remap(image, grid.astype(np.float32), None, cv2.INTER_LINEAR)
-        prof = (
-            prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
-        )
+        prof = prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
         step = prof[:, -1] - prof[:, 0]
         med = float(np.partition(step, len(step) // 2)[len(step) // 2])
         if not med > 0.0:
@@ -471,8 +486,11 @@ class MarkerSetEstimator:
     rejected (a fingertip on its border) still gives the joint fit of two or more whole
     markers its corners that :func:`partial_corners` finds with a sigma of at most
     ``partial_max_sigma_px`` and that the whole markers' fit predicts within
-    ``partial_gate_px`` (step 3b of the module docstring). Other keywords (thresholds, ``refine``) go to
-    every marker's :class:`ArucoEstimator` and its jump limits are the set's too.
+    ``partial_gate_px`` (step 3b of the module docstring). ``inner_edges``: the joint fit
+    takes every marker's corners refined on all its edges (:func:`inner_edge_corners`), unless
+    they move more than ``inner_max_move_px`` from the edge-line corners. Other keywords
+    (thresholds, ``refine``) go to every marker's :class:`ArucoEstimator` and its jump limits
+    are the set's too.
     """
 
     def __init__(
@@ -884,7 +902,8 @@ class MarkerSetEstimator:
                     out_kw["reprojection_error_px"] = chosen.rms_px
                     out_kw["extra"] = {
                         "edge_offset_m": chosen.edge_offset_m,
-                        "partial_corners": used_p,
+                        # per partly hidden marker (by id), the corners (0-3) it gave
+                        "partial_corners": {int(self.markers[k].id): c for k, c in used_p.items()},
                     }
                     out_kw["markers_partial"] = tuple(int(self.markers[k].id) for k in used_p)
             cov = self._cov_of(chosen)
@@ -939,7 +958,7 @@ class MarkerSetEstimator:
         T_co = self._T_camera_palm @ fit.T_palm_object
         R, p = T_co[:3, :3], T_co[:3, 3]
         K = self._K
-        extra: dict[int, tuple[Array, Array]] = {}
+        extra: dict[int, tuple[NDArray[np.intp], Array]] = {}
         for k in partial:
             e = self._per[k]
             got = partial_corners(image, found[k], e.lens, e.fitter.bits, shift_px=shift)

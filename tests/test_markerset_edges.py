@@ -1,0 +1,265 @@
+"""Marker corners from every black-to-white edge, and a fingertip-covered marker's free edges
+in the set's joint fit (``workbench.vision.markerset``: ``marker_edge_samples``,
+``inner_edge_corners``, ``partial_corners``, ``MarkerSetEstimator(partial=, inner_edges=)``).
+
+Ground truth: the true corners of a marker drawn by OpenCV's ``warpPerspective`` at 4x the
+resolution and area-averaged down (``synthetic_view`` of tests/test_vision.py, no workbench
+rendering), and the workbench renderer's own poses for the set (marked ``render``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from workbench.geometry import make_T, rot_x, rot_y, rot_z, rotation_error_deg
+from workbench.markers import aruco_dictionary
+
+
+def _pattern(dictionary="DICT_4X4_50", marker_id=7):
+    dic = aruco_dictionary(dictionary)
+    b = int(dic.markerSize)
+    return np.asarray(dic.getBitsFromByteList(dic.bytesList[marker_id : marker_id + 1], b))
+
+
+def _srgb(img):
+    """The image as a camera's sRGB output of a linear-light scene (every edge's blur, then
+    the gamma: black squares look smaller, as on the renders and real cameras)."""
+    lin = img.astype(np.float64) / 255.0
+    enc = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+    return np.clip(255.0 * enc + 0.5, 0, 255).astype(np.uint8)
+
+
+def _blurred_view(camera, marker, T, *, sigma=0.6, seed=0, gamma=True):
+    import cv2
+    from test_vision import synthetic_view
+
+    # grey levels as linear light (dark 20, light 200), blurred by the lens, then encoded
+    img = synthetic_view(camera, marker, T, bg=200, ss=4).astype(np.float64)
+    img = 20.0 + img * (180.0 / 255.0)
+    img = cv2.GaussianBlur(img, (0, 0), sigma)
+    img += np.random.default_rng(seed).normal(0.0, 0.8, img.shape)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    return _srgb(img) if gamma else img
+
+
+def test_edge_samples_are_every_black_white_module_edge_of_the_pattern():
+    """The samples against a count of colour changes between neighbouring modules of the
+    marker (the pattern inside a black border inside a white quiet zone), and every normal
+    pointing from a black module to a white one."""
+    from workbench.vision.markerset import marker_edge_samples
+
+    for dictionary, mid in (("DICT_4X4_50", 7), ("DICT_5X5_100", 42), ("DICT_APRILTAG_36h11", 3)):
+        pat = _pattern(dictionary, mid)
+        M, N, n = marker_edge_samples(pat)
+        assert n == pat.shape[0] + 2
+        grid = np.ones((n + 2, n + 2), dtype=int)  # 1 white (quiet zone), 0 black
+        grid[1:-1, 1:-1] = 0
+        grid[2:-2, 2:-2] = pat
+        changes = int((np.diff(grid, axis=0) != 0).sum() + (np.diff(grid, axis=1) != 0).sum())
+        assert len(M) == 3 * changes
+        assert np.allclose(np.linalg.norm(N, axis=1), 1.0)
+
+        def colour(p, grid=grid):  # module (x, y) of the square -> the padded grid's cell
+            return grid[np.floor(p[:, 1]).astype(int) + 1, np.floor(p[:, 0]).astype(int) + 1]
+
+        assert np.all(colour(M - 0.25 * N) == 0)  # black behind the edge
+        assert np.all(colour(M + 0.25 * N) == 1)  # white in front
+
+
+@pytest.mark.parametrize("gamma", [True, False])
+def test_corners_from_every_edge_beat_the_edge_lines_on_a_blurred_gamma_view(gamma):
+    """Views at random poses, blurred and (``gamma``) sRGB-encoded so every black square
+    looks smaller: the corners from all the marker's edges (homography + one edge shift) are
+    nearer the true corners than the border's edge lines are, and within 0.06 px RMS."""
+    from test_vision import _camera, _marker, _true_corners
+
+    from workbench.vision import ArucoEstimator
+    from workbench.vision.aruco import detect_markers, make_detector
+    from workbench.vision.markerset import inner_edge_corners, marker_edge_samples
+
+    cam, mk = _camera(0.4), _marker(0.024)
+    est = ArucoEstimator(cam, mk)
+    det = make_detector(mk.dictionary, refine="edges")
+    samples = marker_edge_samples(_pattern(mk.dictionary, mk.id))
+    rng = np.random.default_rng(5)
+    e_line, e_all, deltas = [], [], []
+    for k in range(10):
+        T = make_T(
+            rot_z(np.radians(rng.uniform(-30, 30)))
+            @ rot_x(np.radians(rng.uniform(-35, 35)))
+            @ rot_y(np.radians(rng.uniform(-20, 20))),
+            rng.uniform(-0.03, 0.03, 3),
+        )
+        img = _blurred_view(cam, mk, T, seed=k, gamma=gamma)
+        ids, corners = detect_markers(det, img, None)
+        assert mk.id in ids.tolist()
+        fit = est.fitter.fit(img, corners[ids.tolist().index(mk.id)])
+        assert fit is not None
+        got = inner_edge_corners(img, fit.corners_ideal, est.lens, samples)
+        assert got is not None
+        truth = _true_corners(cam, mk, T)
+        e_line.append(np.linalg.norm(fit.corners_ideal - truth, axis=1))
+        e_all.append(np.linalg.norm(got[0] - truth, axis=1))
+        deltas.append(got[1])
+    rms_line = float(np.sqrt(np.mean(np.square(e_line))))
+    rms_all = float(np.sqrt(np.mean(np.square(e_all))))
+    assert rms_all < 0.06, (rms_all, rms_line)
+    assert rms_all < rms_line, (rms_all, rms_line)
+    if gamma:  # the encoded blur pulls every edge towards its black side
+        assert np.median(deltas) > 0.03, deltas
+    else:
+        assert abs(float(np.median(deltas))) < 0.03, deltas
+
+
+def test_corners_of_a_marker_with_a_fingertip_over_a_corner():
+    """A grey disc over one corner of the marker (its border there hidden, as a fingertip
+    does): the single-marker checks reject it (edges); the robust edge lines, moved out by
+    the edge shift a whole marker of the same view measures, give corners away from the disc
+    within 0.5 px, and from those every edge the disc leaves free gives all four corners, the
+    hidden one included, within 0.12 px of the truth (the edge-line corners: 0.8-1 px off
+    at the hidden corner)."""
+    import cv2
+    from test_vision import _camera, _marker, _true_corners
+
+    from workbench.vision import ArucoEstimator
+    from workbench.vision.aruco import check_marker, detect_markers, estimate_noise, make_detector
+    from workbench.vision.markerset import (
+        inner_edge_corners,
+        marker_edge_samples,
+        partial_corners,
+    )
+
+    cam, mk = _camera(0.4), _marker(0.024)
+    est = ArucoEstimator(cam, mk)
+    det = make_detector(mk.dictionary, refine="edges")
+    samples = marker_edge_samples(_pattern(mk.dictionary, mk.id))
+    n_ok = 0
+    for k, (ax, ay) in enumerate([(10, 5), (-15, 20), (25, -10), (0, 30)]):
+        T = make_T(rot_x(np.radians(ax)) @ rot_z(np.radians(ay)), [0.004 * k, 0.0, 0.003])
+        clean = _blurred_view(cam, mk, T, seed=k)
+        truth = _true_corners(cam, mk, T)
+        ids, corners = detect_markers(det, clean, None)
+        whole = est.fitter.fit(clean, corners[ids.tolist().index(mk.id)])
+        shift = inner_edge_corners(clean, whole.corners_ideal, est.lens, samples)[1]
+        side = float(np.linalg.norm(truth[1] - truth[0]))
+        covered = k % 4  # a different corner each time
+        centre = truth[covered] + 0.2 * (truth[covered] - truth.mean(axis=0))
+        img = clean.copy()
+        cv2.circle(
+            img,
+            (int(round(centre[0] * 16)), int(round(centre[1] * 16))),
+            int(round(0.25 * side * 16)),
+            (150, 150, 150),
+            -1,
+            lineType=cv2.LINE_AA,
+            shift=4,
+        )
+        ids, corners = detect_markers(det, img, None)
+        if mk.id not in ids.tolist():
+            continue  # the detector lost it: nothing to recover from
+        c = corners[ids.tolist().index(mk.id)]
+        fit = est.fitter.fit(img, c)
+        if fit is not None:
+            noise = estimate_noise(img, est._roi_box(img.shape, c, 0.25))
+            assert check_marker(fit, img.shape, noise_levels=noise)[0] == "edges"
+        got = partial_corners(img, c, est.lens, est.fitter.bits, shift_px=shift)
+        assert got is not None
+        pc, sig = got
+        trusted = sig <= 0.1
+        assert trusted.sum() >= 2
+        assert np.all(np.linalg.norm(pc[trusted] - truth[trusted], axis=1) < 0.5)
+        seed = np.where(trusted[:, None], pc, est.lens.undistort(c))
+        ref = inner_edge_corners(img, seed, est.lens, samples, rounds=4)
+        assert ref is not None
+        err = np.linalg.norm(ref[0] - truth, axis=1)
+        assert err.max() < 0.12, (k, err)
+        n_ok += 1
+    assert n_ok >= 3
+
+
+def _cover_corner(img, corners, k, frac=0.25):
+    """Paint a grey disc over corner ``k`` of the marker whose corners are ``corners``."""
+    import cv2
+
+    side = float(np.linalg.norm(corners[1] - corners[0]))
+    centre = corners[k] + 0.2 * (corners[k] - corners.mean(axis=0))
+    out = img.copy()
+    cv2.circle(
+        out,
+        (int(round(centre[0] * 16)), int(round(centre[1] * 16))),
+        int(round(frac * side * 16)),
+        (170, 140, 120),
+        -1,
+        lineType=cv2.LINE_AA,
+        shift=4,
+    )
+    return out
+
+
+@pytest.mark.render
+def test_set_uses_a_covered_markers_free_edges_and_stays_near_the_truth():
+    """Rendered cube with five markers (the renderer's poses the truth), one seen marker per
+    frame covered at a corner: that marker is rejected by its own checks, joins the fit as
+    ``markers_partial``, and the set's pose is within 0.5 deg / 3 mm of the truth, no worse
+    on average than without it (``partial=False``) by more than 0.05 deg / 0.2 mm."""
+    from test_markerset import _box_set, _poses, _render_set
+
+    from workbench.vision.markerset import MarkerSetEstimator
+
+    surf, ms = _box_set(size=0.02)
+    poses = _poses(16, 11)
+    cam, frames = _render_set(ms, surf, poses, noise_std=0.5)
+    e_with, e_without, n_partial = [], [], 0
+    d_with, d_without = [], []
+    for i, (T, f) in enumerate(zip(poses, frames, strict=True)):
+        base = MarkerSetEstimator(cam, ms, prior=T, partial=False).estimate(f.rgb, t=0.0)
+        if base.status != "ok" or len(base.markers_used) < 3:
+            continue
+        # cover the largest seen marker (the one that holds most of the pose) at a corner
+        areas = [float(np.ptp(c, axis=0).prod()) for c in np.asarray(base.corners_all_px)]
+        j = int(np.argmax(areas))
+        img = _cover_corner(f.rgb, np.asarray(base.corners_all_px)[j], i % 4)
+        covered_id = base.markers_seen[j]
+        a = MarkerSetEstimator(cam, ms, prior=T).estimate(img, t=0.0)
+        b = MarkerSetEstimator(cam, ms, prior=T, partial=False).estimate(img, t=0.0)
+        assert a.status == "ok" and b.status == "ok"
+        if covered_id in b.markers_used:
+            continue  # its own checks did not see the disc
+        assert covered_id not in a.markers_used
+        if covered_id in a.markers_partial:
+            n_partial += 1
+        e_with.append(rotation_error_deg(a.T_palm_object[:3, :3], T[:3, :3]))
+        e_without.append(rotation_error_deg(b.T_palm_object[:3, :3], T[:3, :3]))
+        d_with.append(np.linalg.norm(a.T_palm_object[:3, 3] - T[:3, 3]))
+        d_without.append(np.linalg.norm(b.T_palm_object[:3, 3] - T[:3, 3]))
+    assert max(d_with) < 3e-3, d_with  # (the distance: 0.1 % of 0.35 m)
+    assert np.mean(d_with) <= np.mean(d_without) + 2e-4, (d_with, d_without)
+    assert n_partial >= 3, n_partial
+    assert max(e_with) < 0.5, e_with
+    assert np.mean(e_with) <= np.mean(e_without) + 0.05, (e_with, e_without)
+
+
+@pytest.mark.render
+def test_inner_edges_off_gives_the_edge_line_corners_to_the_joint_fit():
+    """With ``inner_edges`` and ``partial`` off the set's joint fit takes the edge-line
+    corners (the fit as before); with them on the pose stays within 0.5 deg of the truth
+    on clean rendered frames and is on average no worse than off by more than 0.02 deg."""
+    from test_markerset import _box_set, _poses, _render_set
+
+    from workbench.vision.markerset import MarkerSetEstimator
+
+    surf, ms = _box_set()
+    poses = _poses(10, 4)
+    cam, frames = _render_set(ms, surf, poses)
+    on, off = [], []
+    for T, f in zip(poses, frames, strict=True):
+        a = MarkerSetEstimator(cam, ms, prior=T).estimate(f.rgb, t=0.0)
+        b = MarkerSetEstimator(cam, ms, prior=T, inner_edges=False, partial=False).estimate(
+            f.rgb, t=0.0
+        )
+        assert a.status == "ok" and b.status == "ok"
+        on.append(rotation_error_deg(a.T_palm_object[:3, :3], T[:3, :3]))
+        off.append(rotation_error_deg(b.T_palm_object[:3, :3], T[:3, :3]))
+    assert max(on) < 0.5, on
+    assert np.mean(on) <= np.mean(off) + 0.02, (on, off)
