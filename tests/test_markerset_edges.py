@@ -263,3 +263,55 @@ def test_inner_edges_off_gives_the_edge_line_corners_to_the_joint_fit():
         off.append(rotation_error_deg(b.T_palm_object[:3, :3], T[:3, :3]))
     assert max(on) < 0.5, on
     assert np.mean(on) <= np.mean(off) + 0.02, (on, off)
+
+
+@pytest.mark.render
+def test_batched_all_edges_corners_are_every_markers_own():
+    """``inner_edge_corners_many`` (what the set runs, one frame's markers at once) gives
+    each marker's ``inner_edge_corners`` (within 1e-9 px), and those corners are nearer the
+    renderer's true corners than the edge-line corners on average."""
+    from test_markerset import _box_set, _poses, _render_set
+
+    from workbench.geometry import inv_T
+    from workbench.vision.aruco import detect_markers, make_detector
+    from workbench.vision.markerset import (
+        MarkerSetEstimator,
+        inner_edge_corners,
+        inner_edge_corners_many,
+        set_corners_object,
+    )
+
+    surf, ms = _box_set()
+    poses = _poses(6, 8)
+    cam, frames = _render_set(ms, surf, poses)
+    est = MarkerSetEstimator(cam, ms)
+    det = make_detector(ms[0].dictionary, refine="edges")
+    X = set_corners_object(ms)
+    e_line, e_all, n = [], [], 0
+    for T, f in zip(poses, frames, strict=True):
+        ids, corners = detect_markers(det, f.rgb, None)
+        ks, cs = [], []
+        for i, c in zip(ids.tolist(), corners, strict=True):
+            k = [m.id for m in ms].index(i)
+            fit = est._per[k].fitter.fit(f.rgb, c)
+            if fit is not None:
+                ks.append(k)
+                cs.append(fit.corners_ideal)
+        many = inner_edge_corners_many(
+            f.rgb, cs, est._per[0].lens, [est._edge_samples[k] for k in ks]
+        )
+        T_co = inv_T(cam.T_palm_camera) @ T
+        for k, c, m in zip(ks, cs, many, strict=True):
+            one = inner_edge_corners(f.rgb, c, est._per[k].lens, est._edge_samples[k])
+            assert (one is None) == (m is None)
+            if one is None:
+                continue
+            np.testing.assert_allclose(m[0], one[0], atol=1e-9)
+            assert abs(m[1] - one[1]) < 1e-9
+            pc = X[k] @ T_co[:3, :3].T + T_co[:3, 3]
+            truth = pc[:, :2] / pc[:, 2:3] * np.diag(cam.K)[:2] + cam.K[:2, 2]
+            e_line.append(np.linalg.norm(c - truth, axis=1).mean())
+            e_all.append(np.linalg.norm(m[0] - truth, axis=1).mean())
+            n += 1
+    assert n >= 10
+    assert np.mean(e_all) < np.mean(e_line), (np.mean(e_all), np.mean(e_line))

@@ -363,6 +363,132 @@ def inner_edge_corners(
     return _homography_apply(H, sq), delta, rms, len(idx)
 
 
+def inner_edge_corners_many(
+    image: NDArray[np.uint8],
+    corners_ideal: Sequence[Array],
+    lens: Any,
+    samples: Sequence[tuple[Array, Array, int]],
+    *,
+    rounds: int = 2,
+) -> list[tuple[Array, float, float, int] | None]:
+    """:func:`inner_edge_corners` of several markers of one image at once (the same fit per
+    marker, its array work shared: one ``remap`` a round for every marker's profiles, the
+    Gauss-Newton steps of all markers as one stacked solve). ``corners_ideal`` (K, 4, 2),
+    ``samples`` one per marker; one result per marker, in order."""
+    import cv2
+
+    K_ = len(corners_ideal)
+    if K_ == 0:
+        return []
+    Ms = [sm[0] for sm in samples]
+    cnt = np.array([len(m) for m in Ms])
+    seg = np.repeat(np.arange(K_), cnt)
+    M = np.concatenate(Ms)
+    Nm = np.concatenate([sm[1] for sm in samples])
+    Hs = np.empty((K_, 3, 3))
+    for k, (c, sm) in enumerate(zip(corners_ideal, samples, strict=True)):
+        n = sm[2]
+        sq = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]], dtype=np.float32)
+        H = cv2.getPerspectiveTransform(sq, np.asarray(c, dtype=np.float32)).astype(np.float64)
+        Hs[k] = H / H[2, 2]
+    offs = np.linspace(-0.4, 0.4, 9)
+    mid = 0.5 * (offs[1:] + offs[:-1])
+    nO = len(offs)
+    keep = np.ones(len(M), dtype=bool)
+    alive = np.ones(K_, dtype=bool)
+    delta = np.zeros(K_)
+    rms = np.full(K_, math.nan)
+    used = np.zeros(K_, dtype=int)
+    P = M[:, None, :] + offs[None, :, None] * Nm[:, None, :]  # (S, O, 2)
+    x, y = M[:, 0], M[:, 1]
+    ends = np.cumsum(cnt)
+    sl = [slice(int(e - c), int(e)) for e, c in zip(ends, cnt, strict=True)]
+
+    def apply(Hk: Array, pts: Array) -> Array:  # per-sample homographies (S, 3, 3)
+        ex = (slice(None),) + (None,) * (pts.ndim - 2)
+        px, py = pts[..., 0], pts[..., 1]
+        w = Hk[:, 2, 0][ex] * px + Hk[:, 2, 1][ex] * py + Hk[:, 2, 2][ex]
+        out = np.empty(pts.shape)
+        out[..., 0] = (Hk[:, 0, 0][ex] * px + Hk[:, 0, 1][ex] * py + Hk[:, 0, 2][ex]) / w
+        out[..., 1] = (Hk[:, 1, 0][ex] * px + Hk[:, 1, 1][ex] * py + Hk[:, 1, 2][ex]) / w
+        return out
+
+    for _ in range(int(rounds)):
+        Hseg = Hs[seg]
+        grid = lens.distort(apply(Hseg, P).reshape(-1, 2)).reshape(len(M), nO, 2)
+        prof = cv2.remap(image, grid.astype(np.float32), None, cv2.INTER_LINEAR)
+        prof = prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
+        step = prof[:, -1] - prof[:, 0]
+        med = np.empty(K_)
+        for k in range(K_):
+            sk = step[seg == k]
+            med[k] = float(np.partition(sk, len(sk) // 2)[len(sk) // 2])
+        alive &= med > 0.0
+        mseg = med[seg]
+        g = np.maximum(prof[:, 1:] - prof[:, :-1], 0.0)
+        oc = (g @ mid) / np.maximum(g.sum(axis=1), 1e-9)
+        good = keep & (step > 0.5 * mseg) & (step < 1.5 * mseg) & alive[seg]
+        n_good = np.bincount(seg[good], minlength=K_)
+        alive &= n_good >= 16
+        good &= alive[seg]
+        used = n_good
+        if not alive.any():
+            break
+        pm = apply(Hseg, M + oc[:, None] * Nm)
+        a = apply(Hseg, M + 0.5 * Nm) - apply(Hseg, M - 0.5 * Nm)
+        nu = a / np.linalg.norm(a, axis=1)[:, None]
+        h = Hs.reshape(K_, 9)[:, :8].copy()
+        gw = good.astype(np.float64)
+        J = np.empty((len(M), 9))
+        J[:, 8] = -1.0
+        for _it in range(2):
+            hs = h[seg]
+            w = hs[:, 6] * x + hs[:, 7] * y + 1.0
+            u = (hs[:, 0] * x + hs[:, 1] * y + hs[:, 2]) / w
+            v = (hs[:, 3] * x + hs[:, 4] * y + hs[:, 5]) / w
+            r = nu[:, 0] * (u - pm[:, 0]) + nu[:, 1] * (v - pm[:, 1]) - delta[seg]
+            a0, a1 = nu[:, 0] / w, nu[:, 1] / w
+            J[:, 0], J[:, 1], J[:, 2] = a0 * x, a0 * y, a0
+            J[:, 3], J[:, 4], J[:, 5] = a1 * x, a1 * y, a1
+            c6 = -(a0 * u + a1 * v)
+            J[:, 6], J[:, 7] = c6 * x, c6 * y
+            Jw = J * gw[:, None]
+            A = np.stack([Jw[q].T @ J[q] for q in sl])
+            b = -np.stack([Jw[q].T @ r[q] for q in sl])
+            sc = np.sqrt(A[:, np.arange(9), np.arange(9)])
+            sc[sc == 0.0] = 1.0
+            A = A / (sc[:, :, None] * sc[:, None, :])
+            A[~alive] = np.eye(9)
+            try:
+                st = np.linalg.solve(A, (b / sc)[:, :, None])[:, :, 0] / sc
+            except np.linalg.LinAlgError:
+                return [None] * K_
+            st[~alive] = 0.0
+            h += st[:, :8]
+            delta += st[:, 8]
+        hs = h[seg]
+        w = hs[:, 6] * x + hs[:, 7] * y + 1.0
+        u = (hs[:, 0] * x + hs[:, 1] * y + hs[:, 2]) / w
+        v = (hs[:, 3] * x + hs[:, 4] * y + hs[:, 5]) / w
+        r = nu[:, 0] * (u - pm[:, 0]) + nu[:, 1] * (v - pm[:, 1]) - delta[seg]
+        ar = np.abs(r)
+        for k in np.flatnonzero(alive).tolist():
+            rk = ar[good & (seg == k)]
+            rms[k] = math.sqrt(float((rk * rk).mean()))
+            s_r = max(1.4826 * float(np.partition(rk, len(rk) // 2)[len(rk) // 2]), 0.01)
+            keep[(seg == k) & good & (ar > 4.0 * s_r)] = False
+        Hs = np.concatenate([h, np.ones((K_, 1))], axis=1).reshape(K_, 3, 3)
+    out: list[tuple[Array, float, float, int] | None] = []
+    for k in range(K_):
+        if not alive[k] or not np.all(np.isfinite(Hs[k])):
+            out.append(None)
+            continue
+        n = samples[k][2]
+        sq64 = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]])
+        out.append((_homography_apply(Hs[k], sq64), float(delta[k]), float(rms[k]), int(used[k])))
+    return out
+
+
 def partial_corners(
     image: NDArray[np.uint8],
     corners_px: Array,
@@ -782,19 +908,24 @@ class MarkerSetEstimator:
                 seeds_of[k] = self._marker_seeds(k, v)
                 if fit_k:
                     shifts.append(fit_k.border_shift_px)
-                if self.inner_edges and self._per[0].refine == "edges":
-                    # the joint fit takes the corners refined on every edge of the marker
-                    ref_c = inner_edge_corners(
-                        image, c_ideal, self._per[k].lens, self._edge_samples[k]
-                    )
-                    if ref_c is not None and (
-                        float(np.abs(ref_c[0] - c_ideal).max()) <= self.inner_max_move_px
-                    ):
-                        c_ideal = ref_c[0]
-                        deltas.append(ref_c[1])
                 ideal[k] = c_ideal
             elif v.reason == "edges":
                 partial.append(k)
+        if len(ideal) > 1 and self.inner_edges and self._per[0].refine == "edges":
+            # the joint fit takes the corners refined on every edge of each marker
+            ks = sorted(ideal)
+            refined = inner_edge_corners_many(
+                image,
+                [ideal[k] for k in ks],
+                self._per[0].lens,
+                [self._edge_samples[k] for k in ks],
+            )
+            for k, ref_c in zip(ks, refined, strict=True):
+                if ref_c is not None and (
+                    float(np.abs(ref_c[0] - ideal[k]).max()) <= self.inner_max_move_px
+                ):
+                    ideal[k] = ref_c[0]
+                    deltas.append(ref_c[1])
         seen = tuple(int(self.markers[k].id) for k, _ in per)
         corners_all = np.array([v.corners_px for _, v in per]) if per else np.zeros((0, 4, 2))
         common: dict[str, Any] = {
