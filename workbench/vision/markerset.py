@@ -42,8 +42,9 @@ whole set (``Episode.markers``, scene ``[[markers]]``) and per camera frame:
    ``"ambiguous"`` with both poses in ``Ts_palm_object_candidates`` (as the single marker's);
    The corners the fit takes are each marker's edge-line corners refined on **every**
    black-to-white edge of the marker (``inner_edges``, :func:`inner_edge_corners`): its bit
-   edges as well as its border's, one homography and one edge shift fitted to 100-160 edge
-   points, where the edge-line corners rest on the border's 48. On the renders the corners
+   edges as well as its border's, one homography and one edge shift fitted to all its edge
+   points (126-138 on box_markers' labels), where the edge-line corners rest on the border's
+   48. On the renders the corners
    of whole markers come 0.061 -> 0.044 px (RMS) nearer the truth, on MuJoCo's frames (not
    the workbench's renderer) 0.088 -> 0.043 px: the pixel-phase errors of edges at different
    sub-pixel positions partly average out, and coplanar labels seen near head-on, whose tilt
@@ -290,7 +291,7 @@ def inner_edge_corners(
     dropped and the profiles taken again around the new homography (``rounds`` times). The
     corners are the fitted homography's, i.e. the true square's (``delta`` removed). Each
     edge-line corner rests on the 24 border points of its two edges; the homography on
-    every edge of the marker (about 100-160 points on a 4x4 ArUco marker), whose
+    every edge of the marker (126-138 points on the 4x4 labels of box_markers), whose
     pixel-phase errors (edges at different sub-pixel positions) partly average out."""
     import cv2
 
