@@ -615,7 +615,9 @@ class MarkerSetEstimator:
     ``partial_max_sigma_px`` and that the whole markers' fit predicts within
     ``partial_gate_px`` (step 3b of the module docstring). ``inner_edges``: the joint fit
     takes every marker's corners refined on all its edges (:func:`inner_edge_corners`), unless
-    they move more than ``inner_max_move_px`` from the edge-line corners. Other keywords
+    they move more than ``inner_max_move_px`` from the edge-line corners, in ``inner_rounds``
+    rounds (profiles taken again around the refined homography, outliers dropped: one round
+    costs half of two, and on the shipped scenes' renders was as good). Other keywords
     (thresholds, ``refine``) go to every marker's :class:`ArucoEstimator` and its jump limits
     are the set's too.
     """
@@ -637,6 +639,7 @@ class MarkerSetEstimator:
         partial_gate_px: float = 0.3,
         inner_edges: bool = True,
         inner_max_move_px: float = 0.5,
+        inner_rounds: int = 1,
         **marker_options: Any,
     ) -> None:
         import cv2
@@ -656,6 +659,7 @@ class MarkerSetEstimator:
         self.partial_gate_px = float(partial_gate_px)
         self.inner_edges = bool(inner_edges)
         self.inner_max_move_px = float(inner_max_move_px)
+        self.inner_rounds = int(inner_rounds)
         opts = {k: v for k, v in marker_options.items() if k not in ("roi", "roi_margin")}
         self._per = [ArucoEstimator(camera, m, prior=prior, roi=False, **opts) for m in ms]
         # one lens (the camera's) for every marker's edge fit: fit_edges batches fitters that
@@ -920,6 +924,7 @@ class MarkerSetEstimator:
                 [ideal[k] for k in ks],
                 self._per[0].lens,
                 [self._edge_samples[k] for k in ks],
+                rounds=self.inner_rounds,
             )
             for k, ref_c in zip(ks, refined, strict=True):
                 if ref_c is not None and (
@@ -1392,6 +1397,7 @@ def make_vision_estimators(
     set_only = {
         "inner_edges",
         "inner_max_move_px",
+        "inner_rounds",
         "outlier_px",
         "min_sigma_px",
         "edge_offset",
