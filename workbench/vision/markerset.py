@@ -616,8 +616,9 @@ class MarkerSetEstimator:
     ``partial_gate_px`` (step 3b of the module docstring). ``inner_edges``: the joint fit
     takes every marker's corners refined on all its edges (:func:`inner_edge_corners`), unless
     they move more than ``inner_max_move_px`` from the edge-line corners, in ``inner_rounds``
-    rounds (profiles taken again around the refined homography, outliers dropped: one round
-    costs half of two, and on the shipped scenes' renders was as good). Other keywords
+    rounds (profiles taken again around the refined homography, outliers dropped; one round
+    costs about half of two and was as good on the shipped scenes' clean renders, but worse
+    through the real-camera model: 0.31 vs 0.27 deg on cylinder_markers). Other keywords
     (thresholds, ``refine``) go to every marker's :class:`ArucoEstimator` and its jump limits
     are the set's too.
     """
@@ -639,7 +640,7 @@ class MarkerSetEstimator:
         partial_gate_px: float = 0.3,
         inner_edges: bool = True,
         inner_max_move_px: float = 0.5,
-        inner_rounds: int = 1,
+        inner_rounds: int = 2,
         **marker_options: Any,
     ) -> None:
         import cv2
