@@ -106,3 +106,51 @@ def test_vision_foreign_script_prints_the_table(corpus_dir):
     assert r.returncode == 0, r.stderr[-2000:]
     for key in ("lost (no pose)", "false rejections", "poses > 10 deg", "opencv", "workbench"):
         assert key in r.stdout
+
+
+def test_corners_from_every_edge_nearer_the_engines_truth(scored):
+    """On MuJoCo's frames (a renderer the project did not write): the marker set's corners
+    from all the marker's black-to-white edges (``inner_edge_corners``) are nearer the
+    engine's projected true corners than the edge-line corners on the full-view frames
+    (measured on the full corpus: 0.088 -> 0.043 px RMS over 443 frames)."""
+    from workbench.markers import aruco_dictionary, marker_corners_marker
+    from workbench.vision import ArucoEstimator, read_calibration
+    from workbench.vision.aruco import detect_markers, make_detector
+    from workbench.vision.markerset import inner_edge_corners, marker_edge_samples
+    from workbench.vision.streams import ImageFolderSource, frame_size
+
+    corpus, _ = scored
+    cal = read_calibration(corpus.folder / "camera.yml")
+    src = ImageFolderSource(corpus.folder / "frames", fps=30.0)
+    cam = cal.camera(image_size=frame_size(src))
+    m = corpus.marker
+    est = ArucoEstimator(cam, m)
+    det = make_detector(m.dictionary, refine="edges")
+    dic = aruco_dictionary(m.dictionary)
+    bits = int(dic.markerSize)
+    pattern = dic.getBitsFromByteList(dic.bytesList[m.id : m.id + 1], bits)
+    samples = marker_edge_samples(np.asarray(pattern))
+    obj = marker_corners_marker(m.size)
+    K = cam.K
+    e_line, e_all = [], []
+    for i in np.flatnonzero(corpus.full_view):
+        img = src.get(int(i))
+        ids, corners = detect_markers(det, img, None)
+        if m.id not in ids.tolist():
+            continue
+        fit = est.fitter.fit(img, corners[ids.tolist().index(m.id)])
+        if fit is None:
+            continue
+        got = inner_edge_corners(img, fit.corners_ideal, est.lens, samples)
+        if got is None:
+            continue
+        T = corpus.Ts_camera_marker[i]
+        pc = obj @ T[:3, :3].T + T[:3, 3]
+        truth = pc[:, :2] / pc[:, 2:3] * (K[0, 0], K[1, 1]) + K[:2, 2]
+        e_line.append(np.linalg.norm(fit.corners_ideal - truth, axis=1))
+        e_all.append(np.linalg.norm(got[0] - truth, axis=1))
+    assert len(e_all) >= 0.9 * corpus.full_view.sum()
+    rms_line = float(np.sqrt(np.mean(np.square(e_line))))
+    rms_all = float(np.sqrt(np.mean(np.square(e_all))))
+    assert rms_all < 0.75 * rms_line, (rms_all, rms_line)
+    assert rms_all < 0.07, rms_all
