@@ -239,18 +239,28 @@ def bench_estimators(*, quick: bool = False) -> list[Row]:
     Ts = [make_T(rot_z(np.radians(25.0) * k / steps), [0.0, 0.0, 0.1]) for k in range(steps + 1)]
     rng = np.random.default_rng(0)
 
-    def samples(Pm: np.ndarray) -> list[TactileSample]:
-        return [
-            TactileSample(
-                t=1e-2 * k,
-                fingers=("th", "ff", "mf", "rf"),
-                ps_palm=transform_points(Tk, Pm) + rng.normal(scale=2e-4, size=Pm.shape),
+    def samples(Pm: np.ndarray, surface: Any) -> list[TactileSample]:
+        # every contact with its measured normal and a 3 N force (what the physics scenes and
+        # the foreign sessions carry), so the default rigid fit runs its normals path
+        No = surface.closest_points(Pm)[1]
+        out = []
+        for k, Tk in enumerate(Ts):
+            n_palm = No @ Tk[:3, :3].T
+            out.append(
+                TactileSample(
+                    t=1e-2 * k,
+                    fingers=("th", "ff", "mf", "rf"),
+                    ps_palm=transform_points(Tk, Pm) + rng.normal(scale=2e-4, size=Pm.shape),
+                    normals_palm=n_palm,
+                    forces_palm=-3.0 * n_palm,
+                )
             )
-            for k, Tk in enumerate(Ts)
-        ]
+        return out
 
-    def latency(name: str, surface: Any, ss: list[TactileSample]) -> tuple[float, dict]:
-        est = make_estimator(name, surface, Ts[0])
+    def latency(
+        name: str, surface: Any, ss: list[TactileSample], **options: Any
+    ) -> tuple[float, dict]:
+        est = make_estimator(name, surface, Ts[0], **options)
         lat = []
         extras: dict = {}
         for s in ss:
@@ -260,10 +270,13 @@ def bench_estimators(*, quick: bool = False) -> list[Row]:
             extras = dict(u.extras)
         return float(np.median(lat[1:])), extras
 
-    targets = {"slip": "<= 100 us (4 contacts, primitive)"}
+    targets = {
+        "slip": "<= 100 us (4 contacts, primitive)",
+        "rigid": "<= 100 us (4 contacts, primitive)",
+    }
     rows: list[Row] = []
     cyl = Cylinder(radius=0.03, height=0.12)
-    ss = samples(P)
+    ss = samples(P, cyl)
     cases: list[tuple[str, Any, list[TactileSample], dict[str, str]]] = [
         ("cylinder", cyl, ss, targets)
     ]
@@ -275,8 +288,8 @@ def bench_estimators(*, quick: bool = False) -> list[Row]:
             (
                 f"{meshes[0].stem} scan, {len(ms.to_trimesh().faces)} faces",
                 ms,
-                samples(Pm),
-                {"slip": "<= 500 us (16k-face scan)"},
+                samples(Pm, ms),
+                {"slip": "<= 500 us (16k-face scan)", "rigid": "<= 500 us (16k-face scan)"},
             )
         )
     else:
@@ -293,10 +306,28 @@ def bench_estimators(*, quick: bool = False) -> list[Row]:
             }
         )
     for what, surface, ss_, tg in cases:
-        base, _ = latency("rigid", surface, ss_)
+        # the baseline: the plain point fit (rigid with its normals off), interleaved with the
+        # default rigid (adaptive normals) so both see the same machine load
+        plain, dflt = [], []
+        for _ in range(3):
+            plain.append(latency("rigid", surface, ss_, normal_sigma_p=0.0)[0])
+            dflt.append(latency("rigid", surface, ss_)[0])
+        base, t_rigid = float(np.median(plain)), float(np.median(dflt))
+        rows.append(
+            {
+                "section": "estimators",
+                "name": f"rigid, normals off (normal_sigma_p = 0), {what}, 4 contacts",
+                "value": base * 1e6,
+                "unit": "us",
+                "baseline_name": "",
+                "baseline_value": None,
+                "target": "",
+                "note": "the plain point fit",
+            }
+        )
         for name in estimator_names():
-            t, extras = (base, {}) if name == "rigid" else latency(name, surface, ss_)
-            note = f"{t / base:.1f}x rigid"
+            t, extras = (t_rigid, {}) if name == "rigid" else latency(name, surface, ss_)
+            note = f"{t / base:.1f}x plain rigid"
             if "particles" in extras:
                 note += f"; {int(extras['particles'])} particles"
             rows.append(
@@ -305,7 +336,7 @@ def bench_estimators(*, quick: bool = False) -> list[Row]:
                     "name": f"{name} update, {what}, 4 contacts",
                     "value": t * 1e6,
                     "unit": "us",
-                    "baseline_name": "rigid (same run)",
+                    "baseline_name": "plain rigid (same run)",
                     "baseline_value": base * 1e6,
                     "target": tg.get(name, ""),
                     "note": note,

@@ -144,7 +144,15 @@ def _tracker_factory(estimator: str) -> EstimatorFactory:
             "perturb_object",
         )
         if estimator == "rigid":
-            allowed += ("normal_sigma_p", "normal_sigma_deg", "force_std")
+            allowed += (
+                "normal_sigma_p",
+                "normal_sigma_deg",
+                "force_std",
+                "torque_std",
+                "anchor_sigma_min",
+                "normal_window_s",
+                "slip_test_sigmas",
+            )
         check_options(estimator, options, allowed)
         return TrackerEstimator(surface, T_palm_object_initial, estimator=estimator, **options)
 

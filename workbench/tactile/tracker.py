@@ -115,14 +115,27 @@ class Tracker:
         lift: ``u`` of Eq 14 [m] for the paper's estimator with three contacts.
         refine_iterations: Eq 12 iterations for the paper's estimator.
         robust_threshold: outlier residual [m] for the robust estimator.
-        normal_sigma_p: the ``rigid`` fit also aligns the surface normals at the anchors with the
-            measured contact normals (``normals_palm``) when > 0 [m]: the contacts' point error
-            this weighs them against (0: off, the default). Each normal pair enters the
-            cross-covariance with weight ``normal_sigma_p**2 / sigma_n**2``, ``sigma_n**2 =
-            normal_sigma_deg**2 + (force_std / |F|)**2`` [rad^2] (a light contact's normal,
-            from Eq 18 under F/T noise, is less sure; ``|F|`` from ``forces_palm``).
-        normal_sigma_deg: the surface model's normal error [deg] (``normal_sigma_p`` > 0).
-        force_std: the F/T force noise [N] the normals' weights assume.
+        normal_sigma_p: how the ``rigid`` fit uses the measured contact normals
+            (``normals_palm``): ``"adaptive"`` (the default), a fixed anchor error [m] (> 0),
+            or 0 (off: the plain point fit). The fit aligns the surface normals at the anchors
+            with the measured normals: each pair enters the Kabsch cross-covariance with
+            weight ``sigma_p**2 / sigma_n**2`` (see :meth:`_solve_with_normals`), ``sigma_p``
+            the anchors' point error (fixed, or estimated online by covariance matching when
+            ``"adaptive"``) and ``sigma_n`` the normal's error per axis, from Eq 18's error
+            propagation: ``sigma_n**2 = normal_sigma_deg**2 + ((torque_std / r)**2 +
+            force_std**2) / F_n**2`` [rad^2] (``F_n`` the normal force from ``forces_palm``,
+            ``r = |ps_sensor|`` the tip radius; a light or oblique contact's normal is less
+            sure). Only the ``rigid`` estimator uses it.
+        normal_sigma_deg: the surface model's normal error [deg].
+        force_std: the F/T force noise [N] the normals' errors assume (ATI Nano17).
+        torque_std: the F/T torque noise [N m] the normals' errors assume (ATI Nano17).
+        anchor_sigma_min: ``"adaptive"``: the anchors' point error when nothing slips [m] (the
+            floor of the estimate).
+        normal_window_s: ``"adaptive"``: time constant [s] of the running average of the
+            covariance-matching statistic.
+        slip_test_sigmas: ``"adaptive"``: the anchors' error is raised only by the part of the
+            statistic beyond this many of its standard deviations without slip (a one-sided
+            test: normals as noisy as Eq 18 predicts leave the points in charge).
         perturb_object: optional ``f(finger, p_object) -> p_object`` applied to every
             object-frame point the tracker obtains by projection (simulation of the Eq 16
             projection noise); None in normal use.
@@ -135,9 +148,13 @@ class Tracker:
     lift: float = 0.01
     refine_iterations: int = 80
     robust_threshold: float = DEFAULT_THRESHOLD
-    normal_sigma_p: float = 0.0
+    normal_sigma_p: float | str = "adaptive"
     normal_sigma_deg: float = 1.0
     force_std: float = 0.003125
+    torque_std: float = 1.5625e-5
+    anchor_sigma_min: float = 1e-4
+    normal_window_s: float = 0.1
+    slip_test_sigmas: float = 2.0
     perturb_object: Callable[[str, Array], Array] | None = None
     _T: Array = field(init=False, repr=False)
     _anchors: dict[str, _Anchor] = field(init=False, repr=False, default_factory=dict)
@@ -145,17 +162,43 @@ class Tracker:
     _sample: TactileSample | None = field(init=False, repr=False, default=None)
     # the stacked anchors of the last update's fingers, valid until an anchor changes
     _stack: tuple[tuple[str, ...], Array] | None = field(init=False, repr=False, default=None)
+    # "adaptive" normals: running (numerator, denominator) of the anchor variance, its time
+    _match: tuple[float, float, float] | None = field(init=False, repr=False, default=None)
+    #: "adaptive" normals: the anchor error sigma_p [m] the last fit used (NaN: none yet)
+    anchor_sigma: float = field(init=False, default=math.nan)
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        for k in ("normal_sigma_p", "normal_sigma_deg", "force_std"):
+        nsp = self.normal_sigma_p
+        if nsp != "adaptive" and not (
+            isinstance(nsp, int | float)
+            and not isinstance(nsp, bool)
+            and math.isfinite(nsp)
+            and nsp >= 0
+        ):
+            raise ValueError(
+                f"normal_sigma_p must be 'adaptive' or a finite number >= 0 [m], got {nsp!r}"
+            )
+        for k in (
+            "normal_sigma_deg",
+            "force_std",
+            "torque_std",
+            "anchor_sigma_min",
+            "slip_test_sigmas",
+        ):
             v = getattr(self, k)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{k} must be a finite number >= 0, got {v!r}")
-        if self.normal_sigma_p > 0 and self.estimator != "rigid":
+        if not (
+            isinstance(self.normal_window_s, int | float)
+            and math.isfinite(self.normal_window_s)
+            and self.normal_window_s > 0
+        ):
+            raise ValueError(f"normal_window_s must be a number > 0 [s], got {self.normal_window_s!r}")
+        if isinstance(nsp, int | float) and nsp > 0 and self.estimator != "rigid":
             raise ValueError("normal_sigma_p is an option of the rigid estimator only")
         self._T = check_transform(self.T_palm_object_initial, name="T_palm_object_initial")
 
@@ -175,6 +218,8 @@ class Tracker:
         self._anchors.clear()
         self._t = None
         self._stack = None
+        self._match = None
+        self.anchor_sigma = math.nan
 
     def _project(self, T_palm_object: Array, fingers: list[str], ps_palm: Array) -> Array:
         # the palm contacts in the object frame at that pose: R^T (q - d), as rows
@@ -184,38 +229,96 @@ class Tracker:
             ps = np.array([self.perturb_object(f, p) for f, p in zip(fingers, ps, strict=True)])
         return ps
 
-    def _solve(self, P: Array, Q: Array) -> PoseEstimate:
+    def _solve(self, P: Array, Q: Array, *, final: bool = True) -> PoseEstimate:
         if self.estimator == "rigid":
             s = self._sample
             if (
-                self.normal_sigma_p > 0
+                self.normal_sigma_p != 0
                 and s is not None
                 and s.normals_palm is not None
                 and len(P) == len(s.fingers)
             ):
-                return self._solve_with_normals(P, Q, s)
+                return self._solve_with_normals(P, Q, s, final=final)
             return solve_rigid(P, Q)
         if self.estimator == "paper":
             return solve_paper(P, Q, lift=self.lift, refine_iterations=self.refine_iterations)
         return solve_robust(P, Q, threshold=self.robust_threshold)
 
-    def _solve_with_normals(self, P: Array, Q: Array, s: TactileSample) -> PoseEstimate:
-        """The rigid fit with the normals (``normal_sigma_p``): Kabsch on the cross-covariance
-        of the centred points plus the weighted normal pairs (surface normal at the anchor,
-        measured contact normal); the translation from the centroids."""
+    def _solve_with_normals(
+        self, P: Array, Q: Array, s: TactileSample, *, final: bool = True
+    ) -> PoseEstimate:
+        """The rigid fit with the contact normals.
+
+        Minimizes ``sum_i |R p_i + d - q_i|^2 / sigma_p^2 + sum_i |R n_i - m_i|^2 / sigma_n,i^2``
+        (``n_i`` the surface normal at anchor ``p_i``, object frame; ``m_i`` the measured
+        normal, palm frame): Kabsch on the cross-covariance of the centred points plus the
+        normal pairs weighted ``sigma_p^2 / sigma_n,i^2``, the translation from the centroids
+        (the normals do not involve it). ``sigma_n,i`` per axis from Eq 18 (Tracker docstring).
+
+        ``sigma_p`` (``normal_sigma_p = "adaptive"``): the anchors' error is not visible in the
+        points' own residuals (an anchor that slid along a face moves like the object turning),
+        but it is in the normals: at the plain point fit ``R_p``, each normal's misalignment
+        ``e_i = n_i x R_p^T m_i`` has ``E[sum_i |e_i|^2 / sigma_n,i^2] = 2 N + sigma_p^2
+        tr(J_n J_p^-1)`` (2 degrees of freedom per normal from its own noise, plus the point
+        fit's rotation error, covariance ``sigma_p^2 J_p^-1``, seen through the normals'
+        information ``J_n = sum_i (I - n_i n_i^T) / sigma_n,i^2``; ``J_p = sum_i (|p~_i|^2 I -
+        p~_i p~_i^T)``, ``p~`` the centred anchors). Covariance matching (Mehra 1972):
+        ``sigma_p^2 = max(anchor_sigma_min^2, (<chi^2 - 2N> - k s) / <tr(J_n J_p^-1)>)``,
+        numerator and denominator averaged over the last ``normal_window_s`` (starting from
+        "nothing slipped" at the first sample, A5), ``s`` the averaged statistic's standard
+        deviation without slip and ``k = slip_test_sigmas``. Normals that agree with the points within
+        their noise leave ``sigma_p`` at its floor (the points rule, and in the directions the
+        points pin the normals add little); normals that consistently disagree raise it
+        where the points cannot be trusted. ``final``: False for the tracker's extra fit that
+        anchors touching-down fingers (it does not update the running average).
+        """
         est = solve_rigid(P, Q)  # the checks (degenerate contacts raise) and the other fields
         _, No = self.surface.closest_points(P)
         Nm = np.asarray(s.normals_palm, dtype=float)
-        F = (
-            np.linalg.norm(np.asarray(s.forces_palm, dtype=float), axis=1)
-            if s.forces_palm is not None
-            else np.full(len(P), np.inf)
-        )
-        with np.errstate(divide="ignore"):
-            sn2 = math.radians(self.normal_sigma_deg) ** 2 + np.square(self.force_std / F)
-        w = np.where(sn2 > 0, self.normal_sigma_p**2 / np.maximum(sn2, 1e-300), 0.0)
+        n = len(P)
+        if s.forces_palm is not None:
+            Fn = np.abs(np.einsum("ij,ij->i", np.asarray(s.forces_palm, dtype=float), Nm))
+        else:
+            Fn = np.full(n, np.inf)
+        sensor = self.force_std**2
+        if s.ps_sensor is not None:
+            r2 = np.einsum("ij,ij->i", s.ps_sensor, s.ps_sensor)
+            with np.errstate(divide="ignore"):
+                sensor = sensor + np.where(r2 > 0, self.torque_std**2 / r2, 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sn2 = math.radians(self.normal_sigma_deg) ** 2 + np.nan_to_num(
+                sensor / np.square(Fn), nan=0.0
+            )
+        wn = np.where(sn2 > 0, 1.0 / np.maximum(sn2, 1e-300), 0.0)  # 1 / sigma_n^2
         co, cp = P.mean(axis=0), Q.mean(axis=0)
-        H = (P - co).T @ (Q - cp) + (No * w[:, None]).T @ Nm
+        Pc = P - co
+        if self.normal_sigma_p == "adaptive":
+            Jp = float(np.einsum("ij,ij->", Pc, Pc)) * np.eye(3) - Pc.T @ Pc
+            Jn = float(wn.sum()) * np.eye(3) - (No * wn[:, None]).T @ No
+            e = np.cross(No, Nm @ est.T_palm_object[:3, :3])
+            num = float(wn @ np.einsum("ij,ij->i", e, e)) - 2.0 * n
+            try:
+                den = float(np.trace(np.linalg.solve(Jp, Jn)))
+            except np.linalg.LinAlgError:
+                den = 0.0
+            m = self._match
+            if m is None:  # the average starts from "nothing slipped" (A5: exact anchors)
+                m = (0.0, den, s.t)
+            a = 1.0 - math.exp(-max(s.t - m[2], 0.0) / self.normal_window_s)
+            num = m[0] + a * (num - m[0])
+            den = m[1] + a * (den - m[1])
+            if final:
+                self._match = (num, den, s.t)
+            # chi^2 has variance 4N per sample without slip; the average over the window
+            # (an exponential one: variance a / (2 - a) of one sample's) has standard deviation
+            # sqrt(4 N a / (2 - a)): only the excess beyond slip_test_sigmas of it raises sigma_p
+            margin = self.slip_test_sigmas * math.sqrt(4.0 * n * a / (2.0 - a))
+            sp2 = max(self.anchor_sigma_min**2, (num - margin) / den if den > 0 else 0.0)
+            if final:
+                self.anchor_sigma = math.sqrt(sp2)
+        else:
+            sp2 = float(self.normal_sigma_p) ** 2
+        H = Pc.T @ (Q - cp) + (No * (sp2 * wn)[:, None]).T @ Nm
         U, _, Vt = np.linalg.svd(H)
         D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T))) or 1.0])
         R = Vt.T @ D @ U.T
@@ -289,7 +392,7 @@ class Tracker:
                 if len(held) >= 3:
                     try:
                         P_held = np.array([self._anchors[fingers[i]].p_object for i in held])
-                        T_anchor = self._solve(P_held, Q[held]).T_palm_object
+                        T_anchor = self._solve(P_held, Q[held], final=False).T_palm_object
                     except DegenerateContacts:
                         pass
                 Pn = self._project(T_anchor, [fingers[i] for i in new], Q[new])
