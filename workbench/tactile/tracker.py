@@ -197,7 +197,9 @@ class Tracker:
             and math.isfinite(self.normal_window_s)
             and self.normal_window_s > 0
         ):
-            raise ValueError(f"normal_window_s must be a number > 0 [s], got {self.normal_window_s!r}")
+            raise ValueError(
+                f"normal_window_s must be a number > 0 [s], got {self.normal_window_s!r}"
+            )
         if isinstance(nsp, int | float) and nsp > 0 and self.estimator != "rigid":
             raise ValueError("normal_sigma_p is an option of the rigid estimator only")
         self._T = check_transform(self.T_palm_object_initial, name="T_palm_object_initial")
@@ -266,9 +268,9 @@ class Tracker:
         ``sigma_p^2 = max(anchor_sigma_min^2, (<chi^2 - 2N> - k s) / <tr(J_n J_p^-1)>)``,
         numerator and denominator averaged over the last ``normal_window_s`` (starting from
         "nothing slipped" at the first sample, A5), ``s`` the averaged statistic's standard
-        deviation without slip and ``k = slip_test_sigmas``. Normals that agree with the points within
-        their noise leave ``sigma_p`` at its floor (the points rule, and in the directions the
-        points pin the normals add little); normals that consistently disagree raise it
+        deviation without slip and ``k = slip_test_sigmas``. Normals that agree with the points
+        within their noise leave ``sigma_p`` at its floor (the points rule, and in the directions
+        the points pin the normals add little); normals that consistently disagree raise it
         where the points cannot be trusted. ``final``: False for the tracker's extra fit that
         anchors touching-down fingers (it does not update the running average).
         """
