@@ -300,6 +300,30 @@ def test_foreign_session_script_writes_a_session_the_reader_loads(tmp_path):
     assert d.max() < 1e-3
 
 
+@pytest.mark.slow  # 8 s on an idle machine, 21 s measured under load
+def test_default_rigid_meets_the_target_on_the_foreign_box_session(tmp_path):
+    """The whole foreign box session (13.5 s, another tool's MuJoCo model, its tips never
+    rotate): the default estimator within 2 deg of the engine's pose over the protocol, where
+    the plain point fit (normals off) is 3.5 deg off."""
+    from workbench.pipeline import compute_metrics, run_episode
+    from workbench.session import read_session
+
+    out = tmp_path / "foreign"
+    subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "foreign_sessions.py"), "--out", str(out),
+         "--objects", "box"],
+        check=True, capture_output=True, timeout=120,
+    )  # fmt: skip
+    ep = read_session(out / "box")
+    err = {}
+    for label, opts in (("default", {}), ("plain", {"normal_sigma_p": 0.0})):
+        res = run_episode(ep, estimators=["rigid"], vision=False, fused=False,
+                          estimator_options={"rigid": opts})  # fmt: skip
+        err[label] = compute_metrics(res)["sources"]["tactile_rigid"]["rotation_error_deg"]["max"]
+    assert err["plain"] > 3.0, err
+    assert err["default"] <= 2.0, err
+
+
 # --------------------------------------------------------------------------- the slip study
 
 

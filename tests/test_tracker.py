@@ -7,7 +7,7 @@ import pytest
 
 from workbench.episode import TactileSample
 from workbench.geometry import inv_T, make_T, rot_x, rot_z, rotation_error_deg, transform_points
-from workbench.tactile import Box, Cylinder, MeshSurface, Sphere, Tracker
+from workbench.tactile import Box, Cylinder, MeshSurface, Sphere, Tracker, solve_rigid
 from workbench.testing import assert_poses_close
 
 FINGERS = ("th", "ff", "mf", "rf")
@@ -294,10 +294,16 @@ def test_rigid_with_normals_recovers_the_rotation_that_anchor_errors_hide():
     err = rotation_error_deg(est.T_palm_object[:3, :3], T[:3, :3])
     assert err_plain > 1.0  # the shifted anchors turn the plain fit
     assert err < 0.1 * err_plain and err < 0.2, (err, err_plain)
-    # off (the default), or without measured normals: the plain fit exactly
-    tr0 = Tracker(box, np.eye(4))
+    # off (normal_sigma_p = 0), or without measured normals: the plain fit exactly
+    tr0 = Tracker(box, np.eye(4), normal_sigma_p=0.0)
     tr0._sample = sample
-    np.testing.assert_allclose(tr0._solve(P, Q).T_palm_object, plain._solve(P, Q).T_palm_object)
+    ref = solve_rigid(P, Q).T_palm_object
+    np.testing.assert_allclose(tr0._solve(P, Q).T_palm_object, ref)
+    from dataclasses import replace as dreplace
+
+    tr1 = Tracker(box, np.eye(4))
+    tr1._sample = dreplace(sample, normals_palm=None)
+    np.testing.assert_allclose(tr1._solve(P, Q).T_palm_object, ref)
 
 
 def test_rigid_normals_weigh_light_contacts_less():
@@ -320,11 +326,110 @@ def test_rigid_normals_weigh_light_contacts_less():
     assert errs[1] < 0.5 * errs[0], errs
 
 
+def _coplanar_slide(slide: float = 0.002, K: int = 60):
+    """The foreign box's grasp: four contacts in one plane through the box's axis (two on each
+    of the +-x faces) while the box turns 10 deg about that axis and the contacts creep
+    ``slide`` along their faces, +y on +x and -y on -x: exactly the turn's own pattern, so the
+    anchors (fixed at touch-down, no sensor readings) turn the point fit by atan(slide / 20 mm)
+    and the points' residuals stay zero. Measured normals exact, 3 N forces."""
+    box = Box((0.04, 0.04, 0.10))
+    side = np.array([1.0, 1.0, -1.0, -1.0])
+    z = np.array([0.025, -0.025, 0.025, -0.025])
+    n_obj = np.c_[side, np.zeros(4), np.zeros(4)]
+    seq = []
+    for k in range(K + 1):
+        u = k / K
+        T = make_T(rot_z(np.radians(10.0 * u)), np.array([0.0, -0.06, 0.1]))
+        P = np.c_[0.02 * side, side * slide * u, z]
+        m = n_obj @ T[:3, :3].T
+        s = TactileSample(
+            t=0.01 * k,
+            fingers=("ff", "mf", "th", "rf"),
+            ps_palm=transform_points(T, P),
+            normals_palm=m,
+            forces_palm=-3.0 * m,
+        )
+        seq.append((T, s))
+    return box, seq
+
+
+def _max_rotation_error(surface, seq, **options):
+    tr = Tracker(surface, seq[0][0], **options)
+    errs = []
+    for T, s in seq:
+        u = tr.update(s)
+        assert u.ok, u.message
+        errs.append(rotation_error_deg(u.T_palm_object[:3, :3], T[:3, :3]))
+    return max(errs), tr
+
+
+def test_default_rigid_sees_the_turn_coplanar_contacts_hide():
+    box, seq = _coplanar_slide()
+    err_plain, _ = _max_rotation_error(box, seq, normal_sigma_p=0.0)
+    err, tr = _max_rotation_error(box, seq)  # the default: adaptive normals
+    truth = np.degrees(np.arctan(0.002 / 0.02))
+    assert err_plain == pytest.approx(truth, abs=0.3), err_plain  # the points alone: fooled
+    assert err < 0.4 * err_plain, (err, err_plain)
+    # the estimated anchor error is of the size of the real one (2 mm at the end)
+    assert 1e-3 < tr.anchor_sigma < 6e-3, tr.anchor_sigma
+
+
+def _noisy_light_normals(seed: int, K: int = 100, force: float = 0.1):
+    """The hand scene's case: exact anchors (0.05 mm palm-contact noise), light contacts
+    (0.1 N at 45 deg to the normal on a 10 mm tip) whose Eq 18 normals carry the error the
+    Nano17's noise gives there (2.8 deg per axis), three contacts on one face, one on the next;
+    the box turns 10 deg."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    box = Box((0.04, 0.04, 0.10))
+    P = np.array([[0.02, -0.01, 0.03], [0.02, 0.0, 0.0], [0.02, 0.01, -0.03], [0.0, 0.02, 0.0]])
+    n_obj = np.array([[1.0, 0, 0], [1, 0, 0], [1, 0, 0], [0, 1, 0]])
+    c45 = np.cos(np.radians(45.0))
+    sigma = np.sqrt((1.5625e-5 / 0.01) ** 2 + 0.003125**2) / (force * c45)
+    seq = []
+    for k in range(K + 1):
+        T = make_T(rot_z(np.radians(10.0 * k / K)), np.array([0.0, -0.06, 0.1]))
+        m = n_obj @ T[:3, :3].T
+        v = rng.normal(scale=sigma, size=(4, 3))
+        v -= np.sum(v * m, axis=1)[:, None] * m
+        m_meas = Rotation.from_rotvec(np.cross(m, v)).apply(m)
+        t_dir = np.cross(m, [0.0, 0.0, 1.0])
+        t_dir /= np.linalg.norm(t_dir, axis=1)[:, None]
+        s = TactileSample(
+            t=0.01 * k,
+            fingers=("ff", "mf", "rf", "th"),
+            ps_palm=transform_points(T, P) + rng.normal(scale=5e-5, size=(4, 3)),
+            ps_sensor=-0.01 * n_obj,
+            Rs_palm_sensor=np.repeat(np.eye(3)[None], 4, axis=0),
+            normals_palm=m_meas,
+            forces_palm=-force * c45 * (m + t_dir),
+        )
+        seq.append((T, s))
+    return box, seq
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_default_rigid_keeps_to_good_points_when_the_normals_are_noisy(seed):
+    box, seq = _noisy_light_normals(seed)
+    err_plain, _ = _max_rotation_error(box, seq, normal_sigma_p=0.0)
+    err_fixed, _ = _max_rotation_error(box, seq, normal_sigma_p=0.001)
+    err, _ = _max_rotation_error(box, seq)
+    assert err_plain < 0.6, err_plain
+    assert err_fixed > 2.0, err_fixed  # a fixed 1 mm anchor error trusts these normals too much
+    assert err < err_plain + 0.2, (err, err_plain)
+
+
 @pytest.mark.parametrize(
     ("opts", "match"),
     [
         ({"normal_sigma_p": -1.0}, "normal_sigma_p"),
+        ({"normal_sigma_p": "fixed"}, "normal_sigma_p"),
+        ({"normal_sigma_p": True}, "normal_sigma_p"),
         ({"normal_sigma_p": 0.001, "estimator": "paper"}, "rigid"),
+        ({"normal_window_s": 0.0}, "normal_window_s"),
+        ({"slip_test_sigmas": -1.0}, "slip_test_sigmas"),
+        ({"torque_std": float("nan")}, "torque_std"),
     ],
 )
 def test_rigid_normal_options_checked(opts, match):
