@@ -110,6 +110,89 @@ def _null4(
     return v0, v1, v2, v3, v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
 
 
+def horn_rotation(
+    Sxx: float,
+    Sxy: float,
+    Sxz: float,
+    Syx: float,
+    Syy: float,
+    Syz: float,
+    Szx: float,
+    Szy: float,
+    Szz: float,
+    go: float,
+    gp: float,
+) -> list[Vec] | None:
+    """The rotation (rows) maximizing ``tr(R S)`` for the cross-covariance ``S = sum w p q^T``
+    (Horn's quaternion form, Theobald's QCP), ``go`` / ``gp`` the weighted scatters ``sum w
+    |p|^2`` / ``sum w |q|^2`` (their geometric mean bounds the largest eigenvalue); None when
+    the eigenvector is ill-defined (then use the SVD)."""
+    k00 = Sxx + Syy + Szz
+    k01 = Syz - Szy
+    k02 = Szx - Sxz
+    k03 = Sxy - Syx
+    k11 = Sxx - Syy - Szz
+    k12 = Sxy + Syx
+    k13 = Szx + Sxz
+    k22 = -Sxx + Syy - Szz
+    k23 = Syz + Szy
+    k33 = -Sxx - Syy + Szz
+    c2 = -2.0 * (
+        Sxx * Sxx
+        + Sxy * Sxy
+        + Sxz * Sxz
+        + Syx * Syx
+        + Syy * Syy
+        + Syz * Syz
+        + Szx * Szx
+        + Szy * Szy
+        + Szz * Szz
+    )
+    c1 = -8.0 * _det3(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz)
+    m01 = k00 * k11 - k01 * k01
+    m02 = k00 * k12 - k02 * k01
+    m03 = k00 * k13 - k03 * k01
+    m12 = k01 * k12 - k02 * k11
+    m13 = k01 * k13 - k03 * k11
+    m23 = k02 * k13 - k03 * k12
+    n01 = k02 * k13 - k12 * k03
+    n02 = k02 * k23 - k22 * k03
+    n03 = k02 * k33 - k23 * k03
+    n12 = k12 * k23 - k22 * k13
+    n13 = k12 * k33 - k23 * k13
+    n23 = k22 * k33 - k23 * k23
+    c0 = m01 * n23 - m02 * n13 + m03 * n12 + m12 * n03 - m13 * n02 + m23 * n01
+    lam = math.sqrt(go * gp)
+    if lam <= 0.0:
+        return None
+    scale = lam
+    for _ in range(50):
+        lam2 = lam * lam
+        f = (lam2 + c2) * lam2 + c1 * lam + c0
+        df = (4.0 * lam2 + 2.0 * c2) * lam + c1
+        if df <= 0.0:
+            break
+        step = f / df
+        lam -= step
+        if abs(step) < 1e-15 * scale:
+            break
+    # The eigenvector: the null vector of K - lam I from the cofactors of rows 1-3, or of
+    # rows 0-2 when those are larger (better conditioned).
+    a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
+    ev = _null4(k01, a11, k12, k13, k02, k12, a22, k23, k03, k13, k23, a33)
+    alt = _null4(a00, k01, k02, k03, k01, a11, k12, k13, k02, k12, a22, k23)
+    if alt[4] > ev[4]:
+        ev = alt
+    nv = math.sqrt(ev[4])
+    if not nv > ILL_POSED * scale**3:
+        return None
+    qw, qx, qy, qz = ev[0] / nv, ev[1] / nv, ev[2] / nv, ev[3] / nv
+    R0 = [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)]
+    R1 = [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)]
+    R2 = [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]
+    return [R0, R1, R2]
+
+
 def rigid_fit_small(
     Pl: list[Vec],
     Ql: list[Vec],
@@ -198,69 +281,10 @@ def rigid_fit_small(
                     f"contacts are collinear in the {name} frame (spread ratio {ratio:.2e} <= "
                     f"{cr:g}); a line leaves the rotation about it free. Got {X}"
                 )
-    k00 = Sxx + Syy + Szz
-    k01 = Syz - Szy
-    k02 = Szx - Sxz
-    k03 = Sxy - Syx
-    k11 = Sxx - Syy - Szz
-    k12 = Sxy + Syx
-    k13 = Szx + Sxz
-    k22 = -Sxx + Syy - Szz
-    k23 = Syz + Szy
-    k33 = -Sxx - Syy + Szz
-    c2 = -2.0 * (
-        Sxx * Sxx
-        + Sxy * Sxy
-        + Sxz * Sxz
-        + Syx * Syx
-        + Syy * Syy
-        + Syz * Syz
-        + Szx * Szx
-        + Szy * Szy
-        + Szz * Szz
-    )
-    c1 = -8.0 * _det3(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz)
-    m01 = k00 * k11 - k01 * k01
-    m02 = k00 * k12 - k02 * k01
-    m03 = k00 * k13 - k03 * k01
-    m12 = k01 * k12 - k02 * k11
-    m13 = k01 * k13 - k03 * k11
-    m23 = k02 * k13 - k03 * k12
-    n01 = k02 * k13 - k12 * k03
-    n02 = k02 * k23 - k22 * k03
-    n03 = k02 * k33 - k23 * k03
-    n12 = k12 * k23 - k22 * k13
-    n13 = k12 * k33 - k23 * k13
-    n23 = k22 * k33 - k23 * k23
-    c0 = m01 * n23 - m02 * n13 + m03 * n12 + m12 * n03 - m13 * n02 + m23 * n01
-    lam = math.sqrt(go * gp)
-    if lam <= 0.0:
+    R = horn_rotation(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz, go, gp)
+    if R is None:
         return None
-    scale = lam
-    for _ in range(50):
-        lam2 = lam * lam
-        f = (lam2 + c2) * lam2 + c1 * lam + c0
-        df = (4.0 * lam2 + 2.0 * c2) * lam + c1
-        if df <= 0.0:
-            break
-        step = f / df
-        lam -= step
-        if abs(step) < 1e-15 * scale:
-            break
-    # The eigenvector: the null vector of K - lam I from the cofactors of rows 1-3, or of
-    # rows 0-2 when those are larger (better conditioned).
-    a00, a11, a22, a33 = k00 - lam, k11 - lam, k22 - lam, k33 - lam
-    ev = _null4(k01, a11, k12, k13, k02, k12, a22, k23, k03, k13, k23, a33)
-    alt = _null4(a00, k01, k02, k03, k01, a11, k12, k13, k02, k12, a22, k23)
-    if alt[4] > ev[4]:
-        ev = alt
-    nv = math.sqrt(ev[4])
-    if not nv > ILL_POSED * scale**3:
-        return None
-    qw, qx, qy, qz = ev[0] / nv, ev[1] / nv, ev[2] / nv, ev[3] / nv
-    R0 = [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)]
-    R1 = [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)]
-    R2 = [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]
+    R0, R1, R2 = R
     d0 = cpx - (R0[0] * cox + R0[1] * coy + R0[2] * coz)
     d1 = cpy - (R1[0] * cox + R1[1] * coy + R1[2] * coz)
     d2 = cpz - (R2[0] * cox + R2[1] * coy + R2[2] * coz)

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -38,6 +38,7 @@ from numpy.typing import ArrayLike
 from ..episode import TactileSample
 from ..errors import DegenerateContacts
 from ..geometry import check_transform
+from ._smallfit import horn_rotation
 from .estimate import Array, PoseEstimate, make_T
 from .paper import solve_paper
 from .protocol import SourceUpdate
@@ -100,6 +101,7 @@ class TrackerUpdate:
 class _Anchor:
     p_object: Array
     s_sensor: Array | None = None
+    n_object: Array | None = None  # the surface normal where p_object was projected
 
 
 @dataclass
@@ -162,6 +164,8 @@ class Tracker:
     _sample: TactileSample | None = field(init=False, repr=False, default=None)
     # the stacked anchors of the last update's fingers, valid until an anchor changes
     _stack: tuple[tuple[str, ...], Array] | None = field(init=False, repr=False, default=None)
+    # the surface normals at the stacked (or projected) contacts of the last update
+    _normals: Array | None = field(init=False, repr=False, default=None)
     # "adaptive" normals: running (numerator, denominator) of the anchor variance, its time
     _match: tuple[float, float, float] | None = field(init=False, repr=False, default=None)
     #: "adaptive" normals: the anchor error sigma_p [m] the last fit used (NaN: none yet)
@@ -220,16 +224,20 @@ class Tracker:
         self._anchors.clear()
         self._t = None
         self._stack = None
+        self._normals = None
         self._match = None
         self.anchor_sigma = math.nan
 
-    def _project(self, T_palm_object: Array, fingers: list[str], ps_palm: Array) -> Array:
+    def _project(
+        self, T_palm_object: Array, fingers: list[str], ps_palm: Array
+    ) -> tuple[Array, Array]:
+        """The palm contacts projected on the surface at that pose: points and normals."""
         # the palm contacts in the object frame at that pose: R^T (q - d), as rows
         guess = (ps_palm - T_palm_object[:3, 3]) @ T_palm_object[:3, :3]
-        ps, _normals = self.surface.closest_points(guess)
+        ps, normals = self.surface.closest_points(guess)
         if self.perturb_object is not None:
             ps = np.array([self.perturb_object(f, p) for f, p in zip(fingers, ps, strict=True)])
-        return ps
+        return ps, normals
 
     def _solve(self, P: Array, Q: Array, *, final: bool = True) -> PoseEstimate:
         if self.estimator == "rigid":
@@ -275,63 +283,155 @@ class Tracker:
         anchors touching-down fingers (it does not update the running average).
         """
         est = solve_rigid(P, Q)  # the checks (degenerate contacts raise) and the other fields
-        _, No = self.surface.closest_points(P)
-        Nm = np.asarray(s.normals_palm, dtype=float)
         n = len(P)
-        if s.forces_palm is not None:
-            Fn = np.abs(np.einsum("ij,ij->i", np.asarray(s.forces_palm, dtype=float), Nm))
-        else:
-            Fn = np.full(n, np.inf)
-        sensor = self.force_std**2
-        if s.ps_sensor is not None:
-            r2 = np.einsum("ij,ij->i", s.ps_sensor, s.ps_sensor)
-            with np.errstate(divide="ignore"):
-                sensor = sensor + np.where(r2 > 0, self.torque_std**2 / r2, 0.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            sn2 = math.radians(self.normal_sigma_deg) ** 2 + np.nan_to_num(
-                sensor / np.square(Fn), nan=0.0
-            )
-        wn = np.where(sn2 > 0, 1.0 / np.maximum(sn2, 1e-300), 0.0)  # 1 / sigma_n^2
-        co, cp = P.mean(axis=0), Q.mean(axis=0)
-        Pc = P - co
+        No = self._normals
+        if No is None or len(No) != n:
+            No = self.surface.closest_points(P)[1]
+        Pl, Ql, Nol = P.tolist(), Q.tolist(), No.tolist()
+        Nml = np.asarray(s.normals_palm, dtype=float).tolist()
+        Fl = None if s.forces_palm is None else np.asarray(s.forces_palm, dtype=float).tolist()
+        Sl = None if s.ps_sensor is None else np.asarray(s.ps_sensor, dtype=float).tolist()
+        # 1 / sigma_n^2 per contact (Eq 18's error propagation, Tracker docstring)
+        base2 = math.radians(self.normal_sigma_deg) ** 2
+        f2, t2 = self.force_std**2, self.torque_std**2
+        wn = []
+        for i in range(n):
+            sensor = f2
+            if Sl is not None:
+                sv = Sl[i]
+                r2 = sv[0] * sv[0] + sv[1] * sv[1] + sv[2] * sv[2]
+                if r2 > 0.0:
+                    sensor += t2 / r2
+            sn2 = base2
+            if Fl is not None:
+                fv, mv = Fl[i], Nml[i]
+                fn = abs(fv[0] * mv[0] + fv[1] * mv[1] + fv[2] * mv[2])
+                sn2 = sn2 + sensor / (fn * fn) if fn > 0.0 else math.inf
+            wn.append(1.0 / sn2 if sn2 > 0.0 else 0.0)
+        co = [sum(p[k] for p in Pl) / n for k in range(3)]
+        cp = [sum(q[k] for q in Ql) / n for k in range(3)]
         if self.normal_sigma_p == "adaptive":
-            Jp = float(np.einsum("ij,ij->", Pc, Pc)) * np.eye(3) - Pc.T @ Pc
-            Jn = float(wn.sum()) * np.eye(3) - (No * wn[:, None]).T @ No
-            e = np.cross(No, Nm @ est.T_palm_object[:3, :3])
-            num = float(wn @ np.einsum("ij,ij->i", e, e)) - 2.0 * n
-            try:
-                den = float(np.trace(np.linalg.solve(Jp, Jn)))
-            except np.linalg.LinAlgError:
-                den = 0.0
-            m = self._match
-            if m is None:  # the average starts from "nothing slipped" (A5: exact anchors)
-                m = (0.0, den, s.t)
-            a = 1.0 - math.exp(-max(s.t - m[2], 0.0) / self.normal_window_s)
-            num = m[0] + a * (num - m[0])
-            den = m[1] + a * (den - m[1])
-            if final:
-                self._match = (num, den, s.t)
-            # chi^2 has variance 4N per sample without slip; the average over the window
-            # (an exponential one: variance a / (2 - a) of one sample's) has standard deviation
-            # sqrt(4 N a / (2 - a)): only the excess beyond slip_test_sigmas of it raises sigma_p
-            margin = self.slip_test_sigmas * math.sqrt(4.0 * n * a / (2.0 - a))
-            sp2 = max(self.anchor_sigma_min**2, (num - margin) / den if den > 0 else 0.0)
-            if final:
-                self.anchor_sigma = math.sqrt(sp2)
+            sp2 = self._anchor_variance(
+                Pl, Nol, Nml, wn, co, est.T_palm_object[:3, :3].tolist(), s.t, final
+            )
         else:
             sp2 = float(self.normal_sigma_p) ** 2
-        H = Pc.T @ (Q - cp) + (No * (sp2 * wn)[:, None]).T @ Nm
-        U, _, Vt = np.linalg.svd(H)
-        D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T))) or 1.0])
-        R = Vt.T @ D @ U.T
-        T = make_T(R, cp - R @ co)
-        r = P @ R.T + T[:3, 3] - Q
-        return replace(
-            est,
-            T_palm_object=T,
-            fitting_error=float(np.sqrt(np.mean(np.sum(r * r, axis=1)))),
-            residuals=np.linalg.norm(r, axis=1),
+        # the cross-covariance of the centred points plus the normal pairs, weight sp2 w_i
+        Sxx = Sxy = Sxz = Syx = Syy = Syz = Szx = Szy = Szz = 0.0
+        go = gp = 0.0
+        for i in range(n):
+            p, q = Pl[i], Ql[i]
+            px, py, pz = p[0] - co[0], p[1] - co[1], p[2] - co[2]
+            qx, qy, qz = q[0] - cp[0], q[1] - cp[1], q[2] - cp[2]
+            w = sp2 * wn[i]
+            a, b, c = Nol[i]
+            u, v, z = Nml[i]
+            Sxx += px * qx + w * a * u
+            Sxy += px * qy + w * a * v
+            Sxz += px * qz + w * a * z
+            Syx += py * qx + w * b * u
+            Syy += py * qy + w * b * v
+            Syz += py * qz + w * b * z
+            Szx += pz * qx + w * c * u
+            Szy += pz * qy + w * c * v
+            Szz += pz * qz + w * c * z
+            go += px * px + py * py + pz * pz + w * (a * a + b * b + c * c)
+            gp += qx * qx + qy * qy + qz * qz + w * (u * u + v * v + z * z)
+        Rl = horn_rotation(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz, go, gp)
+        if Rl is not None:
+            R0, R1, R2 = Rl
+            d0 = cp[0] - (R0[0] * co[0] + R0[1] * co[1] + R0[2] * co[2])
+            d1 = cp[1] - (R1[0] * co[0] + R1[1] * co[1] + R1[2] * co[2])
+            d2 = cp[2] - (R2[0] * co[0] + R2[1] * co[1] + R2[2] * co[2])
+            T = np.array([*R0, d0, *R1, d1, *R2, d2, 0.0, 0.0, 0.0, 1.0]).reshape(4, 4)
+            r = []
+            for p, q in zip(Pl, Ql, strict=True):
+                ex = R0[0] * p[0] + R0[1] * p[1] + R0[2] * p[2] + d0 - q[0]
+                ey = R1[0] * p[0] + R1[1] * p[1] + R1[2] * p[2] + d1 - q[1]
+                ez = R2[0] * p[0] + R2[1] * p[1] + R2[2] * p[2] + d2 - q[2]
+                r.append(math.sqrt(ex * ex + ey * ey + ez * ez))
+            res = np.array(r)
+        else:  # the quaternion form is ill-posed here: the SVD of the same cross-covariance
+            H = np.array([[Sxx, Sxy, Sxz], [Syx, Syy, Syz], [Szx, Szy, Szz]])
+            U, _, Vt = np.linalg.svd(H)
+            D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T))) or 1.0])
+            R = Vt.T @ D @ U.T
+            T = make_T(R, np.array(cp) - R @ np.array(co))
+            res = np.linalg.norm(P @ R.T + T[:3, 3] - Q, axis=1)
+            r = res.tolist()
+        return PoseEstimate._construct(
+            T,
+            math.sqrt(sum(x * x for x in r) / n),
+            0.0,
+            0,
+            est.ps_object,
+            est.ps_palm,
+            est.used,
+            (),
+            "rigid",
+            res,
         )
+
+    def _anchor_variance(
+        self,
+        Pl: list[list[float]],
+        Nol: list[list[float]],
+        Nml: list[list[float]],
+        wn: list[float],
+        co: list[float],
+        Rp: list[list[float]],
+        t: float,
+        final: bool,
+    ) -> float:
+        """``sigma_p^2`` by covariance matching (:meth:`_solve_with_normals`), on floats."""
+        n = len(Pl)
+        jxx = jyy = jzz = jxy = jxz = jyz = 0.0  # J_p
+        nxx = nyy = nzz = nxy = nxz = nyz = 0.0  # J_n
+        chi2 = 0.0
+        for i in range(n):
+            px, py, pz = Pl[i][0] - co[0], Pl[i][1] - co[1], Pl[i][2] - co[2]
+            jxx += py * py + pz * pz
+            jyy += px * px + pz * pz
+            jzz += px * px + py * py
+            jxy -= px * py
+            jxz -= px * pz
+            jyz -= py * pz
+            w = wn[i]
+            a, b, c = Nol[i]
+            nxx += w * (1.0 - a * a)
+            nyy += w * (1.0 - b * b)
+            nzz += w * (1.0 - c * c)
+            nxy -= w * a * b
+            nxz -= w * a * c
+            nyz -= w * b * c
+            m = Nml[i]  # R_p^T m: the measured normal in the object frame at the point fit
+            u = Rp[0][0] * m[0] + Rp[1][0] * m[1] + Rp[2][0] * m[2]
+            v = Rp[0][1] * m[0] + Rp[1][1] * m[1] + Rp[2][1] * m[2]
+            z = Rp[0][2] * m[0] + Rp[1][2] * m[1] + Rp[2][2] * m[2]
+            ex, ey, ez = b * z - c * v, c * u - a * z, a * v - b * u
+            chi2 += w * (ex * ex + ey * ey + ez * ez)
+        num = chi2 - 2.0 * n
+        # tr(J_p^-1 J_n) by the adjugate of the symmetric J_p
+        ixx, iyy, izz = jyy * jzz - jyz * jyz, jxx * jzz - jxz * jxz, jxx * jyy - jxy * jxy
+        ixy, ixz, iyz = jxz * jyz - jxy * jzz, jxy * jyz - jxz * jyy, jxy * jxz - jxx * jyz
+        det = jxx * ixx + jxy * ixy + jxz * ixz
+        tr = ixx * nxx + iyy * nyy + izz * nzz + 2.0 * (ixy * nxy + ixz * nxz + iyz * nyz)
+        den = tr / det if det > 0.0 else 0.0
+        m_ = self._match
+        if m_ is None:  # the average starts from "nothing slipped" (A5: exact anchors)
+            m_ = (0.0, den, t)
+        a_ = 1.0 - math.exp(-max(t - m_[2], 0.0) / self.normal_window_s)
+        num = m_[0] + a_ * (num - m_[0])
+        den = m_[1] + a_ * (den - m_[1])
+        # chi^2 has variance 4N per sample without slip; the average over the window (an
+        # exponential one: a / (2 - a) of one sample's variance) has standard deviation
+        # sqrt(4 N a / (2 - a)): only the excess beyond slip_test_sigmas of it raises sigma_p
+        margin = self.slip_test_sigmas * math.sqrt(4.0 * n * a_ / (2.0 - a_))
+        sp2 = max(self.anchor_sigma_min**2, (num - margin) / den if den > 0.0 else 0.0)
+        if final:
+            self._match = (num, den, t)
+            self.anchor_sigma = math.sqrt(sp2)
+        return sp2
 
     def update(
         self,
@@ -380,7 +480,9 @@ class Tracker:
             del anchors[f]
         touched: list[str] = []
         if self.mode == "reproject":
-            P = self._project(self._T, fingers, Q) if fingers else np.zeros((0, 3))
+            P, self._normals = (
+                self._project(self._T, fingers, Q) if fingers else (np.zeros((0, 3)), None)
+            )
         else:
             new = [i for i, f in enumerate(fingers) if f not in self._anchors]
             if sample.ps_sensor is not None and sample.Rs_palm_sensor is not None:
@@ -397,10 +499,10 @@ class Tracker:
                         T_anchor = self._solve(P_held, Q[held], final=False).T_palm_object
                     except DegenerateContacts:
                         pass
-                Pn = self._project(T_anchor, [fingers[i] for i in new], Q[new])
+                Pn, Nn = self._project(T_anchor, [fingers[i] for i in new], Q[new])
                 for k, i in enumerate(new):
                     s = None if sample.ps_sensor is None else sample.ps_sensor[i].copy()
-                    self._anchors[fingers[i]] = _Anchor(Pn[k], s)
+                    self._anchors[fingers[i]] = _Anchor(Pn[k], s, Nn[k])
                     touched.append(fingers[i])
             key = tuple(fingers)
             if touched or lifted or self._stack is None or self._stack[0] != key:
@@ -409,6 +511,8 @@ class Tracker:
                     if fingers
                     else np.zeros((0, 3))
                 )
+                ns = [self._anchors[f].n_object for f in fingers]
+                self._normals = np.array(ns) if fingers and all(v is not None for v in ns) else None
                 self._stack = (key, P)
             else:
                 P = self._stack[1]
@@ -431,10 +535,11 @@ class Tracker:
         dropped = tuple(fingers[i] for i in est.dropped) if est.dropped else ()
         if dropped and self.mode == "anchored":
             idx = [fingers.index(f) for f in dropped]
-            Pd = self._project(self._T, list(dropped), Q[idx])
+            Pd, Nd = self._project(self._T, list(dropped), Q[idx])
             for k, f in enumerate(dropped):
                 a = self._anchors[f]
                 a.p_object = Pd[k]
+                a.n_object = Nd[k]
             self._stack = None
         return TrackerUpdate._construct(
             t=sample.t,
@@ -469,9 +574,11 @@ class Tracker:
                     guesses.append(a.p_object + R_object_palm @ delta_palm)
             a.s_sensor = s_now.copy()
         if moved:
-            ps, _ = self.surface.closest_points(np.array(guesses))
-            for f, p in zip(moved, ps, strict=True):
-                self._anchors[f].p_object = p
+            ps, ns = self.surface.closest_points(np.array(guesses))
+            for f, p, nv in zip(moved, ps, ns, strict=True):
+                a = self._anchors[f]
+                a.p_object = p
+                a.n_object = nv
             self._stack = None
 
     def _underdetermined(
