@@ -4,7 +4,11 @@ Every estimator follows :mod:`workbench.tactile.protocol`. The built-in ones:
 
 - ``paper``, ``rigid``, ``robust``: the :class:`~workbench.tactile.tracker.Tracker` with the
   paper's fit (Eq 5-14), the least-squares rigid fit, or the rigid fit with one-outlier
-  rejection (options: ``mode``, ``lift``, ``refine_iterations``, ``robust_threshold``);
+  rejection (options: ``mode``, ``lift``, ``refine_iterations``, ``robust_threshold``; for
+  ``rigid`` also the contact normals' weighting, ``normal_sigma_p`` (``"adaptive"``, the
+  default: Eq 18 normal variances and the anchors' error by covariance matching; a fixed
+  anchor error [m]; 0: off), ``normal_sigma_deg``, ``force_std``, ``torque_std``,
+  ``anchor_sigma_min``, ``normal_window_s``, ``slip_test_sigmas``);
 - ``ekf``: an extended Kalman filter on the pose with contact-on-surface measurements
   (:mod:`workbench.tactile.ekf`, in the spirit of Pfanne et al. 2018);
 - ``pf``: a particle filter on SE(3) with contact-to-surface likelihoods
@@ -166,7 +170,10 @@ def _builtins() -> None:
         return
     _LOADED = True
     _REGISTRY["paper"] = (_tracker_factory("paper"), "the paper's fit, Eq 5-14, in the tracker")
-    _REGISTRY["rigid"] = (_tracker_factory("rigid"), "least-squares rigid fit in the tracker")
+    _REGISTRY["rigid"] = (
+        _tracker_factory("rigid"),
+        "least-squares rigid fit in the tracker, with the contact normals when measured",
+    )
     _REGISTRY["robust"] = (
         _tracker_factory("robust"),
         "rigid fit rejecting one slipped contact, in the tracker",
