@@ -52,6 +52,53 @@ ESTIMATORS: tuple[str, ...] = ("paper", "rigid", "robust")
 MODES: tuple[str, ...] = ("anchored", "reproject")
 
 
+#: The normals' gate: chi^2 with 2 degrees of freedom at 0.999 (see Tracker._anchor_variance).
+NORMAL_GATE = 13.8
+
+
+def _normal_sums(
+    Nol: list[list[float]], es: list[tuple[float, float, float]], wn: list[float]
+) -> tuple[tuple[float, ...], tuple[float, float, float], float]:
+    """``J_n = sum w (I - n n^T)`` (xx, yy, zz, xy, xz, yz), ``g = sum w e``, ``sum w |e|^2``."""
+    nxx = nyy = nzz = nxy = nxz = nyz = gx = gy = gz = chi2 = 0.0
+    for (a, b, c), (ex, ey, ez), w in zip(Nol, es, wn, strict=True):
+        if w > 0.0:
+            nxx += w * (1.0 - a * a)
+            nyy += w * (1.0 - b * b)
+            nzz += w * (1.0 - c * c)
+            nxy -= w * a * b
+            nxz -= w * a * c
+            nyz -= w * b * c
+            gx += w * ex
+            gy += w * ey
+            gz += w * ez
+            chi2 += w * (ex * ex + ey * ey + ez * ez)
+    return (nxx, nyy, nzz, nxy, nxz, nyz), (gx, gy, gz), chi2
+
+
+def _solve_sym3(
+    J: tuple[float, ...], g: tuple[float, float, float]
+) -> tuple[tuple[float, float, float], int]:
+    """``J^+ g`` for a symmetric positive semi-definite 3x3 ``J`` and its rank."""
+    nxx, nyy, nzz, nxy, nxz, nyz = J
+    ixx, iyy, izz = nyy * nzz - nyz * nyz, nxx * nzz - nxz * nxz, nxx * nyy - nxy * nxy
+    ixy, ixz, iyz = nxz * nyz - nxy * nzz, nxy * nyz - nxz * nyy, nxy * nxz - nxx * nyz
+    det = nxx * ixx + nxy * ixy + nxz * ixz
+    tn = nxx + nyy + nzz
+    if tn <= 0.0:
+        return (0.0, 0.0, 0.0), 0
+    if det > 1e-9 * tn * tn * tn:
+        gx, gy, gz = g
+        return (
+            (ixx * gx + ixy * gy + ixz * gz) / det,
+            (ixy * gx + iyy * gy + iyz * gz) / det,
+            (ixz * gx + iyz * gy + izz * gz) / det,
+        ), 3
+    Jm = np.array([[nxx, nxy, nxz], [nxy, nyy, nyz], [nxz, nyz, nzz]])
+    x = np.linalg.pinv(Jm, rcond=1e-9) @ np.array(g)
+    return (float(x[0]), float(x[1]), float(x[2])), int(np.linalg.matrix_rank(Jm, tol=1e-9 * tn))
+
+
 @dataclass(frozen=True)
 class TrackerUpdate:
     """What one :meth:`Tracker.update` produced.
@@ -170,6 +217,8 @@ class Tracker:
     _match: tuple[float, float, float] | None = field(init=False, repr=False, default=None)
     #: "adaptive" normals: the anchor error sigma_p [m] the last fit used (NaN: none yet)
     anchor_sigma: float = field(init=False, default=math.nan)
+    #: "adaptive" normals: the factor on the normals' Eq 18 error the last fit used (>= 1)
+    normal_scale: float = field(init=False, default=math.nan)
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -227,6 +276,7 @@ class Tracker:
         self._normals = None
         self._match = None
         self.anchor_sigma = math.nan
+        self.normal_scale = math.nan
 
     def _project(
         self, T_palm_object: Array, fingers: list[str], ps_palm: Array
@@ -316,6 +366,8 @@ class Tracker:
             )
         else:
             sp2 = float(self.normal_sigma_p) ** 2
+        if not any(w > 0.0 for w in wn):
+            return est
         # the cross-covariance of the centred points plus the normal pairs, weight sp2 w_i
         Sxx = Sxy = Sxz = Syx = Syy = Syz = Szx = Szy = Szz = 0.0
         go = gp = 0.0
@@ -383,55 +435,77 @@ class Tracker:
         t: float,
         final: bool,
     ) -> float:
-        """``sigma_p^2`` by covariance matching (:meth:`_solve_with_normals`), on floats."""
+        """The normals' weight factor ``sigma_p^2 / lam`` by covariance matching (see
+        :meth:`_solve_with_normals`), on floats; gated normals get ``wn[i] = 0`` (in place)."""
         n = len(Pl)
-        jxx = jyy = jzz = jxy = jxz = jyz = 0.0  # J_p
-        nxx = nyy = nzz = nxy = nxz = nyz = 0.0  # J_n
-        chi2 = 0.0
+        # e_i = n_i x R_p^T m_i: each normal's misalignment at the point fit
+        es = []
         for i in range(n):
-            px, py, pz = Pl[i][0] - co[0], Pl[i][1] - co[1], Pl[i][2] - co[2]
+            a, b, c = Nol[i]
+            m = Nml[i]
+            u = Rp[0][0] * m[0] + Rp[1][0] * m[1] + Rp[2][0] * m[2]
+            v = Rp[0][1] * m[0] + Rp[1][1] * m[1] + Rp[2][1] * m[2]
+            z = Rp[0][2] * m[0] + Rp[1][2] * m[1] + Rp[2][2] * m[2]
+            es.append((b * z - c * v, c * u - a * z, a * v - b * u))
+        m_ = self._match
+        lam_prev = max(1.0, m_[1] / m_[2]) if m_ is not None and m_[2] > 0.0 else 1.0
+        Jn, g, chi2 = _normal_sums(Nol, es, wn)
+        x, rank = _solve_sym3(Jn, g)
+        # the gate: a normal that no common rotation brings within NORMAL_GATE (chi^2, 2
+        # degrees of freedom, 0.999) of its (scaled) Eq 18 noise is not the surface's normal
+        # at that anchor (an edge, a model error); it is left out of this update
+        gated = False
+        for i in range(n):
+            w = wn[i]
+            if w > 0.0:
+                a, b, c = Nol[i]
+                dn = a * x[0] + b * x[1] + c * x[2]
+                rx = es[i][0] - (x[0] - a * dn)
+                ry = es[i][1] - (x[1] - b * dn)
+                rz = es[i][2] - (x[2] - c * dn)
+                if w * (rx * rx + ry * ry + rz * rz) > NORMAL_GATE * lam_prev:
+                    wn[i] = 0.0
+                    gated = True
+        if gated:
+            Jn, g, chi2 = _normal_sums(Nol, es, wn)
+            x, rank = _solve_sym3(Jn, g)
+        expl = g[0] * x[0] + g[1] * x[1] + g[2] * x[2]  # the part one rotation explains
+        res_dof = 2 * sum(1 for w in wn if w > 0.0) - rank
+        # tr(J_p^-1 J_n) by the adjugate of the symmetric J_p
+        jxx = jyy = jzz = jxy = jxz = jyz = 0.0
+        for p in Pl:
+            px, py, pz = p[0] - co[0], p[1] - co[1], p[2] - co[2]
             jxx += py * py + pz * pz
             jyy += px * px + pz * pz
             jzz += px * px + py * py
             jxy -= px * py
             jxz -= px * pz
             jyz -= py * pz
-            w = wn[i]
-            a, b, c = Nol[i]
-            nxx += w * (1.0 - a * a)
-            nyy += w * (1.0 - b * b)
-            nzz += w * (1.0 - c * c)
-            nxy -= w * a * b
-            nxz -= w * a * c
-            nyz -= w * b * c
-            m = Nml[i]  # R_p^T m: the measured normal in the object frame at the point fit
-            u = Rp[0][0] * m[0] + Rp[1][0] * m[1] + Rp[2][0] * m[2]
-            v = Rp[0][1] * m[0] + Rp[1][1] * m[1] + Rp[2][1] * m[2]
-            z = Rp[0][2] * m[0] + Rp[1][2] * m[1] + Rp[2][2] * m[2]
-            ex, ey, ez = b * z - c * v, c * u - a * z, a * v - b * u
-            chi2 += w * (ex * ex + ey * ey + ez * ez)
-        num = chi2 - 2.0 * n
-        # tr(J_p^-1 J_n) by the adjugate of the symmetric J_p
-        ixx, iyy, izz = jyy * jzz - jyz * jyz, jxx * jzz - jxz * jxz, jxx * jyy - jxy * jxy
-        ixy, ixz, iyz = jxz * jyz - jxy * jzz, jxy * jyz - jxz * jyy, jxy * jxz - jxx * jyz
-        det = jxx * ixx + jxy * ixy + jxz * ixz
-        tr = ixx * nxx + iyy * nyy + izz * nzz + 2.0 * (ixy * nxy + ixz * nxz + iyz * nyz)
-        den = tr / det if det > 0.0 else 0.0
-        m_ = self._match
+        kxx, kyy, kzz = jyy * jzz - jyz * jyz, jxx * jzz - jxz * jxz, jxx * jyy - jxy * jxy
+        kxy, kxz, kyz = jxz * jyz - jxy * jzz, jxy * jyz - jxz * jyy, jxy * jxz - jxx * jyz
+        detp = jxx * kxx + jxy * kxy + jxz * kxz
+        nxx, nyy, nzz, nxy, nxz, nyz = Jn
+        tr = kxx * nxx + kyy * nyy + kzz * nzz + 2.0 * (kxy * nxy + kxz * nxz + kyz * nyz)
+        den = tr / detp if detp > 0.0 else 0.0
+        now = (expl, max(chi2 - expl, 0.0), float(max(res_dof, 0)), den)
         if m_ is None:  # the average starts from "nothing slipped" (A5: exact anchors)
-            m_ = (0.0, den, t)
-        a_ = 1.0 - math.exp(-max(t - m_[2], 0.0) / self.normal_window_s)
-        num = m_[0] + a_ * (num - m_[0])
-        den = m_[1] + a_ * (den - m_[1])
-        # chi^2 has variance 4N per sample without slip; the average over the window (an
-        # exponential one: a / (2 - a) of one sample's variance) has standard deviation
-        # sqrt(4 N a / (2 - a)): only the excess beyond slip_test_sigmas of it raises sigma_p
-        margin = self.slip_test_sigmas * math.sqrt(4.0 * n * a_ / (2.0 - a_))
-        sp2 = max(self.anchor_sigma_min**2, (num - margin) / den if den > 0.0 else 0.0)
+            m_ = (float(rank), float(max(res_dof, 0)), float(max(res_dof, 0)), den, t)
+        a_ = 1.0 - math.exp(-max(t - m_[4], 0.0) / self.normal_window_s)
+        avg = tuple(m_[k] + a_ * (now[k] - m_[k]) for k in range(4))
+        # the normals' own scale: what no rotation explains, against its degrees of freedom
+        lam = max(1.0, avg[1] / avg[2]) if avg[2] > 0.0 else 1.0
+        # without slip the explained part is chi^2(rank) (times lam): variance 2 rank per
+        # sample, a / (2 - a) of it after the exponential average; only the excess beyond
+        # slip_test_sigmas of its standard deviation raises sigma_p
+        margin = self.slip_test_sigmas * math.sqrt(2.0 * rank * a_ / (2.0 - a_))
+        sp2 = self.anchor_sigma_min**2
+        if avg[3] > 0.0:
+            sp2 = max(sp2, (avg[0] / lam - rank - margin) / (avg[3] / lam))
         if final:
-            self._match = (num, den, t)
+            self._match = (*avg, t)
             self.anchor_sigma = math.sqrt(sp2)
-        return sp2
+            self.normal_scale = math.sqrt(lam)
+        return sp2 / lam
 
     def update(
         self,
