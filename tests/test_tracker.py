@@ -420,6 +420,34 @@ def test_default_rigid_keeps_to_good_points_when_the_normals_are_noisy(seed):
     assert err < err_plain + 0.2, (err, err_plain)
 
 
+def test_default_rigid_leaves_out_a_normal_no_rotation_explains():
+    """Exact anchors, exact normals but one 45 deg off (a contact on an edge, where the model's
+    normal at the anchor is one face's): the gate drops it, the fit stays on the truth, where a
+    fixed weight is pulled off."""
+    from scipy.spatial.transform import Rotation
+
+    box = Box((0.04, 0.04, 0.10))
+    P = np.array([[0.02, -0.01, 0.03], [0.02, 0.01, -0.03], [-0.02, 0.0, 0.0], [0.0, 0.02, 0.01]])
+    n_obj = np.array([[1.0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0]])
+    seq = []
+    for k in range(31):
+        T = make_T(rot_z(np.radians(0.3 * k)), np.array([0.0, -0.06, 0.1]))
+        m = n_obj @ T[:3, :3].T
+        m[3] = Rotation.from_rotvec(np.radians(45.0) * T[:3, 0]).apply(m[3])
+        s = TactileSample(
+            t=0.01 * k,
+            fingers=("ff", "mf", "th", "rf"),
+            ps_palm=transform_points(T, P),
+            normals_palm=m,
+            forces_palm=-3.0 * m,
+        )
+        seq.append((T, s))
+    err_fixed, _ = _max_rotation_error(box, seq, normal_sigma_p=0.001)
+    err, _ = _max_rotation_error(box, seq)
+    assert err_fixed > 1.0, err_fixed
+    assert err < 1e-6, err
+
+
 @pytest.mark.parametrize(
     ("opts", "match"),
     [

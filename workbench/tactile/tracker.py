@@ -76,6 +76,58 @@ def _normal_sums(
     return (nxx, nyy, nzz, nxy, nxz, nyz), (gx, gy, gz), chi2
 
 
+def _pinv_sym3(J: tuple[float, ...]) -> list[list[float]]:
+    """The (pseudo-)inverse of a symmetric positive semi-definite 3x3 (xx, yy, zz, xy, xz, yz)."""
+    nxx, nyy, nzz, nxy, nxz, nyz = J
+    ixx, iyy, izz = nyy * nzz - nyz * nyz, nxx * nzz - nxz * nxz, nxx * nyy - nxy * nxy
+    ixy, ixz, iyz = nxz * nyz - nxy * nzz, nxy * nyz - nxz * nyy, nxy * nxz - nxx * nyz
+    det = nxx * ixx + nxy * ixy + nxz * ixz
+    tn = nxx + nyy + nzz
+    if tn <= 0.0:
+        return [[0.0] * 3 for _ in range(3)]
+    if det > 1e-9 * tn * tn * tn:
+        return [
+            [ixx / det, ixy / det, ixz / det],
+            [ixy / det, iyy / det, iyz / det],
+            [ixz / det, iyz / det, izz / det],
+        ]
+    Jm = np.array([[nxx, nxy, nxz], [nxy, nyy, nyz], [nxz, nyz, nzz]])
+    return np.linalg.pinv(Jm, rcond=1e-9).tolist()
+
+
+#: Rotation directions where the normals' information is below this fraction of their
+#: strongest are left out of the corroboration test (they barely move the fit).
+WEAK_DIRECTION = 0.1
+
+
+def _strong_pinv_sym3(J: tuple[float, ...]) -> list[list[float]]:
+    """The pseudo-inverse of J on its strong eigen-directions (>= WEAK_DIRECTION x the largest)."""
+    nxx, nyy, nzz, nxy, nxz, nyz = J
+    if nxx + nyy + nzz <= 0.0:
+        return [[0.0] * 3 for _ in range(3)]
+    ev, V = np.linalg.eigh(np.array([[nxx, nxy, nxz], [nxy, nyy, nyz], [nxz, nyz, nzz]]))
+    keep = ev >= WEAK_DIRECTION * ev[-1]
+    return ((V[:, keep] / ev[keep]) @ V[:, keep].T).tolist()
+
+
+def _share(w: float, nv: list[float], Ji: list[list[float]]) -> float:
+    """The largest eigenvalue of ``w (I - n n^T) J^+``: the normal's share of the information
+    in the rotation direction it pins most (rank <= 2, so from the trace and the 2x2 minors)."""
+    a = nv
+    A = [[w * (Ji[r][c] - a[r] * sum(a[k] * Ji[k][c] for k in range(3))) for c in range(3)]
+         for r in range(3)]  # fmt: skip
+    tr = A[0][0] + A[1][1] + A[2][2]
+    c2 = (
+        A[0][0] * A[1][1]
+        - A[0][1] * A[1][0]
+        + A[0][0] * A[2][2]
+        - A[0][2] * A[2][0]
+        + A[1][1] * A[2][2]
+        - A[1][2] * A[2][1]
+    )
+    return 0.5 * (tr + math.sqrt(max(tr * tr - 4.0 * c2, 0.0)))
+
+
 def _solve_sym3(
     J: tuple[float, ...], g: tuple[float, float, float]
 ) -> tuple[tuple[float, float, float], int]:
@@ -450,6 +502,20 @@ class Tracker:
         m_ = self._match
         lam_prev = max(1.0, m_[1] / m_[2]) if m_ is not None and m_[2] > 0.0 else 1.0
         Jn, g, chi2 = _normal_sums(Nol, es, wn)
+        # corroboration: a normal that carries more than half of the normals' information in
+        # some rotation direction (the largest eigenvalue of w_i P_i J_n^+ above 1/2) cannot be
+        # checked by the others (Baarda's internal reliability); it is left out, so that no
+        # single normal can outweigh the points where nothing confirms it
+        for _ in range(n):  # until every normal left is corroborated (or none is left)
+            Ji = _strong_pinv_sym3(Jn)
+            cut = False
+            for i in range(n):
+                if wn[i] > 0.0 and _share(wn[i], Nol[i], Ji) > 0.5:
+                    wn[i] = 0.0
+                    cut = True
+            if not cut:
+                break
+            Jn, g, chi2 = _normal_sums(Nol, es, wn)
         x, rank = _solve_sym3(Jn, g)
         # the gate: a normal that no common rotation brings within NORMAL_GATE (chi^2, 2
         # degrees of freedom, 0.999) of its (scaled) Eq 18 noise is not the surface's normal
