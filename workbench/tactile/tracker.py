@@ -369,20 +369,32 @@ class Tracker:
 
         ``sigma_p`` (``normal_sigma_p = "adaptive"``): the anchors' error is not visible in the
         points' own residuals (an anchor that slid along a face moves like the object turning),
-        but it is in the normals: at the plain point fit ``R_p``, each normal's misalignment
-        ``e_i = n_i x R_p^T m_i`` has ``E[sum_i |e_i|^2 / sigma_n,i^2] = 2 N + sigma_p^2
-        tr(J_n J_p^-1)`` (2 degrees of freedom per normal from its own noise, plus the point
-        fit's rotation error, covariance ``sigma_p^2 J_p^-1``, seen through the normals'
-        information ``J_n = sum_i (I - n_i n_i^T) / sigma_n,i^2``; ``J_p = sum_i (|p~_i|^2 I -
-        p~_i p~_i^T)``, ``p~`` the centred anchors). Covariance matching (Mehra 1972):
-        ``sigma_p^2 = max(anchor_sigma_min^2, (<chi^2 - 2N> - k s) / <tr(J_n J_p^-1)>)``,
-        numerator and denominator averaged over the last ``normal_window_s`` (starting from
-        "nothing slipped" at the first sample, A5), ``s`` the averaged statistic's standard
-        deviation without slip and ``k = slip_test_sigmas``. Normals that agree with the points
-        within their noise leave ``sigma_p`` at its floor (the points rule, and in the directions
-        the points pin the normals add little); normals that consistently disagree raise it
-        where the points cannot be trusted. ``final``: False for the tracker's extra fit that
-        anchors touching-down fingers (it does not update the running average).
+        but it is in the normals. At the plain point fit ``R_p`` each normal's misalignment is
+        ``e_i = n_i x R_p^T m_i``; with ``J_n = sum_i (I - n_i n_i^T) / sigma_n,i^2`` (the
+        normals' rotational information) and ``g = sum_i e_i / sigma_n,i^2``, the misalignment
+        ``chi^2 = sum_i |e_i|^2 / sigma_n,i^2`` splits into the part one rotation explains,
+        ``g^T J_n^+ g`` (expectation ``rank J_n`` from the normals' noise, plus ``sigma_p^2
+        tr(J_n J_p^-1)`` from the point fit's rotation error, covariance ``sigma_p^2 J_p^-1``,
+        ``J_p = sum_i (|p~_i|^2 I - p~_i p~_i^T)`` over the centred anchors), and the rest
+        (expectation ``2N - rank``, the normals' own noise only). Covariance matching (Mehra
+        1972), every sum averaged over the last ``normal_window_s`` (starting from "nothing
+        slipped" at the first sample, A5): the normals' scale ``lam = max(1, <rest> / <2N -
+        rank>)`` and ``sigma_p^2 = max(anchor_sigma_min^2, (<explained> / lam - rank - k s) /
+        (<tr(J_n J_p^-1)> / lam))``, ``s`` the averaged explained part's standard deviation
+        without slip, ``k = slip_test_sigmas``; the normals' weights are then ``sigma_p^2 /
+        (lam sigma_n,i^2)``. Normals that agree with the points within their noise leave
+        ``sigma_p`` at its floor (the points rule); normals that consistently disagree, in a
+        way one rotation explains, raise it where the points cannot be trusted.
+
+        Two checks keep a wrong normal out (an edge contact, a model error): a normal that
+        carries more than half of the normals' information in a rotation direction (largest
+        eigenvalue of ``w_i (I - n_i n_i^T) J_n^+`` > 1/2, over the directions holding at
+        least ``WEAK_DIRECTION`` of the strongest) is not checked by the others (Baarda's
+        internal reliability) and is left out, until every normal left is; and a normal that
+        the best common rotation leaves more than ``NORMAL_GATE`` (chi^2, 2 degrees of
+        freedom, 0.999) from its scaled noise is left out of the update. ``final``: False for
+        the tracker's extra fit that anchors touching-down fingers (it does not update the
+        running averages).
         """
         est = solve_rigid(P, Q)  # the checks (degenerate contacts raise) and the other fields
         n = len(P)
