@@ -76,55 +76,51 @@ def _normal_sums(
     return (nxx, nyy, nzz, nxy, nxz, nyz), (gx, gy, gz), chi2
 
 
-def _pinv_sym3(J: tuple[float, ...]) -> list[list[float]]:
-    """The (pseudo-)inverse of a symmetric positive semi-definite 3x3 (xx, yy, zz, xy, xz, yz)."""
-    nxx, nyy, nzz, nxy, nxz, nyz = J
-    ixx, iyy, izz = nyy * nzz - nyz * nyz, nxx * nzz - nxz * nxz, nxx * nyy - nxy * nxy
-    ixy, ixz, iyz = nxz * nyz - nxy * nzz, nxy * nyz - nxz * nyy, nxy * nxz - nxx * nyz
-    det = nxx * ixx + nxy * ixy + nxz * ixz
-    tn = nxx + nyy + nzz
-    if tn <= 0.0:
-        return [[0.0] * 3 for _ in range(3)]
-    if det > 1e-9 * tn * tn * tn:
-        return [
-            [ixx / det, ixy / det, ixz / det],
-            [ixy / det, iyy / det, iyz / det],
-            [ixz / det, iyz / det, izz / det],
-        ]
-    Jm = np.array([[nxx, nxy, nxz], [nxy, nyy, nyz], [nxz, nyz, nzz]])
-    return np.linalg.pinv(Jm, rcond=1e-9).tolist()
-
-
 #: Rotation directions where the normals' information is below this fraction of their
-#: strongest are left out of the corroboration test (they barely move the fit).
+#: strongest barely count in the corroboration test (they barely move the fit): the test's
+#: inverse is regularized by this fraction of the largest eigenvalue.
 WEAK_DIRECTION = 0.1
 
 
-def _strong_pinv_sym3(J: tuple[float, ...]) -> list[list[float]]:
-    """The pseudo-inverse of J on its strong eigen-directions (>= WEAK_DIRECTION x the largest)."""
-    nxx, nyy, nzz, nxy, nxz, nyz = J
-    if nxx + nyy + nzz <= 0.0:
-        return [[0.0] * 3 for _ in range(3)]
-    ev, V = np.linalg.eigh(np.array([[nxx, nxy, nxz], [nxy, nyy, nyz], [nxz, nyz, nzz]]))
-    keep = ev >= WEAK_DIRECTION * ev[-1]
-    return ((V[:, keep] / ev[keep]) @ V[:, keep].T).tolist()
+def _strong_inv_sym3(J: tuple[float, ...]) -> tuple[float, ...]:
+    """``(J + delta I)^-1`` (xx, yy, zz, xy, xz, yz) for a symmetric positive semi-definite
+    3x3 ``J``, ``delta = WEAK_DIRECTION x`` its largest eigenvalue (closed form, Smith 1961)."""
+    a, b, c, d, e, f = J  # xx, yy, zz, xy, xz, yz
+    q = (a + b + c) / 3.0
+    if q <= 0.0:
+        return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    p1 = d * d + e * e + f * f
+    p2 = (a - q) ** 2 + (b - q) ** 2 + (c - q) ** 2 + 2.0 * p1
+    if p2 <= 1e-30 * q * q:
+        lmax = q
+    else:
+        pp = math.sqrt(p2 / 6.0)
+        ba, bb, bc, bd, be, bf = (a - q) / pp, (b - q) / pp, (c - q) / pp, d / pp, e / pp, f / pp
+        r = 0.5 * (ba * (bb * bc - bf * bf) - bd * (bd * bc - bf * be) + be * (bd * bf - bb * be))
+        phi = math.acos(max(-1.0, min(1.0, r))) / 3.0
+        lmax = q + 2.0 * pp * math.cos(phi)
+    dl = WEAK_DIRECTION * lmax
+    a, b, c = a + dl, b + dl, c + dl
+    ixx, iyy, izz = b * c - f * f, a * c - e * e, a * b - d * d
+    ixy, ixz, iyz = e * f - d * c, d * f - e * b, d * e - a * f
+    det = a * ixx + d * ixy + e * ixz
+    return (ixx / det, iyy / det, izz / det, ixy / det, ixz / det, iyz / det)
 
 
-def _share(w: float, nv: list[float], Ji: list[list[float]]) -> float:
-    """The largest eigenvalue of ``w (I - n n^T) J^+``: the normal's share of the information
+def _share(w: float, nv: list[float], Ji: tuple[float, ...]) -> float:
+    """The largest eigenvalue of ``w (I - n n^T) Ji``: the normal's share of the information
     in the rotation direction it pins most (rank <= 2, so from the trace and the 2x2 minors)."""
-    a = nv
-    A = [[w * (Ji[r][c] - a[r] * sum(a[k] * Ji[k][c] for k in range(3))) for c in range(3)]
-         for r in range(3)]  # fmt: skip
-    tr = A[0][0] + A[1][1] + A[2][2]
-    c2 = (
-        A[0][0] * A[1][1]
-        - A[0][1] * A[1][0]
-        + A[0][0] * A[2][2]
-        - A[0][2] * A[2][0]
-        + A[1][1] * A[2][2]
-        - A[1][2] * A[2][1]
-    )
+    x, y, z = nv
+    ixx, iyy, izz, ixy, ixz, iyz = Ji
+    # n^T Ji (a row), then A = w (Ji - n (n^T Ji))
+    ux = x * ixx + y * ixy + z * ixz
+    uy = x * ixy + y * iyy + z * iyz
+    uz = x * ixz + y * iyz + z * izz
+    a00, a01, a02 = w * (ixx - x * ux), w * (ixy - x * uy), w * (ixz - x * uz)
+    a10, a11, a12 = w * (ixy - y * ux), w * (iyy - y * uy), w * (iyz - y * uz)
+    a20, a21, a22 = w * (ixz - z * ux), w * (iyz - z * uy), w * (izz - z * uz)
+    tr = a00 + a11 + a22
+    c2 = a00 * a11 - a01 * a10 + a00 * a22 - a02 * a20 + a11 * a22 - a12 * a21
     return 0.5 * (tr + math.sqrt(max(tr * tr - 4.0 * c2, 0.0)))
 
 
@@ -388,8 +384,9 @@ class Tracker:
 
         Two checks keep a wrong normal out (an edge contact, a model error): a normal that
         carries more than half of the normals' information in a rotation direction (largest
-        eigenvalue of ``w_i (I - n_i n_i^T) J_n^+`` > 1/2, over the directions holding at
-        least ``WEAK_DIRECTION`` of the strongest) is not checked by the others (Baarda's
+        eigenvalue of ``w_i (I - n_i n_i^T) (J_n + delta I)^-1`` > 1/2, ``delta`` =
+        ``WEAK_DIRECTION`` x the largest eigenvalue of ``J_n``, so that directions the normals
+        hardly inform do not count) is not checked by the others (Baarda's
         internal reliability) and is left out, until every normal left is; and a normal that
         the best common rotation leaves more than ``NORMAL_GATE`` (chi^2, 2 degrees of
         freedom, 0.999) from its scaled noise is left out of the update. ``final``: False for
@@ -422,8 +419,16 @@ class Tracker:
                 fn = abs(fv[0] * mv[0] + fv[1] * mv[1] + fv[2] * mv[2])
                 sn2 = sn2 + sensor / (fn * fn) if fn > 0.0 else math.inf
             wn.append(1.0 / sn2 if sn2 > 0.0 else 0.0)
-        co = [sum(p[k] for p in Pl) / n for k in range(3)]
-        cp = [sum(q[k] for q in Ql) / n for k in range(3)]
+        ox = oy = oz = qx0 = qy0 = qz0 = 0.0
+        for p, q in zip(Pl, Ql, strict=True):
+            ox += p[0]
+            oy += p[1]
+            oz += p[2]
+            qx0 += q[0]
+            qy0 += q[1]
+            qz0 += q[2]
+        co = [ox / n, oy / n, oz / n]
+        cp = [qx0 / n, qy0 / n, qz0 / n]
         if self.normal_sigma_p == "adaptive":
             sp2 = self._anchor_variance(
                 Pl, Nol, Nml, wn, co, est.T_palm_object[:3, :3].tolist(), s.t, final
@@ -519,7 +524,7 @@ class Tracker:
         # checked by the others (Baarda's internal reliability); it is left out, so that no
         # single normal can outweigh the points where nothing confirms it
         for _ in range(n):  # until every normal left is corroborated (or none is left)
-            Ji = _strong_pinv_sym3(Jn)
+            Ji = _strong_inv_sym3(Jn)
             cut = False
             for i in range(n):
                 if wn[i] > 0.0 and _share(wn[i], Nol[i], Ji) > 0.5:
