@@ -82,29 +82,40 @@ def _normal_sums(
 WEAK_DIRECTION = 0.1
 
 
-def _strong_inv_sym3(J: tuple[float, ...]) -> tuple[float, ...]:
-    """``(J + delta I)^-1`` (xx, yy, zz, xy, xz, yz) for a symmetric positive semi-definite
-    3x3 ``J``, ``delta = WEAK_DIRECTION x`` its largest eigenvalue (closed form, Smith 1961)."""
-    a, b, c, d, e, f = J  # xx, yy, zz, xy, xz, yz
+def _eig_sym3(J: tuple[float, ...]) -> tuple[float, float, float]:
+    """Eigenvalues (largest first) of a symmetric 3x3 (xx, yy, zz, xy, xz, yz), closed form
+    (Smith 1961)."""
+    a, b, c, d, e, f = J
     q = (a + b + c) / 3.0
-    if q <= 0.0:
-        return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     p1 = d * d + e * e + f * f
     p2 = (a - q) ** 2 + (b - q) ** 2 + (c - q) ** 2 + 2.0 * p1
-    if p2 <= 1e-30 * q * q:
-        lmax = q
-    else:
-        pp = math.sqrt(p2 / 6.0)
-        ba, bb, bc, bd, be, bf = (a - q) / pp, (b - q) / pp, (c - q) / pp, d / pp, e / pp, f / pp
-        r = 0.5 * (ba * (bb * bc - bf * bf) - bd * (bd * bc - bf * be) + be * (bd * bf - bb * be))
-        phi = math.acos(max(-1.0, min(1.0, r))) / 3.0
-        lmax = q + 2.0 * pp * math.cos(phi)
-    dl = WEAK_DIRECTION * lmax
+    if p2 <= 1e-30 * max(q * q, 1e-300):
+        return q, q, q
+    pp = math.sqrt(p2 / 6.0)
+    ba, bb, bc, bd, be, bf = (a - q) / pp, (b - q) / pp, (c - q) / pp, d / pp, e / pp, f / pp
+    r = 0.5 * (ba * (bb * bc - bf * bf) - bd * (bd * bc - bf * be) + be * (bd * bf - bb * be))
+    phi = math.acos(max(-1.0, min(1.0, r))) / 3.0
+    l1 = q + 2.0 * pp * math.cos(phi)
+    l3 = q + 2.0 * pp * math.cos(phi + 2.0 * math.pi / 3.0)
+    return l1, 3.0 * q - l1 - l3, l3
+
+
+def _inv_shifted_sym3(J: tuple[float, ...], dl: float) -> tuple[float, ...]:
+    """``(J + dl I)^-1`` (xx, yy, zz, xy, xz, yz) by the adjugate."""
+    a, b, c, d, e, f = J
     a, b, c = a + dl, b + dl, c + dl
     ixx, iyy, izz = b * c - f * f, a * c - e * e, a * b - d * d
     ixy, ixz, iyz = e * f - d * c, d * f - e * b, d * e - a * f
     det = a * ixx + d * ixy + e * ixz
     return (ixx / det, iyy / det, izz / det, ixy / det, ixz / det, iyz / det)
+
+
+def _strong_inv_sym3(J: tuple[float, ...]) -> tuple[float, ...]:
+    """``(J + delta I)^-1`` for a symmetric positive semi-definite 3x3 ``J``, ``delta =
+    WEAK_DIRECTION x`` its largest eigenvalue."""
+    if J[0] + J[1] + J[2] <= 0.0:
+        return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return _inv_shifted_sym3(J, WEAK_DIRECTION * _eig_sym3(J)[0])
 
 
 def _share(w: float, nv: list[float], Ji: tuple[float, ...]) -> float:
@@ -127,24 +138,20 @@ def _share(w: float, nv: list[float], Ji: tuple[float, ...]) -> float:
 def _solve_sym3(
     J: tuple[float, ...], g: tuple[float, float, float]
 ) -> tuple[tuple[float, float, float], int]:
-    """``J^+ g`` for a symmetric positive semi-definite 3x3 ``J`` and its rank."""
-    nxx, nyy, nzz, nxy, nxz, nyz = J
-    ixx, iyy, izz = nyy * nzz - nyz * nyz, nxx * nzz - nxz * nxz, nxx * nyy - nxy * nxy
-    ixy, ixz, iyz = nxz * nyz - nxy * nzz, nxy * nyz - nxz * nyy, nxy * nxz - nxx * nyz
-    det = nxx * ixx + nxy * ixy + nxz * ixz
-    tn = nxx + nyy + nzz
+    """``J^+ g`` for a symmetric positive semi-definite 3x3 ``J`` and ``g`` in its range (as
+    ``sum w e_i``, ``e_i`` orthogonal to ``n_i``, is), with its rank: ``(J + eps I)^-1 g``,
+    ``eps`` = 1e-9 of the trace (the null directions hold no part of ``g``)."""
+    tn = J[0] + J[1] + J[2]
     if tn <= 0.0:
         return (0.0, 0.0, 0.0), 0
-    if det > 1e-9 * tn * tn * tn:
-        gx, gy, gz = g
-        return (
-            (ixx * gx + ixy * gy + ixz * gz) / det,
-            (ixy * gx + iyy * gy + iyz * gz) / det,
-            (ixz * gx + iyz * gy + izz * gz) / det,
-        ), 3
-    Jm = np.array([[nxx, nxy, nxz], [nxy, nyy, nyz], [nxz, nyz, nzz]])
-    x = np.linalg.pinv(Jm, rcond=1e-9) @ np.array(g)
-    return (float(x[0]), float(x[1]), float(x[2])), int(np.linalg.matrix_rank(Jm, tol=1e-9 * tn))
+    rank = sum(1 for lam in _eig_sym3(J) if lam > 1e-7 * tn)
+    ixx, iyy, izz, ixy, ixz, iyz = _inv_shifted_sym3(J, 1e-9 * tn)
+    gx, gy, gz = g
+    return (
+        ixx * gx + ixy * gy + ixz * gz,
+        ixy * gx + iyy * gy + iyz * gz,
+        ixz * gx + iyz * gy + izz * gz,
+    ), rank
 
 
 @dataclass(frozen=True)
