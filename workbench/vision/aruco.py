@@ -304,6 +304,10 @@ def detect_markers(
     return np.asarray(ids, dtype=np.int64).ravel()[: len(c)], c
 
 
+#: The difference of two Laplacians of :func:`estimate_noise` (Immerkaer 1996).
+_IMMERKAER = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]], dtype=np.float32)
+
+
 def estimate_noise(image: NDArray[np.uint8], box: tuple[int, int, int, int]) -> float:
     """Standard deviation [grey levels] of the image noise in ``box`` (x0, y0, x1, y1).
 
@@ -317,18 +321,13 @@ def estimate_noise(image: NDArray[np.uint8], box: tuple[int, int, int, int]) -> 
     patch: Any = image[y0:y1, x0:x1]
     if patch.ndim == 3:
         patch = cv2.cvtColor(np.ascontiguousarray(patch), cv2.COLOR_RGB2GRAY)
-    if patch.shape[0] < 3 or patch.shape[1] < 3:
+    h, w = patch.shape[:2]
+    if h < 3 or w < 3:
         return 0.0
-    p = patch.astype(np.float32)
-    resp = (
-        p[:-2, :-2]
-        + p[:-2, 2:]
-        + p[2:, :-2]
-        + p[2:, 2:]
-        - 2.0 * (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:])
-        + 4.0 * p[1:-1, 1:-1]
-    )
-    return float(np.abs(resp).mean() * (math.sqrt(math.pi / 2.0) / 6.0))
+    # integer grey levels: the response is an exact integer (|r| <= 16 x 255), its sum too
+    resp = cv2.filter2D(patch, cv2.CV_16S, _IMMERKAER)[1:-1, 1:-1]
+    mean = np.float32(cv2.norm(resp, cv2.NORM_L1)) / ((h - 2) * (w - 2))  # float32 mean
+    return float(mean * (math.sqrt(math.pi / 2.0) / 6.0))
 
 
 # --------------------------------------------------------------------------- edge fit
@@ -392,6 +391,14 @@ class EdgeFitter:
         self._flip = np.array([1.0, -1.0])
         self._gray_weights = np.array([0.299, 0.587, 0.114])
         self._inner: list[tuple[Array, Array]] | None = None
+        self._inner_hom: Array | None = None
+        # constant layouts of the fit's moments (see _fit_markers)
+        x = self._line_s - 0.5
+        self._x = x
+        self._one_x_xx = np.column_stack([np.ones_like(x), x, x * x])
+        self._one_x = np.column_stack([np.ones_like(x), x])
+        mid = self._line_mid
+        self._g_moments = np.column_stack([np.ones_like(mid), mid, mid**2])
         if pattern is not None:
             self._inner = self._inner_samples(np.asarray(pattern))
             pts = [p for p, _ in self._inner if len(p)]
@@ -406,6 +413,8 @@ class EdgeFitter:
                 self._inner_pad = np.full((4, max(cnt)), np.nan)
                 mid = 0.5 * (self._line_offs_inner[1:] + self._line_offs_inner[:-1])
                 self._inner_mid = mid
+                self._inner_moments = np.column_stack([np.ones_like(mid), mid])
+                self._layout1 = _make_layout([self])
                 self._inner_span = 1.0 / (self._line_offs_inner[-1] - self._line_offs_inner[0])
                 n = self.bits + 2
                 self._inner_square = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32)
@@ -438,185 +447,29 @@ class EdgeFitter:
             out.append((pts, v))
         return out
 
-    def _border_shift(
-        self, image: NDArray[np.uint8], out: Array
-    ) -> tuple[float, float, Array] | None:
-        """How far each edge line sits inside the marker's true edge [px] (4,), from the black
-        border's width: its inner edge (towards a white bit) is found like the outer one and
-        compared with where the fitted corners' homography puts it (one module in). Blur whose
-        response is not linear (white saturated by the exposure, a gamma) moves every black-white
-        edge into the black by the same ``delta``: the outer edges inward, the inner edges
-        outward, so the border looks ``2 delta`` thinner while the module pitch stays right.
-        ``(mean delta, max - min over the edges, per-edge delta)`` [px]; None without enough
-        samples (a marker with no white bit along two edges)."""
-        if self._inner is None or not hasattr(self, "_inner_hom"):
-            return None
-        n = self.bits + 2
-        Hm = self._cv2.getPerspectiveTransform(self._inner_square, out.astype(np.float32))
-        m, npf = self._inner_shape
-        hom = self._inner_hom @ Hm.T
-        w = hom[:, 2:3]
-        if not np.all(w > 1e-9):
-            return None
-        ideal = (hom[:, :2] / w).reshape(m, npf, 2)
-        prof = self._cv2.remap(
-            image, self.lens.distort(ideal).astype(np.float32), None, self._cv2.INTER_LINEAR
-        )
-        prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-        g = prof[:, 1:] - prof[:, :-1]  # dark border -> white bit: positive into the bit
-        np.maximum(g, 0.0, out=g)
-        ws = g.sum(axis=1)
-        loc = (g @ self._inner_mid) / np.maximum(ws, 1e-9)  # module units, + into the bit
-        dd = ideal[:, -1] - ideal[:, 0]
-        span = np.sqrt((dd * dd).sum(axis=1)) * self._inner_span  # module across [px]
-        good = (ws > 1e-9) & (prof[:, -1] > prof[:, 0])
-        # measured - predicted (by the fitted corners, already delta inside, whose module is
-        # (L - 2 delta) / n) = -2 delta (1 - 1/n)
-        dv = np.where(good, -loc * span / (2.0 * (1.0 - 1.0 / n)), np.nan)
-        pad = self._inner_pad.copy()
-        pad[self._inner_edge, self._inner_pos] = dv
-        pad.sort(axis=1)  # NaN last
-        cnt = np.count_nonzero(np.isfinite(pad), axis=1)
-        rows = np.arange(4)
-        per = 0.5 * (pad[rows, np.maximum(cnt - 1, 0) // 2] + pad[rows, cnt // 2])
-        per[cnt < 2] = np.nan
-        fin = per[np.isfinite(per)]
-        if len(fin) < 2:
-            return None
-        return _median(fin), float(fin.max() - fin.min()), per
-
     def fit(self, image: NDArray[np.uint8], corners_px: Array) -> EdgeFit | None:
         """Fit the four edges around detected corners (4, 2) [image px]; None when an edge
-        shows no dark-to-light transition or the fit wanders from the detected square."""
-        lens = self.lens
-        c = lens.undistort(corners_px)
-        d = c[self._next] - c
-        L = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
-        if L.min() < 4.0:
-            return None
-        d /= L[:, None]
-        nrm = d[:, ::-1] * self._flip  # (dy, -dx): outward (corners run clockwise, y down)
-        n_mod = 1.0 / (self.bits + 2)
-        module = L * n_mod
-        # the module across each edge: the two neighbouring edges' extents along its normal
-        e_prev = c - c[self._prev]
-        e_next = c[self._next2] - c[self._next]
-        across = (
-            0.5 * (np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1))) * n_mod
-        )
-        if across.min() < 0.5:
-            return None
-        ns, npf = len(self._line_s), len(self._line_offs)
-        pts = c[:, None, :] + (self._line_s[None, :, None] * L[:, None, None]) * d[:, None, :]
-        off = self._line_offs[None, :] * across[:, None]  # (4, P) px
-        grid = pts[:, :, None, :] + off[:, None, :, None] * nrm[:, None, None, :]
-        grid_img = lens.distort(grid)
-        prof = self._cv2.remap(
-            image,
-            grid_img.reshape(4 * ns, npf, 2).astype(np.float32),
-            None,
-            self._cv2.INTER_LINEAR,
-        )
-        prof = prof @ self._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-        # contrast of each profile: quiet zone (outer end) minus black border (inner end),
-        # against a smooth (affine) model of the light over the marker fitted robustly to all
-        # 48 profiles: shading, vignetting and exposure vary smoothly across the marker, a
-        # finger on the border changes a few neighbouring profiles
-        step = prof[:, -1] - prof[:, 0]
-        contrast = np.sort(step)
-        med = 0.5 * (contrast[(len(contrast) - 1) // 2] + contrast[len(contrast) // 2])
-        if med < self.min_contrast_levels:
-            return None
-        # per edge, linear along it (light and blur differ from edge to edge: an oblique edge
-        # with a module of 2-3 px across loses contrast to its neighbouring bits)
-        x = self._line_s - 0.5
-        y = step.reshape(4, ns)
-        keep = (y > 0.5 * med).astype(np.float64)
-        model = np.full((4, ns), med)
-        for _ in range(2):
-            n = keep.sum(axis=1)
-            sx, sy = keep @ x, (keep * y).sum(axis=1)
-            sxx, sxy = keep @ (x * x), (keep * y) @ x
-            den = n * sxx - sx * sx
-            ok = (n >= 6) & (np.abs(den) > 1e-12)
-            slope = np.where(ok, (n * sxy - sx * sy) / np.where(ok, den, 1.0), 0.0)
-            icpt = np.where(ok, (sy - slope * sx) / np.maximum(n, 1.0), med)
-            model = np.maximum(icpt[:, None] + slope[:, None] * x[None, :], 0.25 * med)
-            keep = (y > 0.75 * model).astype(np.float64)
-        ratio_min = float(np.min(step / model.ravel()))
-        g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
-        np.maximum(g, 0.0, out=g)
-        wsum = np.maximum(g.sum(axis=1), 1e-9)
-        loc = (g @ self._line_mid) / wsum  # in module units
-        spread = (g @ (self._line_mid**2)) / wsum - loc**2
-        width = float(np.median(np.sqrt(np.maximum(spread, 0.0)).reshape(4, ns) * across[:, None]))
-        loc = loc.reshape(4, ns) * across[:, None]
-        p = pts + loc[:, :, None] * nrm[:, None, :]  # (4, ns, 2) edge points, ideal px
-        cen = p.mean(axis=1)
-        q = p - cen[:, None, :]
-        qx, qy = q[..., 0], q[..., 1]
-        sxx = (qx * qx).sum(axis=1)
-        syy = (qy * qy).sum(axis=1)
-        sxy = (qx * qy).sum(axis=1)
-        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal direction of each edge
-        ux, uy = np.cos(ang), np.sin(ang)
-        resid = qy * ux[:, None] - qx * uy[:, None]
-        per_edge = np.sqrt((resid * resid).mean(axis=1))
-        # corner k is where edge k-1 (ending at it) meets edge k (starting at it)
-        pv = self._prev
-        cross = ux[pv] * uy - uy[pv] * ux
-        if np.abs(cross).min() < 1e-3:
-            return None
-        w = cen - cen[pv]
-        s1 = (w[:, 0] * uy - w[:, 1] * ux) / cross
-        out = np.empty((4, 2))
-        out[:, 0] = cen[pv, 0] + s1 * ux[pv]
-        out[:, 1] = cen[pv, 1] + s1 * uy[pv]
-        if np.abs(out - c).max() > 0.5 * float(module.min()) + 2.0:
-            return None  # the fit wandered: not the square the detector found
-        shift, spread = math.nan, math.nan
-        bs = self._border_shift(image, out)
-        if bs is not None:
-            shift, spread, _ = bs
-            # move every line out by the common shift (lines k-1 and k through corner k)
-            lim = 0.25 * float(module.min())
-            dl = min(max(shift, -lim), lim)
-            cen = cen + dl * nrm
-            w = cen - cen[pv]
-            s1 = (w[:, 0] * uy - w[:, 1] * ux) / cross
-            out = np.empty((4, 2))
-            out[:, 0] = cen[pv, 0] + s1 * ux[pv]
-            out[:, 1] = cen[pv, 1] + s1 * uy[pv]
-        return EdgeFit(
-            corners_px=lens.distort(out),
-            corners_ideal=out,
-            residual_px=float(per_edge.max()),
-            mean_residual_px=float(per_edge.mean()),
-            contrast=ratio_min,
-            contrast_levels=float(med),
-            module_px=float(across.min()),
-            width_px=width,
-            border_shift_px=shift,
-            border_spread_px=spread,
-        )
+        shows no dark-to-light transition or the fit wanders from the detected square.
+        (:func:`fit_edges` of this one marker: one implementation for one and many.)"""
+        c = np.asarray(corners_px, dtype=np.float64).reshape(1, 4, 2)
+        return _fit_markers([self], image, c)[0]
 
 
 def fit_edges(
     fitters: Sequence[EdgeFitter], image: NDArray[np.uint8], corners_px: Array
 ) -> list[EdgeFit | None]:
     """:meth:`EdgeFitter.fit` of several markers in one image at once: ``fitters[k]`` on the
-    detected corners ``corners_px[k]`` (M, 4, 2). The same arithmetic as ``fit``, marker by
-    marker, but every array operation (and the two ``remap`` calls) runs once over all the
-    markers, which is what a frame with several markers in view costs (the per-marker fit is
-    dominated by the fixed cost of its ~150 small array operations). Fitters must share the
-    bit count, lens and contrast limit (one dictionary, one camera); otherwise, and for one
-    marker, each ``fit`` runs alone."""
+    detected corners ``corners_px[k]`` (M, 4, 2). Every array operation (and the two ``remap``
+    calls) runs once over all the markers, which is what a frame with several markers in view
+    costs (the fit is dominated by the fixed cost of its small array operations, not by their
+    size). Fitters must share the bit count, lens and contrast limit (one dictionary, one
+    camera); otherwise each ``fit`` runs alone."""
     M = len(fitters)
     cs = np.asarray(corners_px, dtype=np.float64).reshape(M, 4, 2)
     if M == 0:
         return []
     f0 = fitters[0]
-    if M == 1 or any(
+    if any(
         f.bits != f0.bits
         or f.min_contrast_levels != f0.min_contrast_levels
         or not (
@@ -626,127 +479,176 @@ def fit_edges(
         for f in fitters[1:]
     ):
         return [f.fit(image, c) for f, c in zip(fitters, cs, strict=True)]
+    return _fit_markers(list(fitters), image, cs)
+
+
+def _fit_markers(
+    F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array
+) -> list[EdgeFit | None]:
+    """The edge fit (see :meth:`EdgeFitter.fit` and the module docstring) of markers whose
+    fitters ``F`` share bits, lens and contrast limit, on detected corners ``cs`` (M, 4, 2)
+    [image px]. The 4 M edges lie along one axis and every step is one array operation over
+    all of them: numpy's per-call cost, not the arithmetic, is what a fit costs, so the steps
+    are as few as the fit allows. A marker that fails a step (an edge too short, too little
+    contrast, lines that do not cross, corners that wandered) gives None and the others are
+    fitted again without it (a rare path)."""
+    f0 = F[0]
     cv2 = f0._cv2
     lens = f0.lens
-    nx, pv, nx2 = f0._next, f0._prev, f0._next2
-    out_fits: list[EdgeFit | None] = [None] * M
-    c = lens.undistort(cs.reshape(-1, 2)).reshape(M, 4, 2)
-    d = c[:, nx] - c
-    L = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)  # (M, 4)
-    ok = L.min(axis=1) >= 4.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d /= L[..., None]
-    nrm = d[..., ::-1] * f0._flip
+    M = len(F)
+    E = 4 * M
+    nx, pv, nx2, mk = _edge_index(M)
+
+    def without(ok: NDArray[np.bool_]) -> list[EdgeFit | None]:
+        res: list[EdgeFit | None] = [None] * M
+        idx = np.flatnonzero(ok).tolist()
+        if idx:
+            for i, f in zip(idx, _fit_markers([F[i] for i in idx], image, cs[idx]), strict=True):
+                res[i] = f
+        return res
+
+    c = lens.undistort(cs.reshape(E, 2))
+    cn = c[nx]
+    d = cn - c
+    L = np.sqrt((d * d).sum(axis=1))  # (E,)
+    if L.min() < 4.0:
+        return without(L.reshape(M, 4).min(axis=1) >= 4.0)
+    d /= L[:, None]
+    nrm = d[:, ::-1] * f0._flip  # (dy, -dx): outward (corners run clockwise, y down)
     n_mod = 1.0 / (f0.bits + 2)
     module = L * n_mod
-    e_prev = c - c[:, pv]
-    e_next = c[:, nx2] - c[:, nx]
-    across = 0.5 * (np.abs((e_prev * nrm).sum(axis=2)) + np.abs((e_next * nrm).sum(axis=2))) * n_mod
-    ok &= across.min(axis=1) >= 0.5
-    idx = np.flatnonzero(ok)
-    if len(idx) == 0:
-        return out_fits
-    if len(idx) < M:
-        c, d, L, nrm, module, across = (a[idx] for a in (c, d, L, nrm, module, across))
-    m = len(idx)
-    ls, lo, mid = f0._line_s, f0._line_offs, f0._line_mid
+    # the module across each edge: the two neighbouring edges' extents along its normal
+    e_prev = c - c[pv]
+    e_next = c[nx2] - cn
+    across = 0.5 * (np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1))) * n_mod
+    if across.min() < 0.5:
+        return without(across.reshape(M, 4).min(axis=1) >= 0.5)
+    ls, lo = f0._line_s, f0._line_offs
     ns, npf = len(ls), len(lo)
-    pts = c[:, :, None, :] + (ls[None, None, :, None] * L[:, :, None, None]) * d[:, :, None, :]
-    off = lo[None, None, :] * across[:, :, None]  # (m, 4, P) px
-    grid = pts[:, :, :, None, :] + off[:, :, None, :, None] * nrm[:, :, None, None, :]
-    grid_img = lens.distort(grid)
+    K = 4 * ns
+    pts = c[:, None, :] + (ls[None, :, None] * L[:, None, None]) * d[:, None, :]  # (E, ns, 2)
+    off = lo[None, :] * across[:, None]  # (E, P) px
+    grid = pts[:, :, None, :] + off[:, None, :, None] * nrm[:, None, None, :]
     prof = cv2.remap(
-        image,
-        grid_img.reshape(m * 4 * ns, npf, 2).astype(np.float32),
-        None,
-        cv2.INTER_LINEAR,
+        image, lens.distort(grid).reshape(E * ns, npf, 2).astype(np.float32), None, cv2.INTER_LINEAR
     )
     prof = prof @ f0._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-    prof = prof.reshape(m, 4 * ns, npf)
-    step = prof[:, :, -1] - prof[:, :, 0]  # (m, 4 ns)
-    srt = np.sort(step, axis=1)
-    K = srt.shape[1]
-    med = 0.5 * (srt[:, (K - 1) // 2] + srt[:, K // 2])  # (m,)
-    x = ls - 0.5
-    y = step.reshape(m, 4, ns)
-    keep = (y > 0.5 * med[:, None, None]).astype(np.float64)
-    model = np.broadcast_to(med[:, None, None], (m, 4, ns))
-    for _ in range(2):
-        n = keep.sum(axis=2)
-        sx, sy = keep @ x, (keep * y).sum(axis=2)
-        sxx, sxy = keep @ (x * x), (keep * y) @ x
-        den = n * sxx - sx * sx
-        okm = (n >= 6) & (np.abs(den) > 1e-12)
-        slope = np.where(okm, (n * sxy - sx * sy) / np.where(okm, den, 1.0), 0.0)
-        icpt = np.where(okm, (sy - slope * sx) / np.maximum(n, 1.0), med[:, None])
-        model = np.maximum(
-            icpt[:, :, None] + slope[:, :, None] * x[None, None, :], 0.25 * med[:, None, None]
-        )
-        keep = (y > 0.75 * model).astype(np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio_min = np.min((y / model).reshape(m, -1), axis=1)
-    g = prof[:, :, 1:] - prof[:, :, :-1]
+    # contrast of each profile: quiet zone (outer end) minus black border (inner end),
+    # against a smooth model of the light over the marker fitted robustly to all 48 profiles:
+    # shading, vignetting and exposure vary smoothly across the marker, a finger on the
+    # border changes a few neighbouring profiles
+    step = prof[:, -1] - prof[:, 0]  # (E ns,)
+    srt = np.sort(step.reshape(M, K), axis=1)
+    med = 0.5 * (srt[:, (K - 1) // 2] + srt[:, K // 2])  # (M,)
+    if med.min() < f0.min_contrast_levels:
+        return without(med >= f0.min_contrast_levels)
+    # per edge, linear along it (light and blur differ from edge to edge: an oblique edge
+    # with a module of 2-3 px across loses contrast to its neighbouring bits): least squares
+    # over the profiles within reach of the model, twice (per edge, the few sums in floats)
+    x = f0._x
+    y = step.reshape(E, ns)
+    med_l = med.tolist()
+    med_e = [med_l[k // 4] for k in range(E)]
+    floor = 0.25 * med[mk][:, None] if M > 1 else 0.25 * med_l[0]
+    keep = y > (0.5 * med[mk][:, None] if M > 1 else 0.5 * med_l[0])
+    for it in range(2):
+        kf = keep.astype(np.float64)
+        S = (kf @ f0._one_x_xx).tolist()  # per edge: count, sum x, sum x^2
+        T = ((kf * y) @ f0._one_x).tolist()  # sum y, sum x y
+        slope, icpt = [0.0] * E, [0.0] * E
+        for e in range(E):
+            n, sx, sxx = S[e]
+            sy, sxy = T[e]
+            den = n * sxx - sx * sx
+            if n >= 6 and abs(den) > 1e-12:
+                slope[e] = b = (n * sxy - sx * sy) / den
+                icpt[e] = (sy - b * sx) / max(n, 1.0)
+            else:
+                icpt[e] = med_e[e]
+        model = np.maximum(np.array([icpt, slope]).T @ f0._one_x.T, floor)
+        if it == 0:
+            keep = y > 0.75 * model
+    ratio_min = (y / model).reshape(M, K).min(axis=1)
+    g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
     np.maximum(g, 0.0, out=g)
-    wsum = np.maximum(g.sum(axis=2), 1e-9)  # (m, 4 ns)
-    loc = (g @ mid) / wsum
-    spread = (g @ (mid**2)) / wsum - loc**2
-    sd = np.sqrt(np.maximum(spread, 0.0)).reshape(m, 4, ns) * across[:, :, None]
-    sd = np.sort(sd.reshape(m, -1), axis=1)
+    G = g @ f0._g_moments  # (E ns, 3): sum, first and second moments over the offsets
+    wsum = np.maximum(G[:, 0], 1e-9)
+    loc = G[:, 1] / wsum  # in module units
+    spread = G[:, 2] / wsum - loc**2
+    sdv = np.sqrt(np.maximum(spread, 0.0)).reshape(E, ns) * across[:, None]
+    sd = np.sort(sdv.reshape(M, K), axis=1)
     width = 0.5 * (sd[:, (K - 1) // 2] + sd[:, K // 2])
-    loc = loc.reshape(m, 4, ns) * across[:, :, None]
-    p = pts + loc[..., None] * nrm[:, :, None, :]  # (m, 4, ns, 2)
-    cen = p.mean(axis=2)
-    q = p - cen[:, :, None, :]
-    qx, qy = q[..., 0], q[..., 1]
-    sxx = (qx * qx).sum(axis=2)
-    syy = (qy * qy).sum(axis=2)
-    sxy = (qx * qy).sum(axis=2)
-    ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    ux, uy = np.cos(ang), np.sin(ang)  # (m, 4)
-    resid = qy * ux[..., None] - qx * uy[..., None]
-    per_edge = np.sqrt((resid * resid).mean(axis=2))  # (m, 4)
-    cross = ux[:, pv] * uy - uy[:, pv] * ux
-    good = (med >= f0.min_contrast_levels) & (np.abs(cross).min(axis=1) >= 1e-3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        w = cen - cen[:, pv]
-        s1 = (w[..., 0] * uy - w[..., 1] * ux) / cross
-        out = np.empty((m, 4, 2))
-        out[..., 0] = cen[:, pv, 0] + s1 * ux[:, pv]
-        out[..., 1] = cen[:, pv, 1] + s1 * uy[:, pv]
-        good &= np.abs(out - c).max(axis=(1, 2)) <= 0.5 * module.min(axis=1) + 2.0
-    sel = np.flatnonzero(good)
-    if len(sel) == 0:
-        return out_fits
-    shift, spread_b = _border_shifts([fitters[int(idx[j])] for j in sel], image, out[sel])
+    loc = loc.reshape(E, ns) * across[:, None]
+    p = pts + loc[:, :, None] * nrm[:, None, :]  # (E, ns, 2) edge points, ideal px
+    cen = p.sum(axis=1) / ns
+    q = p - cen[:, None, :]
+    mom = (q[:, :, :, None] * q[:, :, None, :]).sum(axis=1)  # (E, 2, 2)
+    ang = 0.5 * np.arctan2(2.0 * mom[:, 0, 1], mom[:, 0, 0] - mom[:, 1, 1])
+    ux, uy = np.cos(ang), np.sin(ang)  # each edge's principal direction
+    resid = q[:, :, 1] * ux[:, None] - q[:, :, 0] * uy[:, None]
+    per_edge = np.sqrt((resid * resid).sum(axis=1) / ns).reshape(M, 4)
+    # corner k is where edge k-1 (ending at it) meets edge k (starting at it)
+    uxp, uyp = ux[pv], uy[pv]
+    cross = uxp * uy - uyp * ux
+    if np.abs(cross).min() < 1e-3:
+        return without(np.abs(cross).reshape(M, 4).min(axis=1) >= 1e-3)
+    cp = cen[pv]
+    w = cen - cp
+    s1 = (w[:, 0] * uy - w[:, 1] * ux) / cross
+    out = np.empty((E, 2))
+    out[:, 0] = cp[:, 0] + s1 * uxp
+    out[:, 1] = cp[:, 1] + s1 * uyp
+    mod_min = module.reshape(M, 4).min(axis=1)
+    wander = np.abs(out - c).reshape(M, 8).max(axis=1) > 0.5 * mod_min + 2.0
+    if wander.any():  # the fit wandered: not the square the detector found
+        return without(~wander)
+    shift, spread_b = _border_shifts(F, image, out.reshape(M, 4, 2))
     # move every line out by its marker's common shift (lines k-1 and k through corner k)
-    has = np.isfinite(shift)
-    lim = 0.25 * module[sel].min(axis=1)
-    dl = np.where(has, np.minimum(np.maximum(np.where(has, shift, 0.0), -lim), lim), 0.0)
-    cs2 = cen[sel] + dl[:, None, None] * nrm[sel]
-    uxs, uys, crs = ux[sel], uy[sel], cross[sel]
-    w2 = cs2 - cs2[:, pv]
-    s2 = (w2[..., 0] * uys - w2[..., 1] * uxs) / crs
-    o2 = np.empty((len(sel), 4, 2))
-    o2[..., 0] = cs2[:, pv, 0] + s2 * uxs[:, pv]
-    o2[..., 1] = cs2[:, pv, 1] + s2 * uys[:, pv]
-    o2[~has] = out[sel][~has]
-    res_max, res_mean = per_edge.max(axis=1), per_edge.mean(axis=1)
-    mod_min = across.min(axis=1)
-    for s_, j in enumerate(sel.tolist()):
-        o = o2[s_]
-        out_fits[int(idx[j])] = EdgeFit(
-            corners_px=lens.distort(o),
-            corners_ideal=o,
-            residual_px=float(res_max[j]),
-            mean_residual_px=float(res_mean[j]),
-            contrast=float(ratio_min[j]),
-            contrast_levels=float(med[j]),
-            module_px=float(mod_min[j]),
-            width_px=float(width[j]),
-            border_shift_px=float(shift[s_]),
-            border_spread_px=float(spread_b[s_]),
+    if any(s_ == s_ for s_ in shift):
+        lims = (0.25 * mod_min).tolist()
+        dl = [min(max(s_, -lm), lm) if s_ == s_ else 0.0 for s_, lm in zip(shift, lims, strict=True)]
+        cen = cen + (dl[0] if M == 1 else np.array(dl)[mk][:, None]) * nrm
+        cp = cen[pv]
+        w = cen - cp
+        s2 = (w[:, 0] * uy - w[:, 1] * ux) / cross
+        out = np.empty((E, 2))
+        out[:, 0] = cp[:, 0] + s2 * uxp
+        out[:, 1] = cp[:, 1] + s2 * uyp
+    out = out.reshape(M, 4, 2)
+    img_px = lens.distort(out)
+    res_max = per_edge.max(axis=1).tolist()
+    res_mean = (per_edge.sum(axis=1) / 4).tolist()
+    ratio_l, mod_l, width_l = ratio_min.tolist(), across.reshape(M, 4).min(axis=1).tolist(), width.tolist()
+    return [
+        EdgeFit(
+            corners_px=img_px[j],
+            corners_ideal=out[j],
+            residual_px=res_max[j],
+            mean_residual_px=res_mean[j],
+            contrast=ratio_l[j],
+            contrast_levels=med_l[j],
+            module_px=mod_l[j],
+            width_px=width_l[j],
+            border_shift_px=shift[j],
+            border_spread_px=spread_b[j],
         )
-    return out_fits
+        for j in range(M)
+    ]
+
+
+#: Per marker count M: the edges' neighbour indices along the 4 M edges (next, previous,
+#: next but one, each edge's marker), for :func:`_fit_markers`.
+_EDGE_INDEX: dict[int, tuple[NDArray[np.intp], ...]] = {}
+
+
+def _edge_index(M: int) -> tuple[NDArray[np.intp], ...]:
+    got = _EDGE_INDEX.get(M)
+    if got is None:
+        base = 4 * np.repeat(np.arange(M), 4)
+        k = np.tile(np.arange(4), M)
+        got = (base + (k + 1) % 4, base + (k + 3) % 4, base + (k + 2) % 4, base // 4)
+        _EDGE_INDEX[M] = got
+    return got
 
 
 #: Per set of fitters (their ids, and the fitters kept so the ids stay theirs): their inner
@@ -754,79 +656,104 @@ def fit_edges(
 _INNER_CACHE: dict[tuple[int, ...], tuple[Any, ...]] = {}
 
 
-def _inner_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
-    key = tuple(id(f) for f in fitters)
-    got = _INNER_CACHE.get(key)
-    if got is not None:
-        return got
-    hom = np.concatenate([f._inner_hom for f in fitters])
+def _make_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
+    """The fitters' inner border samples concatenated: homogeneous marker-plane points, each
+    point's marker (by position in ``fitters``), the points per profile, and each edge's slice
+    of the profiles."""
+    homs = [f._inner_hom for f in fitters]
+    assert all(h is not None for h in homs)
+    hom = np.concatenate(homs)  # type: ignore[arg-type]
     npf = fitters[0]._inner_shape[1]
     rows = np.concatenate([np.full(f._inner_shape[0], k) for k, f in enumerate(fitters)])
-    edge = np.concatenate([f._inner_edge for f in fitters])
-    pos = np.concatenate([f._inner_pos for f in fitters])
-    width = max(f._inner_pad.shape[1] for f in fitters)
-    got = (list(fitters), hom, np.repeat(rows, npf), rows, edge, pos, width, npf)
-    if len(_INNER_CACHE) > 256:
-        _INNER_CACHE.clear()
-    _INNER_CACHE[key] = got
-    return got
+    bounds: list[tuple[int, int]] = []
+    start = 0
+    for f in fitters:
+        for cnt in f._inner_counts:
+            bounds.append((start, start + cnt))
+            start += cnt
+    return hom, np.repeat(rows, npf), npf, bounds
+
+
+def _inner_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
+    """:func:`_make_layout`, cached per set of fitters (their ids; the fitters are kept with
+    it so the ids stay theirs)."""
+    key = tuple(id(f) for f in fitters)
+    got = _INNER_CACHE.get(key)
+    if got is None:
+        if len(_INNER_CACHE) > 256:
+            _INNER_CACHE.clear()
+        got = _INNER_CACHE[key] = (list(fitters), _make_layout(fitters))
+    return got[1]
 
 
 def _border_shifts(
     fitters: Sequence[EdgeFitter], image: NDArray[np.uint8], corners_ideal: Array
-) -> tuple[Array, Array]:
-    """:meth:`EdgeFitter._border_shift` of several markers at once (one ``remap``), fitters
-    sharing the bit count and lens: per marker (mean shift, spread) [px], NaN for a marker
-    without it."""
+) -> tuple[list[float], list[float]]:
+    """How far each marker's edge lines sit inside its true edges [px], from the black
+    border's width: its inner edge (towards a white bit) is found like the outer one and
+    compared with where the fitted corners' homography puts it (one module in). Blur whose
+    response is not linear (white saturated by the exposure, a gamma) moves every black-white
+    edge into the black by the same ``delta``: the outer edges inward, the inner edges
+    outward, so the border looks ``2 delta`` thinner while the module pitch stays right.
+    Per marker (fitters sharing the bit count and lens; corners (M, 4, 2) in ideal px): the
+    median over its edges of each edge's median ``delta``, and their max - min [px]; NaN
+    without two edges that have two samples (a marker with no white bit along two edges).
+    One ``remap`` for all."""
     M = len(fitters)
-    shift, spread = np.full(M, np.nan), np.full(M, np.nan)
-    have = [k for k, f in enumerate(fitters) if f._inner is not None and hasattr(f, "_inner_hom")]
+    shift, spread = [math.nan] * M, [math.nan] * M
+    have = [k for k, f in enumerate(fitters) if f._inner_hom is not None]
     if not have:
         return shift, spread
     F = [fitters[k] for k in have]
     f0 = F[0]
     cv2 = f0._cv2
-    _, inner_hom, point_marker, row_marker, edge, pos, width, npf = _inner_layout(F)
     h = len(F)
+    inner_hom, point_marker, npf, bounds = f0._layout1 if h == 1 else _inner_layout(F)
     # OpenCV's own homographies (a solve of our own differs by 1e-8 px, which can move a
     # bilinear sample across remap's 1/32 px grid)
     sq = f0._inner_square
-    Hm = np.array(
-        [cv2.getPerspectiveTransform(sq, corners_ideal[k].astype(np.float32)) for k in have]
-    )
-    hom = np.einsum("nj,nij->ni", inner_hom, Hm[point_marker])
+    if h == 1:
+        Hm = cv2.getPerspectiveTransform(sq, corners_ideal[have[0]].astype(np.float32))
+        hom = inner_hom @ Hm.T
+    else:
+        Hs = np.array(
+            [cv2.getPerspectiveTransform(sq, corners_ideal[k].astype(np.float32)) for k in have]
+        )
+        hom = np.einsum("nj,nij->ni", inner_hom, Hs[point_marker])
     w = hom[:, 2]
-    bad = np.zeros(h, dtype=bool)
-    np.logical_or.at(bad, point_marker, ~(w > 1e-9))
-    w = np.where(w > 1e-9, w, 1.0)
+    bad: set[int] = set()
+    if not w.min() > 1e-9:  # a point at or behind the horizon: no shift for its marker
+        bad = set(point_marker[~(w > 1e-9)].tolist())
+        w = np.where(w > 1e-9, w, 1.0)
     ideal = (hom[:, :2] / w[:, None]).reshape(-1, npf, 2)
     prof = cv2.remap(image, f0.lens.distort(ideal).astype(np.float32), None, cv2.INTER_LINEAR)
     prof = prof @ f0._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-    g = prof[:, 1:] - prof[:, :-1]
+    g = prof[:, 1:] - prof[:, :-1]  # dark border -> white bit: positive into the bit
     np.maximum(g, 0.0, out=g)
-    ws = g.sum(axis=1)
-    loc = (g @ f0._inner_mid) / np.maximum(ws, 1e-9)
+    G = g @ f0._inner_moments  # sum, first moment over the offsets
+    ws = G[:, 0]
+    loc = G[:, 1] / np.maximum(ws, 1e-9)  # module units, + into the bit
     dd = ideal[:, -1] - ideal[:, 0]
-    span = np.sqrt((dd * dd).sum(axis=1)) * f0._inner_span
-    good = (ws > 1e-9) & (prof[:, -1] > prof[:, 0])
+    span = np.sqrt((dd * dd).sum(axis=1)) * f0._inner_span  # module across [px]
+    good = ((ws > 1e-9) & (prof[:, -1] > prof[:, 0])).tolist()
+    # measured - predicted (by the fitted corners, already delta inside, whose module is
+    # (L - 2 delta) / n) = -2 delta (1 - 1/n)
     n = f0.bits + 2
-    dv = np.where(good, -loc * span / (2.0 * (1.0 - 1.0 / n)), np.nan)
-    pad = np.full((h, 4, width), np.nan)
-    pad[row_marker, edge, pos] = dv
-    pad.sort(axis=2)  # NaN last
-    cnt = np.count_nonzero(np.isfinite(pad), axis=2)  # (h, 4)
-    hi_, ei_ = np.indices((h, 4))
-    per = 0.5 * (pad[hi_, ei_, np.maximum(cnt - 1, 0) // 2] + pad[hi_, ei_, cnt // 2])
-    per[cnt < 2] = np.nan
-    per.sort(axis=1)  # NaN last
-    nf = np.count_nonzero(np.isfinite(per), axis=1)  # (h,)
-    r = np.arange(h)
-    med = 0.5 * (per[r, np.maximum(nf - 1, 0) // 2] + per[r, nf // 2])
-    rng = per[r, np.maximum(nf - 1, 0)] - per[:, 0]
-    ok = (nf >= 2) & ~bad
-    hv = np.array(have)
-    shift[hv[ok]] = med[ok]
-    spread[hv[ok]] = rng[ok]
+    dv = (-loc * span / (2.0 * (1.0 - 1.0 / n))).tolist()
+    for j, k in enumerate(have):
+        if j in bad:
+            continue
+        per = []
+        for a, b in bounds[4 * j : 4 * j + 4]:
+            v = sorted([dv[i] for i in range(a, b) if good[i]])
+            m = len(v)
+            if m >= 2:
+                per.append(0.5 * (v[(m - 1) // 2] + v[m // 2]))
+        if len(per) >= 2:
+            per.sort()
+            m = len(per)
+            shift[k] = 0.5 * (per[(m - 1) // 2] + per[m // 2])
+            spread[k] = per[-1] - per[0]
     return shift, spread
 
 
