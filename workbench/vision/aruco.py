@@ -193,15 +193,18 @@ def make_detector(dictionary: str, *, refine: bool | str = True) -> Any:
     return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
 
 
-#: corner k-1 of each corner k (np.roll(corners, 1, axis=0) without its cost)
-_ROLL1 = np.array([3, 0, 1, 2])
-
-
 def _median(a: Array) -> float:
     """The median of a small 1-D array (np.median's checks cost more than the sort)."""
     v = np.sort(a)
     k = len(v)
     return float(0.5 * (v[(k - 1) // 2] + v[k // 2]))
+
+
+def _bounds(c: Array) -> tuple[float, float, float, float]:
+    """(x min, y min, x max, y max) of corners (4, 2): in floats (numpy's reductions cost more
+    than the four comparisons)."""
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = c.tolist()
+    return min(x0, x1, x2, x3), min(y0, y1, y2, y3), max(x0, x1, x2, x3), max(y0, y1, y2, y3)
 
 
 def _angle_between(Ra: Array, Rb: Array) -> float:
@@ -838,10 +841,8 @@ def check_marker(
         return "edges", limit
     H, W = image_shape[:2]
     b = th.border_px
-    c = fit.corners_px
-    lo = c.min(axis=0)
-    hi = c.max(axis=0)
-    if lo[0] < b or lo[1] < b or hi[0] > W - 1 - b or hi[1] > H - 1 - b:
+    lx, ly, hx, hy = _bounds(fit.corners_px)
+    if lx < b or ly < b or hx > W - 1 - b or hy > H - 1 - b:
         return "border", limit
     return "ok", limit
 
@@ -1213,13 +1214,12 @@ class ArucoEstimator:
     ) -> tuple[int, int, int, int]:
         """Pixel box (x0, y0, x1, y1) around corners ``c``, grown by ``margin`` x
         ``roi_margin`` sides (+ 8 px)."""
-        lo = c.min(axis=0)
-        hi = c.max(axis=0)
-        m = margin * self.roi_margin * float(np.max(hi - lo)) + 8.0
-        x0 = max(int(lo[0] - m), 0)
-        y0 = max(int(lo[1] - m), 0)
-        x1 = min(int(hi[0] + m) + 1, shape[1])
-        y1 = min(int(hi[1] + m) + 1, shape[0])
+        lx, ly, hx, hy = _bounds(c)
+        m = margin * self.roi_margin * max(hx - lx, hy - ly) + 8.0
+        x0 = max(int(lx - m), 0)
+        y0 = max(int(ly - m), 0)
+        x1 = min(int(hx + m) + 1, shape[1])
+        y1 = min(int(hy + m) + 1, shape[0])
         return x0, y0, x1, y1
 
     def _detect(self, image: NDArray[np.uint8], box: tuple[int, int, int, int] | None) -> Any:
@@ -1309,9 +1309,8 @@ class ArucoEstimator:
     ) -> VisionEstimate:
         H, W = image.shape[:2]
         b = self.thresholds.border_px
-        lo = c.min(axis=0)
-        hi = c.max(axis=0)
-        if lo[0] < b or lo[1] < b or hi[0] > W - 1 - b or hi[1] > H - 1 - b:
+        lx, ly, hx, hy = _bounds(c)
+        if lx < b or ly < b or hx > W - 1 - b or hy > H - 1 - b:
             return self._lost(t, "border", t0, corners_px=c, **extra)
         Ts, errs = ippe_candidates(self._obj, c_ideal, self._K, None)
         if len(errs) < 1:
@@ -1389,8 +1388,12 @@ class ArucoEstimator:
             "view_angle_deg": math.degrees(math.acos(min(1.0, cos_view))),
             **extra,
         }
-        dc = c_ideal - c_ideal[_ROLL1]
-        side = 0.25 * float(np.sum(np.sqrt((dc * dc).sum(axis=1))))
+        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = c_ideal.tolist()
+        sides = 0.0
+        for ax, ay, bx, by in ((x3, y3, x0, y0), (x0, y0, x1, y1), (x1, y1, x2, y2), (x2, y2, x3, y3)):
+            dx, dy = bx - ax, by - ay
+            sides += math.sqrt(dx * dx + dy * dy)
+        side = 0.25 * sides
         if rms > self.thresholds.reprojection_limit_px(side, corner_sigma):
             return self._lost(t, "reprojection", t0, **common)
         sigma_z = depth_sigma_m(dist, side, sigma_c)
@@ -1480,7 +1483,8 @@ class ArucoEstimator:
             return False
         dt = max(dt, 0.0)
         ang = _angle_between(self._last_T[:3, :3], T_po[:3, :3])
-        dist = float(np.linalg.norm(T_po[:3, 3] - self._last_T[:3, 3]))
+        dv = T_po[:3, 3] - self._last_T[:3, 3]
+        dist = math.sqrt(float(dv @ dv))
         return bool(
             ang > self.max_jump_rad + self.max_speed_rad_s * dt
             or dist > self.max_jump_m + self.max_speed_m_s * dt
