@@ -87,6 +87,7 @@ from .aruco import (
     EdgeFit,
     VisionEstimate,
     _angle_between,
+    _bounds,
     check_marker,
     choose_candidate,
     corner_sigma_px,
@@ -187,6 +188,12 @@ class _JointFit:
 _I3 = np.eye(3)  # (np.eye costs more than the rest of a small rotation)
 
 
+def _box_area(c: Array) -> float:
+    """Area [px^2] of the axis-aligned box around corners (4, 2)."""
+    lx, ly, hx, hy = _bounds(c)
+    return (hx - lx) * (hy - ly)
+
+
 def _rodrigues(v: NDArray[np.floating[Any]]) -> Array:
     """The rotation matrix (3, 3) of the rotation vector ``v`` (3,) [rad]."""
     th = math.sqrt(float(v @ v))
@@ -269,6 +276,8 @@ class MarkerSetEstimator:
         self._T_marker_object = [inv_T(m.T_object_marker) for m in ms]
         self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
         self._fxy = (self._K[0, 0], self._K[1, 1], self._K[0, 2], self._K[1, 2])
+        self._f2 = np.array([self._K[0, 0], self._K[1, 1]])
+        self._c2 = np.array([self._K[0, 2], self._K[1, 2]])
         self._T_palm_camera = camera.T_palm_camera
         self._T_camera_palm = inv_T(camera.T_palm_camera)
         self._B_palm_camera = np.kron(np.eye(2), camera.T_palm_camera[:3, :3])
@@ -462,7 +471,7 @@ class MarkerSetEstimator:
         noise = math.nan
         if found and self._per[0].refine == "edges":
             # on the window the single estimator uses, around the largest marker in view
-            kb = max(found, key=lambda k: float(np.ptp(found[k], axis=0).prod()))
+            kb = max(found, key=lambda k: _box_area(found[k]))
             noise = estimate_noise(image, self._per[kb]._roi_box(image.shape, found[kb], 0.25))
         order = sorted(found)
         fits: list[Any] = [False] * len(order)
@@ -705,11 +714,10 @@ class MarkerSetEstimator:
         if z.min() <= 1e-6:
             return None
         iz = 1.0 / z
-        xn, yn = Xc[:, 0] * iz, Xc[:, 1] * iz
+        xy = Xc[:, :2] * iz[:, None]
+        xn, yn = xy[:, 0], xy[:, 1]
         fx, fy, cx, cy = self._fxy
-        r = np.empty((len(X), 2))
-        r[:, 0] = fx * xn + cx - x[:, 0]
-        r[:, 1] = fy * yn + cy - x[:, 1]
+        r = xy * self._f2 + self._c2 - x
         # d(u, v) = a . dXc with a = (fx/z, 0, -fx x/z^2), (0, fy/z, -fy y/z^2), and
         # dXc = dtheta x q + dt (+ b' R D): a . (dtheta x q) = dtheta . (q x a)
         fz, gz = fx * iz, fy * iz
@@ -749,18 +757,23 @@ class MarkerSetEstimator:
         r, J = out
         cost = float(r @ r) + w2 * b * b
         lam = 1e-6
-        diag = np.diag_indices(n_par)
+        cv2 = self._cv2
         for _ in range(20):
             H = J.T @ J
             g = J.T @ r
             if n_par == 7:
                 H[6, 6] += w2
                 g[6] += w2 * b
-            H[diag] *= 1.0 + lam
-            try:
-                step = -np.linalg.solve(H, g)
-            except np.linalg.LinAlgError:
-                return None
+            H.flat[:: n_par + 1] *= 1.0 + lam  # the diagonal
+            # OpenCV's LU (as LAPACK's, partial pivoting; a third of numpy's call cost);
+            # numpy's where it reports a singular matrix, which then raises
+            ok, sol = cv2.solve(H, g.reshape(n_par, 1), flags=cv2.DECOMP_LU)
+            if not ok:
+                try:
+                    sol = np.linalg.solve(H, g)
+                except np.linalg.LinAlgError:
+                    return None
+            step = -sol.reshape(n_par)
             small = float(np.abs(step[:6]).max()) < 1e-7  # [rad, m]
             if small and lam < 1e-3:
                 break  # converged (the next step would change the pose by less)
