@@ -209,7 +209,7 @@ def _bounds(c: Array) -> tuple[float, float, float, float]:
 
 def _angle_between(Ra: Array, Rb: Array) -> float:
     """Geodesic angle [rad] between two rotation matrices (3, 3)."""
-    c = 0.5 * (float((Ra * Rb).sum()) - 1.0)  # trace(Ra^T Rb) = sum of elementwise products
+    c = 0.5 * (float(np.vdot(Ra, Rb)) - 1.0)  # trace(Ra^T Rb) = sum of elementwise products
     return math.acos(min(1.0, max(-1.0, c)))
 
 
@@ -388,16 +388,12 @@ class EdgeFitter:
         self._line_offs = np.linspace(-0.6, 0.6, 13)
         self._line_offs_inner = np.linspace(-0.45, 0.45, 10)
         self._line_mid = 0.5 * (self._line_offs[1:] + self._line_offs[:-1])
-        self._next = np.array([1, 2, 3, 0])
-        self._prev = np.array([3, 0, 1, 2])
-        self._next2 = np.array([2, 3, 0, 1])
         self._flip = np.array([1.0, -1.0])
         self._gray_weights = np.array([0.299, 0.587, 0.114])
         self._inner: list[tuple[Array, Array]] | None = None
         self._inner_hom: Array | None = None
         # constant layouts of the fit's moments (see _fit_markers)
         x = self._line_s - 0.5
-        self._x = x
         self._one_x_xx = np.column_stack([np.ones_like(x), x, x * x])
         self._one_x = np.column_stack([np.ones_like(x), x])
         mid = self._line_mid
@@ -410,12 +406,7 @@ class EdgeFitter:
                 P = np.concatenate(pts)
                 self._inner_shape = P.shape[:2]
                 self._inner_hom = np.column_stack([P.reshape(-1, 2), np.ones(P.size // 2)])
-                cnt = self._inner_counts
-                self._inner_edge = np.repeat(np.arange(4), cnt)
-                self._inner_pos = np.concatenate([np.arange(c) for c in cnt])
-                self._inner_pad = np.full((4, max(cnt)), np.nan)
                 mid = 0.5 * (self._line_offs_inner[1:] + self._line_offs_inner[:-1])
-                self._inner_mid = mid
                 self._inner_moments = np.column_stack([np.ones_like(mid), mid])
                 self._layout1 = _make_layout([self])
                 self._inner_span = 1.0 / (self._line_offs_inner[-1] - self._line_offs_inner[0])
@@ -485,9 +476,7 @@ def fit_edges(
     return _fit_markers(list(fitters), image, cs)
 
 
-def _fit_markers(
-    F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array
-) -> list[EdgeFit | None]:
+def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> list[EdgeFit | None]:
     """The edge fit (see :meth:`EdgeFitter.fit` and the module docstring) of markers whose
     fitters ``F`` share bits, lens and contrast limit, on detected corners ``cs`` (M, 4, 2)
     [image px]. The 4 M edges lie along one axis and every step is one array operation over
@@ -500,7 +489,7 @@ def _fit_markers(
     lens = f0.lens
     M = len(F)
     E = 4 * M
-    nx, pv, nx2, mk = _edge_index(M)
+    nx, pv, nx2, mk = _edge_index(M)  # next, previous, next but one edge; its marker
 
     def without(ok: NDArray[np.bool_]) -> list[EdgeFit | None]:
         res: list[EdgeFit | None] = [None] * M
@@ -548,7 +537,6 @@ def _fit_markers(
     # per edge, linear along it (light and blur differ from edge to edge: an oblique edge
     # with a module of 2-3 px across loses contrast to its neighbouring bits): least squares
     # over the profiles within reach of the model, twice (per edge, the few sums in floats)
-    x = f0._x
     y = step.reshape(E, ns)
     med_l = med.tolist()
     med_e = [med_l[k // 4] for k in range(E)]
@@ -609,7 +597,9 @@ def _fit_markers(
     # move every line out by its marker's common shift (lines k-1 and k through corner k)
     if any(s_ == s_ for s_ in shift):
         lims = (0.25 * mod_min).tolist()
-        dl = [min(max(s_, -lm), lm) if s_ == s_ else 0.0 for s_, lm in zip(shift, lims, strict=True)]
+        dl = [
+            min(max(s_, -lm), lm) if s_ == s_ else 0.0 for s_, lm in zip(shift, lims, strict=True)
+        ]
         cen = cen + (dl[0] if M == 1 else np.array(dl)[mk][:, None]) * nrm
         cp = cen[pv]
         w = cen - cp
@@ -617,15 +607,19 @@ def _fit_markers(
         out = np.empty((E, 2))
         out[:, 0] = cp[:, 0] + s2 * uxp
         out[:, 1] = cp[:, 1] + s2 * uyp
-    out = out.reshape(M, 4, 2)
-    img_px = lens.distort(out)
+    corners = out.reshape(M, 4, 2)
+    img_px = lens.distort(corners)
     res_max = per_edge.max(axis=1).tolist()
     res_mean = (per_edge.sum(axis=1) / 4).tolist()
-    ratio_l, mod_l, width_l = ratio_min.tolist(), across.reshape(M, 4).min(axis=1).tolist(), width.tolist()
+    ratio_l, mod_l, width_l = (
+        ratio_min.tolist(),
+        across.reshape(M, 4).min(axis=1).tolist(),
+        width.tolist(),
+    )
     return [
         EdgeFit(
             corners_px=img_px[j],
-            corners_ideal=out[j],
+            corners_ideal=corners[j],
             residual_px=res_max[j],
             mean_residual_px=res_mean[j],
             contrast=ratio_l[j],
@@ -665,7 +659,7 @@ def _make_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
     of the profiles."""
     homs = [f._inner_hom for f in fitters]
     assert all(h is not None for h in homs)
-    hom = np.concatenate(homs)  # type: ignore[arg-type]
+    hom: Array = np.concatenate(homs)  # type: ignore[arg-type]
     npf = fitters[0]._inner_shape[1]
     rows = np.concatenate([np.full(f._inner_shape[0], k) for k, f in enumerate(fitters)])
     bounds: list[tuple[int, int]] = []
@@ -711,18 +705,16 @@ def _border_shifts(
     f0 = F[0]
     cv2 = f0._cv2
     h = len(F)
-    inner_hom, point_marker, npf, bounds = f0._layout1 if h == 1 else _inner_layout(F)
+    _, point_marker, npf, bounds = f0._layout1 if h == 1 else _inner_layout(F)
     # OpenCV's own homographies (a solve of our own differs by 1e-8 px, which can move a
-    # bilinear sample across remap's 1/32 px grid)
+    # bilinear sample across remap's 1/32 px grid), each applied to its marker's points
     sq = f0._inner_square
-    if h == 1:
-        Hm = cv2.getPerspectiveTransform(sq, corners_ideal[have[0]].astype(np.float32))
-        hom = inner_hom @ Hm.T
-    else:
-        Hs = np.array(
-            [cv2.getPerspectiveTransform(sq, corners_ideal[k].astype(np.float32)) for k in have]
-        )
-        hom = np.einsum("nj,nij->ni", inner_hom, Hs[point_marker])
+    cf = corners_ideal.astype(np.float32)
+    homs = [
+        f._inner_hom @ cv2.getPerspectiveTransform(sq, cf[k]).T  # type: ignore[operator]
+        for k, f in zip(have, F, strict=True)
+    ]
+    hom = homs[0] if h == 1 else np.concatenate(homs)
     w = hom[:, 2]
     bad: set[int] = set()
     if not w.min() > 1e-9:  # a point at or behind the horizon: no shift for its marker
@@ -1390,7 +1382,12 @@ class ArucoEstimator:
         }
         (x0, y0), (x1, y1), (x2, y2), (x3, y3) = c_ideal.tolist()
         sides = 0.0
-        for ax, ay, bx, by in ((x3, y3, x0, y0), (x0, y0, x1, y1), (x1, y1, x2, y2), (x2, y2, x3, y3)):
+        for ax, ay, bx, by in (
+            (x3, y3, x0, y0),
+            (x0, y0, x1, y1),
+            (x1, y1, x2, y2),
+            (x2, y2, x3, y3),
+        ):
             dx, dy = bx - ax, by - ay
             sides += math.sqrt(dx * dx + dy * dy)
         side = 0.25 * sides

@@ -199,9 +199,18 @@ def _rodrigues(v: NDArray[np.floating[Any]]) -> Array:
     th = math.sqrt(float(v @ v))
     if th < 1e-12:
         return _I3.copy()
-    k = v / th
-    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return _I3 + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
+    # I + sin(th) [k]x + (1 - cos(th)) [k]x^2, entry by entry in floats (a 3 x 3 in numpy
+    # costs more in calls than in arithmetic)
+    x, y, z = (float(c) / th for c in v)
+    s, c1 = math.sin(th), 1.0 - math.cos(th)
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return np.array(
+        [
+            [1.0 + c1 * (-zz - yy), -s * z + c1 * xy, s * y + c1 * xz],
+            [s * z + c1 * xy, 1.0 + c1 * (-zz - xx), -s * x + c1 * yz],
+            [-s * y + c1 * xz, s * x + c1 * yz, 1.0 + c1 * (-yy - xx)],
+        ]
+    )
 
 
 class MarkerSetEstimator:
