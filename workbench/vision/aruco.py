@@ -476,6 +476,11 @@ def fit_edges(
     return _fit_markers(list(fitters), image, cs)
 
 
+#: numpy's reductions without the array methods' Python wrappers (the same loops; a
+#: microsecond a call, which a fit makes dozens of)
+_sum, _min, _max = np.add.reduce, np.minimum.reduce, np.maximum.reduce
+
+
 def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> list[EdgeFit | None]:
     """The edge fit (see :meth:`EdgeFitter.fit` and the module docstring) of markers whose
     fitters ``F`` share bits, lens and contrast limit, on detected corners ``cs`` (M, 4, 2)
@@ -502,8 +507,8 @@ def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> li
     c = lens.undistort(cs.reshape(E, 2))
     cn = c[nx]
     d = cn - c
-    L = np.sqrt((d * d).sum(axis=1))  # (E,)
-    if L.min() < 4.0:
+    L = np.sqrt(_sum(d * d, 1))  # (E,)
+    if _min(L) < 4.0:
         return without(L.reshape(M, 4).min(axis=1) >= 4.0)
     d /= L[:, None]
     nrm = d[:, ::-1] * f0._flip  # (dy, -dx): outward (corners run clockwise, y down)
@@ -512,8 +517,8 @@ def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> li
     # the module across each edge: the two neighbouring edges' extents along its normal
     e_prev = c - c[pv]
     e_next = c[nx2] - cn
-    across = 0.5 * (np.abs((e_prev * nrm).sum(axis=1)) + np.abs((e_next * nrm).sum(axis=1))) * n_mod
-    if across.min() < 0.5:
+    across = 0.5 * (np.abs(_sum(e_prev * nrm, 1)) + np.abs(_sum(e_next * nrm, 1))) * n_mod
+    if _min(across) < 0.5:
         return without(across.reshape(M, 4).min(axis=1) >= 0.5)
     ls, lo = f0._line_s, f0._line_offs
     ns, npf = len(ls), len(lo)
@@ -532,7 +537,7 @@ def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> li
     step = prof[:, -1] - prof[:, 0]  # (E ns,)
     srt = np.sort(step.reshape(M, K), axis=1)
     med = 0.5 * (srt[:, (K - 1) // 2] + srt[:, K // 2])  # (M,)
-    if med.min() < f0.min_contrast_levels:
+    if _min(med) < f0.min_contrast_levels:
         return without(med >= f0.min_contrast_levels)
     # per edge, linear along it (light and blur differ from edge to edge: an oblique edge
     # with a module of 2-3 px across loses contrast to its neighbouring bits): least squares
@@ -559,7 +564,7 @@ def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> li
         model = np.maximum(np.array([icpt, slope]).T @ f0._one_x.T, floor)
         if it == 0:
             keep = y > 0.75 * model
-    ratio_min = (y / model).reshape(M, K).min(axis=1)
+    ratio_min = _min((y / model).reshape(M, K), 1)
     g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
     np.maximum(g, 0.0, out=g)
     G = g @ f0._g_moments  # (E ns, 3): sum, first and second moments over the offsets
@@ -571,17 +576,17 @@ def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> li
     width = 0.5 * (sd[:, (K - 1) // 2] + sd[:, K // 2])
     loc = loc.reshape(E, ns) * across[:, None]
     p = pts + loc[:, :, None] * nrm[:, None, :]  # (E, ns, 2) edge points, ideal px
-    cen = p.sum(axis=1) / ns
+    cen = _sum(p, 1) / ns
     q = p - cen[:, None, :]
-    mom = (q[:, :, :, None] * q[:, :, None, :]).sum(axis=1)  # (E, 2, 2)
+    mom = _sum(q[:, :, :, None] * q[:, :, None, :], 1)  # (E, 2, 2)
     ang = 0.5 * np.arctan2(2.0 * mom[:, 0, 1], mom[:, 0, 0] - mom[:, 1, 1])
     ux, uy = np.cos(ang), np.sin(ang)  # each edge's principal direction
     resid = q[:, :, 1] * ux[:, None] - q[:, :, 0] * uy[:, None]
-    per_edge = np.sqrt((resid * resid).sum(axis=1) / ns).reshape(M, 4)
+    per_edge = np.sqrt(_sum(resid * resid, 1) / ns).reshape(M, 4)
     # corner k is where edge k-1 (ending at it) meets edge k (starting at it)
     uxp, uyp = ux[pv], uy[pv]
     cross = uxp * uy - uyp * ux
-    if np.abs(cross).min() < 1e-3:
+    if _min(np.abs(cross)) < 1e-3:
         return without(np.abs(cross).reshape(M, 4).min(axis=1) >= 1e-3)
     cp = cen[pv]
     w = cen - cp
@@ -589,8 +594,8 @@ def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> li
     out = np.empty((E, 2))
     out[:, 0] = cp[:, 0] + s1 * uxp
     out[:, 1] = cp[:, 1] + s1 * uyp
-    mod_min = module.reshape(M, 4).min(axis=1)
-    wander = np.abs(out - c).reshape(M, 8).max(axis=1) > 0.5 * mod_min + 2.0
+    mod_min = _min(module.reshape(M, 4), 1)
+    wander = _max(np.abs(out - c).reshape(M, 8), 1) > 0.5 * mod_min + 2.0
     if wander.any():  # the fit wandered: not the square the detector found
         return without(~wander)
     shift, spread_b = _border_shifts(F, image, out.reshape(M, 4, 2))
@@ -609,11 +614,11 @@ def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> li
         out[:, 1] = cp[:, 1] + s2 * uyp
     corners = out.reshape(M, 4, 2)
     img_px = lens.distort(corners)
-    res_max = per_edge.max(axis=1).tolist()
-    res_mean = (per_edge.sum(axis=1) / 4).tolist()
+    res_max = _max(per_edge, 1).tolist()
+    res_mean = (_sum(per_edge, 1) / 4).tolist()
     ratio_l, mod_l, width_l = (
         ratio_min.tolist(),
-        across.reshape(M, 4).min(axis=1).tolist(),
+        _min(across.reshape(M, 4), 1).tolist(),
         width.tolist(),
     )
     return [
@@ -698,7 +703,7 @@ def _border_shifts(
     One ``remap`` for all."""
     M = len(fitters)
     shift, spread = [math.nan] * M, [math.nan] * M
-    have = [k for k, f in enumerate(fitters) if f._inner_hom is not None]
+    have = [k for k, f in enumerate(fitters) if f._inner is not None and f._inner_hom is not None]
     if not have:
         return shift, spread
     F = [fitters[k] for k in have]
@@ -1218,12 +1223,13 @@ class ArucoEstimator:
         """The marker's corners (4, 2) in full-image pixels, None when ``box`` was given and it
         is not in it, or the reason it is lost ("not_found", "duplicate")."""
         ids, corners = detect_markers(self.detector, image, box)
-        where = np.flatnonzero(ids == self.marker.id)
+        mid = self.marker.id
+        where = [k for k, i in enumerate(ids.tolist()) if i == mid]
         if len(where) > 1:
             return "duplicate"
-        if len(where) == 0:
+        if not where:
             return None if box is not None else "not_found"
-        return corners[int(where[0])]
+        return corners[where[0]]
 
     def _lost(self, t: float, reason: str, t0: float, **kw: Any) -> VisionEstimate:
         self._state = "lost"
