@@ -525,10 +525,18 @@ def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> li
     K = 4 * ns
     pts = c[:, None, :] + (ls[None, :, None] * L[:, None, None]) * d[:, None, :]  # (E, ns, 2)
     off = lo[None, :] * across[:, None]  # (E, P) px
-    grid = pts[:, :, None, :] + off[:, None, :, None] * nrm[:, None, None, :]
-    prof = cv2.remap(
-        image, lens.distort(grid).reshape(E * ns, npf, 2).astype(np.float32), None, cv2.INTER_LINEAR
-    )
+    # the sample grid (E, ns, P, 2): x and y apart, each with the P offsets innermost (numpy
+    # loops fast along a long last axis, slowly along one of 2)
+    gx = pts[:, :, 0, None] + (off * nrm[:, 0, None])[:, None, :]
+    gy = pts[:, :, 1, None] + (off * nrm[:, 1, None])[:, None, :]
+    if lens.ideal:
+        grid32 = np.empty((E * ns, npf, 2), dtype=np.float32)
+        grid32[:, :, 0] = gx.reshape(E * ns, npf)
+        grid32[:, :, 1] = gy.reshape(E * ns, npf)
+    else:
+        grid = lens.distort(np.stack([gx, gy], axis=-1))
+        grid32 = grid.reshape(E * ns, npf, 2).astype(np.float32)
+    prof = cv2.remap(image, grid32, None, cv2.INTER_LINEAR)
     prof = prof @ f0._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
     # contrast of each profile: quiet zone (outer end) minus black border (inner end),
     # against a smooth model of the light over the marker fitted robustly to all 48 profiles:
@@ -1184,8 +1192,9 @@ class ArucoEstimator:
         contrast = math.nan
         extra: dict[str, Any] = {}
         corner_sigma = 0.0
-        c_ideal = self.lens.undistort(c)
-        if self.refine == "edges":
+        if self.refine != "edges":
+            c_ideal = self.lens.undistort(c)
+        else:  # the fit undistorts the corners itself
             fit = self.fitter.fit(image, c)
             if fit is None:
                 return self._lost(t, "edges", t0, corners_px=c)
