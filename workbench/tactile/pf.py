@@ -7,9 +7,10 @@ frame by that particle, lie on the object surface.
 
 - particles: ``particles`` poses (R_i, d_i) around the initial pose (A5), spread by
   ``initial_sigma_deg`` / ``initial_sigma_m``;
-- prediction: every particle is moved by the rigid motion that carries the held palm contacts
-  from the last sample to this one (the object follows the fingers; kept with fewer than three
-  held fingers), then diffused by a random walk (``q_rot_deg`` [deg/sqrt(s)], ``q_trans``
+- prediction: every particle is moved by the rigid motion that carries the held contacts
+  from the last sample to this one (the object follows the fingers: the previous contacts
+  carried by their fingertips' own frames when the sample has them, else the palm contacts'
+  own motion, as the ekf's; kept with fewer than three held fingers), then diffused by a random walk (``q_rot_deg`` [deg/sqrt(s)], ``q_trans``
   [m/sqrt(s)]) plus ``motion_fraction`` of that motion, as a left perturbation in the palm
   frame; anchors move by rolling as the Tracker's do (the sensor displacement);
 - likelihood: ``exp(-sum_c s_c^2 / (2 sigma_surface^2))`` with ``s_c`` the distance of contact
@@ -39,7 +40,7 @@ from numpy.typing import ArrayLike
 
 from ..episode import TactileSample
 from ..geometry import check_transform
-from ._filter import begin_update, held_motion, rotation_angle
+from ._filter import begin_update, held_motion, rotation_angle, tip_frames
 from .estimate import Array
 from .protocol import SourceUpdate, check_options
 from .surfaces import Surface
@@ -133,6 +134,7 @@ class ParticleFilter:
         self._T = T0
         self._t: float | None = None
         self._q_prev: dict[str, Array] = {}
+        self._tips_prev: dict[str, tuple[Array, Array]] = {}
         self._anchors: dict[str, Array] = {}
         self._sensor: dict[str, Array] = {}
 
@@ -162,14 +164,17 @@ class ParticleFilter:
         fingers = sample.fingers
         # prediction: move with the held contacts, then diffuse
         turn = move = 0.0
-        held, dT = held_motion(self._q_prev, fingers, Q)
+        tips = tip_frames(sample)
+        held, dT = held_motion(self._q_prev, fingers, Q, self._tips_prev, tips)
         if dT is not None:
             Qp = np.array([self._q_prev[fingers[i]] for i in held])
             self.R = dT[:3, :3][None] @ self.R
             self.d = self.d @ dT[:3, :3].T + dT[:3, 3]
             turn = rotation_angle(dT[:3, :3])
-            move = float(np.linalg.norm(Q[held].mean(0) - Qp.mean(0)))
+            c0 = Qp.mean(0)
+            move = float(np.linalg.norm(dT[:3, :3] @ c0 + dT[:3, 3] - c0))
         self._q_prev = {f: Q[i].copy() for i, f in enumerate(fingers)}
+        self._tips_prev = tips
         sr = math.sqrt(self.q_rot**2 * dt + (self.motion_fraction * turn) ** 2)
         st = math.sqrt(self.q_trans**2 * dt + (self.motion_fraction * move) ** 2)
         if sr > 0 or st > 0:
