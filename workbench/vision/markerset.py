@@ -380,6 +380,13 @@ def inner_edge_corners(
     return _homography_apply(H, sq), delta, rms, len(idx)
 
 
+#: the profile offsets [module] of :func:`inner_edge_corners_many`, their midpoints, and the
+#: grey weights of an RGB sample
+_IEC_OFFS = np.linspace(-0.4, 0.4, 9)
+_IEC_MID = 0.5 * (_IEC_OFFS[1:] + _IEC_OFFS[:-1])
+_GRAY = np.array([0.299, 0.587, 0.114])
+
+
 def inner_edge_corners_many(
     image: NDArray[np.uint8],
     corners_ideal: Sequence[Array],
@@ -408,8 +415,7 @@ def inner_edge_corners_many(
         sq = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]], dtype=np.float32)
         H = cv2.getPerspectiveTransform(sq, np.asarray(c, dtype=np.float32)).astype(np.float64)
         Hs[k] = H / H[2, 2]
-    offs = np.linspace(-0.4, 0.4, 9)
-    mid = 0.5 * (offs[1:] + offs[:-1])
+    offs, mid = _IEC_OFFS, _IEC_MID
     nO = len(offs)
     keep = np.ones(len(M), dtype=bool)
     alive = np.ones(K_, dtype=bool)
@@ -421,24 +427,29 @@ def inner_edge_corners_many(
     ends = np.cumsum(cnt)
     sl = [slice(int(e - c), int(e)) for e, c in zip(ends, cnt, strict=True)]
 
-    def apply(Hk: Array, pts: Array) -> Array:  # per-sample homographies (S, 3, 3)
-        ex = (slice(None),) + (None,) * (pts.ndim - 2)
+    def apply(h9: list[Array], pts: Array) -> Array:  # per-sample homographies' 9 entries
+        h00, h01, h02, h10, h11, h12, h20, h21, h22 = (
+            h9 if pts.ndim == 2 else [hc[:, None] for hc in h9]
+        )
         px, py = pts[..., 0], pts[..., 1]
-        w = Hk[:, 2, 0][ex] * px + Hk[:, 2, 1][ex] * py + Hk[:, 2, 2][ex]
+        w = h20 * px + h21 * py + h22
         out = np.empty(pts.shape)
-        out[..., 0] = (Hk[:, 0, 0][ex] * px + Hk[:, 0, 1][ex] * py + Hk[:, 0, 2][ex]) / w
-        out[..., 1] = (Hk[:, 1, 0][ex] * px + Hk[:, 1, 1][ex] * py + Hk[:, 1, 2][ex]) / w
+        out[..., 0] = (h00 * px + h01 * py + h02) / w
+        out[..., 1] = (h10 * px + h11 * py + h12) / w
         return out
 
+    in_marker = [seg == k for k in range(K_)]
+
     for _ in range(int(rounds)):
-        Hseg = Hs[seg]
-        grid = lens.distort(apply(Hseg, P).reshape(-1, 2)).reshape(len(M), nO, 2)
+        Hseg = Hs[seg].reshape(-1, 9).T  # (9, S): each entry's column, once a round
+        h9 = list(Hseg)
+        grid = lens.distort(apply(h9, P).reshape(-1, 2)).reshape(len(M), nO, 2)
         prof = cv2.remap(image, grid.astype(np.float32), None, cv2.INTER_LINEAR)
-        prof = prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
+        prof = prof @ _GRAY if prof.ndim == 3 else prof.astype(np.float64)
         step = prof[:, -1] - prof[:, 0]
         med = np.empty(K_)
         for k in range(K_):
-            sk = step[seg == k]
+            sk = step[in_marker[k]]
             med[k] = float(np.partition(sk, len(sk) // 2)[len(sk) // 2])
         alive &= med > 0.0
         mseg = med[seg]
@@ -451,9 +462,9 @@ def inner_edge_corners_many(
         used = n_good
         if not alive.any():
             break
-        pm = apply(Hseg, M + oc[:, None] * Nm)
-        a = apply(Hseg, M + 0.5 * Nm) - apply(Hseg, M - 0.5 * Nm)
-        nu = a / np.linalg.norm(a, axis=1)[:, None]
+        pm = apply(h9, M + oc[:, None] * Nm)
+        a = apply(h9, M + 0.5 * Nm) - apply(h9, M - 0.5 * Nm)
+        nu = a / np.sqrt(np.add.reduce(a * a, axis=1))[:, None]  # (np.linalg.norm's sum)
         h = Hs.reshape(K_, 9)[:, :8].copy()
         gw = good.astype(np.float64)
         J = np.empty((len(M), 9))
@@ -490,10 +501,11 @@ def inner_edge_corners_many(
         r = nu[:, 0] * (u - pm[:, 0]) + nu[:, 1] * (v - pm[:, 1]) - delta[seg]
         ar = np.abs(r)
         for k in np.flatnonzero(alive).tolist():
-            rk = ar[good & (seg == k)]
-            rms[k] = math.sqrt(float((rk * rk).mean()))
+            gk = good & in_marker[k]
+            rk = ar[gk]
+            rms[k] = math.sqrt(float(np.add.reduce(rk * rk)) / len(rk))  # (the mean's sum)
             s_r = max(1.4826 * float(np.partition(rk, len(rk) // 2)[len(rk) // 2]), 0.01)
-            keep[(seg == k) & good & (ar > 4.0 * s_r)] = False
+            keep[gk & (ar > 4.0 * s_r)] = False
         Hs = np.concatenate([h, np.ones((K_, 1))], axis=1).reshape(K_, 3, 3)
     out: list[tuple[Array, float, float, int] | None] = []
     for k in range(K_):
