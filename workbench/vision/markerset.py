@@ -486,7 +486,8 @@ def inner_edge_corners_many(
             sc = np.sqrt(A[:, np.arange(9), np.arange(9)])
             sc[sc == 0.0] = 1.0
             A = A / (sc[:, :, None] * sc[:, None, :])
-            A[~alive] = np.eye(9)
+            if not alive.all():
+                A[~alive] = np.eye(9)
             try:
                 st = np.linalg.solve(A, (b / sc)[:, :, None])[:, :, 0] / sc
             except np.linalg.LinAlgError:
