@@ -105,6 +105,7 @@ from .aruco import (
     EdgeFit,
     VisionEstimate,
     _angle_between,
+    _bounds,
     check_marker,
     choose_candidate,
     corner_sigma_px,
@@ -208,14 +209,29 @@ class _JointFit:
 _I3 = np.eye(3)  # (np.eye costs more than the rest of a small rotation)
 
 
+def _box_area(c: Array) -> float:
+    """Area [px^2] of the axis-aligned box around corners (4, 2)."""
+    lx, ly, hx, hy = _bounds(c)
+    return (hx - lx) * (hy - ly)
+
+
 def _rodrigues(v: NDArray[np.floating[Any]]) -> Array:
     """The rotation matrix (3, 3) of the rotation vector ``v`` (3,) [rad]."""
     th = math.sqrt(float(v @ v))
     if th < 1e-12:
         return _I3.copy()
-    k = v / th
-    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return _I3 + math.sin(th) * Kx + (1.0 - math.cos(th)) * (Kx @ Kx)
+    # I + sin(th) [k]x + (1 - cos(th)) [k]x^2, entry by entry in floats (a 3 x 3 in numpy
+    # costs more in calls than in arithmetic)
+    x, y, z = (float(c) / th for c in v)
+    s, c1 = math.sin(th), 1.0 - math.cos(th)
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return np.array(
+        [
+            [1.0 + c1 * (-zz - yy), -s * z + c1 * xy, s * y + c1 * xz],
+            [s * z + c1 * xy, 1.0 + c1 * (-zz - xx), -s * x + c1 * yz],
+            [-s * y + c1 * xz, s * x + c1 * yz, 1.0 + c1 * (-yy - xx)],
+        ]
+    )
 
 
 def _per_marker_rms(r: Array, n_markers: int, counts: Sequence[int] | None) -> Array:
@@ -364,6 +380,13 @@ def inner_edge_corners(
     return _homography_apply(H, sq), delta, rms, len(idx)
 
 
+#: the profile offsets [module] of :func:`inner_edge_corners_many`, their midpoints, and the
+#: grey weights of an RGB sample
+_IEC_OFFS = np.linspace(-0.4, 0.4, 9)
+_IEC_MID = 0.5 * (_IEC_OFFS[1:] + _IEC_OFFS[:-1])
+_GRAY = np.array([0.299, 0.587, 0.114])
+
+
 def inner_edge_corners_many(
     image: NDArray[np.uint8],
     corners_ideal: Sequence[Array],
@@ -392,8 +415,7 @@ def inner_edge_corners_many(
         sq = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]], dtype=np.float32)
         H = cv2.getPerspectiveTransform(sq, np.asarray(c, dtype=np.float32)).astype(np.float64)
         Hs[k] = H / H[2, 2]
-    offs = np.linspace(-0.4, 0.4, 9)
-    mid = 0.5 * (offs[1:] + offs[:-1])
+    offs, mid = _IEC_OFFS, _IEC_MID
     nO = len(offs)
     keep = np.ones(len(M), dtype=bool)
     alive = np.ones(K_, dtype=bool)
@@ -405,24 +427,29 @@ def inner_edge_corners_many(
     ends = np.cumsum(cnt)
     sl = [slice(int(e - c), int(e)) for e, c in zip(ends, cnt, strict=True)]
 
-    def apply(Hk: Array, pts: Array) -> Array:  # per-sample homographies (S, 3, 3)
-        ex = (slice(None),) + (None,) * (pts.ndim - 2)
+    def apply(h9: list[Array], pts: Array) -> Array:  # per-sample homographies' 9 entries
+        h00, h01, h02, h10, h11, h12, h20, h21, h22 = (
+            h9 if pts.ndim == 2 else [hc[:, None] for hc in h9]
+        )
         px, py = pts[..., 0], pts[..., 1]
-        w = Hk[:, 2, 0][ex] * px + Hk[:, 2, 1][ex] * py + Hk[:, 2, 2][ex]
+        w = h20 * px + h21 * py + h22
         out = np.empty(pts.shape)
-        out[..., 0] = (Hk[:, 0, 0][ex] * px + Hk[:, 0, 1][ex] * py + Hk[:, 0, 2][ex]) / w
-        out[..., 1] = (Hk[:, 1, 0][ex] * px + Hk[:, 1, 1][ex] * py + Hk[:, 1, 2][ex]) / w
+        out[..., 0] = (h00 * px + h01 * py + h02) / w
+        out[..., 1] = (h10 * px + h11 * py + h12) / w
         return out
 
+    in_marker = [seg == k for k in range(K_)]
+
     for _ in range(int(rounds)):
-        Hseg = Hs[seg]
-        grid = lens.distort(apply(Hseg, P).reshape(-1, 2)).reshape(len(M), nO, 2)
+        Hseg = Hs[seg].reshape(-1, 9).T  # (9, S): each entry's column, once a round
+        h9 = list(Hseg)
+        grid = lens.distort(apply(h9, P).reshape(-1, 2)).reshape(len(M), nO, 2)
         prof = cv2.remap(image, grid.astype(np.float32), None, cv2.INTER_LINEAR)
-        prof = prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
+        prof = prof @ _GRAY if prof.ndim == 3 else prof.astype(np.float64)
         step = prof[:, -1] - prof[:, 0]
         med = np.empty(K_)
         for k in range(K_):
-            sk = step[seg == k]
+            sk = step[in_marker[k]]
             med[k] = float(np.partition(sk, len(sk) // 2)[len(sk) // 2])
         alive &= med > 0.0
         mseg = med[seg]
@@ -435,9 +462,9 @@ def inner_edge_corners_many(
         used = n_good
         if not alive.any():
             break
-        pm = apply(Hseg, M + oc[:, None] * Nm)
-        a = apply(Hseg, M + 0.5 * Nm) - apply(Hseg, M - 0.5 * Nm)
-        nu = a / np.linalg.norm(a, axis=1)[:, None]
+        pm = apply(h9, M + oc[:, None] * Nm)
+        a = apply(h9, M + 0.5 * Nm) - apply(h9, M - 0.5 * Nm)
+        nu = a / np.sqrt(np.add.reduce(a * a, axis=1))[:, None]  # (np.linalg.norm's sum)
         h = Hs.reshape(K_, 9)[:, :8].copy()
         gw = good.astype(np.float64)
         J = np.empty((len(M), 9))
@@ -459,7 +486,8 @@ def inner_edge_corners_many(
             sc = np.sqrt(A[:, np.arange(9), np.arange(9)])
             sc[sc == 0.0] = 1.0
             A = A / (sc[:, :, None] * sc[:, None, :])
-            A[~alive] = np.eye(9)
+            if not alive.all():
+                A[~alive] = np.eye(9)
             try:
                 st = np.linalg.solve(A, (b / sc)[:, :, None])[:, :, 0] / sc
             except np.linalg.LinAlgError:
@@ -474,10 +502,11 @@ def inner_edge_corners_many(
         r = nu[:, 0] * (u - pm[:, 0]) + nu[:, 1] * (v - pm[:, 1]) - delta[seg]
         ar = np.abs(r)
         for k in np.flatnonzero(alive).tolist():
-            rk = ar[good & (seg == k)]
-            rms[k] = math.sqrt(float((rk * rk).mean()))
+            gk = good & in_marker[k]
+            rk = ar[gk]
+            rms[k] = math.sqrt(float(np.add.reduce(rk * rk)) / len(rk))  # (the mean's sum)
             s_r = max(1.4826 * float(np.partition(rk, len(rk) // 2)[len(rk) // 2]), 0.01)
-            keep[(seg == k) & good & (ar > 4.0 * s_r)] = False
+            keep[gk & (ar > 4.0 * s_r)] = False
         Hs = np.concatenate([h, np.ones((K_, 1))], axis=1).reshape(K_, 3, 3)
     out: list[tuple[Array, float, float, int] | None] = []
     for k in range(K_):
@@ -702,6 +731,8 @@ class MarkerSetEstimator:
         self._T_marker_object = [inv_T(m.T_object_marker) for m in ms]
         self._K = np.ascontiguousarray(camera.K, dtype=np.float64)
         self._fxy = (self._K[0, 0], self._K[1, 1], self._K[0, 2], self._K[1, 2])
+        self._f2 = np.array([self._K[0, 0], self._K[1, 1]])
+        self._c2 = np.array([self._K[0, 2], self._K[1, 2]])
         self._T_palm_camera = camera.T_palm_camera
         self._T_camera_palm = inv_T(camera.T_palm_camera)
         self._B_palm_camera = np.kron(np.eye(2), camera.T_palm_camera[:3, :3])
@@ -895,7 +926,7 @@ class MarkerSetEstimator:
         noise = math.nan
         if found and self._per[0].refine == "edges":
             # on the window the single estimator uses, around the largest marker in view
-            kb = max(found, key=lambda k: float(np.ptp(found[k], axis=0).prod()))
+            kb = max(found, key=lambda k: _box_area(found[k]))
             noise = estimate_noise(image, self._per[kb]._roi_box(image.shape, found[kb], 0.25))
         order = sorted(found)
         fits: list[Any] = [False] * len(order)
@@ -1248,11 +1279,10 @@ class MarkerSetEstimator:
         if z.min() <= 1e-6:
             return None
         iz = 1.0 / z
-        xn, yn = Xc[:, 0] * iz, Xc[:, 1] * iz
+        xy = Xc[:, :2] * iz[:, None]
+        xn, yn = xy[:, 0], xy[:, 1]
         fx, fy, cx, cy = self._fxy
-        r = np.empty((len(X), 2))
-        r[:, 0] = fx * xn + cx - x[:, 0]
-        r[:, 1] = fy * yn + cy - x[:, 1]
+        r = xy * self._f2 + self._c2 - x
         # d(u, v) = a . dXc with a = (fx/z, 0, -fx x/z^2), (0, fy/z, -fy y/z^2), and
         # dXc = dtheta x q + dt (+ b' R D): a . (dtheta x q) = dtheta . (q x a)
         fz, gz = fx * iz, fy * iz
@@ -1300,18 +1330,23 @@ class MarkerSetEstimator:
         r, J = out
         cost = float(r @ r) + w2 * b * b
         lam = 1e-6
-        diag = np.diag_indices(n_par)
+        cv2 = self._cv2
         for _ in range(20):
             H = J.T @ J
             g = J.T @ r
             if n_par == 7:
                 H[6, 6] += w2
                 g[6] += w2 * b
-            H[diag] *= 1.0 + lam
-            try:
-                step = -np.linalg.solve(H, g)
-            except np.linalg.LinAlgError:
-                return None
+            H.flat[:: n_par + 1] *= 1.0 + lam  # the diagonal
+            # OpenCV's LU (as LAPACK's, partial pivoting; a third of numpy's call cost);
+            # numpy's where it reports a singular matrix, which then raises
+            ok, sol = cv2.solve(H, g.reshape(n_par, 1), flags=cv2.DECOMP_LU)
+            if not ok:
+                try:
+                    sol = np.linalg.solve(H, g)
+                except np.linalg.LinAlgError:
+                    return None
+            step = -sol.reshape(n_par)
             small = float(np.abs(step[:6]).max()) < 1e-7  # [rad, m]
             if small and lam < 1e-3:
                 break  # converged (the next step would change the pose by less)
