@@ -12,6 +12,7 @@ SVD. Results agree with the SVD solution to ~1e-12 (tested).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 Vec = list[float]
 
@@ -284,14 +285,28 @@ def rigid_fit_small(
     R = horn_rotation(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz, go, gp)
     if R is None:
         return None
+    d, res = translation_and_residuals(R, (cpx, cpy, cpz), (cox, coy, coz), Pl, Ql)
+    return R, d, res
+
+
+def translation_and_residuals(
+    R: list[list[float]],
+    cp: Sequence[float],
+    co: Sequence[float],
+    Pl: Sequence[Sequence[float]],
+    Ql: Sequence[Sequence[float]],
+) -> tuple[list[float], list[float]]:
+    """On floats: the translation ``d = c_p - R c_o`` that carries the object-frame centroid
+    ``co`` onto the palm-frame centroid ``cp`` under the rotation ``R`` (rows), and each pair's
+    residual ``|R p + d - q|`` [m]."""
     R0, R1, R2 = R
-    d0 = cpx - (R0[0] * cox + R0[1] * coy + R0[2] * coz)
-    d1 = cpy - (R1[0] * cox + R1[1] * coy + R1[2] * coz)
-    d2 = cpz - (R2[0] * cox + R2[1] * coy + R2[2] * coz)
+    d0 = cp[0] - (R0[0] * co[0] + R0[1] * co[1] + R0[2] * co[2])
+    d1 = cp[1] - (R1[0] * co[0] + R1[1] * co[1] + R1[2] * co[2])
+    d2 = cp[2] - (R2[0] * co[0] + R2[1] * co[1] + R2[2] * co[2])
     res = []
     for p, q in zip(Pl, Ql, strict=True):
         ex = R0[0] * p[0] + R0[1] * p[1] + R0[2] * p[2] + d0 - q[0]
         ey = R1[0] * p[0] + R1[1] * p[1] + R1[2] * p[2] + d1 - q[1]
         ez = R2[0] * p[0] + R2[1] * p[1] + R2[2] * p[2] + d2 - q[2]
         res.append(math.sqrt(ex * ex + ey * ey + ez * ez))
-    return [R0, R1, R2], [d0, d1, d2], res
+    return [d0, d1, d2], res

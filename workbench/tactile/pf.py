@@ -10,9 +10,10 @@ frame by that particle, lie on the object surface.
 - prediction: every particle is moved by the rigid motion that carries the held contacts
   from the last sample to this one (the object follows the fingers: the previous contacts
   carried by their fingertips' own frames when the sample has them, else the palm contacts'
-  own motion, as the ekf's; kept with fewer than three held fingers), then diffused by a random walk (``q_rot_deg`` [deg/sqrt(s)], ``q_trans``
-  [m/sqrt(s)]) plus ``motion_fraction`` of that motion, as a left perturbation in the palm
-  frame; anchors move by rolling as the Tracker's do (the sensor displacement);
+  own motion, as the ekf's; kept with fewer than three held fingers), then diffused by a
+  random walk (``q_rot_deg`` [deg/sqrt(s)], ``q_trans`` [m/sqrt(s)]) plus
+  ``motion_fraction`` of that motion, as a left perturbation in the palm frame; anchors
+  move by rolling as the Tracker's do (the sensor displacement);
 - likelihood: ``exp(-sum_c s_c^2 / (2 sigma_surface^2))`` with ``s_c`` the distance of contact
   ``c`` (mapped into the object frame by the particle) to its closest surface point, and, in
   ``mode="anchored"``, ``exp(-|R_i p_c + d_i - q_c|^2 / (2 sigma_anchor^2))`` for the anchored

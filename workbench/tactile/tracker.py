@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike
 from ..episode import TactileSample
 from ..errors import DegenerateContacts
 from ..geometry import check_transform
-from ._smallfit import horn_rotation
+from ._smallfit import horn_rotation, translation_and_residuals
 from .estimate import Array, PoseEstimate, make_T
 from .paper import solve_paper
 from .protocol import SourceUpdate
@@ -468,16 +468,8 @@ class Tracker:
         Rl = horn_rotation(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz, go, gp)
         if Rl is not None:
             R0, R1, R2 = Rl
-            d0 = cp[0] - (R0[0] * co[0] + R0[1] * co[1] + R0[2] * co[2])
-            d1 = cp[1] - (R1[0] * co[0] + R1[1] * co[1] + R1[2] * co[2])
-            d2 = cp[2] - (R2[0] * co[0] + R2[1] * co[1] + R2[2] * co[2])
+            (d0, d1, d2), r = translation_and_residuals(Rl, cp, co, Pl, Ql)
             T = np.array([*R0, d0, *R1, d1, *R2, d2, 0.0, 0.0, 0.0, 1.0]).reshape(4, 4)
-            r = []
-            for p, q in zip(Pl, Ql, strict=True):
-                ex = R0[0] * p[0] + R0[1] * p[1] + R0[2] * p[2] + d0 - q[0]
-                ey = R1[0] * p[0] + R1[1] * p[1] + R1[2] * p[2] + d1 - q[1]
-                ez = R2[0] * p[0] + R2[1] * p[1] + R2[2] * p[2] + d2 - q[2]
-                r.append(math.sqrt(ex * ex + ey * ey + ez * ez))
             res = np.array(r)
         else:  # the quaternion form is ill-posed here: the SVD of the same cross-covariance
             H = np.array([[Sxx, Sxy, Sxz], [Syx, Syy, Syz], [Szx, Szy, Szz]])
