@@ -647,3 +647,40 @@ def test_real_photo_edges_lie_on_the_half_level_crossings(shared_dir):
         ours, theirs = offsets(e.corners_px, cr), offsets(c_bare, cr)
         assert abs(ours.mean()) < 0.1 and np.abs(ours).max() < 0.3, (marker_id, ours)
         assert 0.15 < theirs.mean() < 0.5, (marker_id, theirs)
+
+
+def test_real_photo_corners_agree_with_the_all_edges_homography(shared_dir):
+    """A second corner locator on the real photo: the marker-plane homography fitted to all of
+    a marker's black-to-white edges, its bit edges as well as its border (204-240 edge samples
+    a marker, :func:`workbench.vision.markerset.inner_edge_corners`), against the estimator's
+    edge-line corners (the border's four lines): the two agree within 0.3 px on every corner,
+    where bare OpenCV's contour corners are up to ~1.1 px from both."""
+    import cv2
+
+    from workbench.markers import aruco_dictionary
+    from workbench.vision.aruco import bare_opencv_pose
+    from workbench.vision.markerset import inner_edge_corners, marker_edge_samples
+
+    rgb, cam = _photo(shared_dir)
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    bare = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250), cv2.aruco.DetectorParameters()
+    )
+    dic = aruco_dictionary("DICT_6X6_250")
+    worst_two, worst_bare = 0.0, 0.0
+    for marker_id in GOLD_CORNERS:
+        mk = MarkerSpec("DICT_6X6_250", marker_id, 0.05, np.eye(4))
+        est = ArucoEstimator(cam, mk)
+        e = est.estimate(rgb, t=0.0)
+        assert e.status == "ok"
+        pat = dic.getBitsFromByteList(dic.bytesList[marker_id : marker_id + 1], 6)
+        fit = inner_edge_corners(
+            gray, est.lens.undistort(e.corners_px), est.lens, marker_edge_samples(np.asarray(pat))
+        )
+        assert fit is not None and fit[3] > 150
+        c_all = est.lens.distort(fit[0])
+        c_bare, _ = bare_opencv_pose(bare, rgb, mk, cam)
+        worst_two = max(worst_two, float(np.abs(c_all - e.corners_px).max()))
+        worst_bare = max(worst_bare, float(np.abs(c_all - c_bare).max()))
+    assert worst_two < 0.3, worst_two
+    assert worst_bare > 2 * worst_two  # OpenCV's corners are the outliers, not ours
