@@ -172,6 +172,8 @@ def _mutate_binary(data: st.DataObject, raw: bytes) -> bytes | None:
         return data.draw(st.binary(min_size=1, max_size=512), label="bytes")
     if kind == "delete_file":
         return None
+    if not raw:  # an earlier mutation emptied the file: nothing to flip
+        return raw
     out = bytearray(raw)
     for _ in range(data.draw(st.integers(1, 8), label="flips")):
         k = data.draw(st.integers(0, len(out) - 1), label="at")

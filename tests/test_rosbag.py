@@ -475,3 +475,42 @@ def test_export_rejects_negative_times(tmp_path):
         w.write_contacts(TactileSample(-0.5, ("ff",), [[0.0, 0.0, 0.0]]))
     with pytest.raises(ValueError, match="times >= 0"):
         export_bag(tmp_path / "s", tmp_path / "bag")
+
+
+@pytest.mark.parametrize(
+    "q",
+    [
+        (-7.5e182, 0.7, -0.02, 0.02),  # finite, but its norm overflows (a fuzzed bag had it)
+        (float("nan"), 0.0, 0.0, 1.0),
+        (0.0, 0.0, 0.0, 0.0),
+    ],
+)
+def test_a_bags_degenerate_orientation_is_a_session_error_naming_where(q):
+    from types import SimpleNamespace
+
+    from workbench.rosbag import _checked_pose
+
+    where = "x.db3: topic /object/pose at t=0.5"
+    quat = SimpleNamespace(w=q[0], x=q[1], y=q[2], z=q[3])
+    with pytest.raises(SessionError, match="topic /object/pose at t=0.5: not a pose"):
+        _checked_pose(where, SimpleNamespace(x=0.0, y=0.0, z=0.1), quat)
+
+
+def test_a_bags_pose_is_the_transform_of_its_position_and_quaternion():
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    from workbench.rosbag import _checked_pose
+
+    r = Rotation.from_rotvec([0.1, -0.2, 0.3])
+    x, y, z, w = r.as_quat()
+    T = _checked_pose(
+        "here", SimpleNamespace(x=0.01, y=0.02, z=0.03), SimpleNamespace(w=w, x=x, y=y, z=z)
+    )
+    np.testing.assert_allclose(T[:3, :3], r.as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(T[:3, 3], [0.01, 0.02, 0.03])
+    with pytest.raises(SessionError, match="position must be finite"):
+        _checked_pose(
+            "here", SimpleNamespace(x=float("inf"), y=0, z=0), SimpleNamespace(w=1, x=0, y=0, z=0)
+        )

@@ -61,7 +61,6 @@ from .geometry import (
     T_to_pos_quat,
     check_transform,
     pos_quat_to_T,
-    quat_wxyz_to_R,
 )
 from .session import (
     CONTACTS_CSV,
@@ -752,7 +751,8 @@ def _write_bag_events(
                 writer.write_joints(t, dict(zip(names, map(float, payload.position), strict=True)))
             elif kind == "gt":
                 p, o = payload.pose.position, payload.pose.orientation
-                writer.write_ground_truth(t, pos_quat_to_T([p.x, p.y, p.z], [o.w, o.x, o.y, o.z]))
+                where = f"{bag}: topic {m.ground_truth} at t={t}"
+                writer.write_ground_truth(t, _checked_pose(where, p, o))
             else:
                 _import_image(writer, t, payload[0], bag, visible_fraction=payload[1])
 
@@ -851,7 +851,8 @@ def _group_contacts(bag: Path, got: Mapping[str, Any], m: TopicMap) -> dict[int,
             if mt and tr.header.frame_id == m.palm_frame:
                 q = tr.transform.rotation
                 ns = _stamp_ns(tr, 0)
-                tips[ns][mt.group("finger")] = quat_wxyz_to_R([q.w, q.x, q.y, q.z])
+                where = f"{bag}: topic {m.tf}, frame {tr.child_frame_id} at stamp {ns} ns"
+                tips[ns][mt.group("finger")] = _checked_pose(where, None, q)[:3, :3]
     out: dict[int, dict[str, Any]] = {}
     for ns, pts in base.items():
         sample: dict[str, Any] = {"ps_palm": {f: _xyz(v.point) for f, v in pts.items()}}
@@ -880,6 +881,19 @@ def _group_contacts(bag: Path, got: Mapping[str, Any], m: TopicMap) -> dict[int,
     return out
 
 
+def _checked_pose(where: str, p: Any, q: Any) -> np.ndarray:
+    """A bag's position ``p`` (x, y, z; None: the origin) and orientation ``q`` (w, x, y, z) as a
+    4x4 transform, or a SessionError naming ``where`` for a non-finite or degenerate one (a
+    quaternion too large to normalise, NaN, zero)."""
+    try:
+        xyz = [0.0, 0.0, 0.0] if p is None else _xyz(p)
+        if not np.all(np.isfinite(xyz)):
+            raise ValueError(f"position must be finite, got {xyz}")
+        return pos_quat_to_T(xyz, [float(q.w), float(q.x), float(q.y), float(q.z)])
+    except (TypeError, ValueError) as e:
+        raise SessionError(f"{where}: not a pose: {e}") from None
+
+
 def _xyz(v: Any) -> list[float]:
     return [float(v.x), float(v.y), float(v.z)]
 
@@ -899,7 +913,8 @@ def _camera_from_bag(bag: Path, got: Mapping[str, Any], m: TopicMap) -> dict[str
         for tr in tfm.transforms:
             if tr.header.frame_id == m.palm_frame and tr.child_frame_id == info.header.frame_id:
                 q, p = tr.transform.rotation, tr.transform.translation
-                T_palm_camera = pos_quat_to_T([p.x, p.y, p.z], [q.w, q.x, q.y, q.z])
+                where = f"{bag}: topic {m.tf_static}, {m.palm_frame} -> {tr.child_frame_id}"
+                T_palm_camera = _checked_pose(where, p, q)
     if T_palm_camera is None:
         raise SessionError(
             f"{bag}: CameraInfo on {m.camera_info} but no {m.palm_frame} -> "
