@@ -462,6 +462,28 @@ def test_contacts_from_wrench_and_joints(tmp_path):
         assert s.ps_sensor is not None and s.normals_palm is not None
 
 
+def test_a_wrench_whose_contact_overflows_is_one_clear_error(tmp_path):
+    """A finite wrench.csv row far out of range (1e300 N, a corrupted file): Eq 18's solve
+    overflows; the reader names the file, the finger and the time instead of a bare
+    ValueError from the sensing core."""
+    from workbench.hand import Hand
+
+    hand = Hand.from_urdf(URDF)
+    q = {
+        n: float(v) for n, v in zip(hand.joint_names, 0.5 * (hand.lower + hand.upper), strict=True)
+    }
+    with SessionWriter(
+        tmp_path / "s",
+        object_spec={"primitive": "sphere", "radius": 0.03},
+        T_palm_object_initial=np.eye(4),
+        hand={"urdf": str(URDF)},
+    ) as w:
+        w.write_joints(0.0, q)
+        w.write_wrench(0.0, {"ff": ([1e300, 1e300, 1e300], [1e300, 0.0, 0.0])})
+    with pytest.raises(SessionError, match=r"wrench\.csv: finger 'ff' at t=0\.0"):
+        read_session(tmp_path / "s")
+
+
 def test_wrench_without_hand_is_one_clear_error(tmp_path):
     d = _write(
         tmp_path / "s",

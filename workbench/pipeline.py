@@ -646,7 +646,7 @@ def write_estimates_csv(result: RunResult, path: Path) -> None:
     """``t,source,x,y,z,qw,qx,qy,qz,status`` for every track, rows in time order."""
     rows: list[tuple[float, int, list[str]]] = []
     for order, (name, tr) in enumerate(result.tracks.items()):
-        ok = tr.ok & np.all(np.isfinite(tr.Ts_palm_object.reshape(len(tr.t), -1)), axis=1)
+        ok = tr.ok & np.all(np.isfinite(tr.Ts_palm_object.reshape(len(tr.t), 16)), axis=1)
         pos = np.full((len(tr.t), 3), np.nan)
         quat = np.full((len(tr.t), 4), np.nan)
         if ok.any():

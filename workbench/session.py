@@ -1548,7 +1548,13 @@ def _contacts_from_wrench(
         fingers, ps_palm, ps_sensor, normals, forces, Rs = [], [], [], [], [], []
         for finger, w in wr.items():
             F, M = w[:3], w[3:]
-            found = solve(F, M, hand.tips[finger], force_threshold)
+            try:
+                found = solve(F, M, hand.tips[finger], force_threshold)
+            except ValueError as e:  # finite readings whose Eq 18 solve overflows (1e300 N)
+                raise SessionError(
+                    f"{d / WRENCH_CSV}: finger {finger!r} at t={t!r}: the wrench "
+                    f"{w.tolist()} gives no contact (Eq 18): {e}"
+                ) from None
             if found is None:
                 continue
             p, n = found
