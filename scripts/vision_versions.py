@@ -1,7 +1,7 @@
 """Compare the vision estimators of two versions of the workbench on the same frames.
 
 For speed work that must not change what vision decides: ``--base DIR`` is another checkout
-(e.g. ``git worktree add /tmp/base main``); its ``workbench`` package is copied under the name
+(e.g. ``git worktree add ../wb-base main``); its ``workbench`` package is copied under the name
 ``wbbase`` and run beside this checkout's, frame by frame, on
 
 - every frame of the shipped Fig. 5 scenes and their real-camera and marker-set variants
