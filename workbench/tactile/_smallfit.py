@@ -79,6 +79,8 @@ def spread_ratio(X: list[Vec]) -> float:
 
 
 def _det3(a0, a1, a2, b0, b1, b2, c0, c1, c2):  # type: ignore[no-untyped-def]
+    """Determinant of a 3x3 matrix given row by row, entry by entry (floats, or (B,) arrays
+    element-wise)."""
     return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
 
 
@@ -111,6 +113,53 @@ def _null4(
     return v0, v1, v2, v3, v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
 
 
+def horn_quartic(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz, c2=None):  # type: ignore[no-untyped-def]
+    """Horn's symmetric 4x4 matrix ``K`` of the cross-covariance ``S`` (its ten distinct
+    entries ``k00, k01, k02, k03, k11, k12, k13, k22, k23, k33``; ``q^T K q = tr(R S)`` for
+    the unit quaternion ``q`` of ``R``) and its characteristic polynomial ``x^4 + c2 x^2 + c1
+    x + c0`` (Horn 1987; Theobald 2005): ``(k, c2, c1, c0)``. Arithmetic only, so the entries
+    may be floats or (B,) arrays (the batched fit of :mod:`rigid`); ``c2 = -2 |S|_F^2`` may be
+    given when the caller has it cheaper (one einsum over a batch)."""
+    k00 = Sxx + Syy + Szz
+    k01 = Syz - Szy
+    k02 = Szx - Sxz
+    k03 = Sxy - Syx
+    k11 = Sxx - Syy - Szz
+    k12 = Sxy + Syx
+    k13 = Szx + Sxz
+    k22 = -Sxx + Syy - Szz
+    k23 = Syz + Szy
+    k33 = -Sxx - Syy + Szz
+    if c2 is None:
+        c2 = -2.0 * (
+            Sxx * Sxx
+            + Sxy * Sxy
+            + Sxz * Sxz
+            + Syx * Syx
+            + Syy * Syy
+            + Syz * Syz
+            + Szx * Szx
+            + Szy * Szy
+            + Szz * Szz
+        )
+    c1 = -8.0 * _det3(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz)
+    # det K by the 2x2 minors of its first two and last two rows
+    m01 = k00 * k11 - k01 * k01
+    m02 = k00 * k12 - k02 * k01
+    m03 = k00 * k13 - k03 * k01
+    m12 = k01 * k12 - k02 * k11
+    m13 = k01 * k13 - k03 * k11
+    m23 = k02 * k13 - k03 * k12
+    n01 = k02 * k13 - k12 * k03
+    n02 = k02 * k23 - k22 * k03
+    n03 = k02 * k33 - k23 * k03
+    n12 = k12 * k23 - k22 * k13
+    n13 = k12 * k33 - k23 * k13
+    n23 = k22 * k33 - k23 * k23
+    c0 = m01 * n23 - m02 * n13 + m03 * n12 + m12 * n03 - m13 * n02 + m23 * n01
+    return (k00, k01, k02, k03, k11, k12, k13, k22, k23, k33), c2, c1, c0
+
+
 def horn_rotation(
     Sxx: float,
     Sxy: float,
@@ -128,41 +177,8 @@ def horn_rotation(
     (Horn's quaternion form, Theobald's QCP), ``go`` / ``gp`` the weighted scatters ``sum w
     |p|^2`` / ``sum w |q|^2`` (their geometric mean bounds the largest eigenvalue); None when
     the eigenvector is ill-defined (then use the SVD)."""
-    k00 = Sxx + Syy + Szz
-    k01 = Syz - Szy
-    k02 = Szx - Sxz
-    k03 = Sxy - Syx
-    k11 = Sxx - Syy - Szz
-    k12 = Sxy + Syx
-    k13 = Szx + Sxz
-    k22 = -Sxx + Syy - Szz
-    k23 = Syz + Szy
-    k33 = -Sxx - Syy + Szz
-    c2 = -2.0 * (
-        Sxx * Sxx
-        + Sxy * Sxy
-        + Sxz * Sxz
-        + Syx * Syx
-        + Syy * Syy
-        + Syz * Syz
-        + Szx * Szx
-        + Szy * Szy
-        + Szz * Szz
-    )
-    c1 = -8.0 * _det3(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz)
-    m01 = k00 * k11 - k01 * k01
-    m02 = k00 * k12 - k02 * k01
-    m03 = k00 * k13 - k03 * k01
-    m12 = k01 * k12 - k02 * k11
-    m13 = k01 * k13 - k03 * k11
-    m23 = k02 * k13 - k03 * k12
-    n01 = k02 * k13 - k12 * k03
-    n02 = k02 * k23 - k22 * k03
-    n03 = k02 * k33 - k23 * k03
-    n12 = k12 * k23 - k22 * k13
-    n13 = k12 * k33 - k23 * k13
-    n23 = k22 * k33 - k23 * k23
-    c0 = m01 * n23 - m02 * n13 + m03 * n12 + m12 * n03 - m13 * n02 + m23 * n01
+    k, c2, c1, c0 = horn_quartic(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz)
+    k00, k01, k02, k03, k11, k12, k13, k22, k23, k33 = k
     lam = math.sqrt(go * gp)
     if lam <= 0.0:
         return None

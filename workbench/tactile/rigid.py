@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..errors import DegenerateContacts
-from ._smallfit import ILL_POSED, rigid_fit_small
+from ._smallfit import ILL_POSED, _det3, horn_quartic, rigid_fit_small
 from .estimate import (
     COLLINEAR_RATIO,
     DUPLICATE_TOL,
@@ -153,11 +153,6 @@ def _solve_rigid_svd(P: Array, Q: Array, w: Array | None) -> PoseEstimate:
     )
 
 
-def _det3(a0, a1, a2, b0, b1, b2, c0, c1, c2):  # type: ignore[no-untyped-def]
-    """Element-wise determinant of 3x3 matrices given entry by entry as (B,) arrays."""
-    return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
-
-
 def _null4(r0: list[Array], r1: list[Array], r2: list[Array]) -> list[Array]:
     """Generalized cross product of three rows of 4 entries each: orthogonal to all three."""
     cols = ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))
@@ -269,34 +264,10 @@ def _solve_chunk(P: Array, Q: Array, weights: Array | None, newton_iterations: i
     Sxx, Sxy, Sxz = Hm[0]
     Syx, Syy, Syz = Hm[1]
     Szx, Szy, Szz = Hm[2]
-    # Horn's symmetric 4x4 matrix; q^T K q = sum w (R p~) . q~ for the unit quaternion q.
-    k00 = Sxx + Syy + Szz
-    k01 = Syz - Szy
-    k02 = Szx - Sxz
-    k03 = Sxy - Syx
-    k11 = Sxx - Syy - Szz
-    k12 = Sxy + Syx
-    k13 = Szx + Sxz
-    k22 = -Sxx + Syy - Szz
-    k23 = Syz + Szy
-    k33 = -Sxx - Syy + Szz
-    # Characteristic polynomial x^4 + c2 x^2 + c1 x + c0 (Horn 1987; Theobald 2005).
+    # Horn's symmetric 4x4 matrix and its characteristic polynomial, on (B,) arrays
     c2 = -2.0 * np.einsum("ijb,ijb->b", Hm, Hm)
-    c1 = -8.0 * _det3(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz)
-    # det K by 2x2 minors of its first two and last two rows.
-    m01 = k00 * k11 - k01 * k01
-    m02 = k00 * k12 - k02 * k01
-    m03 = k00 * k13 - k03 * k01
-    m12 = k01 * k12 - k02 * k11
-    m13 = k01 * k13 - k03 * k11
-    m23 = k02 * k13 - k03 * k12
-    n01 = k02 * k13 - k12 * k03
-    n02 = k02 * k23 - k22 * k03
-    n03 = k02 * k33 - k23 * k03
-    n12 = k12 * k23 - k22 * k13
-    n13 = k12 * k33 - k23 * k13
-    n23 = k22 * k33 - k23 * k23
-    c0 = m01 * n23 - m02 * n13 + m03 * n12 + m12 * n03 - m13 * n02 + m23 * n01
+    k, c2, c1, c0 = horn_quartic(Sxx, Sxy, Sxz, Syx, Syy, Syz, Szx, Szy, Szz, c2)
+    k00, k01, k02, k03, k11, k12, k13, k22, k23, k33 = k
     g_o = np.einsum("inb,inb,nb->b", Pc, Pc, np.broadcast_to(w, (n, nb)))
     g_p = np.einsum("inb,inb,nb->b", Qc, Qc, np.broadcast_to(w, (n, nb)))
     lam = np.sqrt(g_o * g_p)  # upper bound of the largest eigenvalue (Cauchy-Schwarz)
