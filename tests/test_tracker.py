@@ -341,16 +341,20 @@ def _coplanar_slide(slide: float = 0.002, K: int = 60):
         u = k / K
         T = make_T(rot_z(np.radians(10.0 * u)), np.array([0.0, -0.06, 0.1]))
         P = np.c_[0.02 * side, side * slide * u, z]
-        m = n_obj @ T[:3, :3].T
-        s = TactileSample(
-            t=0.01 * k,
-            fingers=("ff", "mf", "th", "rf"),
-            ps_palm=transform_points(T, P),
-            normals_palm=m,
-            forces_palm=-3.0 * m,
-        )
-        seq.append((T, s))
+        seq.append((T, _pressed(k, T, P, n_obj @ T[:3, :3].T)))
     return box, seq
+
+
+def _pressed(k, T, P, normals_palm):
+    """Sample ``k`` (100 Hz) of four fingers pressing 3 N along ``normals_palm`` (palm frame) on
+    the object-frame points ``P`` at the pose ``T``."""
+    return TactileSample(
+        t=0.01 * k,
+        fingers=("ff", "mf", "th", "rf"),
+        ps_palm=transform_points(T, P),
+        normals_palm=normals_palm,
+        forces_palm=-3.0 * normals_palm,
+    )
 
 
 def _max_rotation_error(surface, seq, **options):
@@ -434,14 +438,7 @@ def test_default_rigid_leaves_out_a_normal_no_rotation_explains():
         T = make_T(rot_z(np.radians(0.3 * k)), np.array([0.0, -0.06, 0.1]))
         m = n_obj @ T[:3, :3].T
         m[3] = Rotation.from_rotvec(np.radians(45.0) * T[:3, 0]).apply(m[3])
-        s = TactileSample(
-            t=0.01 * k,
-            fingers=("ff", "mf", "th", "rf"),
-            ps_palm=transform_points(T, P),
-            normals_palm=m,
-            forces_palm=-3.0 * m,
-        )
-        seq.append((T, s))
+        seq.append((T, _pressed(k, T, P, m)))
     err_fixed, _ = _max_rotation_error(box, seq, normal_sigma_p=0.001)
     err, _ = _max_rotation_error(box, seq)
     assert err_fixed > 1.0, err_fixed
