@@ -417,6 +417,22 @@ def test_writer_killed_with_sigkill_reads_back_complete_samples(tmp_path):
 # ------------------------------------------------------------------ sensor-level chain
 
 
+def _hand_session_writer(path):
+    """A session writer for wrench.csv + joints.csv with the test hand (a sphere object)."""
+    return SessionWriter(
+        path,
+        object_spec={"primitive": "sphere", "radius": 0.03},
+        T_palm_object_initial=np.eye(4),
+        hand={"urdf": str(URDF)},
+    )
+
+
+def _mid_joints(hand, offset: float = 0.0) -> dict[str, float]:
+    """The hand's joints at the middle of their ranges, plus ``offset`` [rad]."""
+    mid = 0.5 * (hand.lower + hand.upper) + offset
+    return {n: float(v) for n, v in zip(hand.joint_names, mid, strict=True)}
+
+
 def test_contacts_from_wrench_and_joints(tmp_path):
     """wrench.csv + joints.csv + [hand]: contacts through Eq 18 and FK (Eq 17)."""
     from workbench.hand import Hand
@@ -425,20 +441,10 @@ def test_contacts_from_wrench_and_joints(tmp_path):
     hand = Hand.from_urdf(URDF)
     rng = np.random.default_rng(7)
     truth: dict[tuple[int, str], np.ndarray] = {}
-    with SessionWriter(
-        tmp_path / "s",
-        object_spec={"primitive": "sphere", "radius": 0.03},
-        T_palm_object_initial=np.eye(4),
-        hand={"urdf": str(URDF)},
-    ) as w:
+    with _hand_session_writer(tmp_path / "s") as w:
         for k in range(4):
             t = 0.01 * k
-            q = {
-                n: float(v)
-                for n, v in zip(
-                    hand.joint_names, 0.5 * (hand.lower + hand.upper) + 0.05 * k, strict=True
-                )
-            }
+            q = _mid_joints(hand, 0.05 * k)
             w.write_joints(t, q)
             Ts = hand.fk(q)
             readings = {}
@@ -468,17 +474,8 @@ def test_a_wrench_whose_contact_overflows_is_one_clear_error(tmp_path):
     ValueError from the sensing core."""
     from workbench.hand import Hand
 
-    hand = Hand.from_urdf(URDF)
-    q = {
-        n: float(v) for n, v in zip(hand.joint_names, 0.5 * (hand.lower + hand.upper), strict=True)
-    }
-    with SessionWriter(
-        tmp_path / "s",
-        object_spec={"primitive": "sphere", "radius": 0.03},
-        T_palm_object_initial=np.eye(4),
-        hand={"urdf": str(URDF)},
-    ) as w:
-        w.write_joints(0.0, q)
+    with _hand_session_writer(tmp_path / "s") as w:
+        w.write_joints(0.0, _mid_joints(Hand.from_urdf(URDF)))
         w.write_wrench(0.0, {"ff": ([1e300, 1e300, 1e300], [1e300, 0.0, 0.0])})
     with pytest.raises(SessionError, match=r"wrench\.csv: finger 'ff' at t=0\.0"):
         read_session(tmp_path / "s")
