@@ -194,20 +194,11 @@ def main() -> int:
             )
 
     if not args.no_sweep:
-        from workbench.vision.sweep import _degrade, _render_corpus, load_vision_sweep
+        from workbench.vision.sweep import degraded_cells, load_vision_sweep
 
         spec = load_vision_sweep(ROOT / "scenes" / "vision_sweep.toml")
-        corpora: dict[float, Any] = {}
         c = Compare()
-        for cell in spec.cells:
-            px = cell.marker_px or spec.marker_px
-            if px not in corpora:
-                corpora[px] = _render_corpus(spec, px)
-            corpus = corpora[px]
-            cam = corpus.camera
-            if cell.dist is not None:
-                cam = dataclasses.replace(cam, dist=np.array(cell.dist, dtype=float))
-            frames = _degrade(corpus, cell, cam, spec.seed)
+        for cell, corpus, cam, frames in degraded_cells(spec, spec.cells):
             run(
                 c,
                 f"{cell.degradation}:{cell.label}",

@@ -29,6 +29,7 @@ import csv
 import math
 import time
 import tomllib
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -321,6 +322,23 @@ def _render_corpus(spec: VisionSweepSpec, marker_px: float) -> _Corpus:
 # --------------------------------------------------------------------------- run
 
 
+def degraded_cells(
+    spec: VisionSweepSpec, cells: Sequence[SweepCell]
+) -> Iterator[tuple[SweepCell, _Corpus, CameraSpec, list[Any]]]:
+    """Each cell with its clean corpus (rendered once per marker size), its camera (the cell's
+    lens distortion, if any) and its degraded frames, in order."""
+    corpora: dict[float, _Corpus] = {}
+    for cell in cells:
+        px = cell.marker_px or spec.marker_px
+        if px not in corpora:
+            corpora[px] = _render_corpus(spec, px)
+        corpus = corpora[px]
+        cam = corpus.camera
+        if cell.dist is not None:
+            cam = replace(cam, dist=np.array(cell.dist, dtype=float))
+        yield cell, corpus, cam, _degrade(corpus, cell, cam, spec.seed)
+
+
 def run_vision_sweep(
     spec: VisionSweepSpec, *, progress: bool = False, cells: int | None = None
 ) -> list[dict[str, Any]]:
@@ -332,20 +350,12 @@ def run_vision_sweep(
     from .aruco import ArucoEstimator, bare_opencv_pose
 
     todo = spec.cells if cells is None else spec.cells[:cells]
-    corpora: dict[float, _Corpus] = {}
     bare = cv2.aruco.ArucoDetector(
         aruco_dictionary(spec.marker.dictionary), cv2.aruco.DetectorParameters()
     )
     rows: list[dict[str, Any]] = []
-    for cell in tqdm(todo, desc="vision sweep", disable=not progress, leave=False):
-        px = cell.marker_px or spec.marker_px
-        if px not in corpora:
-            corpora[px] = _render_corpus(spec, px)
-        corpus = corpora[px]
-        cam = corpus.camera
-        if cell.dist is not None:
-            cam = replace(cam, dist=np.array(cell.dist, dtype=float))
-        frames = _degrade(corpus, cell, cam, spec.seed)
+    bar = tqdm(todo, desc="vision sweep", disable=not progress, leave=False)
+    for cell, corpus, cam, frames in degraded_cells(spec, bar):
         est = ArucoEstimator(cam, spec.marker, prior=corpus.Ts_palm_object[0])
         results: dict[str, list[tuple[str, Array | None]]] = {"workbench": [], "opencv": []}
         for i, img in enumerate(frames):
