@@ -266,13 +266,22 @@ def test_inner_edges_off_gives_the_edge_line_corners_to_the_joint_fit():
 
 
 @pytest.mark.render
-def test_batched_all_edges_corners_are_every_markers_own():
-    """``inner_edge_corners_many`` (what the set runs, one frame's markers at once) gives
-    each marker's ``inner_edge_corners`` (within 1e-9 px), and those corners are nearer the
-    renderer's true corners than the edge-line corners on average."""
-    from test_markerset import _box_set, _poses, _render_set
+@pytest.mark.parametrize("lens_kind", ["ideal", "five", "eight"])
+def test_compiled_all_edges_fit_is_the_numpy_fit(lens_kind):
+    """The compiled all-edges fit (``inner_edge_corners_many``, ``inner_edge_corners``) gives
+    the numpy fit's corners, edge shift, RMS and sample count (tests/_ref_edges.py, the code
+    before the kernels) within 1e-9 px, on rendered marker-set frames through an ideal lens,
+    a 5-coefficient lens (the kernel's own distortion) and an 8-coefficient one
+    (``Lens.distort``), on RGB and grey images, for 2 and 4 rounds; and the corners are
+    nearer the renderer's true corners than the edge-line corners on average."""
+    import dataclasses
+
+    import cv2
+    from _ref_edges import inner_edge_corners_many as ref_many
+    from test_markerset import _box_set, _camera, _poses, _render_set
 
     from workbench.geometry import inv_T
+    from workbench.render.realcam import RealCameraModel
     from workbench.vision.aruco import detect_markers, make_detector
     from workbench.vision.markerset import (
         MarkerSetEstimator,
@@ -284,34 +293,52 @@ def test_batched_all_edges_corners_are_every_markers_own():
     surf, ms = _box_set()
     poses = _poses(6, 8)
     cam, frames = _render_set(ms, surf, poses)
+    imgs = [f.rgb for f in frames]
+    if lens_kind != "ideal":
+        dist = [0.08, -0.2, 0.003, -0.002, 0.3] + (
+            [0.01, -0.02, 0.05] if lens_kind == "eight" else []
+        )
+        cam = dataclasses.replace(cam, dist=np.array(dist))
+        model = RealCameraModel()  # distortion only: render ideal, then remap
+        imgs = [model.apply(im, cam, rng=np.random.default_rng(k)) for k, im in enumerate(imgs)]
     est = MarkerSetEstimator(cam, ms)
+    lens = est._per[0].lens
+    assert lens._simple == (lens_kind != "eight")
     det = make_detector(ms[0].dictionary, refine="edges")
     X = set_corners_object(ms)
     e_line, e_all, n = [], [], 0
-    for T, f in zip(poses, frames, strict=True):
-        ids, corners = detect_markers(det, f.rgb, None)
+    for T, img in zip(poses, imgs, strict=True):
+        ids, corners = detect_markers(det, img, None)
         ks, cs = [], []
         for i, c in zip(ids.tolist(), corners, strict=True):
             k = [m.id for m in ms].index(i)
-            fit = est._per[k].fitter.fit(f.rgb, c)
+            fit = est._per[k].fitter.fit(img, c)
             if fit is not None:
                 ks.append(k)
                 cs.append(fit.corners_ideal)
-        many = inner_edge_corners_many(
-            f.rgb, cs, est._per[0].lens, [est._edge_samples[k] for k in ks]
-        )
+        sm = [est._edge_samples[k] for k in ks]
+        for im in (img, cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)):
+            for rounds in (2, 4):
+                many = inner_edge_corners_many(im, cs, lens, sm, rounds=rounds)
+                ref = ref_many(im, cs, lens, sm, rounds=rounds)
+                for m, r in zip(many, ref, strict=True):
+                    assert (m is None) == (r is None)
+                    if m is None:
+                        continue
+                    np.testing.assert_allclose(m[0], r[0], atol=1e-9)
+                    assert abs(m[1] - r[1]) < 1e-9 and abs(m[2] - r[2]) < 1e-9
+                    assert m[3] == r[3]
         T_co = inv_T(cam.T_palm_camera) @ T
-        for k, c, m in zip(ks, cs, many, strict=True):
-            one = inner_edge_corners(f.rgb, c, est._per[k].lens, est._edge_samples[k])
+        for k, c, m in zip(ks, cs, inner_edge_corners_many(img, cs, lens, sm), strict=True):
+            one = inner_edge_corners(img, c, lens, est._edge_samples[k])
             assert (one is None) == (m is None)
             if one is None:
                 continue
-            np.testing.assert_allclose(m[0], one[0], atol=1e-9)
-            assert abs(m[1] - one[1]) < 1e-9
+            np.testing.assert_allclose(m[0], one[0], atol=1e-9)  # each marker fitted alone
             pc = X[k] @ T_co[:3, :3].T + T_co[:3, 3]
-            truth = pc[:, :2] / pc[:, 2:3] * np.diag(cam.K)[:2] + cam.K[:2, 2]
-            e_line.append(np.linalg.norm(c - truth, axis=1).mean())
-            e_all.append(np.linalg.norm(m[0] - truth, axis=1).mean())
+            ideal = pc[:, :2] / pc[:, 2:3] * np.diag(cam.K)[:2] + cam.K[:2, 2]
+            e_line.append(np.linalg.norm(c - ideal, axis=1).mean())
+            e_all.append(np.linalg.norm(m[0] - ideal, axis=1).mean())
             n += 1
     assert n >= 10
     assert np.mean(e_all) < np.mean(e_line), (np.mean(e_all), np.mean(e_line))

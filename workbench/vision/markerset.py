@@ -308,76 +308,9 @@ def inner_edge_corners(
     corners are the fitted homography's, i.e. the true square's (``delta`` removed). Each
     edge-line corner rests on the 24 border points of its two edges; the homography on
     every edge of the marker (126-138 points on the 4x4 labels of box_markers), whose
-    pixel-phase errors (edges at different sub-pixel positions) partly average out."""
-    import cv2
-
-    M, Nm, n = samples
-    sq = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]])
-    H = cv2.getPerspectiveTransform(
-        sq.astype(np.float32), np.asarray(corners_ideal, dtype=np.float32)
-    ).astype(np.float64)
-    H /= H[2, 2]
-    offs = np.linspace(-0.4, 0.4, 9)
-    mid = 0.5 * (offs[1:] + offs[:-1])
-    keep = np.ones(len(M), dtype=bool)
-    delta = 0.0
-    P = (M[:, None, :] + offs[None, :, None] * Nm[:, None, :]).reshape(-1, 2)
-    x, y = M[:, 0], M[:, 1]
-    rms = math.nan
-    idx = np.zeros(0, dtype=int)
-    for _ in range(int(rounds)):
-        grid = lens.distort(_homography_apply(H, P)).reshape(len(M), len(offs), 2)
-        prof = cv2.remap(image, grid.astype(np.float32), None, cv2.INTER_LINEAR)
-        prof = prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
-        step = prof[:, -1] - prof[:, 0]
-        med = float(np.partition(step, len(step) // 2)[len(step) // 2])
-        if not med > 0.0:
-            return None
-        g = np.maximum(prof[:, 1:] - prof[:, :-1], 0.0)
-        oc = (g @ mid) / np.maximum(g.sum(axis=1), 1e-9)  # module units along the normal
-        idx = np.flatnonzero(keep & (step > 0.5 * med) & (step < 1.5 * med))
-        if len(idx) < 16:
-            return None
-        pm = _homography_apply(H, M[idx] + oc[idx, None] * Nm[idx])  # measured edge points
-        a = _homography_apply(H, M[idx] + 0.5 * Nm[idx]) - _homography_apply(
-            H, M[idx] - 0.5 * Nm[idx]
-        )
-        nu = a / np.linalg.norm(a, axis=1)[:, None]  # image normals, black to white
-        h = H.ravel()[:8].copy()
-        xi, yi = x[idx], y[idx]
-        J = np.empty((len(idx), 9))
-        J[:, 8] = -1.0
-        for _it in range(2):  # (nearly linear: the second step moves the corners < 1e-4 px)
-            w = h[6] * xi + h[7] * yi + 1.0
-            u = (h[0] * xi + h[1] * yi + h[2]) / w
-            v = (h[3] * xi + h[4] * yi + h[5]) / w
-            r = nu[:, 0] * (u - pm[:, 0]) + nu[:, 1] * (v - pm[:, 1]) - delta
-            a0, a1 = nu[:, 0] / w, nu[:, 1] / w
-            J[:, 0], J[:, 1], J[:, 2] = a0 * xi, a0 * yi, a0
-            J[:, 3], J[:, 4], J[:, 5] = a1 * xi, a1 * yi, a1
-            c6 = -(a0 * u + a1 * v)
-            J[:, 6], J[:, 7] = c6 * xi, c6 * yi
-            sc = np.sqrt(np.einsum("ij,ij->j", J, J))
-            sc[sc == 0.0] = 1.0
-            Js = J / sc
-            try:  # scaled normal equations (the columns span 1e-4 .. 1e3)
-                st = np.linalg.solve(Js.T @ Js, -(Js.T @ r)) / sc
-            except np.linalg.LinAlgError:
-                return None
-            h += st[:8]
-            delta += float(st[8])
-        w = h[6] * xi + h[7] * yi + 1.0
-        u = (h[0] * xi + h[1] * yi + h[2]) / w
-        v = (h[3] * xi + h[4] * yi + h[5]) / w
-        r = nu[:, 0] * (u - pm[:, 0]) + nu[:, 1] * (v - pm[:, 1]) - delta
-        rms = math.sqrt(float((r * r).mean()))
-        ar = np.abs(r)
-        s_r = max(1.4826 * float(np.partition(ar, len(ar) // 2)[len(ar) // 2]), 0.01)
-        keep[idx[np.abs(r) > 4.0 * s_r]] = False
-        H = np.append(h, 1.0).reshape(3, 3)
-    if not np.all(np.isfinite(H)):
-        return None
-    return _homography_apply(H, sq), delta, rms, len(idx)
+    pixel-phase errors (edges at different sub-pixel positions) partly average out. (The
+    fit of :func:`inner_edge_corners_many` for one marker.)"""
+    return inner_edge_corners_many(image, [corners_ideal], lens, [samples], rounds=rounds)[0]
 
 
 #: the profile offsets [module] of :func:`inner_edge_corners_many`, their midpoints, and the
@@ -385,6 +318,30 @@ def inner_edge_corners(
 _IEC_OFFS = np.linspace(-0.4, 0.4, 9)
 _IEC_MID = 0.5 * (_IEC_OFFS[1:] + _IEC_OFFS[:-1])
 _GRAY = np.array([0.299, 0.587, 0.114])
+
+
+#: Per set of edge samples (their ids, and the samples kept so the ids stay theirs): the
+#: samples concatenated, for :func:`inner_edge_corners_many`.
+_LAYOUT_CACHE: dict[tuple[int, ...], tuple[Any, ...]] = {}
+
+
+def _sample_layout(samples: Sequence[tuple[Array, Array, int]]) -> tuple[Array, ...]:
+    """Every marker's edge samples concatenated: points (S, 2), normals (S, 2), each sample's
+    marker (S,), each marker's first sample and the end (K + 1,); cached per set."""
+    key = tuple(id(sm) for sm in samples)
+    got = _LAYOUT_CACHE.get(key)
+    if got is None:
+        if len(_LAYOUT_CACHE) > 256:
+            _LAYOUT_CACHE.clear()
+        cnt = np.array([len(sm[0]) for sm in samples])
+        lay = (
+            np.ascontiguousarray(np.concatenate([sm[0] for sm in samples])),
+            np.ascontiguousarray(np.concatenate([sm[1] for sm in samples])),
+            np.repeat(np.arange(len(samples)), cnt),
+            np.concatenate([[0], np.cumsum(cnt)]),
+        )
+        got = _LAYOUT_CACHE[key] = (list(samples), lay)
+    return got[1]
 
 
 def inner_edge_corners_many(
@@ -395,119 +352,46 @@ def inner_edge_corners_many(
     *,
     rounds: int = 2,
 ) -> list[tuple[Array, float, float, int] | None]:
-    """:func:`inner_edge_corners` of several markers of one image at once (the same fit per
-    marker, its array work shared: one ``remap`` a round for every marker's profiles, the
-    Gauss-Newton steps of all markers as one stacked solve). ``corners_ideal`` (K, 4, 2),
-    ``samples`` one per marker; one result per marker, in order."""
+    """:func:`inner_edge_corners` of several markers of one image at once: ``corners_ideal``
+    (K, 4, 2), ``samples`` one per marker; one result per marker, in order. Each marker is
+    fitted alone; the work is shared: per round one sample map for every marker's profiles
+    (:func:`~workbench.vision._edges_jit.profile_grid`), one ``remap``, and one compiled
+    kernel for the centroids, the usable profiles and every marker's Gauss-Newton steps
+    (:func:`~workbench.vision._edges_jit.fit_round`). When a live marker's normal equations
+    are singular every result is None."""
     import cv2
+
+    from ._edges_jit import fit_round, profile_grid
 
     K_ = len(corners_ideal)
     if K_ == 0:
         return []
-    Ms = [sm[0] for sm in samples]
-    cnt = np.array([len(m) for m in Ms])
-    seg = np.repeat(np.arange(K_), cnt)
-    M = np.concatenate(Ms)
-    Nm = np.concatenate([sm[1] for sm in samples])
+    M, Nm, seg, starts = _sample_layout(samples)
     Hs = np.empty((K_, 3, 3))
     for k, (c, sm) in enumerate(zip(corners_ideal, samples, strict=True)):
         n = sm[2]
         sq = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]], dtype=np.float32)
         H = cv2.getPerspectiveTransform(sq, np.asarray(c, dtype=np.float32)).astype(np.float64)
         Hs[k] = H / H[2, 2]
-    offs, mid = _IEC_OFFS, _IEC_MID
-    nO = len(offs)
-    keep = np.ones(len(M), dtype=bool)
+    S, nO = len(M), len(_IEC_OFFS)
+    keep = np.ones(S, dtype=bool)
     alive = np.ones(K_, dtype=bool)
     delta = np.zeros(K_)
     rms = np.full(K_, math.nan)
-    used = np.zeros(K_, dtype=int)
-    P = M[:, None, :] + offs[None, :, None] * Nm[:, None, :]  # (S, O, 2)
-    x, y = M[:, 0], M[:, 1]
-    ends = np.cumsum(cnt)
-    sl = [slice(int(e - c), int(e)) for e, c in zip(ends, cnt, strict=True)]
-
-    def apply(h9: list[Array], pts: Array) -> Array:  # per-sample homographies' 9 entries
-        h00, h01, h02, h10, h11, h12, h20, h21, h22 = (
-            h9 if pts.ndim == 2 else [hc[:, None] for hc in h9]
-        )
-        px, py = pts[..., 0], pts[..., 1]
-        w = h20 * px + h21 * py + h22
-        out = np.empty(pts.shape)
-        out[..., 0] = (h00 * px + h01 * py + h02) / w
-        out[..., 1] = (h10 * px + h11 * py + h12) / w
-        return out
-
-    in_marker = [seg == k for k in range(K_)]
-
+    used = np.zeros(K_, dtype=np.int64)
+    in_kernel = lens.ideal or lens._simple  # the kernel's lens model, or lens.distort's
+    lens5 = np.asarray(lens._k, dtype=np.float64)
+    fc = np.array([lens._fx, lens._fy, lens._cx, lens._cy])
+    grid = np.empty((S, nO, 2), dtype=np.float32 if in_kernel else np.float64)
     for _ in range(int(rounds)):
-        Hseg = Hs[seg].reshape(-1, 9).T  # (9, S): each entry's column, once a round
-        h9 = list(Hseg)
-        grid = lens.distort(apply(h9, P).reshape(-1, 2)).reshape(len(M), nO, 2)
-        prof = cv2.remap(image, grid.astype(np.float32), None, cv2.INTER_LINEAR)
-        prof = prof @ _GRAY if prof.ndim == 3 else prof.astype(np.float64)
-        step = prof[:, -1] - prof[:, 0]
-        med = np.empty(K_)
-        for k in range(K_):
-            sk = step[in_marker[k]]
-            med[k] = float(np.partition(sk, len(sk) // 2)[len(sk) // 2])
-        alive &= med > 0.0
-        mseg = med[seg]
-        g = np.maximum(prof[:, 1:] - prof[:, :-1], 0.0)
-        oc = (g @ mid) / np.maximum(g.sum(axis=1), 1e-9)
-        good = keep & (step > 0.5 * mseg) & (step < 1.5 * mseg) & alive[seg]
-        n_good = np.bincount(seg[good], minlength=K_)
-        alive &= n_good >= 16
-        good &= alive[seg]
-        used = n_good
+        profile_grid(Hs, seg, M, Nm, _IEC_OFFS, in_kernel and not lens.ideal, lens5, fc, grid)
+        g32 = grid if in_kernel else lens.distort(grid).astype(np.float32)
+        raw = cv2.remap(image, g32, None, cv2.INTER_LINEAR)
+        raw = raw.reshape(S, nO, -1)
+        if not fit_round(raw, M, Nm, seg, starts, _IEC_MID, Hs, delta, keep, alive, rms, used):
+            return [None] * K_
         if not alive.any():
             break
-        pm = apply(h9, M + oc[:, None] * Nm)
-        a = apply(h9, M + 0.5 * Nm) - apply(h9, M - 0.5 * Nm)
-        nu = a / np.sqrt(np.add.reduce(a * a, axis=1))[:, None]  # (np.linalg.norm's sum)
-        h = Hs.reshape(K_, 9)[:, :8].copy()
-        gw = good.astype(np.float64)
-        J = np.empty((len(M), 9))
-        J[:, 8] = -1.0
-        for _it in range(2):
-            hs = h[seg]
-            w = hs[:, 6] * x + hs[:, 7] * y + 1.0
-            u = (hs[:, 0] * x + hs[:, 1] * y + hs[:, 2]) / w
-            v = (hs[:, 3] * x + hs[:, 4] * y + hs[:, 5]) / w
-            r = nu[:, 0] * (u - pm[:, 0]) + nu[:, 1] * (v - pm[:, 1]) - delta[seg]
-            a0, a1 = nu[:, 0] / w, nu[:, 1] / w
-            J[:, 0], J[:, 1], J[:, 2] = a0 * x, a0 * y, a0
-            J[:, 3], J[:, 4], J[:, 5] = a1 * x, a1 * y, a1
-            c6 = -(a0 * u + a1 * v)
-            J[:, 6], J[:, 7] = c6 * x, c6 * y
-            Jw = J * gw[:, None]
-            A = np.stack([Jw[q].T @ J[q] for q in sl])
-            b = -np.stack([Jw[q].T @ r[q] for q in sl])
-            sc = np.sqrt(A[:, np.arange(9), np.arange(9)])
-            sc[sc == 0.0] = 1.0
-            A = A / (sc[:, :, None] * sc[:, None, :])
-            if not alive.all():
-                A[~alive] = np.eye(9)
-            try:
-                st = np.linalg.solve(A, (b / sc)[:, :, None])[:, :, 0] / sc
-            except np.linalg.LinAlgError:
-                return [None] * K_
-            st[~alive] = 0.0
-            h += st[:, :8]
-            delta += st[:, 8]
-        hs = h[seg]
-        w = hs[:, 6] * x + hs[:, 7] * y + 1.0
-        u = (hs[:, 0] * x + hs[:, 1] * y + hs[:, 2]) / w
-        v = (hs[:, 3] * x + hs[:, 4] * y + hs[:, 5]) / w
-        r = nu[:, 0] * (u - pm[:, 0]) + nu[:, 1] * (v - pm[:, 1]) - delta[seg]
-        ar = np.abs(r)
-        for k in np.flatnonzero(alive).tolist():
-            gk = good & in_marker[k]
-            rk = ar[gk]
-            rms[k] = math.sqrt(float(np.add.reduce(rk * rk)) / len(rk))  # (the mean's sum)
-            s_r = max(1.4826 * float(np.partition(rk, len(rk) // 2)[len(rk) // 2]), 0.01)
-            keep[gk & (ar > 4.0 * s_r)] = False
-        Hs = np.concatenate([h, np.ones((K_, 1))], axis=1).reshape(K_, 3, 3)
     out: list[tuple[Array, float, float, int] | None] = []
     for k in range(K_):
         if not alive[k] or not np.all(np.isfinite(Hs[k])):

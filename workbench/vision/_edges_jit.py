@@ -1,0 +1,229 @@
+"""Compiled kernels of the all-edges corner fit
+(:func:`workbench.vision.markerset.inner_edge_corners_many`).
+
+A round of that fit lays a profile across every black-to-white edge sample of every marker
+by the marker's homography, samples the image there (``cv2.remap``, outside these kernels, so
+the sampled values are OpenCV's own), and fits each marker's homography and edge shift to the
+edge points by Gauss-Newton. :func:`profile_grid` makes the sample map (the homographies
+applied, and the lens distortion of an OpenCV 5-coefficient model); :func:`fit_round` does
+everything between one ``remap`` and the next. Both loop over the samples once where the
+numpy version made some sixty array calls a round (see ``markerset`` for the method).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._jit import njit, solve_small
+
+
+@njit
+def profile_grid(
+    Hs: np.ndarray,
+    seg: np.ndarray,
+    M: np.ndarray,
+    Nm: np.ndarray,
+    offs: np.ndarray,
+    distort: bool,
+    lens5: np.ndarray,
+    fc: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """Writes the sample map into ``out`` (S, O, 2) [image px]: sample ``s`` (marker
+    ``seg[s]``, module point ``M[s]``, unit normal ``Nm[s]``) at offset ``offs[o]``
+    [module] along its normal, through its marker's homography ``Hs[seg[s]]`` (3, 3) and,
+    with ``distort``, OpenCV's distortion ``lens5`` (k1, k2, p1, p2, k3) with ``fc`` = (fx,
+    fy, cx, cy); without it the undistorted points (for an ideal lens, or one this kernel
+    does not model)."""
+    S = M.shape[0]
+    O = offs.shape[0]
+    k1, k2, p1, p2, k3 = lens5[0], lens5[1], lens5[2], lens5[3], lens5[4]
+    fx, fy, cx, cy = fc[0], fc[1], fc[2], fc[3]
+    for s in range(S):
+        H = Hs[seg[s]]
+        for o in range(O):
+            px = M[s, 0] + offs[o] * Nm[s, 0]
+            py = M[s, 1] + offs[o] * Nm[s, 1]
+            w = H[2, 0] * px + H[2, 1] * py + H[2, 2]
+            u = (H[0, 0] * px + H[0, 1] * py + H[0, 2]) / w
+            v = (H[1, 0] * px + H[1, 1] * py + H[1, 2]) / w
+            if distort:
+                x = (u - cx) / fx
+                y = (v - cy) / fy
+                r2 = x * x + y * y
+                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+                yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                u = xd * fx + cx
+                v = yd * fy + cy
+            out[s, o, 0] = u
+            out[s, o, 1] = v
+
+
+@njit
+def _upper_median(a: np.ndarray) -> float:
+    """The element at sorted index ``len // 2`` (``np.partition(a, n // 2)[n // 2]``)."""
+    return np.sort(a)[a.shape[0] // 2]
+
+
+@njit
+def _apply(H: np.ndarray, x: float, y: float) -> tuple[float, float]:
+    w = H[2, 0] * x + H[2, 1] * y + H[2, 2]
+    return (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / w, (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / w
+
+
+@njit
+def fit_round(
+    raw: np.ndarray,
+    M: np.ndarray,
+    Nm: np.ndarray,
+    seg: np.ndarray,
+    starts: np.ndarray,
+    mid: np.ndarray,
+    Hs: np.ndarray,
+    delta: np.ndarray,
+    keep: np.ndarray,
+    alive: np.ndarray,
+    rms: np.ndarray,
+    used: np.ndarray,
+) -> bool:
+    """One round of the all-edges fit on the profiles ``raw`` (S, O, C) uint8 that ``remap``
+    sampled on :func:`profile_grid`'s map at ``Hs`` (C = 3: RGB, taken as grey 0.299 R +
+    0.587 G + 0.114 B; C = 1: grey); ``starts`` (K + 1,) each marker's first sample (the
+    samples are grouped by marker), ``mid`` (O - 1,) the offsets' midpoints [module].
+    Updates in place: ``Hs`` (K, 3, 3, ``[2, 2]`` = 1) and ``delta`` (K,) [px] by two
+    Gauss-Newton steps, ``keep`` (S,) (samples more than 4 robust sigmas off dropped for the
+    next round), ``alive`` (K,) (a marker with no positive median step or fewer than 16
+    usable samples is dead), ``rms`` (K,) [px] and ``used`` (K,) (usable samples). False when
+    a normal-equation solve of a live marker is singular (the caller gives up on every
+    marker, as the numpy version's stacked solve did)."""
+    S, O, C = raw.shape
+    K = Hs.shape[0]
+    prof = np.empty((S, O))
+    for s in range(S):
+        for o in range(O):
+            if C == 3:
+                prof[s, o] = 0.299 * raw[s, o, 0] + 0.587 * raw[s, o, 1] + 0.114 * raw[s, o, 2]
+            else:
+                prof[s, o] = raw[s, o, 0]
+    good = np.zeros(S, dtype=np.bool_)
+    oc = np.empty(S)
+    for k in range(K):
+        a, b = starts[k], starts[k + 1]
+        step = np.empty(b - a)
+        for s in range(a, b):
+            step[s - a] = prof[s, O - 1] - prof[s, 0]
+        med = _upper_median(step)
+        if not med > 0.0:
+            alive[k] = False
+        n_good = 0
+        for s in range(a, b):
+            st = step[s - a]
+            g_sum = 0.0
+            g_mom = 0.0
+            for o in range(O - 1):
+                g = prof[s, o + 1] - prof[s, o]
+                if g > 0.0:
+                    g_sum += g
+                    g_mom += g * mid[o]
+            oc[s] = g_mom / max(g_sum, 1e-9)
+            ok = keep[s] and st > 0.5 * med and st < 1.5 * med and alive[k]
+            good[s] = ok
+            if ok:
+                n_good += 1
+        used[k] = n_good
+        if n_good < 16:
+            alive[k] = False
+    any_alive = False
+    for k in range(K):
+        any_alive = any_alive or alive[k]
+    if not any_alive:
+        return True
+    # measured edge points and the image normals (black to white), by this round's H
+    pmx = np.empty(S)
+    pmy = np.empty(S)
+    nux = np.empty(S)
+    nuy = np.empty(S)
+    for s in range(S):
+        H = Hs[seg[s]]
+        mx, my, nx, ny = M[s, 0], M[s, 1], Nm[s, 0], Nm[s, 1]
+        pmx[s], pmy[s] = _apply(H, mx + oc[s] * nx, my + oc[s] * ny)
+        ax, ay = _apply(H, mx + 0.5 * nx, my + 0.5 * ny)
+        bx, by = _apply(H, mx - 0.5 * nx, my - 0.5 * ny)
+        dx, dy = ax - bx, ay - by
+        nn = math.sqrt(dx * dx + dy * dy)
+        nux[s], nuy[s] = dx / nn, dy / nn
+    j = np.empty(9)
+    for k in range(K):
+        if not alive[k]:
+            continue
+        a, b = starts[k], starts[k + 1]
+        h = np.empty(8)
+        for q in range(8):
+            h[q] = Hs[k].ravel()[q]
+        d = delta[k]
+        for _it in range(2):
+            A = np.zeros((9, 9))
+            g = np.zeros(9)
+            for s in range(a, b):
+                if not good[s]:
+                    continue
+                x, y = M[s, 0], M[s, 1]
+                w = h[6] * x + h[7] * y + 1.0
+                u = (h[0] * x + h[1] * y + h[2]) / w
+                v = (h[3] * x + h[4] * y + h[5]) / w
+                r = nux[s] * (u - pmx[s]) + nuy[s] * (v - pmy[s]) - d
+                a0, a1 = nux[s] / w, nuy[s] / w
+                c6 = -(a0 * u + a1 * v)
+                j[0], j[1], j[2] = a0 * x, a0 * y, a0
+                j[3], j[4], j[5] = a1 * x, a1 * y, a1
+                j[6], j[7], j[8] = c6 * x, c6 * y, -1.0
+                for p in range(9):
+                    g[p] -= j[p] * r
+                    for q in range(p, 9):
+                        A[p, q] += j[p] * j[q]
+            sc = np.empty(9)
+            for p in range(9):
+                sc[p] = math.sqrt(A[p, p]) if A[p, p] > 0.0 else 1.0
+            for p in range(9):
+                for q in range(p, 9):
+                    A[p, q] /= sc[p] * sc[q]
+                    A[q, p] = A[p, q]
+                g[p] /= sc[p]
+            ok, st = solve_small(A, g)
+            if not ok:
+                return False
+            for p in range(8):
+                h[p] += st[p] / sc[p]
+            d += st[8] / sc[8]
+        # final residuals: RMS over the usable samples, and the robust drop for the next round
+        n = 0
+        ss = 0.0
+        ar = np.empty(b - a)
+        for s in range(a, b):
+            x, y = M[s, 0], M[s, 1]
+            w = h[6] * x + h[7] * y + 1.0
+            u = (h[0] * x + h[1] * y + h[2]) / w
+            v = (h[3] * x + h[4] * y + h[5]) / w
+            ar[s - a] = abs(nux[s] * (u - pmx[s]) + nuy[s] * (v - pmy[s]) - d)
+            if good[s]:
+                ss += ar[s - a] * ar[s - a]
+                n += 1
+        rk = np.empty(n)
+        i = 0
+        for s in range(a, b):
+            if good[s]:
+                rk[i] = ar[s - a]
+                i += 1
+        rms[k] = math.sqrt(ss / n)
+        s_r = max(1.4826 * _upper_median(rk), 0.01)
+        for s in range(a, b):
+            if good[s] and ar[s - a] > 4.0 * s_r:
+                keep[s] = False
+        for q in range(8):
+            Hs[k, q // 3, q % 3] = h[q]
+        Hs[k, 2, 2] = 1.0
+        delta[k] = d
+    return True
