@@ -29,3 +29,22 @@ def test_solve_small_reports_a_singular_matrix():
     assert not ok
     ok, _ = solve_small(np.array([[0.0, 0.0], [0.0, 1.0]]), np.ones(2))
     assert not ok
+
+
+def test_remap_points_gives_remaps_own_values():
+    """The long-row layout of :func:`remap_points` against ``cv2.remap`` of the map as
+    given, for RGB and grey images, counts that are and are not a multiple of 64, and
+    points outside the image (OpenCV's constant border)."""
+    import cv2
+
+    from workbench.vision.aruco import remap_points
+
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    for img in (rgb, cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)):
+        for shape in ((7, 9), (64, 1), (50, 13), (1, 1)):
+            grid = rng.uniform(-5, 170, shape + (2,)).astype(np.float32)
+            ref = cv2.remap(img, grid, None, cv2.INTER_LINEAR)
+            got = remap_points(img, grid)
+            assert got.shape == (int(np.prod(shape)), 1 if img.ndim == 2 else 3)
+            np.testing.assert_array_equal(got, ref.reshape(got.shape))

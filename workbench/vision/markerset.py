@@ -113,6 +113,7 @@ from .aruco import (
     estimate_noise,
     fit_edges,
     make_detector,
+    remap_points,
 )
 
 Array = NDArray[np.float64]
@@ -386,8 +387,7 @@ def inner_edge_corners_many(
     for _ in range(int(rounds)):
         profile_grid(Hs, seg, M, Nm, _IEC_OFFS, in_kernel and not lens.ideal, lens5, fc, grid)
         g32 = grid if in_kernel else lens.distort(grid).astype(np.float32)
-        raw = cv2.remap(image, g32, None, cv2.INTER_LINEAR)
-        raw = raw.reshape(S, nO, -1)
+        raw = remap_points(image, g32).reshape(S, nO, -1)
         if not fit_round(raw, M, Nm, seg, starts, _IEC_MID, Hs, delta, keep, alive, rms, used):
             return [None] * K_
         if not alive.any():
