@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from workbench.vision.markerset import _homography_apply
+from workbench.vision.markerset import _NEXT4, _NEXT24, _PREV4, _homography_apply
 
 Array = NDArray[np.float64]
 
@@ -249,3 +249,113 @@ def inner_edge_corners_many(
         sq64 = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]])
         out.append((_homography_apply(Hs[k], sq64), float(delta[k]), float(rms[k]), int(used[k])))
     return out
+
+
+def partial_corners(
+    image: NDArray[np.uint8],
+    corners_px: Array,
+    lens: Any,
+    bits: int,
+    *,
+    shift_px: float = 0.0,
+    n_samples: int = 24,
+    min_contrast_levels: float = 20.0,
+    sigma_floor_px: float = 0.02,
+) -> tuple[Array, Array] | None:
+    """Edge-line corners of a marker part of whose border is hidden (a fingertip over a
+    corner), with a standard deviation per corner: ``(corners (4, 2) undistorted px, sigma
+    (4,) [px])``, sigma inf for a corner not found; None when the square is too small or
+    shows no marker border.
+
+    The marker's four edges are sampled as :class:`~workbench.vision.aruco.EdgeFitter` does
+    (profiles across each edge from the black border into the quiet zone, the edge at the
+    gradient's centroid), but at ``n_samples`` points along each edge and robustly: a
+    profile whose step (quiet zone minus border) is not within 0.7-1.4x the marker's median
+    step (an occluder on it) or whose edge point is more than 3 robust sigmas off its edge's
+    line is left out, and the line refitted (at least 6 points an edge). Each corner is where
+    its two lines meet, moved out by ``shift_px`` (the border shift the frame's whole markers
+    measured, :attr:`~workbench.vision.aruco.EdgeFit.border_shift_px`, so the corners sit
+    where those markers' do), and its sigma is the two lines' offset uncertainty at the
+    corner (residual RMS, floored at ``sigma_floor_px``, times ``sqrt(1/n + t^2/S_tt)`` for a
+    corner ``t`` along the line from its points' centre) over the sine of their angle: a
+    corner reached only by extrapolating short lines past a finger gets a large sigma. The
+    caller decides which corners to trust (:class:`MarkerSetEstimator` ``partial_*``)."""
+    import cv2
+
+    c = lens.undistort(np.asarray(corners_px, dtype=np.float64))
+    d = c[_NEXT4] - c
+    L = np.hypot(d[:, 0], d[:, 1])
+    if L.min() < 4.0:
+        return None
+    d = d / L[:, None]
+    nrm = d[:, ::-1] * np.array([1.0, -1.0])  # outward (corners clockwise, y down)
+    n_mod = 1.0 / (int(bits) + 2)
+    e_prev = c - c[_PREV4]
+    e_next = c[_NEXT24] - c[_NEXT4]
+    across = 0.5 * (np.abs((e_prev * nrm).sum(1)) + np.abs((e_next * nrm).sum(1))) * n_mod
+    if across.min() < 0.5:
+        return None
+    s = np.linspace(0.08, 0.92, int(n_samples))
+    offs = np.linspace(-0.6, 0.6, 13)
+    mid = 0.5 * (offs[1:] + offs[:-1])
+    pts = c[:, None, :] + (s[None, :, None] * L[:, None, None]) * d[:, None, :]
+    grid = (
+        pts[:, :, None, :]
+        + (offs[None, :] * across[:, None])[:, None, :, None] * nrm[:, None, None, :]
+    )
+    g_img = lens.distort(grid.reshape(-1, 2)).reshape(4 * len(s), len(offs), 2)
+    prof = cv2.remap(image, g_img.astype(np.float32), None, cv2.INTER_LINEAR)
+    prof = prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
+    step = (prof[:, -1] - prof[:, 0]).reshape(4, len(s))
+    med = float(np.median(step))
+    if med < min_contrast_levels:
+        return None
+    g = np.maximum(prof[:, 1:] - prof[:, :-1], 0.0)
+    loc = ((g @ mid) / np.maximum(g.sum(axis=1), 1e-9)).reshape(4, len(s)) * across[:, None]
+    p = pts + loc[:, :, None] * nrm[:, None, :]  # edge points (4, n, 2), undistorted px
+    contrast_ok = (step > 0.7 * med) & (step < 1.4 * med)
+    lines: list[tuple[Array, Array, float, Array] | None] = []
+    for k in range(4):
+        ok = contrast_ok[k].copy()
+        for _ in range(5):
+            if ok.sum() < 6:
+                break
+            cen = p[k][ok].mean(axis=0)
+            q = p[k][ok] - cen
+            u = np.linalg.eigh(q.T @ q)[1][:, 1]
+            r_all = (p[k] - cen) @ np.array([-u[1], u[0]])
+            sig = max(1.4826 * float(np.median(np.abs(r_all[ok]))), sigma_floor_px)
+            new = contrast_ok[k] & (np.abs(r_all) < 3.0 * sig)
+            if np.array_equal(new, ok):
+                break
+            ok = new
+        if ok.sum() < 6:
+            lines.append(None)
+            continue
+        cen = p[k][ok].mean(axis=0)
+        q = p[k][ok] - cen
+        u = np.linalg.eigh(q.T @ q)[1][:, 1]
+        if float(u @ d[k]) < 0.0:
+            u = -u
+        res = q @ np.array([-u[1], u[0]])
+        rms = max(math.sqrt(float((res * res).mean())), sigma_floor_px)
+        lines.append((cen + shift_px * nrm[k], u, rms, q @ u))
+    out = np.full((4, 2), np.nan)
+    sigma = np.full(4, np.inf)
+    for k in range(4):
+        a, b = lines[_PREV4[k]], lines[k]  # corner k: edge k-1 ends there, edge k starts
+        if a is None or b is None:
+            continue
+        cross = float(a[1][0] * b[1][1] - a[1][1] * b[1][0])
+        if abs(cross) < 0.2:
+            continue
+        w = b[0] - a[0]
+        x = a[0] + (w[0] * b[1][1] - w[1] * b[1][0]) / cross * a[1]
+        sl = []
+        for cen, u, rms, t in (a, b):
+            tc = float((x - cen) @ u)
+            stt = float(((t - t.mean()) ** 2).sum())
+            sl.append(rms * math.sqrt(1.0 / len(t) + tc * tc / max(stt, 1e-12)))
+        out[k] = x
+        sigma[k] = math.hypot(sl[0], sl[1]) / abs(cross)
+    return out, sigma

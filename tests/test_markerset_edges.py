@@ -278,7 +278,8 @@ def test_compiled_all_edges_fit_is_the_numpy_fit(lens_kind):
 
     import cv2
     from _ref_edges import inner_edge_corners_many as ref_many
-    from test_markerset import _box_set, _camera, _poses, _render_set
+    from _ref_edges import partial_corners as ref_partial
+    from test_markerset import _box_set, _poses, _render_set
 
     from workbench.geometry import inv_T
     from workbench.render.realcam import RealCameraModel
@@ -287,6 +288,7 @@ def test_compiled_all_edges_fit_is_the_numpy_fit(lens_kind):
         MarkerSetEstimator,
         inner_edge_corners,
         inner_edge_corners_many,
+        partial_corners,
         set_corners_object,
     )
 
@@ -328,6 +330,20 @@ def test_compiled_all_edges_fit_is_the_numpy_fit(lens_kind):
                     np.testing.assert_allclose(m[0], r[0], atol=1e-9)
                     assert abs(m[1] - r[1]) < 1e-9 and abs(m[2] - r[2]) < 1e-9
                     assert m[3] == r[3]
+        n_partial = 0
+        for j, (i, c) in enumerate(zip(ids.tolist(), corners, strict=True)):
+            if i not in [m.id for m in ms]:
+                continue
+            for im in (img, _cover_corner(img, c, j % 4)):
+                got = partial_corners(im, c, lens, est._per[0].fitter.bits, shift_px=0.3)
+                want = ref_partial(im, c, lens, est._per[0].fitter.bits, shift_px=0.3)
+                assert (got is None) == (want is None)
+                if got is None:
+                    continue
+                np.testing.assert_allclose(got[0], want[0], atol=1e-9)  # nan where not found
+                np.testing.assert_allclose(got[1], want[1], rtol=1e-9, atol=1e-12)  # and inf
+                n_partial += int(np.isfinite(got[1]).sum())
+        assert n_partial >= 8
         T_co = inv_T(cam.T_palm_camera) @ T
         for k, c, m in zip(ks, cs, inner_edge_corners_many(img, cs, lens, sm), strict=True):
             one = inner_edge_corners(img, c, lens, est._edge_samples[k])

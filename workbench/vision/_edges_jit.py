@@ -227,3 +227,151 @@ def fit_round(
         Hs[k, 2, 2] = 1.0
         delta[k] = d
     return True
+
+
+@njit
+def _grey(raw: np.ndarray) -> np.ndarray:
+    """(N, O) float grey levels of ``remap`` samples (N, O, C) uint8 (C = 3: 0.299 R +
+    0.587 G + 0.114 B)."""
+    N, O, C = raw.shape
+    out = np.empty((N, O))
+    for s in range(N):
+        for o in range(O):
+            if C == 3:
+                out[s, o] = 0.299 * raw[s, o, 0] + 0.587 * raw[s, o, 1] + 0.114 * raw[s, o, 2]
+            else:
+                out[s, o] = raw[s, o, 0]
+    return out
+
+
+@njit
+def _principal(px: np.ndarray, py: np.ndarray, ok: np.ndarray) -> tuple[float, float, float, float]:
+    """Centre and unit principal direction of the points ``ok`` (the eigenvector of the
+    largest eigenvalue of their scatter matrix, ``numpy.linalg.eigh``'s up to its sign)."""
+    n = 0
+    cx = cy = 0.0
+    for i in range(px.shape[0]):
+        if ok[i]:
+            cx += px[i]
+            cy += py[i]
+            n += 1
+    cx /= n
+    cy /= n
+    sxx = sxy = syy = 0.0
+    for i in range(px.shape[0]):
+        if ok[i]:
+            dx, dy = px[i] - cx, py[i] - cy
+            sxx += dx * dx
+            sxy += dx * dy
+            syy += dy * dy
+    th = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    return cx, cy, math.cos(th), math.sin(th)
+
+
+@njit
+def partial_lines(
+    raw: np.ndarray,
+    pts: np.ndarray,
+    nrm: np.ndarray,
+    across: np.ndarray,
+    d: np.ndarray,
+    mid: np.ndarray,
+    shift_px: float,
+    min_contrast_levels: float,
+    sigma_floor_px: float,
+) -> tuple[bool, np.ndarray, np.ndarray]:
+    """The robust edge lines and corners of :func:`workbench.vision.markerset.partial_corners`
+    from its profiles ``raw`` (4 ns, O, C) uint8 across the four edges at the points ``pts``
+    (4, ns, 2) [undistorted px] along outward normals ``nrm`` (4, 2), ``across`` (4,) the
+    module across each edge [px], ``d`` (4, 2) the edges' directions: ``(found, corners (4,
+    2), sigma (4,))``, ``found`` False when the median contrast is below
+    ``min_contrast_levels`` (see that function for the method)."""
+    E, ns = pts.shape[0], pts.shape[1]
+    prof = _grey(raw)
+    O = prof.shape[1]
+    step = np.empty(E * ns)
+    for s in range(E * ns):
+        step[s] = prof[s, O - 1] - prof[s, 0]
+    med = np.median(step)
+    out = np.full((4, 2), np.nan)
+    sigma = np.full(4, np.inf)
+    if med < min_contrast_levels:
+        return False, out, sigma
+    lines = np.zeros((4, 6))  # centre (moved out by the shift), direction, RMS, S_tt
+    n_of = np.zeros(4, dtype=np.int64)
+    for k in range(E):
+        px = np.empty(ns)
+        py = np.empty(ns)
+        cok = np.zeros(ns, dtype=np.bool_)
+        for i in range(ns):
+            s = k * ns + i
+            g_sum = g_mom = 0.0
+            for o in range(O - 1):
+                g = prof[s, o + 1] - prof[s, o]
+                if g > 0.0:
+                    g_sum += g
+                    g_mom += g * mid[o]
+            loc = g_mom / max(g_sum, 1e-9) * across[k]
+            px[i] = pts[k, i, 0] + loc * nrm[k, 0]
+            py[i] = pts[k, i, 1] + loc * nrm[k, 1]
+            cok[i] = step[s] > 0.7 * med and step[s] < 1.4 * med
+        ok = cok.copy()
+        for _ in range(5):
+            if ok.sum() < 6:
+                break
+            cx, cy, ux, uy = _principal(px, py, ok)
+            r_all = np.empty(ns)
+            for i in range(ns):
+                r_all[i] = (px[i] - cx) * -uy + (py[i] - cy) * ux
+            sig = max(1.4826 * np.median(np.abs(r_all[ok])), sigma_floor_px)
+            new = cok & (np.abs(r_all) < 3.0 * sig)
+            same = True
+            for i in range(ns):
+                if new[i] != ok[i]:
+                    same = False
+            if same:
+                break
+            ok = new
+        n = int(ok.sum())
+        if n < 6:
+            continue
+        cx, cy, ux, uy = _principal(px, py, ok)
+        if ux * d[k, 0] + uy * d[k, 1] < 0.0:
+            ux, uy = -ux, -uy
+        ss = st = stt = 0.0
+        for i in range(ns):
+            if ok[i]:
+                qx, qy = px[i] - cx, py[i] - cy
+                res = qx * -uy + qy * ux
+                ss += res * res
+                st += qx * ux + qy * uy
+        tm = st / n
+        for i in range(ns):
+            if ok[i]:
+                t = (px[i] - cx) * ux + (py[i] - cy) * uy
+                stt += (t - tm) * (t - tm)
+        rms = max(math.sqrt(ss / n), sigma_floor_px)
+        lines[k, 0] = cx + shift_px * nrm[k, 0]
+        lines[k, 1] = cy + shift_px * nrm[k, 1]
+        lines[k, 2], lines[k, 3], lines[k, 4], lines[k, 5] = ux, uy, rms, stt
+        n_of[k] = n
+    for k in range(4):
+        j = (k + 3) % 4  # corner k: edge k-1 ends there, edge k starts
+        if n_of[j] == 0 or n_of[k] == 0:
+            continue
+        a, b = lines[j], lines[k]
+        cross = a[2] * b[3] - a[3] * b[2]
+        if abs(cross) < 0.2:
+            continue
+        wx, wy = b[0] - a[0], b[1] - a[1]
+        f = (wx * b[3] - wy * b[2]) / cross
+        x0, x1 = a[0] + f * a[2], a[1] + f * a[3]
+        var = 0.0
+        for ln, n in ((a, n_of[j]), (b, n_of[k])):
+            # t from the line's (shifted) centre, as the numpy version measured it
+            tc = (x0 - ln[0]) * ln[2] + (x1 - ln[1]) * ln[3]
+            sl = ln[4] * math.sqrt(1.0 / n + tc * tc / max(ln[5], 1e-12))
+            var += sl * sl
+        out[k, 0], out[k, 1] = x0, x1
+        sigma[k] = math.sqrt(var) / abs(cross)
+    return True, out, sigma

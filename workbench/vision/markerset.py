@@ -431,8 +431,10 @@ def partial_corners(
     corner (residual RMS, floored at ``sigma_floor_px``, times ``sqrt(1/n + t^2/S_tt)`` for a
     corner ``t`` along the line from its points' centre) over the sine of their angle: a
     corner reached only by extrapolating short lines past a finger gets a large sigma. The
-    caller decides which corners to trust (:class:`MarkerSetEstimator` ``partial_*``)."""
-    import cv2
+    caller decides which corners to trust (:class:`MarkerSetEstimator` ``partial_*``). The
+    lines and corners are one compiled kernel
+    (:func:`~workbench.vision._edges_jit.partial_lines`)."""
+    from ._edges_jit import partial_lines
 
     c = lens.undistort(np.asarray(corners_px, dtype=np.float64))
     d = c[_NEXT4] - c
@@ -456,61 +458,19 @@ def partial_corners(
         + (offs[None, :] * across[:, None])[:, None, :, None] * nrm[:, None, None, :]
     )
     g_img = lens.distort(grid.reshape(-1, 2)).reshape(4 * len(s), len(offs), 2)
-    prof = cv2.remap(image, g_img.astype(np.float32), None, cv2.INTER_LINEAR)
-    prof = prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
-    step = (prof[:, -1] - prof[:, 0]).reshape(4, len(s))
-    med = float(np.median(step))
-    if med < min_contrast_levels:
-        return None
-    g = np.maximum(prof[:, 1:] - prof[:, :-1], 0.0)
-    loc = ((g @ mid) / np.maximum(g.sum(axis=1), 1e-9)).reshape(4, len(s)) * across[:, None]
-    p = pts + loc[:, :, None] * nrm[:, None, :]  # edge points (4, n, 2), undistorted px
-    contrast_ok = (step > 0.7 * med) & (step < 1.4 * med)
-    lines: list[tuple[Array, Array, float, Array] | None] = []
-    for k in range(4):
-        ok = contrast_ok[k].copy()
-        for _ in range(5):
-            if ok.sum() < 6:
-                break
-            cen = p[k][ok].mean(axis=0)
-            q = p[k][ok] - cen
-            u = np.linalg.eigh(q.T @ q)[1][:, 1]
-            r_all = (p[k] - cen) @ np.array([-u[1], u[0]])
-            sig = max(1.4826 * float(np.median(np.abs(r_all[ok]))), sigma_floor_px)
-            new = contrast_ok[k] & (np.abs(r_all) < 3.0 * sig)
-            if np.array_equal(new, ok):
-                break
-            ok = new
-        if ok.sum() < 6:
-            lines.append(None)
-            continue
-        cen = p[k][ok].mean(axis=0)
-        q = p[k][ok] - cen
-        u = np.linalg.eigh(q.T @ q)[1][:, 1]
-        if float(u @ d[k]) < 0.0:
-            u = -u
-        res = q @ np.array([-u[1], u[0]])
-        rms = max(math.sqrt(float((res * res).mean())), sigma_floor_px)
-        lines.append((cen + shift_px * nrm[k], u, rms, q @ u))
-    out = np.full((4, 2), np.nan)
-    sigma = np.full(4, np.inf)
-    for k in range(4):
-        a, b = lines[_PREV4[k]], lines[k]  # corner k: edge k-1 ends there, edge k starts
-        if a is None or b is None:
-            continue
-        cross = float(a[1][0] * b[1][1] - a[1][1] * b[1][0])
-        if abs(cross) < 0.2:
-            continue
-        w = b[0] - a[0]
-        x = a[0] + (w[0] * b[1][1] - w[1] * b[1][0]) / cross * a[1]
-        sl = []
-        for cen, u, rms, t in (a, b):
-            tc = float((x - cen) @ u)
-            stt = float(((t - t.mean()) ** 2).sum())
-            sl.append(rms * math.sqrt(1.0 / len(t) + tc * tc / max(stt, 1e-12)))
-        out[k] = x
-        sigma[k] = math.hypot(sl[0], sl[1]) / abs(cross)
-    return out, sigma
+    raw = remap_points(image, g_img.astype(np.float32)).reshape(4 * len(s), len(offs), -1)
+    found, out, sigma = partial_lines(
+        raw,
+        pts,
+        nrm,
+        across,
+        d,
+        mid,
+        float(shift_px),
+        float(min_contrast_levels),
+        float(sigma_floor_px),
+    )
+    return (out, sigma) if found else None
 
 
 class MarkerSetEstimator:
