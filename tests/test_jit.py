@@ -48,3 +48,8 @@ def test_remap_points_gives_remaps_own_values():
             got = remap_points(img, grid)
             assert got.shape == (int(np.prod(shape)), 1 if img.ndim == 2 else 3)
             np.testing.assert_array_equal(got, ref.reshape(got.shape))
+        # a grid already padded to whole rows: only the first n points are returned
+        grid = rng.uniform(0, 120, (128, 2)).astype(np.float32)
+        got = remap_points(img, grid, 100)
+        ref = cv2.remap(img, grid[:100].reshape(100, 1, 2), None, cv2.INTER_LINEAR)
+        np.testing.assert_array_equal(got, ref.reshape(got.shape))

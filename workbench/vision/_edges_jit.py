@@ -162,7 +162,7 @@ def fit_round(
         a, b = starts[k], starts[k + 1]
         h = np.empty(8)
         for q in range(8):
-            h[q] = Hs[k].ravel()[q]
+            h[q] = Hs[k, q // 3, q % 3]
         d = delta[k]
         for _it in range(2):
             A = np.zeros((9, 9))

@@ -282,21 +282,24 @@ class Lens:
         return out.reshape(shape)
 
 
-def remap_points(image: NDArray[np.uint8], grid: NDArray[np.float32]) -> NDArray[np.uint8]:
+def remap_points(
+    image: NDArray[np.uint8], grid: NDArray[np.float32], n: int | None = None
+) -> NDArray[np.uint8]:
     """``cv2.remap`` (bilinear) of the image at the sample points ``grid`` (..., 2) float32
     [image px]: (N, C) uint8 with ``N`` the points (C = 1 for a grey image), the same values
     as remapping ``grid`` itself. The points are laid out as rows of 64: OpenCV's remap
     costs per destination row, and a map of many short rows (profiles of 9-13 samples)
-    costs 1.7-2.6x one of long rows."""
+    costs 1.7-2.6x one of long rows. ``n``: only the first ``n`` points are wanted (a grid
+    already padded to a multiple of 64 points is then not copied)."""
     import cv2
 
     flat = grid.reshape(-1, 2)
-    n = len(flat)
-    pad = -n % 64
+    n = len(flat) if n is None else int(n)
+    pad = -len(flat) % 64
     if pad:
         flat = np.concatenate([flat, np.zeros((pad, 2), dtype=np.float32)])
     out = cv2.remap(image, flat.reshape(-1, 64, 2), None, cv2.INTER_LINEAR)
-    return out.reshape(n + pad, -1)[:n]
+    return out.reshape(len(flat), -1)[:n]
 
 
 # --------------------------------------------------------------------------- detection

@@ -383,11 +383,14 @@ def inner_edge_corners_many(
     in_kernel = lens.ideal or lens._simple  # the kernel's lens model, or lens.distort's
     lens5 = np.asarray(lens._k, dtype=np.float64)
     fc = np.array([lens._fx, lens._fy, lens._cx, lens._cy])
-    grid = np.empty((S, nO, 2), dtype=np.float32 if in_kernel else np.float64)
+    # the map padded to whole rows of remap_points' layout (the padding samples pixel 0, 0)
+    n_pts = S * nO
+    buf = np.zeros((n_pts + (-n_pts % 64), 2), dtype=np.float32 if in_kernel else np.float64)
+    grid = buf[:n_pts].reshape(S, nO, 2)
     for _ in range(int(rounds)):
         profile_grid(Hs, seg, M, Nm, _IEC_OFFS, in_kernel and not lens.ideal, lens5, fc, grid)
-        g32 = grid if in_kernel else lens.distort(grid).astype(np.float32)
-        raw = remap_points(image, g32).reshape(S, nO, -1)
+        g32 = buf if in_kernel else lens.distort(grid).astype(np.float32)
+        raw = remap_points(image, g32, n_pts).reshape(S, nO, -1)
         if not fit_round(raw, M, Nm, seg, starts, _IEC_MID, Hs, delta, keep, alive, rms, used):
             return [None] * K_
         if not alive.any():
@@ -397,10 +400,26 @@ def inner_edge_corners_many(
         if not alive[k] or not np.all(np.isfinite(Hs[k])):
             out.append(None)
             continue
-        n = samples[k][2]
-        sq64 = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]])
-        out.append((_homography_apply(Hs[k], sq64), float(delta[k]), float(rms[k]), int(used[k])))
+        out.append(
+            (
+                _homography_apply(Hs[k], _square(samples[k][2])),
+                float(delta[k]),
+                float(rms[k]),
+                int(used[k]),
+            )
+        )
     return out
+
+
+#: the marker square (0, 0)-(n, n) in module units, per module count n
+_SQUARES: dict[int, Array] = {}
+
+
+def _square(n: int) -> Array:
+    got = _SQUARES.get(n)
+    if got is None:
+        got = _SQUARES[n] = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]])
+    return got
 
 
 def partial_corners(
