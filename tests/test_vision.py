@@ -478,3 +478,33 @@ def test_flip_the_corners_prefer_is_not_taken_against_the_last_decided_pose():
     assert min(errs) < 1.0 and max(errs) > 10.0, errs
     assert on[3].status == "ok"
     assert rotation_error_deg(on[3].T_palm_object[:3, :3], T[:3, :3]) < 1.0
+
+
+def test_detect_markers_grey_conversion_gives_the_detectors_own_result():
+    """``detect_markers`` turns a colour window grey itself: the ids and corners are exactly
+    those of the detector given the colour image (which converts it inside), on noisy
+    synthetic views, whole image and windows, for a colour image with unequal channels."""
+    from workbench.vision.aruco import detect_markers, make_detector
+
+    cam, mk = _camera(0.35), _marker(0.03)
+    det = make_detector(mk.dictionary, refine="edges")
+    rng = np.random.default_rng(5)
+    n = 0
+    for k in range(6):
+        T = make_T(
+            rot_x(np.radians(rng.uniform(-30, 30))) @ rot_z(np.radians(rng.uniform(-40, 40))),
+            [0, 0, 0],
+        )
+        img = synthetic_view(cam, mk, T, noise=3.0, seed=k)
+        img[:, :, 0] = np.clip(img[:, :, 0].astype(int) * 0.8 + 20, 0, 255).astype(np.uint8)  # tint
+        for box in (None, (150, 100, 500, 400), (200, 120, 460, 380)):
+            ids, corners = detect_markers(det, img, box)
+            view = img if box is None else img[box[1] : box[3], box[0] : box[2]]
+            c_ref, ids_ref, _ = det.detectMarkers(view)
+            assert len(ids) == (0 if ids_ref is None else len(ids_ref))
+            if len(ids):
+                off = np.zeros(2) if box is None else np.array(box[:2], float)
+                np.testing.assert_array_equal(ids, np.asarray(ids_ref).ravel())
+                np.testing.assert_array_equal(corners, np.asarray(c_ref).reshape(-1, 4, 2) + off)
+                n += 1
+    assert n >= 12
