@@ -44,4 +44,6 @@ if [ "$dev" = 1 ]; then
 else
   .venv/bin/python -m pip install -q -e .
 fi
+# compile the vision kernels (numba, cached on disk) now rather than in the first run
+.venv/bin/python -m workbench.vision.warm
 echo "[setup] done: $(.venv/bin/workbench --help | head -1)"

@@ -53,3 +53,18 @@ def test_remap_points_gives_remaps_own_values():
         got = remap_points(img, grid, 100)
         ref = cv2.remap(img, grid[:100].reshape(100, 1, 2), None, cv2.INTER_LINEAR)
         np.testing.assert_array_equal(got, ref.reshape(got.shape))
+
+
+def test_warm_frame_is_posed_by_the_marker_set():
+    """The warm-up's synthetic frame (the frame ``python -m workbench.vision.warm`` runs every
+    kernel on) is a real view: the set estimator poses it within 0.2 deg of the pose it was
+    drawn at, from all three markers."""
+    from workbench.geometry import rotation_error_deg
+    from workbench.vision.markerset import MarkerSetEstimator
+    from workbench.vision.warm import _frame, warm, warm_scene
+
+    cam, markers, T = warm_scene()
+    e = MarkerSetEstimator(cam, markers).estimate(_frame(cam, markers, T), 0.0)
+    assert e.status == "ok" and e.markers_used == (1, 2, 3)
+    assert rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]) < 0.2
+    assert warm() > 0.0
