@@ -239,6 +239,10 @@ class Lens:
         self._simple = len(d) <= 5 and self._skew == 0.0
         self._k = k
         self._cv2 = cv2
+        # how the edge fit's kernels (workbench.vision._fit_jit) distort: 0 not at all, 1 the
+        # five-coefficient model of distort() with these parameters, 2 by calling distort()
+        self._jit_mode = 0 if self.ideal else 1 if self._simple else 2
+        self._jit_lp = np.array([self._fx, self._fy, self._cx, self._cy, *k.tolist()])
 
     def undistort(self, px: Array) -> Array:
         """Ideal pixels (N, 2) of image pixels ``px`` (N, 2)."""
@@ -414,17 +418,12 @@ class EdgeFitter:
         self._line_s = np.linspace(0.15, 0.85, 12)
         self._line_offs = np.linspace(-0.6, 0.6, 13)
         self._line_offs_inner = np.linspace(-0.45, 0.45, 10)
-        self._line_mid = 0.5 * (self._line_offs[1:] + self._line_offs[:-1])
-        self._flip = np.array([1.0, -1.0])
         self._gray_weights = np.array([0.299, 0.587, 0.114])
         self._inner: list[tuple[Array, Array]] | None = None
         self._inner_hom: Array | None = None
-        # constant layouts of the fit's moments (see _fit_markers)
-        x = self._line_s - 0.5
-        self._one_x_xx = np.column_stack([np.ones_like(x), x, x * x])
-        self._one_x = np.column_stack([np.ones_like(x), x])
-        mid = self._line_mid
-        self._g_moments = np.column_stack([np.ones_like(mid), mid, mid**2])
+        self._layout1: tuple[Any, ...] | None = None
+        n = self.bits + 2
+        self._inner_square = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32)
         if pattern is not None:
             self._inner = self._inner_samples(np.asarray(pattern))
             pts = [p for p, _ in self._inner if len(p)]
@@ -433,12 +432,7 @@ class EdgeFitter:
                 P = np.concatenate(pts)
                 self._inner_shape = P.shape[:2]
                 self._inner_hom = np.column_stack([P.reshape(-1, 2), np.ones(P.size // 2)])
-                mid = 0.5 * (self._line_offs_inner[1:] + self._line_offs_inner[:-1])
-                self._inner_moments = np.column_stack([np.ones_like(mid), mid])
                 self._layout1 = _make_layout([self])
-                self._inner_span = 1.0 / (self._line_offs_inner[-1] - self._line_offs_inner[0])
-                n = self.bits + 2
-                self._inner_square = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32)
 
     def _inner_samples(self, pattern: NDArray[np.integer]) -> list[tuple[Array, Array]]:
         """Per edge, the marker-plane points (module units, square (0, 0)-(n, n), y down) of
@@ -503,189 +497,65 @@ def fit_edges(
     return _fit_markers(list(fitters), image, cs)
 
 
-#: numpy's reductions without the array methods' Python wrappers (the same loops; a
-#: microsecond a call, which a fit makes dozens of)
-_sum, _min, _max = np.add.reduce, np.minimum.reduce, np.maximum.reduce
-
-
 def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> list[EdgeFit | None]:
     """The edge fit (see :meth:`EdgeFitter.fit` and the module docstring) of markers whose
     fitters ``F`` share bits, lens and contrast limit, on detected corners ``cs`` (M, 4, 2)
-    [image px]. The 4 M edges lie along one axis and every step is one array operation over
-    all of them: numpy's per-call cost, not the arithmetic, is what a fit costs, so the steps
-    are as few as the fit allows. A marker that fails a step (an edge too short, too little
-    contrast, lines that do not cross, corners that wandered) gives None and the others are
-    fitted again without it (a rare path)."""
+    [image px], all 4 M edges at once. ``lens.undistort`` of the corners, then compiled
+    kernels (numba, :mod:`workbench.vision._fit_jit`, imported here: importing this module
+    does not load numba) around the two ``cv2.remap`` calls: the sample grid (distorted and
+    rounded for ``remap``); grey levels, contrast and light model, gradient centroids, line
+    fits and corners; then the border shifts and the lines moved by them
+    (:func:`_border_shifts`). The numpy version of these steps cost its per-call overhead
+    dozens of times (tests/_ref_fit_edges.py keeps it, to test that this fit is the same).
+    A marker that fails a step (an edge too short, too little contrast, lines that do not
+    cross, corners that wandered) gives None; each marker's fit is its own."""
+    from . import _fit_jit as J
+
     f0 = F[0]
     cv2 = f0._cv2
     lens = f0.lens
     M = len(F)
     E = 4 * M
-    nx, pv, nx2, mk = _edge_index(M)  # next, previous, next but one edge; its marker
-
-    def without(ok: NDArray[np.bool_]) -> list[EdgeFit | None]:
-        res: list[EdgeFit | None] = [None] * M
-        idx = np.flatnonzero(ok).tolist()
-        if idx:
-            for i, f in zip(idx, _fit_markers([F[i] for i in idx], image, cs[idx]), strict=True):
-                res[i] = f
-        return res
-
-    c = lens.undistort(cs.reshape(E, 2))
-    cn = c[nx]
-    d = cn - c
-    L = np.sqrt(_sum(d * d, 1))  # (E,)
-    if _min(L) < 4.0:
-        return without(L.reshape(M, 4).min(axis=1) >= 4.0)
-    d /= L[:, None]
-    nrm = d[:, ::-1] * f0._flip  # (dy, -dx): outward (corners run clockwise, y down)
-    n_mod = 1.0 / (f0.bits + 2)
-    module = L * n_mod
-    # the module across each edge: the two neighbouring edges' extents along its normal
-    e_prev = c - c[pv]
-    e_next = c[nx2] - cn
-    across = 0.5 * (np.abs(_sum(e_prev * nrm, 1)) + np.abs(_sum(e_next * nrm, 1))) * n_mod
-    if _min(across) < 0.5:
-        return without(across.reshape(M, 4).min(axis=1) >= 0.5)
+    mode, lp = lens._jit_mode, lens._jit_lp
     ls, lo = f0._line_s, f0._line_offs
-    ns, npf = len(ls), len(lo)
-    K = 4 * ns
-    pts = c[:, None, :] + (ls[None, :, None] * L[:, None, None]) * d[:, None, :]  # (E, ns, 2)
-    off = lo[None, :] * across[:, None]  # (E, P) px
-    # the sample grid (E, ns, P, 2): x and y apart, each with the P offsets innermost (numpy
-    # loops fast along a long last axis, slowly along one of 2)
-    gx = pts[:, :, 0, None] + (off * nrm[:, 0, None])[:, None, :]
-    gy = pts[:, :, 1, None] + (off * nrm[:, 1, None])[:, None, :]
-    if lens.ideal:
-        grid32 = np.empty((E * ns, npf, 2), dtype=np.float32)
-        grid32[:, :, 0] = gx.reshape(E * ns, npf)
-        grid32[:, :, 1] = gy.reshape(E * ns, npf)
-    else:
-        grid = lens.distort(np.stack([gx, gy], axis=-1))
-        grid32 = grid.reshape(E * ns, npf, 2).astype(np.float32)
-    prof = cv2.remap(image, grid32, None, cv2.INTER_LINEAR)
-    prof = prof @ f0._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-    # contrast of each profile: quiet zone (outer end) minus black border (inner end),
-    # against a smooth model of the light over the marker fitted robustly to all 48 profiles:
-    # shading, vignetting and exposure vary smoothly across the marker, a finger on the
-    # border changes a few neighbouring profiles
-    step = prof[:, -1] - prof[:, 0]  # (E ns,)
-    srt = np.sort(step.reshape(M, K), axis=1)
-    med = 0.5 * (srt[:, (K - 1) // 2] + srt[:, K // 2])  # (M,)
-    if _min(med) < f0.min_contrast_levels:
-        return without(med >= f0.min_contrast_levels)
-    # per edge, linear along it (light and blur differ from edge to edge: an oblique edge
-    # with a module of 2-3 px across loses contrast to its neighbouring bits): least squares
-    # over the profiles within reach of the model, twice (per edge, the few sums in floats)
-    y = step.reshape(E, ns)
-    med_l = med.tolist()
-    med_e = [med_l[k // 4] for k in range(E)]
-    floor = 0.25 * med[mk][:, None] if M > 1 else 0.25 * med_l[0]
-    keep = y > (0.5 * med[mk][:, None] if M > 1 else 0.5 * med_l[0])
-    for it in range(2):
-        kf = keep.astype(np.float64)
-        S = (kf @ f0._one_x_xx).tolist()  # per edge: count, sum x, sum x^2
-        T = ((kf * y) @ f0._one_x).tolist()  # sum y, sum x y
-        slope, icpt = [0.0] * E, [0.0] * E
-        for e in range(E):
-            n, sx, sxx = S[e]
-            sy, sxy = T[e]
-            den = n * sxx - sx * sx
-            if n >= 6 and abs(den) > 1e-12:
-                slope[e] = b = (n * sxy - sx * sy) / den
-                icpt[e] = (sy - b * sx) / max(n, 1.0)
-            else:
-                icpt[e] = med_e[e]
-        model = np.maximum(np.array([icpt, slope]).T @ f0._one_x.T, floor)
-        if it == 0:
-            keep = y > 0.75 * model
-    ratio_min = _min((y / model).reshape(M, K), 1)
-    g = prof[:, 1:] - prof[:, :-1]  # dark border -> white quiet zone: positive outward
-    np.maximum(g, 0.0, out=g)
-    G = g @ f0._g_moments  # (E ns, 3): sum, first and second moments over the offsets
-    wsum = np.maximum(G[:, 0], 1e-9)
-    loc = G[:, 1] / wsum  # in module units
-    spread = G[:, 2] / wsum - loc**2
-    sdv = np.sqrt(np.maximum(spread, 0.0)).reshape(E, ns) * across[:, None]
-    sd = np.sort(sdv.reshape(M, K), axis=1)
-    width = 0.5 * (sd[:, (K - 1) // 2] + sd[:, K // 2])
-    loc = loc.reshape(E, ns) * across[:, None]
-    p = pts + loc[:, :, None] * nrm[:, None, :]  # (E, ns, 2) edge points, ideal px
-    cen = _sum(p, 1) / ns
-    q = p - cen[:, None, :]
-    mom = _sum(q[:, :, :, None] * q[:, :, None, :], 1)  # (E, 2, 2)
-    ang = 0.5 * np.arctan2(2.0 * mom[:, 0, 1], mom[:, 0, 0] - mom[:, 1, 1])
-    ux, uy = np.cos(ang), np.sin(ang)  # each edge's principal direction
-    resid = q[:, :, 1] * ux[:, None] - q[:, :, 0] * uy[:, None]
-    per_edge = np.sqrt(_sum(resid * resid, 1) / ns).reshape(M, 4)
-    # corner k is where edge k-1 (ending at it) meets edge k (starting at it)
-    uxp, uyp = ux[pv], uy[pv]
-    cross = uxp * uy - uyp * ux
-    if _min(np.abs(cross)) < 1e-3:
-        return without(np.abs(cross).reshape(M, 4).min(axis=1) >= 1e-3)
-    cp = cen[pv]
-    w = cen - cp
-    s1 = (w[:, 0] * uy - w[:, 1] * ux) / cross
-    out = np.empty((E, 2))
-    out[:, 0] = cp[:, 0] + s1 * uxp
-    out[:, 1] = cp[:, 1] + s1 * uyp
-    mod_min = _min(module.reshape(M, 4), 1)
-    wander = _max(np.abs(out - c).reshape(M, 8), 1) > 0.5 * mod_min + 2.0
-    if wander.any():  # the fit wandered: not the square the detector found
-        return without(~wander)
-    shift, spread_b = _border_shifts(F, image, out.reshape(M, 4, 2))
-    # move every line out by its marker's common shift (lines k-1 and k through corner k)
-    if any(s_ == s_ for s_ in shift):
-        lims = (0.25 * mod_min).tolist()
-        dl = [
-            min(max(s_, -lm), lm) if s_ == s_ else 0.0 for s_, lm in zip(shift, lims, strict=True)
-        ]
-        cen = cen + (dl[0] if M == 1 else np.array(dl)[mk][:, None]) * nrm
-        cp = cen[pv]
-        w = cen - cp
-        s2 = (w[:, 0] * uy - w[:, 1] * ux) / cross
-        out = np.empty((E, 2))
-        out[:, 0] = cp[:, 0] + s2 * uxp
-        out[:, 1] = cp[:, 1] + s2 * uyp
-    corners = out.reshape(M, 4, 2)
-    img_px = lens.distort(corners)
-    res_max = _max(per_edge, 1).tolist()
-    res_mean = (_sum(per_edge, 1) / 4).tolist()
-    ratio_l, mod_l, width_l = (
-        ratio_min.tolist(),
-        _min(across.reshape(M, 4), 1).tolist(),
-        width.tolist(),
-    )
+    c = lens.undistort(cs.reshape(E, 2))
+    st = np.empty(M, dtype=np.int64)
+    geo = np.empty((E, J.geo_columns(len(ls))))
+    grid = np.empty(J.grid_shape(E * len(ls) * len(lo)), np.float64 if mode == 2 else np.float32)
+    if not J.edge_grid(c, f0.bits, ls, lo, mode, lp, st, geo, grid):
+        return [None] * M
+    if mode == 2:
+        grid = lens.distort(grid).astype(np.float32)
+    prof = cv2.remap(image, grid, None, cv2.INTER_LINEAR)
+    if prof.ndim == 2:
+        prof = prof[:, :, None]
+    mk = np.empty((M, J.MK))
+    cf = np.empty((M, 4, 2), dtype=np.float32)
+    if not J.edge_lines(prof, f0._gray_weights, ls, lo, f0.min_contrast_levels, c, st, geo, mk, cf):
+        return [None] * M
+    corners = np.empty((M, 4, 2))
+    img_px = np.empty((M, 4, 2))
+    _border_shifts(F, image, cf, st, geo, mk, corners, img_px)
+    if mode == 2:
+        img_px = lens.distort(corners)
+    rows, st_l = mk.tolist(), st.tolist()
     return [
-        EdgeFit(
+        None
+        if st_l[j]
+        else EdgeFit(
             corners_px=img_px[j],
             corners_ideal=corners[j],
-            residual_px=res_max[j],
-            mean_residual_px=res_mean[j],
-            contrast=ratio_l[j],
-            contrast_levels=med_l[j],
-            module_px=mod_l[j],
-            width_px=width_l[j],
-            border_shift_px=shift[j],
-            border_spread_px=spread_b[j],
+            residual_px=r[J.K_RMAX],
+            mean_residual_px=r[J.K_RMEAN],
+            contrast=r[J.K_RATIO],
+            contrast_levels=r[J.K_MED],
+            module_px=r[J.K_ACR],
+            width_px=r[J.K_WIDTH],
+            border_shift_px=r[J.K_SHIFT],
+            border_spread_px=r[J.K_SPREAD],
         )
-        for j in range(M)
+        for j, r in enumerate(rows)
     ]
-
-
-#: Per marker count M: the edges' neighbour indices along the 4 M edges (next, previous,
-#: next but one, each edge's marker), for :func:`_fit_markers`.
-_EDGE_INDEX: dict[int, tuple[NDArray[np.intp], ...]] = {}
-
-
-def _edge_index(M: int) -> tuple[NDArray[np.intp], ...]:
-    got = _EDGE_INDEX.get(M)
-    if got is None:
-        base = 4 * np.repeat(np.arange(M), 4)
-        k = np.tile(np.arange(4), M)
-        got = (base + (k + 1) % 4, base + (k + 3) % 4, base + (k + 2) % 4, base // 4)
-        _EDGE_INDEX[M] = got
-    return got
 
 
 #: Per set of fitters (their ids, and the fitters kept so the ids stay theirs): their inner
@@ -694,21 +564,24 @@ _INNER_CACHE: dict[tuple[int, ...], tuple[Any, ...]] = {}
 
 
 def _make_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
-    """The fitters' inner border samples concatenated: homogeneous marker-plane points, each
-    point's marker (by position in ``fitters``), the points per profile, and each edge's slice
-    of the profiles."""
-    homs = [f._inner_hom for f in fitters]
-    assert all(h is not None for h in homs)
-    hom: Array = np.concatenate(homs)  # type: ignore[arg-type]
-    npf = fitters[0]._inner_shape[1]
-    rows = np.concatenate([np.full(f._inner_shape[0], k) for k, f in enumerate(fitters)])
-    bounds: list[tuple[int, int]] = []
+    """The fitters' inner border samples concatenated (of those that have them):
+    homogeneous marker-plane points (N, 3), each point's marker (by position in
+    ``fitters``) (N,), the points per profile, each edge's range of profiles (4 M, 2) (empty
+    for a fitter without samples), and which fitters have samples (a list)."""
+    has = [f._inner is not None and f._inner_hom is not None for f in fitters]
+    npf = len(fitters[0]._line_offs_inner)
+    homs = [f._inner_hom for f, h in zip(fitters, has, strict=True) if h]
+    hom = np.concatenate(homs) if homs else np.zeros((0, 3))  # type: ignore[arg-type]
+    rows = [np.full(f._inner_shape[0], k) for k, f in enumerate(fitters) if has[k]]
+    point_marker = np.repeat(np.concatenate(rows), npf) if rows else np.zeros(0)
+    bounds = np.zeros((4 * len(fitters), 2), dtype=np.int64)
     start = 0
-    for f in fitters:
-        for cnt in f._inner_counts:
-            bounds.append((start, start + cnt))
-            start += cnt
-    return hom, np.repeat(rows, npf), npf, bounds
+    for k, f in enumerate(fitters):
+        if has[k]:
+            for e, cnt in enumerate(f._inner_counts):
+                bounds[4 * k + e] = (start, start + cnt)
+                start += cnt
+    return np.ascontiguousarray(hom), point_marker.astype(np.int64), npf, bounds, has
 
 
 def _inner_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
@@ -723,73 +596,86 @@ def _inner_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
     return got[1]
 
 
+#: No inner border samples (one marker without a bit pattern).
+_NO_PROF = np.zeros((0, 2, 1), dtype=np.uint8)
+_NO_SPAN = np.zeros(0)
+_NO_BOUNDS = np.zeros((4, 2), dtype=np.int64)
+
+
 def _border_shifts(
-    fitters: Sequence[EdgeFitter], image: NDArray[np.uint8], corners_ideal: Array
-) -> tuple[list[float], list[float]]:
+    fitters: Sequence[EdgeFitter],
+    image: NDArray[np.uint8],
+    cf: NDArray[np.float32],
+    st: NDArray[np.int64],
+    geo: Array,
+    mk: Array,
+    corners: Array,
+    img_px: Array,
+) -> None:
     """How far each marker's edge lines sit inside its true edges [px], from the black
-    border's width: its inner edge (towards a white bit) is found like the outer one and
-    compared with where the fitted corners' homography puts it (one module in). Blur whose
-    response is not linear (white saturated by the exposure, a gamma) moves every black-white
-    edge into the black by the same ``delta``: the outer edges inward, the inner edges
-    outward, so the border looks ``2 delta`` thinner while the module pitch stays right.
-    Per marker (fitters sharing the bit count and lens; corners (M, 4, 2) in ideal px): the
-    median over its edges of each edge's median ``delta``, and their max - min [px]; NaN
-    without two edges that have two samples (a marker with no white bit along two edges).
-    One ``remap`` for all."""
+    border's width, and the corners of the lines moved out by it. The border's inner edge
+    (towards a white bit) is found like the outer one and compared with where the fitted
+    corners' homography puts it (one module in). Blur whose response is not linear (white
+    saturated by the exposure, a gamma) moves every black-white edge into the black by the
+    same ``delta``: the outer edges inward, the inner edges outward, so the border looks
+    ``2 delta`` thinner while the module pitch stays right. Per marker (fitters sharing the
+    bit count and lens; those whose status ``st`` (M,) is 0, fitted corners ``cf`` (M, 4, 2)
+    float32 [ideal px]): the median over its edges of each edge's median ``delta`` and their
+    max - min [px] (into ``mk``, see :mod:`workbench.vision._fit_jit`); NaN without two edges
+    that have two samples (a marker with no white bit along two edges). Then every line moved
+    out by its marker's delta and intersected again: ``corners`` (M, 4, 2) [ideal px] and
+    ``img_px`` (image px; left to the caller for a lens :meth:`Lens.distort` does with
+    OpenCV). One ``remap`` for all, between two compiled kernels
+    (:func:`workbench.vision._fit_jit.inner_grid` and ``border_fit``)."""
+    from . import _fit_jit as J
+
     M = len(fitters)
-    shift, spread = [math.nan] * M, [math.nan] * M
-    have = [k for k, f in enumerate(fitters) if f._inner is not None and f._inner_hom is not None]
-    if not have:
-        return shift, spread
-    F = [fitters[k] for k in have]
-    f0 = F[0]
-    cv2 = f0._cv2
-    h = len(F)
-    _, point_marker, npf, bounds = f0._layout1 if h == 1 else _inner_layout(F)
-    # OpenCV's own homographies (a solve of our own differs by 1e-8 px, which can move a
-    # bilinear sample across remap's 1/32 px grid), each applied to its marker's points
-    sq = f0._inner_square
-    cf = corners_ideal.astype(np.float32)
-    homs = [
-        f._inner_hom @ cv2.getPerspectiveTransform(sq, cf[k]).T  # type: ignore[operator]
-        for k, f in zip(have, F, strict=True)
-    ]
-    hom = homs[0] if h == 1 else np.concatenate(homs)
-    w = hom[:, 2]
-    bad: set[int] = set()
-    if not w.min() > 1e-9:  # a point at or behind the horizon: no shift for its marker
-        bad = set(point_marker[~(w > 1e-9)].tolist())
-        w = np.where(w > 1e-9, w, 1.0)
-    ideal = (hom[:, :2] / w[:, None]).reshape(-1, npf, 2)
-    prof = cv2.remap(image, f0.lens.distort(ideal).astype(np.float32), None, cv2.INTER_LINEAR)
-    prof = prof @ f0._gray_weights if prof.ndim == 3 else prof.astype(np.float64)
-    g = prof[:, 1:] - prof[:, :-1]  # dark border -> white bit: positive into the bit
-    np.maximum(g, 0.0, out=g)
-    G = g @ f0._inner_moments  # sum, first moment over the offsets
-    ws = G[:, 0]
-    loc = G[:, 1] / np.maximum(ws, 1e-9)  # module units, + into the bit
-    dd = ideal[:, -1] - ideal[:, 0]
-    span = np.sqrt((dd * dd).sum(axis=1)) * f0._inner_span  # module across [px]
-    good = ((ws > 1e-9) & (prof[:, -1] > prof[:, 0])).tolist()
-    # measured - predicted (by the fitted corners, already delta inside, whose module is
-    # (L - 2 delta) / n) = -2 delta (1 - 1/n)
-    n = f0.bits + 2
-    dv = (-loc * span / (2.0 * (1.0 - 1.0 / n))).tolist()
-    for j, k in enumerate(have):
-        if j in bad:
-            continue
-        per = []
-        for a, b in bounds[4 * j : 4 * j + 4]:
-            v = sorted([dv[i] for i in range(a, b) if good[i]])
-            m = len(v)
-            if m >= 2:
-                per.append(0.5 * (v[(m - 1) // 2] + v[m // 2]))
-        if len(per) >= 2:
-            per.sort()
-            m = len(per)
-            shift[k] = 0.5 * (per[(m - 1) // 2] + per[m // 2])
-            spread[k] = per[-1] - per[0]
-    return shift, spread
+    f0 = fitters[0]
+    lens = f0.lens
+    mode, lp = lens._jit_mode, lens._jit_lp
+    layout = f0._layout1 if M == 1 else _inner_layout(fitters)
+    use = np.zeros(M, dtype=np.bool_)
+    prof, span, bounds, bad = _NO_PROF, _NO_SPAN, _NO_BOUNDS, use  # no samples: M is 1
+    if layout is not None:
+        hom, point_marker, npf, bounds, has = layout
+        st_l = st.tolist()
+        idx = [k for k in range(M) if has[k] and not st_l[k]]
+        if idx:
+            cv2 = f0._cv2
+            use[idx] = True
+            # OpenCV's own homographies (a solve of our own differs by 1e-8 px, which can move
+            # a bilinear sample across remap's 1/32 px grid), each applied to its marker's points
+            H = np.empty((M, 3, 3))
+            sq = f0._inner_square
+            for k in idx:
+                H[k] = cv2.getPerspectiveTransform(sq, cf[k])
+            R = len(hom) // npf
+            grid = np.empty(J.grid_shape(len(hom)), np.float64 if mode == 2 else np.float32)
+            span = np.empty(R)
+            bad = np.empty(M, dtype=np.bool_)
+            J.inner_grid(hom, point_marker, npf, use, H, mode, lp, grid, span, bad)
+            if mode == 2:
+                grid = lens.distort(grid).astype(np.float32)
+            prof = cv2.remap(image, grid, None, cv2.INTER_LINEAR)
+            if prof.ndim == 2:
+                prof = prof[:, :, None]
+    J.border_fit(
+        prof,
+        f0._gray_weights,
+        span,
+        bounds,
+        use,
+        bad,
+        f0._line_offs_inner,
+        f0.bits + 2,
+        mode,
+        lp,
+        st,
+        geo,
+        mk,
+        corners,
+        img_px,
+    )
 
 
 # --------------------------------------------------------------------------- trust checks
