@@ -585,9 +585,9 @@ def _make_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
 
 
 def _inner_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
-    """:func:`_make_layout`, cached per set of fitters (their ids; the fitters are kept with
-    it so the ids stay theirs)."""
-    key = tuple(id(f) for f in fitters)
+    """:func:`_make_layout`, cached per set of fitters (their ids and which have samples; the
+    fitters are kept with it so the ids stay theirs)."""
+    key = tuple(id(f) if f._inner is not None else -id(f) for f in fitters)
     got = _INNER_CACHE.get(key)
     if got is None:
         if len(_INNER_CACHE) > 256:
@@ -633,7 +633,10 @@ def _border_shifts(
     f0 = fitters[0]
     lens = f0.lens
     mode, lp = lens._jit_mode, lens._jit_lp
-    layout = f0._layout1 if M == 1 else _inner_layout(fitters)
+    if M == 1:  # (a fitter's samples can be taken away: _inner set to None)
+        layout = f0._layout1 if f0._inner is not None else None
+    else:
+        layout = _inner_layout(fitters)
     use = np.zeros(M, dtype=np.bool_)
     prof, span, bounds, bad = _NO_PROF, _NO_SPAN, _NO_BOUNDS, use  # no samples: M is 1
     if layout is not None:
