@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from workbench.vision import _fit_jit as J
-from workbench.vision.aruco import EdgeFitter, Lens, _fit_markers, fit_edges
+from workbench.vision.aruco import EdgeFitter, Lens, _fit_markers, fit_edges, remap_points
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -189,8 +189,6 @@ def _square_image(side=240, n=6, bg=230, fg=20, size=480):
 def _status(F, img, C):
     """Why each marker fails (the kernels' status codes, see _fit_jit.FAILED; 0: fitted as
     far as the line fit), on an ideal lens."""
-    import cv2
-
     f0 = F[0]
     M = len(F)
     c = np.asarray(C, float).reshape(-1, 2)
@@ -199,8 +197,7 @@ def _status(F, img, C):
     geo = np.empty((4 * M, J.geo_columns(len(ls))))
     grid = np.empty(J.grid_shape(4 * M * len(ls) * len(lo)), np.float32)
     J.edge_grid(c, f0.bits, ls, lo, 0, f0.lens._jit_lp, st, geo, grid)
-    prof = cv2.remap(img, grid, None, cv2.INTER_LINEAR)
-    prof = prof if prof.ndim == 3 else prof[:, :, None]
+    prof = remap_points(img, grid, 4 * M * len(ls) * len(lo))
     cf = np.empty((M, 4, 2), np.float32)
     J.edge_lines(prof, f0._gray_weights, ls, lo, 20.0, c, st, geo, np.empty((M, J.MK)), cf)
     return st.tolist()

@@ -62,16 +62,11 @@ def geo_columns(ns: int) -> int:
     return G_PTS + 2 * ns
 
 
-#: Samples a row of the grids given to ``remap``: the samples in order, row by row, the
-#: last row padded with points outside the image. ``remap`` computes each sample alone,
-#: whatever the grid's shape, and takes half the time on rows of ~200 than on one row a
-#: profile (13 samples).
-GRID_W = 208
-
-
-def grid_shape(n: int) -> tuple[int, int, int]:
-    """The shape of a grid for ``remap`` of ``n`` samples (see :data:`GRID_W`)."""
-    return (n + GRID_W - 1) // GRID_W, GRID_W, 2
+def grid_shape(n: int) -> tuple[int, int]:
+    """The shape of a sample grid of ``n`` points for
+    :func:`workbench.vision.aruco.remap_points` (its rows of 64; the kernels pad the rest
+    with points outside the image), so that it need not copy it."""
+    return -(-n // 64) * 64, 2
 
 
 @njit
@@ -167,27 +162,20 @@ def _median_of(v: np.ndarray) -> float:
 
 @njit
 def _gray(prof: np.ndarray, wts: np.ndarray, N: int, P: int) -> np.ndarray:
-    """Grey levels (N, P) of ``remap``'s samples ``prof`` (rows, W, 1 or 3), the first N P
-    in row-major order (see :func:`grid_shape`): the channels weighted by ``wts`` for colour,
-    the value for grey."""
-    rows, W, ch = prof.shape
+    """Grey levels (N, P) of the samples ``prof`` (N P, 1 or 3) (profile by profile): the
+    channels weighted by ``wts`` for colour, the value for grey."""
+    ch = prof.shape[1]
     out = np.empty((N, P))
     if ch != 1 and ch != 3:
         raise ValueError("the edge fit takes grey or RGB images (1 or 3 channels)")
     w0, w1, w2 = wts[0], wts[1], wts[2]
-    i = j = 0
-    for a in range(rows):
-        for b in range(W):
-            if i == N:
-                return out
+    for i in range(N):
+        for j in range(P):
+            q = i * P + j
             if ch == 3:
-                out[i, j] = prof[a, b, 0] * w0 + prof[a, b, 1] * w1 + prof[a, b, 2] * w2
+                out[i, j] = prof[q, 0] * w0 + prof[q, 1] * w1 + prof[q, 2] * w2
             else:
-                out[i, j] = prof[a, b, 0]
-            j += 1
-            if j == P:
-                j = 0
-                i += 1
+                out[i, j] = prof[q, 0]
     return out
 
 
@@ -253,8 +241,7 @@ def edge_grid(
             st[m] = 2
         if st[m] == 0:
             n_ok += 1
-    W = grid.shape[1]
-    a = b = 0  # the next sample's place in the grid
+    q = 0  # the next sample's place in the grid
     for e in range(E):
         ok = st[e // 4] == 0
         n0, n1 = geo[e, G_NRM], geo[e, G_NRM + 1]
@@ -273,26 +260,11 @@ def edge_grid(
                         gx, gy = _distort(gx, gy, lp)
                 else:
                     gx = gy = _OUTSIDE
-                grid[a, b, 0] = gx
-                grid[a, b, 1] = gy
-                b += 1
-                if b == W:
-                    b = 0
-                    a += 1
-    _pad(grid, a, b)
+                grid[q, 0] = gx
+                grid[q, 1] = gy
+                q += 1
+    grid[q:] = _OUTSIDE
     return n_ok
-
-
-@njit
-def _pad(grid: np.ndarray, a: int, b: int) -> None:
-    """The grid's places from row ``a``, column ``b`` on: outside the image."""
-    while a < grid.shape[0]:
-        grid[a, b, 0] = _OUTSIDE
-        grid[a, b, 1] = _OUTSIDE
-        b += 1
-        if b == grid.shape[1]:
-            b = 0
-            a += 1
 
 
 @njit
@@ -308,8 +280,7 @@ def edge_lines(
     mk: np.ndarray,
     cf: np.ndarray,
 ) -> int:
-    """The edge lines from ``remap``'s samples ``prof`` (the grid's shape, 1 or 3 channels) on
-    the grid of
+    """The edge lines from the samples ``prof`` (4 M ns P, 1 or 3 channels) on the grid of
     :func:`edge_grid` (``ls``, ``lo``, ``c``, ``st``, ``geo`` as there; ``wts`` the channels'
     grey weights). Updates ``st`` (3: the median profile contrast below ``min_contrast``
     [grey levels], 4: neighbouring lines within 1e-3 of parallel, 5: a corner more than half
@@ -510,22 +481,16 @@ def inner_grid(
     Fills ``span`` (N / npf,) each profile's length [ideal px] and ``bad`` (M,): a point at
     or behind the horizon (its marker gets no shift)."""
     N = hom.shape[0]
-    W = grid.shape[1]
     for m in range(use.shape[0]):
         bad[m] = False
     x0 = y0 = 0.0
-    ga = gb = 0  # the next sample's place in the grid
     for i in range(N):
         m = point_marker[i]
         r, j = i // npf, i % npf
         if not use[m]:
-            grid[ga, gb, 0] = _OUTSIDE
-            grid[ga, gb, 1] = _OUTSIDE
+            grid[i, 0] = _OUTSIDE
+            grid[i, 1] = _OUTSIDE
             span[r] = 0.0
-            gb += 1
-            if gb == W:
-                gb = 0
-                ga += 1
             continue
         a, b, h = hom[i, 0], hom[i, 1], hom[i, 2]
         x = a * H[m, 0, 0] + b * H[m, 0, 1] + h * H[m, 0, 2]
@@ -544,13 +509,9 @@ def inner_grid(
             span[r] = math.sqrt(d0 * d0 + d1 * d1)
         if mode == 1:
             x, y = _distort(x, y, lp)
-        grid[ga, gb, 0] = x
-        grid[ga, gb, 1] = y
-        gb += 1
-        if gb == W:
-            gb = 0
-            ga += 1
-    _pad(grid, ga, gb)
+        grid[i, 0] = x
+        grid[i, 1] = y
+    grid[N:] = _OUTSIDE
 
 
 @njit
@@ -571,8 +532,8 @@ def border_fit(
     corners: np.ndarray,
     img: np.ndarray,
 ) -> None:
-    """The border shifts and the final corners. From ``remap``'s samples ``prof`` (the grid's
-    shape, 1 or 3 channels) on the grid of :func:`inner_grid` (``span``, ``use``, ``bad`` as there;
+    """The border shifts and the final corners. From the samples ``prof`` (N, 1 or 3
+    channels) on the grid of :func:`inner_grid` (``span``, ``use``, ``bad`` as there;
     ``bounds`` (4 M, 2) each edge's range of profiles, ``lo`` (P,) the offsets [module],
     ``n`` the marker's modules a side) per marker (``mk``'s shift and spread columns): the
     median over the edges of each edge's median ``delta`` (measured - predicted module

@@ -512,7 +512,6 @@ def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> li
     from . import _fit_jit as J
 
     f0 = F[0]
-    cv2 = f0._cv2
     lens = f0.lens
     M = len(F)
     E = 4 * M
@@ -526,9 +525,7 @@ def _fit_markers(F: list[EdgeFitter], image: NDArray[np.uint8], cs: Array) -> li
         return [None] * M
     if mode == 2:
         grid = lens.distort(grid).astype(np.float32)
-    prof = cv2.remap(image, grid, None, cv2.INTER_LINEAR)
-    if prof.ndim == 2:
-        prof = prof[:, :, None]
+    prof = remap_points(image, grid, E * len(ls) * len(lo))
     mk = np.empty((M, J.MK))
     cf = np.empty((M, 4, 2), dtype=np.float32)
     if not J.edge_lines(prof, f0._gray_weights, ls, lo, f0.min_contrast_levels, c, st, geo, mk, cf):
@@ -597,7 +594,7 @@ def _inner_layout(fitters: Sequence[EdgeFitter]) -> tuple[Any, ...]:
 
 
 #: No inner border samples (one marker without a bit pattern).
-_NO_PROF = np.zeros((0, 2, 1), dtype=np.uint8)
+_NO_PROF = np.zeros((0, 1), dtype=np.uint8)
 _NO_SPAN = np.zeros(0)
 _NO_BOUNDS = np.zeros((4, 2), dtype=np.int64)
 
@@ -659,9 +656,7 @@ def _border_shifts(
             J.inner_grid(hom, point_marker, npf, use, H, mode, lp, grid, span, bad)
             if mode == 2:
                 grid = lens.distort(grid).astype(np.float32)
-            prof = cv2.remap(image, grid, None, cv2.INTER_LINEAR)
-            if prof.ndim == 2:
-                prof = prof[:, :, None]
+            prof = remap_points(image, grid, len(hom))
     J.border_fit(
         prof,
         f0._gray_weights,
