@@ -112,7 +112,11 @@ def main() -> int:
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="vision_versions_"))
-    shutil.copytree(args.base / "workbench", tmp / "wbbase")
+    # without __pycache__: numba's cached kernels name the module they were compiled in
+    # (workbench....), which under the name wbbase would load this checkout's module
+    shutil.copytree(
+        args.base / "workbench", tmp / "wbbase", ignore=shutil.ignore_patterns("__pycache__")
+    )
     sys.path.insert(0, str(tmp))
     import cv2
     import wbbase.episode as BE  # type: ignore[import-not-found]
