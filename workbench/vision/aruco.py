@@ -8,7 +8,8 @@
 2. corners (:class:`EdgeFitter`, ``refine="edges"``, default): a straight line is fitted to each
    of the black square's four edges, through sub-pixel edge points (the gradient centroid of 12
    intensity profiles across the edge, bilinear samples over +-0.6 module), and neighbouring
-   lines are intersected. All of it happens in **undistorted** pixel coordinates
+   lines are intersected (the array work compiled with numba: :mod:`workbench.vision._fit_jit`,
+   loaded on the first fit, not on import). All of it happens in **undistorted** pixel coordinates
    (:class:`Lens`): the profiles are laid out along the straight edges of the ideal pinhole
    image and mapped through the camera's distortion (``dist``) to sample the real image, so a
    lens that bends the edges (phone and webcam lenses) does not bend the fit. OpenCV's
@@ -474,11 +475,10 @@ def fit_edges(
     fitters: Sequence[EdgeFitter], image: NDArray[np.uint8], corners_px: Array
 ) -> list[EdgeFit | None]:
     """:meth:`EdgeFitter.fit` of several markers in one image at once: ``fitters[k]`` on the
-    detected corners ``corners_px[k]`` (M, 4, 2). Every array operation (and the two ``remap``
-    calls) runs once over all the markers, which is what a frame with several markers in view
-    costs (the fit is dominated by the fixed cost of its small array operations, not by their
-    size). Fitters must share the bit count, lens and contrast limit (one dictionary, one
-    camera); otherwise each ``fit`` runs alone."""
+    detected corners ``corners_px[k]`` (M, 4, 2). Each step (two ``remap`` calls, the compiled
+    kernels between them, see :func:`_fit_markers`) runs once over all the markers: a fit's
+    cost is mostly per call, not per marker. Fitters must share the bit count, lens and
+    contrast limit (one dictionary, one camera); otherwise each ``fit`` runs alone."""
     M = len(fitters)
     cs = np.asarray(corners_px, dtype=np.float64).reshape(M, 4, 2)
     if M == 0:
