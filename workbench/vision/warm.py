@@ -6,7 +6,8 @@ checkout would compile them inside the first run (a few seconds of the demo's fi
 ``scripts/setup.sh`` runs this module once instead. It estimates from one synthetic frame
 (three markers on a tilted card, drawn by OpenCV's warp at 4x and area-averaged down, no
 renderer needed) with the single-marker and the marker-set estimators, through an ideal lens
-and a distorting one, in colour and grey, and fits a covered marker's free edges; that calls
+and distorting ones (five coefficients, and eight, which the edge fit leaves to OpenCV), in
+colour and grey, and fits a covered marker's free edges; that calls
 every kernel with the argument types the pipeline gives it.
 """
 
@@ -74,7 +75,9 @@ def warm() -> float:
     t0 = time.perf_counter()
     cam, markers, T = warm_scene()
     rgb = _frame(cam, markers, T)
-    lenses = (cam, dataclasses.replace(cam, dist=np.array([0.05, -0.1, 0.001, 0.001, 0.02])))
+    five = np.array([0.05, -0.1, 0.001, 0.001, 0.02])
+    eight = np.concatenate([five, [0.01, -0.02, 0.005]])  # OpenCV distorts (the edge fit's mode 2)
+    lenses = (cam, dataclasses.replace(cam, dist=five), dataclasses.replace(cam, dist=eight))
     for camera in lenses:
         for img in (rgb, rgb[:, :, 0].copy()):
             ArucoEstimator(camera, markers[0], prior=T).estimate(img, 0.0)
