@@ -447,7 +447,12 @@ def _project(cam, T, X):
 def test_joint_fit_jacobian_matches_finite_differences():
     """The joint fit's analytic Jacobian (rotation in camera axes about the object origin,
     translation, edge offset) against central differences of the same residuals."""
-    from workbench.vision.markerset import MarkerSetEstimator, _rodrigues
+    from scipy.spatial.transform import Rotation
+
+    from workbench.vision.markerset import MarkerSetEstimator
+
+    def _rodrigues(v):
+        return Rotation.from_rotvec(v).as_matrix()
 
     surf, ms = _box_set()
     cam = _camera()
