@@ -269,4 +269,3 @@ class RefMarkerSetEstimator(MarkerSetEstimator):
             return np.full((6, 6), np.inf)
         J = out[1]
         return self._cov_of(_JointFit(T_po, ssr, math.nan, np.zeros(1), 0.0, J, 6, 0.0))
-

@@ -1189,6 +1189,7 @@ class MarkerSetEstimator:
             self._B_palm_camera,
         )
 
+
 # --------------------------------------------------------------------------- pipeline
 
 
