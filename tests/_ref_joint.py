@@ -1,7 +1,7 @@
 """The marker set's joint fit as numpy code: the reference the compiled kernels
 (:mod:`workbench.vision._pnp_jit`) are tested against.
 
-A faithful copy of ``MarkerSetEstimator``'s ``_joint``, ``_residuals``, ``_solve``,
+A faithful copy of ``MarkerSetEstimator``'s ``_view_box``, ``_joint``, ``_residuals``, ``_solve``,
 ``_cov_of`` and ``_covariance`` (and ``_rodrigues``, ``_per_marker_rms``) as they were before
 the kernels replaced them (commit c9aa59c), as a subclass: :class:`RefMarkerSetEstimator`
 runs the whole estimator on this numpy fit. Not a test module (no ``test_`` prefix).
@@ -67,6 +67,36 @@ class RefMarkerSetEstimator(MarkerSetEstimator):
         self._fxy = (self._K[0, 0], self._K[1, 1], self._K[0, 2], self._K[1, 2])
         self._f2 = np.array([self._K[0, 0], self._K[1, 1]])
         self._c2 = np.array([self._K[0, 2], self._K[1, 2]])
+
+    def _view_box(self, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
+        """Pixel box around the labels that face the camera at the last pose, grown by
+        ``roi_margin`` label sides (None: use the whole image)."""
+        if self._last_T is None:
+            return None
+        T_co = self._T_camera_palm @ self._last_T
+        R, p = T_co[:3, :3], T_co[:3, 3]
+        centre = self._label_centres @ R.T + p  # (M, 3) camera frame
+        # labels turned towards the camera (more than 15 deg from edge-on): the others are
+        # not detectable, and their outline would only widen the window
+        cos = -np.einsum("ij,ij->i", self._normals @ R.T, centre)
+        facing = cos > 0.26 * np.sqrt(np.einsum("ij,ij->i", centre, centre))
+        if not facing.any():
+            return None
+        ps = self._labels[facing].reshape(-1, 3) @ R.T + p
+        z = ps[:, 2]
+        if z.min() <= 1e-3:
+            return None
+        K = self._K
+        u = ps[:, 0] / z * K[0, 0] + K[0, 2]
+        v = ps[:, 1] / z * K[1, 1] + K[1, 2]
+        # margin: roi_margin sides of the largest label in view (its diagonal / sqrt 2)
+        side = float((self._label_radius[facing] / centre[facing, 2]).max()) * K[0, 0] * 1.4142
+        m = self.roi_margin * side + 8.0
+        x0, y0 = max(int(u.min() - m), 0), max(int(v.min() - m), 0)
+        x1, y1 = min(int(u.max() + m) + 1, shape[1]), min(int(v.max() + m) + 1, shape[0])
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return None
+        return x0, y0, x1, y1
 
     def _joint(
         self,

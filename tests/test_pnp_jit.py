@@ -241,3 +241,31 @@ def test_compiled_fit_decides_as_the_numpy_fit_on_the_shipped_scenes(name):
     finally:
         src.close()
     assert n_ok > 0.8 * len(range(0, len(src), step)) and n_joint > 0.5 * n_ok
+
+
+def test_compiled_view_box_is_the_numpy_one():
+    """The detection window around the labels facing the camera (``_view_box``) at random
+    poses, on the box set and the shipped cylinder set, is the numpy code's box (or None:
+    nothing faces the camera, or a label at the camera), also for poses near and behind it."""
+    from workbench.scene import load_scene
+
+    sc = load_scene(SCENES / "cylinder_markers.toml")
+    cams = [(_camera(), _box_set()[1]), (sc.camera, sc.markers)]
+    rng = np.random.default_rng(5)
+    n_box = n_none = 0
+    for cam, ms in cams:
+        est, ref = MarkerSetEstimator(cam, ms), RefMarkerSetEstimator(cam, ms)
+        for j in range(300):
+            T = make_T(
+                rot_z(rng.uniform(-np.pi, np.pi)) @ rot_x(rng.uniform(-np.pi, np.pi)),
+                rng.uniform(-0.05, 0.05, 3),
+            )
+            if j % 10 == 0:  # the object at (or behind) the camera
+                T[:3, 3] = cam.T_palm_camera[:3, 3] + rng.uniform(-0.02, 0.02, 3)
+            est._last_T = ref._last_T = T
+            for shape in ((480, 640, 3), (120, 160)):
+                a, b = est._view_box(shape), ref._view_box(shape)
+                assert a == b, (j, a, b)
+                n_box += a is not None
+                n_none += a is None
+    assert n_box > 300 and n_none > 20

@@ -415,3 +415,149 @@ def pose_covariance(
     if not residuals_into(R, p, 0.0, X, X, np.zeros((N, 2)), 6, fx, fy, cx, cy, r, J):
         return np.full((6, 6), np.inf)
     return covariance(J, 6, 0.0, ssr, min_s2, B)
+
+
+@njit
+def angle_between(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Geodesic angle [rad] between the rotation blocks ``[:3, :3]`` of ``Ra`` and ``Rb``
+    (:func:`workbench.vision.aruco._angle_between`: a nan trace gives pi, as Python's
+    ``min``/``max`` clamp does)."""
+    s = 0.0
+    for i in range(3):
+        for j in range(3):
+            s += Ra[i, j] * Rb[i, j]
+    c = 0.5 * (s - 1.0)
+    if c != c:
+        return math.pi
+    return math.acos(min(1.0, max(-1.0, c)))
+
+
+@njit
+def joint_fit(
+    T_camera_palm: np.ndarray,
+    T_palm_camera: np.ndarray,
+    seeds: np.ndarray,
+    X: np.ndarray,
+    D: np.ndarray,
+    x: np.ndarray,
+    counts: np.ndarray,
+    n_par: int,
+    w2: float,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    close: float,
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`~workbench.vision.markerset.MarkerSetEstimator._joint`'s seed loop: from each
+    seed T_palm_object of ``seeds`` (S, 4, 4) in order, :func:`lm_solve`, skipping a seed
+    within ``close`` [rad] of one already run and, once a minimum is found, one whose raw
+    squared error (:func:`raw_sq_error`) is inf or above 25x the best minimum's SSR plus 4
+    px^2 a corner. ``(n, Ts (S, 4, 4), SSR (S,), per-marker RMS (S, M), b (S,), J (S, 2N,
+    n_par))``: the first ``n`` entries are the minima found, in the order they were."""
+    S = seeds.shape[0]
+    N = X.shape[0]
+    M = counts.shape[0]
+    Ts = np.zeros((S, 4, 4))
+    ssr = np.zeros(S)
+    pm = np.zeros((S, M))
+    bs = np.zeros(S)
+    Js = np.zeros((S, 2 * N, n_par))
+    tried = np.zeros(S, dtype=np.int64)  # indices of the seeds run
+    n_tried = 0
+    n = 0
+    best = math.inf
+    for s in range(S):
+        T_seed = seeds[s]
+        near = False
+        for q in range(n_tried):
+            if angle_between(T_seed, seeds[tried[q]]) < close:
+                near = True
+                break
+        if near:
+            continue
+        if n > 0:
+            raw = raw_sq_error(T_camera_palm, T_seed, X, x, fx, fy, cx, cy)
+            if raw == math.inf or raw > 25.0 * best + 4.0 * N:
+                continue
+        tried[n_tried] = s
+        n_tried += 1
+        ok, T, e2, pmk, b, J = lm_solve(
+            T_camera_palm, T_palm_camera, T_seed, X, D, x, counts, n_par, w2, fx, fy, cx, cy
+        )
+        if ok:
+            Ts[n] = T
+            ssr[n] = e2
+            pm[n] = pmk
+            bs[n] = b
+            Js[n] = J
+            n += 1
+            best = min(best, e2)
+    return n, Ts, ssr, pm, bs, Js
+
+
+@njit
+def view_extent(
+    T_camera_palm: np.ndarray,
+    T_palm_object: np.ndarray,
+    centres: np.ndarray,
+    normals: np.ndarray,
+    labels: np.ndarray,
+    radius: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+) -> tuple[bool, float, float, float, float, float]:
+    """The pixel extent of the labels that face the camera at ``T_palm_object``
+    (:meth:`~workbench.vision.markerset.MarkerSetEstimator._view_box`'s arithmetic): ``(ok,
+    u min, v min, u max, v max, the largest facing label's radius over its depth)``; ok False
+    when no label faces the camera (more than 15 deg from edge-on: ``cos > 0.26 |centre|``)
+    or a facing label's corner is within 1 mm of the camera plane. ``centres`` (M, 3),
+    ``normals`` (M, 3), ``labels`` (M, 4, 3) in the object frame, ``radius`` (M,) [m]."""
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    for i in range(3):
+        for j in range(4):
+            s = 0.0
+            for k in range(4):
+                s += T_camera_palm[i, k] * T_palm_object[k, j]
+            if j < 3:
+                R[i, j] = s
+            else:
+                p[i] = s
+    umin = vmin = math.inf
+    umax = vmax = -math.inf
+    zmin = math.inf
+    side = -math.inf
+    any_facing = False
+    for m in range(centres.shape[0]):
+        c0, c1, c2 = centres[m, 0], centres[m, 1], centres[m, 2]
+        q0 = c0 * R[0, 0] + c1 * R[0, 1] + c2 * R[0, 2] + p[0]  # camera frame
+        q1 = c0 * R[1, 0] + c1 * R[1, 1] + c2 * R[1, 2] + p[1]
+        q2 = c0 * R[2, 0] + c1 * R[2, 1] + c2 * R[2, 2] + p[2]
+        n0, n1, n2 = normals[m, 0], normals[m, 1], normals[m, 2]
+        a0 = n0 * R[0, 0] + n1 * R[0, 1] + n2 * R[0, 2]
+        a1 = n0 * R[1, 0] + n1 * R[1, 1] + n2 * R[1, 2]
+        a2 = n0 * R[2, 0] + n1 * R[2, 1] + n2 * R[2, 2]
+        cos = -(a0 * q0 + a1 * q1 + a2 * q2)
+        if not cos > 0.26 * math.sqrt(q0 * q0 + q1 * q1 + q2 * q2):
+            continue
+        any_facing = True
+        r = radius[m] / q2
+        if r > side:
+            side = r
+        for k in range(labels.shape[1]):
+            l0, l1, l2 = labels[m, k, 0], labels[m, k, 1], labels[m, k, 2]
+            z = l0 * R[2, 0] + l1 * R[2, 1] + l2 * R[2, 2] + p[2]
+            if z < zmin:
+                zmin = z
+            u = (l0 * R[0, 0] + l1 * R[0, 1] + l2 * R[0, 2] + p[0]) / z * fx + cx
+            v = (l0 * R[1, 0] + l1 * R[1, 1] + l2 * R[1, 2] + p[1]) / z * fy + cy
+            umin = min(umin, u)
+            umax = max(umax, u)
+            vmin = min(vmin, v)
+            vmax = max(vmax, v)
+    if not any_facing or zmin <= 1e-3:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0
+    return True, umin, vmin, umax, vmax, side

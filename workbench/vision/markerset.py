@@ -86,7 +86,6 @@ calibration card, not these objects, and is not used here.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -603,27 +602,26 @@ class MarkerSetEstimator:
         ``roi_margin`` label sides (None: use the whole image)."""
         if self._last_T is None:
             return None
-        T_co = self._T_camera_palm @ self._last_T
-        R, p = T_co[:3, :3], T_co[:3, 3]
-        centre = self._label_centres @ R.T + p  # (M, 3) camera frame
+        from ._pnp_jit import view_extent
+
         # labels turned towards the camera (more than 15 deg from edge-on): the others are
         # not detectable, and their outline would only widen the window
-        cos = -np.einsum("ij,ij->i", self._normals @ R.T, centre)
-        facing = cos > 0.26 * np.sqrt(np.einsum("ij,ij->i", centre, centre))
-        if not facing.any():
+        ok, u_lo, v_lo, u_hi, v_hi, r_max = view_extent(
+            self._T_camera_palm,
+            self._last_T,
+            self._label_centres,
+            self._normals,
+            self._labels,
+            self._label_radius,
+            *self._fxy,
+        )
+        if not ok:
             return None
-        ps = self._labels[facing].reshape(-1, 3) @ R.T + p
-        z = ps[:, 2]
-        if z.min() <= 1e-3:
-            return None
-        K = self._K
-        u = ps[:, 0] / z * K[0, 0] + K[0, 2]
-        v = ps[:, 1] / z * K[1, 1] + K[1, 2]
         # margin: roi_margin sides of the largest label in view (its diagonal / sqrt 2)
-        side = float((self._label_radius[facing] / centre[facing, 2]).max()) * K[0, 0] * 1.4142
+        side = r_max * self._fxy[0] * 1.4142
         m = self.roi_margin * side + 8.0
-        x0, y0 = max(int(u.min() - m), 0), max(int(v.min() - m), 0)
-        x1, y1 = min(int(u.max() + m) + 1, shape[1]), min(int(v.max() + m) + 1, shape[0])
+        x0, y0 = max(int(u_lo - m), 0), max(int(v_lo - m), 0)
+        x1, y1 = min(int(u_hi + m) + 1, shape[1]), min(int(v_hi + m) + 1, shape[0])
         if x1 - x0 < 16 or y1 - y0 < 16:
             return None
         return x0, y0, x1, y1
@@ -1057,40 +1055,76 @@ class MarkerSetEstimator:
         far (plus 4 px^2 a corner): a seed that far off (e.g. a marker's wrong IPPE branch,
         which the other markers contradict) cannot end in a minimum that rivals the best one,
         and skipping it saves the solve (the cost that matters at 30 fps)."""
+        from ._pnp_jit import joint_fit
+
         idx = list(used)
         X = self._X[idx].reshape(-1, 3)
         D = self._D[idx].reshape(-1, 3)
         x = np.concatenate([found_c[k] for k in idx]).reshape(-1, 2)
-        n = len(X)
-        minima: list[_JointFit] = []
-        tried: list[Array] = []
         close = math.radians(1.0)
-        from ._pnp_jit import raw_sq_error
-
-        fxy = self._fxy
-        for T_seed in seeds:
-            if any(_angle_between(T_seed[:3, :3], R) < close for R in tried):
-                continue
-            if minima:
-                raw = raw_sq_error(self._T_camera_palm, T_seed, X, x, *fxy)
-                if raw == math.inf or raw > 25.0 * minima[0].ssr + 4.0 * n:
-                    continue  # (inf: a corner behind the camera)
-            tried.append(T_seed[:3, :3])
-            f = self._solve(X, D, x, T_seed, n_markers=len(idx))
-            if f is not None:
-                minima.append(f)
-                minima.sort(key=lambda m: m.ssr)
-        if not minima:
+        n_par, w2, counts = self._fit_setup(len(idx), None)
+        S = np.array(seeds, dtype=np.float64).reshape(-1, 4, 4)
+        n, Ts, ssr, pm, bs, Js = joint_fit(
+            self._T_camera_palm,
+            self._T_palm_camera,
+            S,
+            X,
+            D,
+            x,
+            counts,
+            n_par,
+            w2,
+            *self._fxy,
+            close,
+        )
+        if n == 0:
             raise VisionError(
                 f"the joint fit of markers {idx} found no pose in front of the camera"
             )
-        best = minima[0]
+        e2 = ssr[:n].tolist()
+        order = sorted(range(n), key=e2.__getitem__)  # (stable: the first of equal errors)
+        i0 = order[0]
+        alt = None
         if second:
-            for f in minima[1:]:
-                if _angle_between(f.T_palm_object[:3, :3], best.T_palm_object[:3, :3]) > close:
-                    best = dataclasses.replace(best, alt=f)
+            for i in order[1:]:
+                if _angle_between(Ts[i, :3, :3], Ts[i0, :3, :3]) > close:
+                    alt = _JointFit(
+                        Ts[i],
+                        e2[i],
+                        math.sqrt(e2[i] / len(X)),
+                        pm[i],
+                        float(bs[i]),
+                        Js[i],
+                        n_par,
+                        w2,
+                    )
                     break
-        return best
+        return _JointFit(
+            Ts[i0],
+            e2[i0],
+            math.sqrt(e2[i0] / len(X)),
+            pm[i0],
+            float(bs[i0]),
+            Js[i0],
+            n_par,
+            w2,
+            alt,
+        )
+
+    def _fit_setup(
+        self, n_markers: int, counts: Sequence[int] | None
+    ) -> tuple[int, float, NDArray[np.int64]]:
+        """The joint fit's parameter count (7 with the edge offset: two or more markers and
+        ``edge_offset``), the offset prior's weight squared and the corners per marker."""
+        n_par = 7 if (self._edge_w is not None and n_markers > 1) else 6
+        w2 = 0.0 if (n_par == 6 or self._edge_w is None) else self._edge_w**2
+        if counts is None:
+            c = self._fours.get(n_markers)
+            if c is None:
+                c = self._fours[n_markers] = np.full(n_markers, 4, dtype=np.int64)
+        else:
+            c = np.asarray(counts, dtype=np.int64)
+        return n_par, w2, c
 
     def _residuals(
         self, R: Array, t: Array, b: float, X: Array, D: Array, x: Array, n_par: int
@@ -1138,14 +1172,7 @@ class MarkerSetEstimator:
         (:func:`~workbench.vision._pnp_jit.lm_solve`): the numpy loop's cost was its calls."""
         from . import _pnp_jit
 
-        n_par = 7 if (self._edge_w is not None and n_markers > 1) else 6
-        w2 = 0.0 if (n_par == 6 or self._edge_w is None) else self._edge_w**2
-        if counts is None:
-            c = self._fours.get(n_markers)
-            if c is None:
-                c = self._fours[n_markers] = np.full(n_markers, 4, dtype=np.int64)
-        else:
-            c = np.asarray(counts, dtype=np.int64)
+        n_par, w2, c = self._fit_setup(n_markers, counts)
         ok, T, ssr, pm, b, J = _pnp_jit.lm_solve(
             self._T_camera_palm, self._T_palm_camera, T0, X, D, x, c, n_par, w2, *self._fxy
         )
