@@ -903,17 +903,23 @@ def ippe_candidates(
     )
     if n < 1:
         return np.zeros((0, 4, 4)), np.zeros(0)
-    e = np.asarray(errs, dtype=float).ravel()[:n]
+    e = np.asarray(errs, dtype=float).reshape(-1)[:n]
     if n > 2:
         order = np.argsort(e, kind="stable").tolist()
-    else:  # IPPE's one or two: the same order, without argsort's cost
-        order = [1, 0] if (n == 2 and e[1] < e[0]) else list(range(n))
+    elif n == 2:  # IPPE's two: the same order, without argsort's cost
+        e0, e1 = e.tolist()
+        order = [1, 0] if e1 < e0 else [0, 1]
+    else:
+        order = [0]
     Ts = np.zeros((n, 4, 4))
-    Ts[:, 3, 3] = 1.0
+    rodrigues = cv2.Rodrigues
     for j, k in enumerate(order):
-        Ts[j, :3, :3] = cv2.Rodrigues(rvecs[k])[0]
-        Ts[j, :3, 3] = np.asarray(tvecs[k]).ravel()
-    return Ts, e[order]
+        Ts[j, :3, :3] = rodrigues(rvecs[k])[0]
+        Ts[j, :3, 3:] = tvecs[k]
+        Ts[j, 3, 3] = 1.0
+    if n > 2:
+        return Ts, e[order]
+    return Ts, (e[::-1].copy() if order == [1, 0] else e.copy())
 
 
 def choose_candidate(
@@ -1364,19 +1370,32 @@ class ArucoEstimator:
             "margin_deg": self.ambiguity_margin_deg,
             "reference_deg": self.ambiguity_reference_deg,
         }
-        # the references cost a little: only when the errors do not decide
-        decisive = len(errs) < 2 or errs[1] >= self.ambiguity_ratio * max(errs[0], sigma_amb)
-        R_ref = None if decisive else self._reference_R(t)
-        R_rec = None if decisive else self._recent_R(t)
-        k, near_equal, ratio = choose_candidate(
-            Ts[:, :3, :3],
-            errs,
-            R_reference=R_ref,
-            R_recent=R_rec,
-            reference_sigma_deg=None if decisive else self._reference_sigma_deg(t),
-            min_log_odds=self.ambiguity_min_log_odds,
-            **opts,
-        )
+        el = errs.tolist()
+        R_ref = None
+        decisive = True
+        if len(el) < 2:
+            k, near_equal, ratio = 0, False, math.inf  # (choose_candidate's, without its call)
+        elif el[1] >= self.ambiguity_ratio * max(el[0], sigma_amb, 1e-9):
+            k, near_equal, ratio = 0, False, el[1] / max(el[0], 1e-9)  # (the same)
+        else:
+            # the references cost a little: only when the errors do not decide
+            decisive = el[1] >= self.ambiguity_ratio * max(el[0], sigma_amb)
+            R_ref = None if decisive else self._reference_R(t)
+            if decisive:
+                R_rec = None
+            elif self._ref_hist and R_ref is not None:
+                R_rec = R_ref  # (_recent_R's first choice is _reference_R's prediction)
+            else:
+                R_rec = self._recent_R(t)
+            k, near_equal, ratio = choose_candidate(
+                Ts[:, :3, :3],
+                errs,
+                R_reference=R_ref,
+                R_recent=R_rec,
+                reference_sigma_deg=None if decisive else self._reference_sigma_deg(t),
+                min_log_odds=self.ambiguity_min_log_odds,
+                **opts,
+            )
         if k is None and R_ref is None and not decisive:
             # no recent decided pose: the priors left (the known initial pose, the last
             # decided pose however old) decide only when each decides and all agree
@@ -1499,20 +1518,22 @@ class ArucoEstimator:
         if dt > self.reference_window_s:
             return False
         dt = max(dt, 0.0)
+        R0, R1 = T_chosen[:3, :3], T_other[:3, :3]
+        sep = _angle_between(R0, R1)
+        if math.degrees(sep) < self.ambiguity_sep_deg:
+            return False
+        R_ref = self._R_camera_palm @ T1[:3, :3] @ self._R_object_marker
+        d1 = _angle_between(R_ref, R1)
+        if not d1 <= self.max_jump_rad + self.max_speed_rad_s * dt:
+            return False  # the other beyond the jump limit (the rate and d0 not needed)
         w = self.max_speed_rad_s
         if len(self._ref_hist) > 1:
             t0, T0 = self._ref_hist[-2]
             if math.isfinite(t0) and math.isfinite(t1) and 0.0 < t1 - t0 <= self.reference_window_s:
                 w = _angle_between(T0[:3, :3], T1[:3, :3]) / (t1 - t0)
-        R_ref = self._R_camera_palm @ T1[:3, :3] @ self._R_object_marker
-        R0, R1 = T_chosen[:3, :3], T_other[:3, :3]
-        sep = _angle_between(R0, R1)
-        if math.degrees(sep) < self.ambiguity_sep_deg:
-            return False
-        d0, d1 = _angle_between(R_ref, R0), _angle_between(R_ref, R1)
-        limit = self.max_jump_rad + self.max_speed_rad_s * dt
+        d0 = _angle_between(R_ref, R0)
         margin = max(math.radians(self.ambiguity_margin_deg), 0.25 * sep) + w * dt
-        return bool(d1 <= limit and d0 - d1 > margin)
+        return bool(d0 - d1 > margin)
 
     def _jumped(self, T_po: Array, t: float) -> bool:
         if self._last_T is None or not (math.isfinite(t) and math.isfinite(self._last_t)):
@@ -1522,12 +1543,11 @@ class ArucoEstimator:
             return False
         dt = max(dt, 0.0)
         ang = _angle_between(self._last_T[:3, :3], T_po[:3, :3])
+        if ang > self.max_jump_rad + self.max_speed_rad_s * dt:
+            return True
         dv = T_po[:3, 3] - self._last_T[:3, 3]
         dist = math.sqrt(float(dv @ dv))
-        return bool(
-            ang > self.max_jump_rad + self.max_speed_rad_s * dt
-            or dist > self.max_jump_m + self.max_speed_m_s * dt
-        )
+        return bool(dist > self.max_jump_m + self.max_speed_m_s * dt)
 
     def _edge_contrast(self, image: NDArray[np.uint8], c_ideal: Array) -> float:
         """Worst edge-sample contrast (white outside minus black inside) over the median one.
