@@ -269,3 +269,18 @@ def test_compiled_view_box_is_the_numpy_one():
                 n_box += a is not None
                 n_none += a is None
     assert n_box > 300 and n_none > 20
+
+
+def test_position_variance_max_is_numpys_eigvalsh():
+    """The set's "uncertain" test takes the largest eigenvalue of the covariance's position
+    block: the compiled one equals ``numpy.linalg.eigvalsh``'s (same LAPACK routine) on
+    random covariances, and is inf for a covariance that is not finite (no covariance)."""
+    from workbench.vision._pnp_jit import position_variance_max
+
+    rng = np.random.default_rng(6)
+    for _ in range(2000):
+        A = rng.normal(size=(6, 6)) * 10.0 ** rng.uniform(-6, -2)
+        C = A @ A.T
+        ref = float(np.linalg.eigvalsh(C[3:, 3:]).max())
+        assert abs(position_variance_max(C) - ref) <= 1e-14 * ref
+    assert position_variance_max(np.full((6, 6), np.inf)) == math.inf

@@ -561,3 +561,16 @@ def view_extent(
     if not any_facing or zmin <= 1e-3:
         return False, 0.0, 0.0, 0.0, 0.0, 0.0
     return True, umin, vmin, umax, vmax, side
+
+
+@njit
+def position_variance_max(C: np.ndarray) -> float:
+    """The largest eigenvalue of the position block ``C[3:, 3:]`` of a pose covariance (6,
+    6) (LAPACK's symmetric solver on the lower triangle, as ``numpy.linalg.eigvalsh``); inf
+    when the covariance is not finite (no covariance: a singular fit)."""
+    P = C[3:, 3:].copy()
+    for i in range(3):
+        for j in range(3):
+            if not math.isfinite(P[i, j]):
+                return math.inf
+    return np.linalg.eigvalsh(P).max()

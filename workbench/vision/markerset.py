@@ -911,7 +911,10 @@ class MarkerSetEstimator:
         if len(used) == 1:
             sigma_pos = vmap[used[0]].depth_sigma_m
         else:
-            sigma_pos = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:]).max()), 0.0))
+            from ._pnp_jit import position_variance_max
+
+            # (inf for a covariance that is not finite: a singular fit is too uncertain)
+            sigma_pos = math.sqrt(max(position_variance_max(cov), 0.0))
         if 3.0 * sigma_pos > max_err:
             return self._lost(t, "uncertain", t0, **common, **out_kw)
         if self._jumped(T_po, t):
