@@ -6,8 +6,15 @@ calls on (2N, 7) arrays, whose fixed cost per call, not the arithmetic, was the 
 whole loop (residuals, Jacobian, normal equations with the edge offset's prior, the Rodrigues
 update, the accept/reject and stop rules) is one compiled call, with the same arithmetic in
 the same order as the numpy code it replaces (``tests/_ref_joint.py`` keeps that code; the
-tests compare the two). Also compiled: the joint fit's seed pre-check (the raw reprojection
-error of a seed) and the covariance ``s^2 (J^T J)^-1``.
+tests compare the two; sums of a few products may round differently from numpy's BLAS, by
+~1e-16 relative). Also compiled: the joint fit's seed loop (:func:`joint_fit`: the skips of
+seeds near one already run or whose raw reprojection error is far off, one solve per seed
+run), the covariance ``s^2 (J^T J)^-1``, the extent of the labels facing the camera (the
+detection window) and the largest eigenvalue of the position covariance.
+
+One-time cost: the first call of a fresh checkout compiles these kernels (measured 12 s on
+the 2-core machine at load 2.2, about a minute at load 5.4; most of it :func:`joint_fit`);
+numba caches them on disk and later processes load them in about 0.4 s.
 
 Conventions as in :mod:`workbench.vision.markerset`: ``T_camera_object = (R, t)``, corners
 ``X`` (N, 3) in the object frame moved ``b`` [m] along ``D`` (N, 3) (the edge offset), image
@@ -380,41 +387,6 @@ def covariance(
                 s += BC[i, k] * B[j, k]
             out[i, j] = s
     return out
-
-
-@njit
-def pose_covariance(
-    T_camera_palm: np.ndarray,
-    T_palm_object: np.ndarray,
-    X: np.ndarray,
-    fx: float,
-    fy: float,
-    cx: float,
-    cy: float,
-    ssr: float,
-    min_s2: float,
-    B: np.ndarray,
-) -> np.ndarray:
-    """:func:`covariance` of the pose alone (6 parameters, no edge offset) from the Jacobian
-    at ``T_palm_object`` of the corners ``X`` (N, 3); all inf when a corner is behind the
-    camera."""
-    R = np.empty((3, 3))
-    p = np.empty(3)
-    for i in range(3):
-        for j in range(4):
-            s = 0.0
-            for k in range(4):
-                s += T_camera_palm[i, k] * T_palm_object[k, j]
-            if j < 3:
-                R[i, j] = s
-            else:
-                p[i] = s
-    N = X.shape[0]
-    r = np.empty(2 * N)
-    J = np.empty((2 * N, 6))
-    if not residuals_into(R, p, 0.0, X, X, np.zeros((N, 2)), 6, fx, fy, cx, cy, r, J):
-        return np.full((6, 6), np.inf)
-    return covariance(J, 6, 0.0, ssr, min_s2, B)
 
 
 @njit

@@ -1209,15 +1209,11 @@ class MarkerSetEstimator:
         offset: one marker)."""
         from . import _pnp_jit
 
-        return _pnp_jit.pose_covariance(
-            self._T_camera_palm,
-            T_po,
-            np.ascontiguousarray(X, dtype=np.float64),
-            *self._fxy,
-            ssr,
-            self.min_sigma_px**2,
-            self._B_palm_camera,
-        )
+        T_co = self._T_camera_palm @ T_po
+        out = self._residuals(T_co[:3, :3], T_co[:3, 3], 0.0, X, X, np.zeros((len(X), 2)), 6)
+        if out is None:
+            return np.full((6, 6), np.inf)
+        return _pnp_jit.covariance(out[1], 6, 0.0, ssr, self.min_sigma_px**2, self._B_palm_camera)
 
 
 # --------------------------------------------------------------------------- pipeline
