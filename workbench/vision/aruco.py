@@ -1373,6 +1373,7 @@ class ArucoEstimator:
         el = errs.tolist()
         R_ref = None
         decisive = True
+        k: int | None
         if len(el) < 2:
             k, near_equal, ratio = 0, False, math.inf  # (choose_candidate's, without its call)
         elif el[1] >= self.ambiguity_ratio * max(el[0], sigma_amb, 1e-9):
