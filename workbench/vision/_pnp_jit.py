@@ -7,10 +7,12 @@ whole loop (residuals, Jacobian, normal equations with the edge offset's prior, 
 update, the accept/reject and stop rules) is one compiled call, with the same arithmetic in
 the same order as the numpy code it replaces (``tests/_ref_joint.py`` keeps that code; the
 tests compare the two; sums of a few products may round differently from numpy's BLAS, by
-~1e-16 relative). Also compiled: the joint fit's seed loop (:func:`joint_fit`: the skips of
-seeds near one already run or whose raw reprojection error is far off, one solve per seed
-run), the covariance ``s^2 (J^T J)^-1``, the extent of the labels facing the camera (the
-detection window) and the largest eigenvalue of the position covariance.
+~1e-16 relative). The damped normal equations are solved by
+:func:`~workbench.vision._jit.solve_small` (partial pivoting, as the OpenCV LU the numpy loop
+called). Also compiled: the joint fit's seed loop (:func:`joint_fit`: the skips of seeds near
+one already run or whose raw reprojection error is far off, one solve per seed run), the
+covariance ``s^2 (J^T J)^-1``, the extent of the labels facing the camera (the detection
+window) and the largest eigenvalue of the position covariance.
 
 One-time cost: the first call of a fresh checkout compiles these kernels (measured 12 s on
 the 2-core machine at load 2.2, about a minute at load 5.4; most of it :func:`joint_fit`);
