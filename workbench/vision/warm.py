@@ -78,7 +78,10 @@ def warm() -> float:
     for camera in lenses:
         for img in (rgb, rgb[:, :, 0].copy()):
             ArucoEstimator(camera, markers[0], prior=T).estimate(img, 0.0)
-            MarkerSetEstimator(camera, markers, prior=T).estimate(img, 0.0)
+            mset = MarkerSetEstimator(camera, markers, prior=T)
+            mset.estimate(img, 0.0)
+            mset.estimate(img, 1.0 / 30.0)  # tracked: detection in the labels' window
+            MarkerSetEstimator(camera, markers[:1], prior=T).estimate(img, 0.0)  # one marker
             det = make_detector("DICT_4X4_50", refine="edges")
             est = ArucoEstimator(camera, markers[0])
             ids, corners = detect_markers(det, img, None)
