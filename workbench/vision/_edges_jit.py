@@ -155,7 +155,8 @@ def fit_round(
         dx, dy = ax - bx, ay - by
         nn = math.sqrt(dx * dx + dy * dy)
         nux[s], nuy[s] = dx / nn, dy / nn
-    j = np.empty(9)
+    Jm = np.empty((S, 9))  # a marker's usable rows of the Jacobian, and its residuals
+    rm = np.empty(S)
     for k in range(K):
         if not alive[k]:
             continue
@@ -165,8 +166,7 @@ def fit_round(
             h[q] = Hs[k, q // 3, q % 3]
         d = delta[k]
         for _it in range(2):
-            A = np.zeros((9, 9))
-            g = np.zeros(9)
+            n = 0
             for s in range(a, b):
                 if not good[s]:
                     continue
@@ -174,23 +174,22 @@ def fit_round(
                 w = h[6] * x + h[7] * y + 1.0
                 u = (h[0] * x + h[1] * y + h[2]) / w
                 v = (h[3] * x + h[4] * y + h[5]) / w
-                r = nux[s] * (u - pmx[s]) + nuy[s] * (v - pmy[s]) - d
+                rm[n] = nux[s] * (u - pmx[s]) + nuy[s] * (v - pmy[s]) - d
                 a0, a1 = nux[s] / w, nuy[s] / w
                 c6 = -(a0 * u + a1 * v)
-                j[0], j[1], j[2] = a0 * x, a0 * y, a0
-                j[3], j[4], j[5] = a1 * x, a1 * y, a1
-                j[6], j[7], j[8] = c6 * x, c6 * y, -1.0
-                for p in range(9):
-                    g[p] -= j[p] * r
-                    for q in range(p, 9):
-                        A[p, q] += j[p] * j[q]
+                Jm[n, 0], Jm[n, 1], Jm[n, 2] = a0 * x, a0 * y, a0
+                Jm[n, 3], Jm[n, 4], Jm[n, 5] = a1 * x, a1 * y, a1
+                Jm[n, 6], Jm[n, 7], Jm[n, 8] = c6 * x, c6 * y, -1.0
+                n += 1
+            Jn = Jm[:n]
+            A = np.dot(Jn.T, Jn)  # BLAS, as the numpy version's products
+            g = -np.dot(Jn.T, rm[:n])
             sc = np.empty(9)
             for p in range(9):
                 sc[p] = math.sqrt(A[p, p]) if A[p, p] > 0.0 else 1.0
             for p in range(9):
-                for q in range(p, 9):
+                for q in range(9):
                     A[p, q] /= sc[p] * sc[q]
-                    A[q, p] = A[p, q]
                 g[p] /= sc[p]
             ok, st = solve_small(A, g)
             if not ok:
