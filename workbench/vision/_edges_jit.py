@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from ._jit import njit, solve_small
+from ._jit import distort_point, njit, solve_small
 
 
 @njit
@@ -27,37 +27,25 @@ def profile_grid(
     Nm: np.ndarray,
     offs: np.ndarray,
     distort: bool,
-    lens5: np.ndarray,
-    fc: np.ndarray,
+    lp: np.ndarray,
     out: np.ndarray,
 ) -> None:
     """Writes the sample map into ``out`` (S, O, 2) [image px]: sample ``s`` (marker
     ``seg[s]``, module point ``M[s]``, unit normal ``Nm[s]``) at offset ``offs[o]``
     [module] along its normal, through its marker's homography ``Hs[seg[s]]`` (3, 3) and,
-    with ``distort``, OpenCV's distortion ``lens5`` (k1, k2, p1, p2, k3) with ``fc`` = (fx,
-    fy, cx, cy); without it the undistorted points (for an ideal lens, or one this kernel
-    does not model)."""
-    S = M.shape[0]
-    O = offs.shape[0]
-    k1, k2, p1, p2, k3 = lens5[0], lens5[1], lens5[2], lens5[3], lens5[4]
-    fx, fy, cx, cy = fc[0], fc[1], fc[2], fc[3]
-    for s in range(S):
+    with ``distort``, OpenCV's 5-coefficient distortion (``lp`` = fx, fy, cx, cy, k1, k2, p1,
+    p2, k3: :func:`~workbench.vision._jit.distort_point`); without it the undistorted points
+    (for an ideal lens, or one this kernel does not model)."""
+    for s in range(M.shape[0]):
         H = Hs[seg[s]]
-        for o in range(O):
+        for o in range(offs.shape[0]):
             px = M[s, 0] + offs[o] * Nm[s, 0]
             py = M[s, 1] + offs[o] * Nm[s, 1]
             w = H[2, 0] * px + H[2, 1] * py + H[2, 2]
             u = (H[0, 0] * px + H[0, 1] * py + H[0, 2]) / w
             v = (H[1, 0] * px + H[1, 1] * py + H[1, 2]) / w
             if distort:
-                x = (u - cx) / fx
-                y = (v - cy) / fy
-                r2 = x * x + y * y
-                radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-                yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-                u = xd * fx + cx
-                v = yd * fy + cy
+                u, v = distort_point(u, v, lp)
             out[s, o, 0] = u
             out[s, o, 1] = v
 
@@ -99,15 +87,9 @@ def fit_round(
     usable samples is dead), ``rms`` (K,) [px] and ``used`` (K,) (usable samples). False when
     a normal-equation solve of a live marker is singular (the caller gives up on every
     marker, as the numpy version's stacked solve did)."""
-    S, O, C = raw.shape
+    S, O = raw.shape[0], raw.shape[1]
     K = Hs.shape[0]
-    prof = np.empty((S, O))
-    for s in range(S):
-        for o in range(O):
-            if C == 3:
-                prof[s, o] = 0.299 * raw[s, o, 0] + 0.587 * raw[s, o, 1] + 0.114 * raw[s, o, 2]
-            else:
-                prof[s, o] = raw[s, o, 0]
+    prof = _grey(raw)
     good = np.zeros(S, dtype=np.bool_)
     oc = np.empty(S)
     for k in range(K):

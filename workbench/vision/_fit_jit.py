@@ -38,7 +38,7 @@ import math
 
 import numpy as np
 
-from ._jit import njit
+from ._jit import distort_point, njit
 
 #: ``st`` of a marker: 0 fitted so far; otherwise why not.
 FAILED = {1: "edge shorter than 4 px", 2: "module across below 0.5 px", 3: "low contrast",
@@ -72,26 +72,11 @@ def grid_shape(n: int) -> tuple[int, int]:
 
 
 @njit
-def _distort(x: float, y: float, lp: np.ndarray) -> tuple[float, float]:
-    """Image pixel of the ideal pixel (x, y): OpenCV's model with k1, k2, p1, p2, k3, written
-    as :meth:`Lens.distort` writes it (``lp`` = fx, fy, cx, cy, k1, k2, p1, p2, k3)."""
-    fx, fy, cx, cy = lp[0], lp[1], lp[2], lp[3]
-    k1, k2, p1, p2, k3 = lp[4], lp[5], lp[6], lp[7], lp[8]
-    x = (x - cx) / fx
-    y = (y - cy) / fy
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    return xd * fx + cx, yd * fy + cy
-
-
-@njit
 def distort_points(p: np.ndarray, lp: np.ndarray) -> np.ndarray:
-    """:func:`_distort` of every point of ``p`` (N, 2)."""
+    """:func:`~workbench.vision._jit.distort_point` of every point of ``p`` (N, 2)."""
     out = np.empty_like(p)
     for i in range(p.shape[0]):
-        out[i, 0], out[i, 1] = _distort(p[i, 0], p[i, 1], lp)
+        out[i, 0], out[i, 1] = distort_point(p[i, 0], p[i, 1], lp)
     return out
 
 
@@ -199,10 +184,10 @@ def edge_grid(
     edge shorter than 4 px, 2: a module across below 0.5 px), ``geo``'s normal, module and
     profile centre columns, and ``grid`` (:func:`grid_shape` of 4 M ns P samples, profile by
     profile, each from the black border out) the sample points: ``mode`` 0 ideal
-    pixels (no distortion), 1 image pixels (distorted by ``lp``, see :func:`_distort`), 2
-    ideal pixels for the caller to distort (``grid`` float64 then; float32, rounded as numpy
-    rounds, otherwise). A failed marker's samples lie outside the image. Returns how many
-    markers are still fitted."""
+    pixels (no distortion), 1 image pixels (distorted by ``lp``, see
+    :func:`~workbench.vision._jit.distort_point`), 2 ideal pixels for the caller to distort
+    (``grid`` float64 then; float32, rounded as numpy rounds, otherwise). A failed marker's
+    samples lie outside the image. Returns how many markers are still fitted."""
     E = c.shape[0]
     M = E // 4
     ns = ls.shape[0]
@@ -259,7 +244,7 @@ def edge_grid(
                     gx = px + o * n0
                     gy = py + o * n1
                     if mode == 1:
-                        gx, gy = _distort(gx, gy, lp)
+                        gx, gy = distort_point(gx, gy, lp)
                 else:
                     gx = gy = _OUTSIDE
                 grid[q, 0] = gx
@@ -510,7 +495,7 @@ def inner_grid(
             d1 = y - y0
             span[r] = math.sqrt(d0 * d0 + d1 * d1)
         if mode == 1:
-            x, y = _distort(x, y, lp)
+            x, y = distort_point(x, y, lp)
         grid[i, 0] = x
         grid[i, 1] = y
     grid[N:] = _OUTSIDE
@@ -610,6 +595,6 @@ def border_fit(
             corners[m, k, 0] = x
             corners[m, k, 1] = y
             if mode == 1:
-                x, y = _distort(x, y, lp)
+                x, y = distort_point(x, y, lp)
             img[m, k, 0] = x
             img[m, k, 1] = y

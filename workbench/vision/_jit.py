@@ -57,3 +57,19 @@ def solve_small(A: np.ndarray, b: np.ndarray) -> tuple[bool, np.ndarray]:
             s -= M[j, c] * x[c]
         x[j] = s / M[j, j]
     return True, x
+
+
+@njit
+def distort_point(x: float, y: float, lp: np.ndarray) -> tuple[float, float]:
+    """Image pixel of the ideal pixel (x, y): OpenCV's model with k1, k2, p1, p2, k3, written
+    as :meth:`workbench.vision.aruco.Lens.distort` writes it (``lp`` = fx, fy, cx, cy, k1, k2,
+    p1, p2, k3)."""
+    fx, fy, cx, cy = lp[0], lp[1], lp[2], lp[3]
+    k1, k2, p1, p2, k3 = lp[4], lp[5], lp[6], lp[7], lp[8]
+    x = (x - cx) / fx
+    y = (y - cy) / fy
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return xd * fx + cx, yd * fy + cy

@@ -347,14 +347,12 @@ def inner_edge_corners_many(
     rms = np.full(K_, math.nan)
     used = np.zeros(K_, dtype=np.int64)
     in_kernel = lens.ideal or lens._simple  # the kernel's lens model, or lens.distort's
-    lens5 = np.asarray(lens._k, dtype=np.float64)
-    fc = np.array([lens._fx, lens._fy, lens._cx, lens._cy])
     # the map padded to whole rows of remap_points' layout (the padding samples pixel 0, 0)
     n_pts = S * nO
     buf = np.zeros((n_pts + (-n_pts % 64), 2), dtype=np.float32 if in_kernel else np.float64)
     grid = buf[:n_pts].reshape(S, nO, 2)
     for _ in range(int(rounds)):
-        profile_grid(Hs, seg, M, Nm, _IEC_OFFS, in_kernel and not lens.ideal, lens5, fc, grid)
+        profile_grid(Hs, seg, M, Nm, _IEC_OFFS, in_kernel and not lens.ideal, lens._jit_lp, grid)
         g32 = buf if in_kernel else lens.distort(grid).astype(np.float32)
         raw = remap_points(image, g32, n_pts).reshape(S, nO, -1)
         if not fit_round(raw, M, Nm, seg, starts, _IEC_MID, Hs, delta, keep, alive, rms, used):
@@ -1087,32 +1085,20 @@ class MarkerSetEstimator:
         e2 = ssr[:n].tolist()
         order = sorted(range(n), key=e2.__getitem__)  # (stable: the first of equal errors)
         i0 = order[0]
+
+        def fit_of(i: int, alt: _JointFit | None = None) -> _JointFit:
+            e = float(e2[i])
+            return _JointFit(
+                Ts[i], e, math.sqrt(e / len(X)), pm[i], float(bs[i]), Js[i], n_par, w2, alt
+            )
+
         alt = None
         if second:
             for i in order[1:]:
                 if _angle_between(Ts[i, :3, :3], Ts[i0, :3, :3]) > close:
-                    alt = _JointFit(
-                        Ts[i],
-                        e2[i],
-                        math.sqrt(e2[i] / len(X)),
-                        pm[i],
-                        float(bs[i]),
-                        Js[i],
-                        n_par,
-                        w2,
-                    )
+                    alt = fit_of(i)
                     break
-        return _JointFit(
-            Ts[i0],
-            e2[i0],
-            math.sqrt(e2[i0] / len(X)),
-            pm[i0],
-            float(bs[i0]),
-            Js[i0],
-            n_par,
-            w2,
-            alt,
-        )
+        return fit_of(i0, alt)
 
     def _fit_setup(
         self, n_markers: int, counts: Sequence[int] | None
