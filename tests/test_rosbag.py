@@ -514,3 +514,63 @@ def test_a_bags_pose_is_the_transform_of_its_position_and_quaternion():
         _checked_pose(
             "here", SimpleNamespace(x=float("inf"), y=0, z=0), SimpleNamespace(w=1, x=0, y=0, z=0)
         )
+
+
+def test_a_bag_with_two_joint_states_at_one_stamp_is_one_clear_error(tmp_path):
+    """Two joint_states messages with the same header stamp (found by fuzzing: the session
+    writer's "time must increase" escaped as a bare ValueError): one SessionError naming
+    the bag, the stream and the time, and no half-written session left."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from workbench.errors import SessionError
+    from workbench.hand import Hand
+    from workbench.tactile.sensing import SphereTip, synthesize_wrench
+
+    hand = Hand.from_urdf(URDF)
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    q = dict(zip(hand.joint_names, 0.5 * (hand.lower + hand.upper), strict=True))
+    bag = tmp_path / "bag"
+    with Writer(bag, version=9) as w:
+        cj = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=ts)
+        cw = w.add_connection(
+            "/workbench/wrench/ff", "geometry_msgs/msg/WrenchStamped", typestore=ts
+        )
+        n = np.array([0.0, -1.0, 0.0])
+        F, M = synthesize_wrench(
+            SphereTip(hand.tips["ff"].radius), hand.tips["ff"].radius * n, -3 * n
+        )
+        V = T["geometry_msgs/msg/Vector3"]
+        for k in range(2):
+            h = T["std_msgs/msg/Header"](
+                stamp=T["builtin_interfaces/msg/Time"](sec=5, nanosec=0), frame_id=""
+            )
+            m = T["sensor_msgs/msg/JointState"](
+                header=h,
+                name=list(q),
+                position=np.array(list(q.values())),
+                velocity=np.zeros(0),
+                effort=np.zeros(0),
+            )
+            w.write(cj, 0, ts.serialize_cdr(m, m.__msgtype__))
+            if k == 0:
+                m = T["geometry_msgs/msg/WrenchStamped"](
+                    header=h,
+                    wrench=T["geometry_msgs/msg/Wrench"](
+                        force=V(x=F[0], y=F[1], z=F[2]), torque=V(x=M[0], y=M[1], z=M[2])
+                    ),
+                )
+                w.write(cw, 0, ts.serialize_cdr(m, m.__msgtype__))
+    meta = tmp_path / "m.toml"
+    meta.write_text(
+        '[object]\nprimitive = "sphere"\nradius = 0.03\n'
+        "[initial]\nT_palm_object = [[1,0,0,0],[0,1,0,0],[0,0,1,0.1],[0,0,0,1]]\n"
+        f'[hand]\nurdf = "{URDF}"\n'
+    )
+    out = tmp_path / "s"
+    with pytest.raises(
+        SessionError, match=r"bag: joints message at t=0\.0 s: .*time must increase"
+    ):
+        import_bag(bag, out, meta=meta)
+    assert not out.exists()

@@ -284,6 +284,18 @@ def _bad(tmp_path: Path, **files: str) -> Path:
             {"frames_csv": "t,file\n0.0,../x.png\n"},
             r"frames\.csv, line 2: column 'file': expected a name relative to frames/",
         ),
+        (  # a quote left open: it must not swallow the lines after it (found by fuzzing)
+            {"contacts_csv": CONTACTS.replace("0.0,ff,0,0.015,0.12", '0.0,ff,0,0.015,"0.12\n"')},
+            r"contacts\.csv, line 4: expected 5 values \(t,finger,x,y,z\), got 1",
+        ),
+        (  # a primitive that is not a string (found by fuzzing)
+            {
+                "session_toml": SESSION_TOML.replace(
+                    'primitive = "cylinder"', 'primitive = ["cylinder"]'
+                )
+            },
+            r"session\.toml: \[object\]\.primitive: expected one of \['box'",
+        ),
     ],
     ids=[
         "bad-header",
@@ -302,6 +314,8 @@ def _bad(tmp_path: Path, **files: str) -> Path:
         "non-rigid-pose",
         "invalid-toml",
         "frame-outside",
+        "open-quote",
+        "primitive-not-a-string",
     ],
 )
 def test_malformed_session_gives_one_clear_error(tmp_path, files, expected):

@@ -726,35 +726,53 @@ def _write_bag_events(
         for ns, _, kind, payload in events:
             t = sec(ns)
             counts[kind] = counts.get(kind, 0) + 1
-            if kind == "contacts":
-                writer.write_contacts(_sample(t, payload))
-            elif kind == "wrench":
-                writer.write_wrench(
-                    t,
-                    {
-                        f: (
-                            [w.wrench.force.x, w.wrench.force.y, w.wrench.force.z],
-                            [w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z],
-                        )
-                        for f, w in payload.items()
-                    },
+            try:
+                _write_event(writer, bag, m, kind, t, payload, joint_names)
+            except ValueError as e:  # the writer's own checks (times in order, finite values)
+                raise SessionError(f"{bag}: {kind} message at t={t} s: {e}") from None
+            if kind == "joints" and joint_names is None:
+                joint_names = list(payload.name)
+
+
+def _write_event(
+    writer: SessionWriter,
+    bag: Path,
+    m: TopicMap,
+    kind: str,
+    t: float,
+    payload: Any,
+    joint_names: list[str] | None,
+) -> None:
+    """One event of :func:`_write_bag_events` into ``writer``."""
+    if kind == "contacts":
+        writer.write_contacts(_sample(t, payload))
+    elif kind == "wrench":
+        writer.write_wrench(
+            t,
+            {
+                f: (
+                    [w.wrench.force.x, w.wrench.force.y, w.wrench.force.z],
+                    [w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z],
                 )
-            elif kind == "joints":
-                names = list(payload.name)
-                if joint_names is None:
-                    joint_names = names
-                if sorted(names) != sorted(joint_names) or len(payload.position) != len(names):
-                    raise SessionError(
-                        f"{bag}: topic {m.joint_states} at t={t}: expected joints "
-                        f"{joint_names}, got {names} with {len(payload.position)} positions"
-                    )
-                writer.write_joints(t, dict(zip(names, map(float, payload.position), strict=True)))
-            elif kind == "gt":
-                p, o = payload.pose.position, payload.pose.orientation
-                where = f"{bag}: topic {m.ground_truth} at t={t}"
-                writer.write_ground_truth(t, _checked_pose(where, p, o))
-            else:
-                _import_image(writer, t, payload[0], bag, visible_fraction=payload[1])
+                for f, w in payload.items()
+            },
+        )
+    elif kind == "joints":
+        names = list(payload.name)
+        if joint_names is None:
+            joint_names = names
+        if sorted(names) != sorted(joint_names) or len(payload.position) != len(names):
+            raise SessionError(
+                f"{bag}: topic {m.joint_states} at t={t}: expected joints "
+                f"{joint_names}, got {names} with {len(payload.position)} positions"
+            )
+        writer.write_joints(t, dict(zip(names, map(float, payload.position), strict=True)))
+    elif kind == "gt":
+        p, o = payload.pose.position, payload.pose.orientation
+        where = f"{bag}: topic {m.ground_truth} at t={t}"
+        writer.write_ground_truth(t, _checked_pose(where, p, o))
+    else:
+        _import_image(writer, t, payload[0], bag, visible_fraction=payload[1])
 
 
 #: Message types of the topic-map keys a foreign bag most often needs mapped.

@@ -852,13 +852,13 @@ def _read_csv(
     rows: list[list[str]] = []
     nums: list[int] = []
     last_partial = not ends_nl and len(body) > 1
-    parsed = csv.reader([ln for _, ln in body[1:]])
-    for idx, ((n, ln), raw_cells) in enumerate(zip(body[1:], parsed, strict=True)):
+    for idx, (n, ln) in enumerate(body[1:]):
         if not ln.strip():
             raise SessionError(
                 f"{path}, line {n}: expected a row of {len(header)} values, got a blank line"
             )
-        cells = [c.strip() for c in raw_cells]
+        # one line a row (a quote left open must not swallow the next lines)
+        cells = [c.strip() for c in next(csv.reader([ln]), [])]
         if len(cells) != len(header):
             if last_partial and idx == len(body) - 2:
                 return _Table(path, header, rows, nums, truncated=1)

@@ -711,7 +711,7 @@ def surface_from_spec(
         except ValueError as exc:
             raise SceneError(f"{where}.mesh: {exc}") from exc
     kind = spec["primitive"]
-    if kind not in _PRIMITIVE_KEYS:
+    if not isinstance(kind, str) or kind not in _PRIMITIVE_KEYS:
         raise SceneError(
             f"{where}.primitive: expected one of {sorted(_PRIMITIVE_KEYS)}, got {kind!r}"
         )
