@@ -276,6 +276,7 @@ BAD = [
     ("camera.eye", [-0.024, -0.075, 0.11], r"\[camera\] target: expected a target different"),
     ("camera.width", 0, r"\[camera\] width: expected an integer >= 1"),
     ("marker.name", "nope", r"\[marker\].*has no marker 'nope'"),
+    ("marker.name", ["box_side"], r"\[marker\].*has no marker \['box_side'\]"),  # (fuzzing)
     ("marker.file", "nope.toml", r"\[marker\] file: file not found: 'nope.toml'"),
     ("marker.size", 0.05, r"\[marker\].*overhangs"),
 ]

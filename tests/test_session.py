@@ -288,6 +288,10 @@ def _bad(tmp_path: Path, **files: str) -> Path:
             {"contacts_csv": CONTACTS.replace("0.0,ff,0,0.015,0.12", '0.0,ff,0,0.015,"0.12\n"')},
             r"contacts\.csv, line 4: expected 5 values \(t,finger,x,y,z\), got 1",
         ),
+        (  # a bare carriage return inside a line (found by fuzzing)
+            {"contacts_csv": CONTACTS.replace("0.0,ff,0,0.015,0.12", "0.0,ff,0\r,0.015,0.12")},
+            r"contacts\.csv, line 3: not a CSV row: new-line character seen",
+        ),
         (  # a primitive that is not a string (found by fuzzing)
             {
                 "session_toml": SESSION_TOML.replace(
@@ -315,6 +319,7 @@ def _bad(tmp_path: Path, **files: str) -> Path:
         "invalid-toml",
         "frame-outside",
         "open-quote",
+        "bare-carriage-return",
         "primitive-not-a-string",
     ],
 )

@@ -451,7 +451,7 @@ def marker_from_table(
         path = Path(base_dir) / str(table["file"])
         registry = load_markers(path)
         name = table["name"]
-        if name not in registry:
+        if not isinstance(name, str) or name not in registry:
             raise SceneError(
                 f"{where}: name: {path} has no marker {name!r}; it has {sorted(registry)}"
             )

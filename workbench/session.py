@@ -810,6 +810,15 @@ class _Table:
         return self.header.index(name)
 
 
+def _csv_cells(path: Path, n: int, line: str) -> list[str]:
+    """The cells of one CSV line; a line the csv module cannot parse (a bare carriage return
+    inside it) is one SessionError naming the file and line."""
+    try:
+        return next(csv.reader([line]), [])
+    except csv.Error as e:
+        raise SessionError(f"{path}, line {n}: not a CSV row: {e}") from None
+
+
 def _read_csv(
     path: Path,
     *,
@@ -847,7 +856,7 @@ def _read_csv(
     if not body:
         raise SessionError(f"{path}: expected a header line {','.join(required)}, file is empty")
     hline, htext = body[0]
-    header = tuple(c.strip() for c in next(csv.reader([htext])))
+    header = tuple(c.strip() for c in _csv_cells(path, hline, htext))
     _check_header(path, hline, header, required, optional, free_columns)
     rows: list[list[str]] = []
     nums: list[int] = []
@@ -858,7 +867,7 @@ def _read_csv(
                 f"{path}, line {n}: expected a row of {len(header)} values, got a blank line"
             )
         # one line a row (a quote left open must not swallow the next lines)
-        cells = [c.strip() for c in next(csv.reader([ln]), [])]
+        cells = [c.strip() for c in _csv_cells(path, n, ln)]
         if len(cells) != len(header):
             if last_partial and idx == len(body) - 2:
                 return _Table(path, header, rows, nums, truncated=1)
