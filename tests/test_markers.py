@@ -109,6 +109,9 @@ def test_inline_and_override():
         ({"dictionary": "DICT_4X4_50", "id": 1, "size": 0.02, "colour": 3}, "unknown keys"),
         ({"dictionary": "DICT_4X4_50", "id": 1, "size": 0.07, "face": "-y"}, "overhangs"),
         ({"file": "markers.toml", "name": "nope"}, "no marker 'nope'"),
+        ({"file": "markers.toml", "name": ["box_side"]}, r"no marker \['box_side'\]"),
+        ({"dictionary": "DICT_4X4_50", "id": 1, "size": 0.02, "face": ["+x"]}, "face"),
+        ({"dictionary": ["DICT_4X4_50"], "id": 1, "size": 0.02, "face": "+x"}, "dictionary"),
         ({"dictionary": "DICT_4X4_50", "id": 1}, "missing keys"),
     ],
 )

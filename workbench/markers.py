@@ -321,7 +321,7 @@ def placement_T_object_marker(
         raise SceneError(f"{where}: give either face or direction, not both")
     if "face" in placement:
         face = placement["face"]
-        if face not in FACE_DIRECTIONS:
+        if not isinstance(face, str) or face not in FACE_DIRECTIONS:
             raise SceneError(
                 f"{where}: face: expected one of {sorted(FACE_DIRECTIONS)}, got {face!r}"
             )
