@@ -151,7 +151,7 @@ def test_a_second_render_process_starts_when_the_reader_waits(monkeypatch):
     monkeypatch.setenv("WORKBENCH_RENDER_AHEAD", "2")
     monkeypatch.setattr(ahead, "EXTRA_AFTER_WAIT_S", 0.05)
     monkeypatch.setattr(ahead, "EXTRA_MIN_FRAMES", 5)
-    scene = _short("cylinder_rotate", 3.0)
+    scene = _short("cylinder_rotate", 6.0)  # (work left for the second, under load too)
     ep = ahead.simulate_rendering(scene, process=True)
     assert ep.frames.n_children == 2 and ep.frames._lazy
     got = [ep.frames.get(i) for i in range(len(ep.frames))]  # read as fast as they come
