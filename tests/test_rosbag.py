@@ -303,47 +303,47 @@ def test_foreign_bag_with_topic_mapping_and_meta(tmp_path):
     np.testing.assert_array_equal(img, info["img"])
 
 
-def test_foreign_bag_sensor_chain_with_hand_gives_contacts(tmp_path):
-    """A robot bag with only wrenches and joints, plus a [hand]: replayable contacts."""
-    from workbench.hand import Hand
-
-    hand = Hand.from_urdf(URDF)
+def _hand_bag(tmp_path, n, joint_ns, wrench_ns):
+    """A robot bag of the shadow-like hand at mid-range joints: joint_states at the stamps
+    ``joint_ns`` and the ff fingertip's wrench (a 3 N press along ``-n`` at the tip surface
+    point ``radius n``) at ``wrench_ns`` [ns after 5 s], and a meta file with [hand]:
+    ``(bag, meta, hand, Ts)``, ``Ts`` the fingertip frames."""
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
 
+    from workbench.hand import Hand
     from workbench.tactile.sensing import SphereTip, synthesize_wrench
 
+    hand = Hand.from_urdf(URDF)
     ts = get_typestore(Stores.ROS2_HUMBLE)
     T = ts.types
     q = dict(zip(hand.joint_names, 0.5 * (hand.lower + hand.upper), strict=True))
-    Ts = hand.fk(q)
-    n = np.array([0.0, -1.0, 0.2]) / np.linalg.norm([0.0, -1.0, 0.2])
+    F, M = synthesize_wrench(SphereTip(hand.tips["ff"].radius), hand.tips["ff"].radius * n, -3 * n)
+    V = T["geometry_msgs/msg/Vector3"]
+
+    def header(ns):
+        return T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=5, nanosec=ns), frame_id=""
+        )
+
     bag = tmp_path / "bag"
     with Writer(bag, version=9) as w:
         cw = w.add_connection(
             "/workbench/wrench/ff", "geometry_msgs/msg/WrenchStamped", typestore=ts
         )
         cj = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=ts)
-        Hd, Tm, V = (
-            T["std_msgs/msg/Header"],
-            T["builtin_interfaces/msg/Time"],
-            T["geometry_msgs/msg/Vector3"],
-        )
-        F, M = synthesize_wrench(
-            SphereTip(hand.tips["ff"].radius), hand.tips["ff"].radius * n, -3 * n
-        )
-        for k in range(2):
-            h = Hd(stamp=Tm(sec=5, nanosec=k * 1000), frame_id="")
+        for ns in joint_ns:
             m = T["sensor_msgs/msg/JointState"](
-                header=h,
+                header=header(ns),
                 name=list(q),
                 position=np.array(list(q.values())),
                 velocity=np.zeros(0),
                 effort=np.zeros(0),
             )
             w.write(cj, 0, ts.serialize_cdr(m, m.__msgtype__))
+        for ns in wrench_ns:
             m = T["geometry_msgs/msg/WrenchStamped"](
-                header=h,
+                header=header(ns),
                 wrench=T["geometry_msgs/msg/Wrench"](
                     force=V(x=F[0], y=F[1], z=F[2]), torque=V(x=M[0], y=M[1], z=M[2])
                 ),
@@ -355,6 +355,13 @@ def test_foreign_bag_sensor_chain_with_hand_gives_contacts(tmp_path):
         "[initial]\nT_palm_object = [[1,0,0,0],[0,1,0,0],[0,0,1,0.1],[0,0,0,1]]\n"
         f'[hand]\nurdf = "{URDF}"\n'
     )
+    return bag, meta, hand, hand.fk(q)
+
+
+def test_foreign_bag_sensor_chain_with_hand_gives_contacts(tmp_path):
+    """A robot bag with only wrenches and joints, plus a [hand]: replayable contacts."""
+    n = np.array([0.0, -1.0, 0.2]) / np.linalg.norm([0.0, -1.0, 0.2])
+    bag, meta, hand, Ts = _hand_bag(tmp_path, n, [0, 1000], [0, 1000])
     out = tmp_path / "s"
     import_bag(bag, out, meta=meta)
     ep = read_session(out)
@@ -520,54 +527,9 @@ def test_a_bag_with_two_joint_states_at_one_stamp_is_one_clear_error(tmp_path):
     """Two joint_states messages with the same header stamp (found by fuzzing: the session
     writer's "time must increase" escaped as a bare ValueError): one SessionError naming
     the bag, the stream and the time, and no half-written session left."""
-    from rosbags.rosbag2 import Writer
-    from rosbags.typesys import Stores, get_typestore
-
     from workbench.errors import SessionError
-    from workbench.hand import Hand
-    from workbench.tactile.sensing import SphereTip, synthesize_wrench
 
-    hand = Hand.from_urdf(URDF)
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    T = ts.types
-    q = dict(zip(hand.joint_names, 0.5 * (hand.lower + hand.upper), strict=True))
-    bag = tmp_path / "bag"
-    with Writer(bag, version=9) as w:
-        cj = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=ts)
-        cw = w.add_connection(
-            "/workbench/wrench/ff", "geometry_msgs/msg/WrenchStamped", typestore=ts
-        )
-        n = np.array([0.0, -1.0, 0.0])
-        F, M = synthesize_wrench(
-            SphereTip(hand.tips["ff"].radius), hand.tips["ff"].radius * n, -3 * n
-        )
-        V = T["geometry_msgs/msg/Vector3"]
-        for k in range(2):
-            h = T["std_msgs/msg/Header"](
-                stamp=T["builtin_interfaces/msg/Time"](sec=5, nanosec=0), frame_id=""
-            )
-            m = T["sensor_msgs/msg/JointState"](
-                header=h,
-                name=list(q),
-                position=np.array(list(q.values())),
-                velocity=np.zeros(0),
-                effort=np.zeros(0),
-            )
-            w.write(cj, 0, ts.serialize_cdr(m, m.__msgtype__))
-            if k == 0:
-                m = T["geometry_msgs/msg/WrenchStamped"](
-                    header=h,
-                    wrench=T["geometry_msgs/msg/Wrench"](
-                        force=V(x=F[0], y=F[1], z=F[2]), torque=V(x=M[0], y=M[1], z=M[2])
-                    ),
-                )
-                w.write(cw, 0, ts.serialize_cdr(m, m.__msgtype__))
-    meta = tmp_path / "m.toml"
-    meta.write_text(
-        '[object]\nprimitive = "sphere"\nradius = 0.03\n'
-        "[initial]\nT_palm_object = [[1,0,0,0],[0,1,0,0],[0,0,1,0.1],[0,0,0,1]]\n"
-        f'[hand]\nurdf = "{URDF}"\n'
-    )
+    bag, meta, _, _ = _hand_bag(tmp_path, np.array([0.0, -1.0, 0.0]), [0, 0], [0])
     out = tmp_path / "s"
     with pytest.raises(
         SessionError, match=r"bag: joints message at t=0\.0 s: .*time must increase"
