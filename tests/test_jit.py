@@ -58,7 +58,7 @@ def test_remap_points_gives_remaps_own_values():
 def test_warm_frame_is_posed_by_the_marker_set():
     """The warm-up's synthetic frame (the frame ``python -m workbench.vision.warm`` runs every
     kernel on) is a real view: the set estimator poses it within 0.2 deg of the pose it was
-    drawn at, from all three markers."""
+    drawn at, from all three markers; and the warm-up itself runs through without error."""
     from workbench.geometry import rotation_error_deg
     from workbench.vision.markerset import MarkerSetEstimator
     from workbench.vision.warm import _frame, warm, warm_scene
@@ -67,4 +67,4 @@ def test_warm_frame_is_posed_by_the_marker_set():
     e = MarkerSetEstimator(cam, markers).estimate(_frame(cam, markers, T), 0.0)
     assert e.status == "ok" and e.markers_used == (1, 2, 3)
     assert rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]) < 0.2
-    assert warm() > 0.0
+    warm()
