@@ -209,9 +209,20 @@ def _bounds(c: Array) -> tuple[float, float, float, float]:
 
 
 def _angle_between(Ra: Array, Rb: Array) -> float:
-    """Geodesic angle [rad] between two rotation matrices (3, 3)."""
-    c = 0.5 * (float(np.vdot(Ra, Rb)) - 1.0)  # trace(Ra^T Rb) = sum of elementwise products
-    return math.acos(min(1.0, max(-1.0, c)))
+    """Geodesic angle [rad] between two rotation matrices (3, 3) (or the rotation blocks of
+    two (4, 4)): ``acos((trace(Ra^T Rb) - 1) / 2)``, the trace being the sum of the
+    elementwise products, clamped to [-1, 1] (pi for a nan). The compiled
+    :func:`~workbench.vision._pnp_jit.angle_between` (imported on the first call): a frame
+    takes a dozen of these, and numpy's ``vdot`` of two (3, 3) slices costs 4x its sum."""
+    global _ANGLE
+    if _ANGLE is None:
+        from ._pnp_jit import angle_between
+
+        _ANGLE = angle_between
+    return float(_ANGLE(Ra, Rb))
+
+
+_ANGLE: Any = None
 
 
 # --------------------------------------------------------------------------- lens
@@ -1015,6 +1026,8 @@ class ArucoEstimator:
         # the last two poses given, and the last two that may decide an ambiguity: (t, T)
         self._hist: list[tuple[float, Array]] = []
         self._ref_hist: list[tuple[float, Array]] = []
+        # the last decided pose's marker orientation in the camera frame (_flip_conflict)
+        self._flip_R: tuple[Any, Any] = (None, None)
         self.reference_window_s = float(reference_window_s)
         self.reference_sigma_deg = float(reference_sigma_deg)
         self.ambiguity_min_log_odds = float(ambiguity_min_log_odds)
@@ -1304,7 +1317,7 @@ class ArucoEstimator:
                 k = None
         midpoint = False
         if k is None and len(errs) > 1:
-            sep = math.degrees(_angle_between(Ts[0, :3, :3], Ts[1, :3, :3]))
+            sep = math.degrees(_angle_between(Ts[0], Ts[1]))
             if sep < self.ambiguity_midpoint_deg:
                 # two near-equal solutions a small flip apart (seen almost head-on): the pose
                 # halfway between them is within sep / 2 of both, whichever is the true one
@@ -1369,7 +1382,7 @@ class ArucoEstimator:
         self._last_t = t if math.isfinite(t) else self._last_t
         provisional = midpoint or (
             near_equal
-            and math.degrees(_angle_between(Ts[0, :3, :3], Ts[1, :3, :3])) < self.ambiguity_sep_deg
+            and math.degrees(_angle_between(Ts[0], Ts[1])) < self.ambiguity_sep_deg
         )
         self._hist = [*self._hist[-1:], (t, T_po)]
         if not provisional:
@@ -1403,11 +1416,13 @@ class ArucoEstimator:
         if dt > self.reference_window_s:
             return False
         dt = max(dt, 0.0)
-        R0, R1 = T_chosen[:3, :3], T_other[:3, :3]
+        R0, R1 = T_chosen, T_other  # (the angles take the rotation blocks)
         sep = _angle_between(R0, R1)
         if math.degrees(sep) < self.ambiguity_sep_deg:
             return False
-        R_ref = self._R_camera_palm @ T1[:3, :3] @ self._R_object_marker
+        if self._flip_R[0] is not T1:  # (the same reference for every frame until the next)
+            self._flip_R = (T1, self._R_camera_palm @ T1[:3, :3] @ self._R_object_marker)
+        R_ref = self._flip_R[1]
         d1 = _angle_between(R_ref, R1)
         if not d1 <= self.max_jump_rad + self.max_speed_rad_s * dt:
             return False  # the other beyond the jump limit (the rate and d0 not needed)
@@ -1415,7 +1430,7 @@ class ArucoEstimator:
         if len(self._ref_hist) > 1:
             t0, T0 = self._ref_hist[-2]
             if math.isfinite(t0) and math.isfinite(t1) and 0.0 < t1 - t0 <= self.reference_window_s:
-                w = _angle_between(T0[:3, :3], T1[:3, :3]) / (t1 - t0)
+                w = _angle_between(T0, T1) / (t1 - t0)
         d0 = _angle_between(R_ref, R0)
         margin = max(math.radians(self.ambiguity_margin_deg), 0.25 * sep) + w * dt
         return bool(d0 - d1 > margin)
@@ -1427,7 +1442,7 @@ class ArucoEstimator:
         if dt > self.jump_window_s:
             return False
         dt = max(dt, 0.0)
-        ang = _angle_between(self._last_T[:3, :3], T_po[:3, :3])
+        ang = _angle_between(self._last_T, T_po)
         if ang > self.max_jump_rad + self.max_speed_rad_s * dt:
             return True
         dv = T_po[:3, 3] - self._last_T[:3, 3]
