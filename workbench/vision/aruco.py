@@ -1026,8 +1026,6 @@ class ArucoEstimator:
         # the last two poses given, and the last two that may decide an ambiguity: (t, T)
         self._hist: list[tuple[float, Array]] = []
         self._ref_hist: list[tuple[float, Array]] = []
-        # the last decided pose's marker orientation in the camera frame (_flip_conflict)
-        self._flip_R: tuple[Any, Any] = (None, None)
         self.reference_window_s = float(reference_window_s)
         self.reference_sigma_deg = float(reference_sigma_deg)
         self.ambiguity_min_log_odds = float(ambiguity_min_log_odds)
@@ -1420,9 +1418,7 @@ class ArucoEstimator:
         sep = _angle_between(R0, R1)
         if math.degrees(sep) < self.ambiguity_sep_deg:
             return False
-        if self._flip_R[0] is not T1:  # (the same reference for every frame until the next)
-            self._flip_R = (T1, self._R_camera_palm @ T1[:3, :3] @ self._R_object_marker)
-        R_ref = self._flip_R[1]
+        R_ref = self._R_camera_palm @ T1[:3, :3] @ self._R_object_marker
         d1 = _angle_between(R_ref, R1)
         if not d1 <= self.max_jump_rad + self.max_speed_rad_s * dt:
             return False  # the other beyond the jump limit (the rate and d0 not needed)
