@@ -786,7 +786,32 @@ def ippe_candidates(
     ``obj_points`` (4, 3) the marker corners in the marker frame
     (:func:`workbench.markers.marker_corners_marker`); ``corners_ideal`` (4, 2) their pixels,
     undistorted unless ``dist`` is given.
+
+    Without ``dist`` (what the estimators pass), for the square's four corners (float64) and
+    a pinhole ``K`` without skew, the compiled :func:`workbench.vision._ippe_jit.ippe_square`
+    computes them: OpenCV's ``SOLVEPNP_IPPE_SQUARE`` step by step (the same poses and errors
+    to the last bits, and none where OpenCV finds none) without the OpenCV calls' fixed cost;
+    otherwise ``cv2.solvePnPGeneric`` and ``cv2.Rodrigues``.
     """
+    if dist is None:
+        c64 = np.asarray(corners_ideal, dtype=np.float64)
+        if (
+            c64.shape == (4, 2)
+            and isinstance(obj_points, np.ndarray)
+            and obj_points.shape == (4, 3)
+            and obj_points.dtype == np.float64
+            and isinstance(K, np.ndarray)
+            and K.shape == (3, 3)
+            and K.dtype == np.float64
+        ):
+            from ._ippe_jit import ippe_square
+
+            m, Ts_j, e_j = ippe_square(obj_points, c64, K)
+            if m == 2:
+                return Ts_j, e_j
+            if m == 0:
+                return np.zeros((0, 4, 4)), np.zeros(0)
+            # m < 0: K has skew (or no last row 0 0 1): OpenCV's own path below
     import cv2
 
     n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
