@@ -777,6 +777,21 @@ def check_marker(
 # --------------------------------------------------------------------------- pose
 
 
+_F64 = np.dtype(np.float64)
+_IPPE_SQUARE: list[Any] = []
+
+
+def _ippe_square() -> Any:
+    """:func:`workbench.vision._ippe_jit.ippe_square`, imported on the first call (numba
+    loads then, not on this module's import), kept (an import statement per call costs a
+    microsecond)."""
+    if not _IPPE_SQUARE:
+        from ._ippe_jit import ippe_square
+
+        _IPPE_SQUARE.append(ippe_square)
+    return _IPPE_SQUARE[0]
+
+
 def ippe_candidates(
     obj_points: Array, corners_ideal: Array, K: Array, dist: Array | None = None
 ) -> tuple[Array, Array]:
@@ -793,20 +808,18 @@ def ippe_candidates(
     to the last bits, and none where OpenCV finds none) without the OpenCV calls' fixed cost;
     otherwise ``cv2.solvePnPGeneric`` and ``cv2.Rodrigues``.
     """
-    if dist is None:
-        c64 = np.asarray(corners_ideal, dtype=np.float64)
-        if (
-            c64.shape == (4, 2)
-            and isinstance(obj_points, np.ndarray)
-            and obj_points.shape == (4, 3)
-            and obj_points.dtype == np.float64
-            and isinstance(K, np.ndarray)
-            and K.shape == (3, 3)
-            and K.dtype == np.float64
-        ):
-            from ._ippe_jit import ippe_square
-
-            m, Ts_j, e_j = ippe_square(obj_points, c64, K)
+    if (
+        dist is None
+        and type(obj_points) is np.ndarray
+        and obj_points.dtype is _F64
+        and type(K) is np.ndarray
+        and K.dtype is _F64
+    ):
+        c64 = np.ascontiguousarray(corners_ideal, dtype=np.float64)
+        if c64.shape == (4, 2) and obj_points.shape == (4, 3) and K.shape == (3, 3):
+            m, Ts_j, e_j = _ippe_square()(
+                np.ascontiguousarray(obj_points), c64, np.ascontiguousarray(K)
+            )
             if m == 2:
                 return Ts_j, e_j
             if m == 0:

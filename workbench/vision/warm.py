@@ -1,8 +1,9 @@
 """Compile the vision side's kernels ahead of the first frame: ``python -m workbench.vision.warm``.
 
-The edge fits, the all-edges corners and the joint pose fit are numba kernels
-(:mod:`workbench.vision._jit`), compiled on their first call and cached on disk. A fresh
-checkout would compile them inside the first run (a few seconds of the demo's first start);
+The edge fits, the all-edges corners, the per-marker IPPE pose and the joint pose fit are
+numba kernels (:mod:`workbench.vision._jit`), compiled on their first call and cached on
+disk. A fresh checkout would compile them inside the first run (a few seconds of the demo's
+first start);
 ``scripts/setup.sh`` runs this module once instead. It estimates from one synthetic frame
 (three markers on a tilted card, drawn by OpenCV's warp at 4x and area-averaged down, no
 renderer needed) with the single-marker and the marker-set estimators, through an ideal lens
