@@ -74,34 +74,17 @@ def _case(rng, kind, K, noise_px):
     return obj, c
 
 
-def _near_half_turn(R):
-    """Whether ``R`` is within 1e-5 (the antisymmetric part's half norm) of a half turn."""
-    a = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return np.trace(R) < 1.0 and 0.5 * np.linalg.norm(a) < 1e-5
-
-
 def _assert_same(Ta, ea, Tb, eb, *, tol=1e-9):
     """Both solutions' R (abs), t (relative) and errors [px] within ``tol``, in the same order
-    (the order may differ only where the two errors are equal within ``tol``).
-
-    Within 1e-5 of a half turn OpenCV's rotation vector is ``cv2.Rodrigues``', whose angle
-    there is ``acos`` of the trace of its SVD's ``U Vt``: a last-bit difference of that
-    (numpy's SVD here, OpenCV's Jacobi there) moves the angle by ~1e-16 / s (s = the distance
-    from the half turn, more where the axis has a small component, whose square root OpenCV
-    takes); those solutions' R are compared within 1e-7 and their errors within 1e-6 px
-    (measured: 2.8e-8 and 3.7e-7 px at most, on noise-free corners whose errors are that
-    inaccuracy). Everywhere else R and t came out bit for bit OpenCV's, the errors within
-    6e-14 px."""
+    (the order may differ only where the two errors are equal within ``tol``)."""
     assert Ta.shape == Tb.shape and ea.shape == eb.shape
     if len(ea) == 2 and abs(ea[0] - ea[1]) <= tol and np.abs(Ta[0] - Tb[0]).max() > tol:
         Tb, eb = Tb[::-1], eb[::-1]
     for k in range(len(ea)):
-        half = _near_half_turn(Ta[k, :3, :3])
-        tol_r, tol_e = (max(tol, 1e-7), max(tol, 1e-6)) if half else (tol, tol)
-        np.testing.assert_allclose(Tb[k, :3, :3], Ta[k, :3, :3], rtol=0, atol=tol_r)
+        np.testing.assert_allclose(Tb[k, :3, :3], Ta[k, :3, :3], rtol=0, atol=tol)
         dt = np.abs(Tb[k, :3, 3] - Ta[k, :3, 3]).max() / np.linalg.norm(Ta[k, :3, 3])
         assert dt <= tol, (k, dt)
-        assert abs(eb[k] - ea[k]) <= tol_e or (np.isnan(ea[k]) and np.isnan(eb[k])), (k, ea, eb)
+        assert abs(eb[k] - ea[k]) <= tol or (np.isnan(ea[k]) and np.isnan(eb[k])), (k, ea, eb)
     np.testing.assert_array_equal(Tb[:, 3], Ta[:, 3])
 
 
@@ -128,10 +111,9 @@ def test_random_poses_match_opencv(kind):
 
 def test_near_half_turn_matches_opencv():
     """Rotations within 1e-7 to 1e-4 of a half turn, across OpenCV 5.1's switch of rot2vec
-    to ``cv2.Rodrigues`` at 1e-5: the kernel switches with it (on the wrong side of it the
-    rotation would be off by up to 1e-2 here). The half turns are tilted away from head-on
-    (the axis' small parts, where OpenCV's half-turn branch takes square roots of rounding,
-    stay clear)."""
+    to ``cv2.Rodrigues`` at 1e-5 (on the wrong side of it the rotation would be off by up to
+    1e-2 here; ``cv2.Rodrigues``' half-turn formula takes square roots of its SVD's entries,
+    so the SVD must be OpenCV's to the bit)."""
     rng = np.random.default_rng(7)
     K = KS[0]
     obj = marker_corners_marker(0.05)
@@ -158,10 +140,10 @@ def test_near_half_turn_matches_opencv():
     assert checked > 100
 
 
-def test_exactly_head_on_within_rounding_of_opencv():
-    """Noise-free corners of a marker seen exactly head-on (tilt <= 1e-9 rad): OpenCV's
-    half-turn branch takes square roots of values at rounding level there, so its own pose is
-    only good to ~1e-8 and the kernel's (a different SVD in the last bits) agrees to that."""
+def test_exactly_head_on_matches_opencv():
+    """Noise-free corners of a marker seen exactly head-on (tilt <= 1e-9 rad: the two
+    solutions coincide, OpenCV's rotation vector comes from ``cv2.Rodrigues``' half-turn
+    branch, square roots of values at rounding level): the same to 1e-9."""
     rng = np.random.default_rng(8)
     K = KS[0]
     obj = marker_corners_marker(0.05)
@@ -176,8 +158,7 @@ def test_exactly_head_on_within_rounding_of_opencv():
         Ta, ea = _opencv(obj, c, K)
         Tb, eb = ippe_candidates(obj, c, K)
         assert len(ea) == len(eb) == 2
-        # the two solutions coincide here (errors both ~1e-8 px): compare as a pair
-        _assert_same(Ta, ea, Tb, eb, tol=1e-6)
+        _assert_same(Ta, ea, Tb, eb)
 
 
 def _good():
@@ -260,3 +241,28 @@ def test_opencv_path_kept():
 
     K_skew = KS[0] + np.array([[0, 2.5, 0], [0, 0, 0], [0, 0, 0]])
     assert ippe_square(obj, c, K_skew)[0] == -1
+
+
+def test_svd_and_rodrigues_bit_for_bit():
+    """The kernel's SVD and rotation vector are OpenCV's, to the bit: ``cv2.SVDecomp`` and
+    ``cv2.Rodrigues`` (matrix to vector and back) on random near-rotations (perturbed by
+    1e-16 to 1e-10) and on rotations within 1e-12 to 1e-5 of a half turn."""
+    from workbench.vision._ippe_jit import cv_rodrigues, cv_rodrigues_vector, cv_svd3
+
+    rng = np.random.default_rng(10)
+    for _ in range(1000):
+        R = Rotation.random(random_state=rng).as_matrix()
+        R = R + rng.normal(size=(3, 3)) * 10 ** rng.uniform(-16, -10)
+        w, u, vt = cv2.SVDecomp(R)
+        U, W, Vt = cv_svd3(R)
+        np.testing.assert_array_equal(U, u)
+        np.testing.assert_array_equal(Vt, vt)
+        np.testing.assert_array_equal(W, w.ravel())
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        ax = rng.normal(size=3)
+        half = Rotation.from_rotvec(ax / np.linalg.norm(ax) * 10 ** rng.uniform(-12, -5))
+        for M in (R, half.as_matrix() @ (2.0 * np.outer(n, n) - np.eye(3))):
+            v = np.array(cv_rodrigues_vector(M))
+            np.testing.assert_array_equal(v, cv2.Rodrigues(M)[0].ravel())
+            np.testing.assert_array_equal(cv_rodrigues(*v), cv2.Rodrigues(v.reshape(3, 1))[0])

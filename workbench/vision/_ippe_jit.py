@@ -29,10 +29,10 @@ the same arithmetic in the same order, so the results agree to the last bits:
 - the outputs are rotation vectors by ``PoseSolver::rot2vec`` (:func:`rot2vec`: ``acos`` of
   the trace, and in OpenCV 5.1 ``cv2.Rodrigues`` within 1e-5 of the identity or a half turn),
   which the caller turned back into matrices with ``cv2.Rodrigues`` (:func:`cv_rodrigues` is
-  its arithmetic, bit for bit). The round trip is kept, so the matrices are OpenCV's, also
-  where it loses digits: ``w / sin w`` near a half turn (a marker seen nearly head-on with
-  its normal close to the line of sight) changes the rotation by up to ~1e-5 rad there,
-  OpenCV's as well as these;
+  its arithmetic, bit for bit; :func:`cv_rodrigues_vector` the other way, with OpenCV's
+  Jacobi SVD, :func:`cv_svd3`). The round trip is kept, so the matrices are OpenCV's, also
+  where it loses digits: ``w / sin w`` just outside 1e-5 of a half turn (a marker seen nearly
+  head-on) moves the rotation by up to ~1e-5 rad, OpenCV's as well as these;
 - ``solvePnPGeneric``'s ``reprojectionError``: ``projectPoints`` with the camera matrix of the
   output vectors, RMS over the 8 coordinates [px];
 - then :func:`~workbench.vision.aruco.ippe_candidates`'s own rule: the two swapped when the
@@ -41,6 +41,13 @@ the same arithmetic in the same order, so the results agree to the last bits:
 Inputs OpenCV rejects with an exception (collinear or coincident corners: the homography's
 determinant) give no solution here too; NaN or inf corners pass OpenCV's checks (comparisons
 with NaN are false) and give two all-NaN solutions, here as there.
+
+Against the installed OpenCV 5.1.0 (``tests/test_ippe_jit.py``: ~6000 random poses, head-on,
+steep, 1-10 cm at 0.1-2 m, three cameras, 0-0.4 px corner noise, and rotations within 1e-12
+to 1e-4 of a half turn) the rotations and translations came out identical to the bit, the
+pixel errors within 6e-14 px (``norm``'s summation order), in the same order. Measured per
+call (21 Dec, 2-core machine at load 2.5-4): 4-7 us against 48-56 us for
+``solvePnPGeneric`` + two ``Rodrigues``.
 """
 
 from __future__ import annotations
@@ -82,13 +89,104 @@ def cv_rodrigues(v0: float, v1: float, v2: float) -> np.ndarray:
 
 
 @njit
+def _cv_hypot(a: float, b: float) -> float:
+    """OpenCV's ``hypot`` of its SVD (``lapack.cpp``): scaled, ``0`` for two zeros."""
+    a = abs(a)
+    b = abs(b)
+    if a > b:
+        b /= a
+        return a * math.sqrt(1 + b * b)
+    if b > 0:
+        a /= b
+        return b * math.sqrt(1 + a * a)
+    return 0.0
+
+
+@njit
+def cv_svd3(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``cv2.SVDecomp`` of a 3x3 ``A``: ``(U, W, Vt)``, OpenCV's one-sided Jacobi
+    (``JacobiSVDImpl_`` on the rows of ``A^T``, sweeps until no pair rotates, at most 30;
+    singular values sorted down) with its arithmetic in its order: bit for bit
+    ``cv2.SVDecomp`` on 2000 random near-rotations (``tests/test_ippe_jit.py``). Assumes
+    non-zero singular values (OpenCV replaces a zero one's vector by a random one)."""
+    At = A.T.copy()
+    W = np.zeros(3)
+    Vt = np.eye(3)
+    for i in range(3):
+        sd = 0.0
+        for k in range(3):
+            sd += At[i, k] * At[i, k]
+        W[i] = sd
+    eps = _DBL_EPSILON * 10
+    for _ in range(30):
+        changed = False
+        for i in range(2):
+            for j in range(i + 1, 3):
+                a = W[i]
+                b = W[j]
+                p = 0.0
+                for k in range(3):
+                    p += At[i, k] * At[j, k]
+                if abs(p) <= eps * math.sqrt(a * b):
+                    continue
+                p *= 2
+                beta = a - b
+                gamma = _cv_hypot(p, beta)
+                if beta < 0:
+                    delta = (gamma - beta) * 0.5
+                    sn = math.sqrt(delta / gamma)
+                    cs = p / (gamma * sn * 2)
+                else:
+                    cs = math.sqrt((gamma + beta) / (gamma * 2))
+                    sn = p / (gamma * cs * 2)
+                a = 0.0
+                b = 0.0
+                for k in range(3):
+                    t0 = cs * At[i, k] + sn * At[j, k]
+                    t1 = -sn * At[i, k] + cs * At[j, k]
+                    At[i, k] = t0
+                    At[j, k] = t1
+                    a += t0 * t0
+                    b += t1 * t1
+                W[i] = a
+                W[j] = b
+                changed = True
+                for k in range(3):
+                    t0 = cs * Vt[i, k] + sn * Vt[j, k]
+                    t1 = -sn * Vt[i, k] + cs * Vt[j, k]
+                    Vt[i, k] = t0
+                    Vt[j, k] = t1
+        if not changed:
+            break
+    for i in range(3):
+        sd = 0.0
+        for k in range(3):
+            sd += At[i, k] * At[i, k]
+        W[i] = math.sqrt(sd)
+    for i in range(2):
+        j = i
+        for k in range(i + 1, 3):
+            if W[j] < W[k]:
+                j = k
+        if i != j:
+            W[i], W[j] = W[j], W[i]
+            for k in range(3):
+                At[i, k], At[j, k] = At[j, k], At[i, k]
+                Vt[i, k], Vt[j, k] = Vt[j, k], Vt[i, k]
+    for i in range(3):
+        sc = 1 / W[i]
+        for k in range(3):
+            At[i, k] *= sc
+    return At.T.copy(), W, Vt
+
+
+@njit
 def cv_rodrigues_vector(R: np.ndarray) -> tuple[float, float, float]:
     """``cv2.Rodrigues`` of the rotation matrix ``R`` (3, 3): its rotation vector, with
-    OpenCV's arithmetic after its orthonormalization ``U Vt`` (here numpy's SVD; the polar
-    factor it gives is unique, OpenCV's Jacobi SVD agrees with it to rounding): the
+    OpenCV's arithmetic after its orthonormalization ``U Vt`` (:func:`cv_svd3`): the
     antisymmetric part scaled by ``acos / (2 s)``, and within ``s < 1e-5`` of the identity
     zero, of a half turn the axis from the diagonal."""
-    U, _, Vt = np.linalg.svd(R)
+    U, _, Vt = cv_svd3(R)
     X = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
@@ -124,10 +222,10 @@ def rot2vec(R: np.ndarray) -> tuple[float, float, float]:
     ``acos`` of the trace and the antisymmetric part scaled by ``w / (2 sin w)`` (the source
     in ``ippe.cpp``), except where the antisymmetric part's half norm ``s`` is below 1e-5
     (within ~1e-5 rad of the identity or of a half turn, where ``sin w`` loses the digits),
-    whose vectors are ``cv2.Rodrigues``'. That switch is not in the ``ippe.cpp`` read (it has
-    ``acos`` throughout); it is what the installed OpenCV 5.1.0 returns, bit for bit, on
-    16 000 solutions near a half turn (``tests/test_ippe_jit.py`` checks it, as the boundary
-    case of the comparison with OpenCV)."""
+    whose vectors are ``cv2.Rodrigues``' (:func:`cv_rodrigues_vector`). That switch is not in
+    the ``ippe.cpp`` read (it has ``acos`` throughout); it is what the installed OpenCV 5.1.0
+    returns, bit for bit, on 16 000 solutions near a half turn (``tests/test_ippe_jit.py``
+    compares across it)."""
     c0 = R[2, 1] - R[1, 2]
     c1 = R[0, 2] - R[2, 0]
     c2 = R[1, 0] - R[0, 1]
