@@ -3,13 +3,12 @@
 The edge fits, the all-edges corners, the per-marker IPPE pose and the joint pose fit are
 numba kernels (:mod:`workbench.vision._jit`), compiled on their first call and cached on
 disk. A fresh checkout would compile them inside the first run (a few seconds of the demo's
-first start);
-``scripts/setup.sh`` runs this module once instead. It estimates from one synthetic frame
-(three markers on a tilted card, drawn by OpenCV's warp at 4x and area-averaged down, no
-renderer needed) with the single-marker and the marker-set estimators, through an ideal lens
-and distorting ones (five coefficients, and eight, which the edge fit leaves to OpenCV), in
-colour and grey, and fits a covered marker's free edges; that calls
-every kernel with the argument types the pipeline gives it.
+first start); ``scripts/setup.sh`` runs this module once instead. It estimates from one
+synthetic frame (three markers on a tilted card, drawn by OpenCV's warp at 4x and
+area-averaged down, no renderer needed) with the single-marker and the marker-set
+estimators, through an ideal lens and distorting ones (five coefficients, and eight, which
+the edge fit leaves to OpenCV), in colour and grey, and fits a covered marker's free edges;
+that calls every kernel with the argument types the pipeline gives it.
 """
 
 from __future__ import annotations
