@@ -1417,8 +1417,7 @@ class ArucoEstimator:
         self._last_T = T_po
         self._last_t = t if math.isfinite(t) else self._last_t
         provisional = midpoint or (
-            near_equal
-            and math.degrees(_angle_between(Ts[0], Ts[1])) < self.ambiguity_sep_deg
+            near_equal and math.degrees(_angle_between(Ts[0], Ts[1])) < self.ambiguity_sep_deg
         )
         self._hist = [*self._hist[-1:], (t, T_po)]
         if not provisional:
