@@ -252,8 +252,10 @@ def bench_marker_set(*, quick: bool = False) -> list[Row]:
     detection, every marker's checks, the joint LM PnP, outliers, covariance) per frame of
     the shipped marker-set scenes, against bare ``detectMarkers`` (OpenCV defaults, whole
     image) on the same frames, timed alternately frame by frame, each frame's median over the
-    repeats (target <= 1.5x); and the paper's single marker (:class:`ArucoEstimator`) on the
-    same frames beside it."""
+    repeats (target <= 1.5x); beside it the set with one round of the all-edges fit
+    (``inner_rounds=1``: the cheaper setting, less accurate through the real-camera model; see
+    docs/marker-sets.md) and the paper's single marker (:class:`ArucoEstimator`) on the same
+    frames."""
     import cv2
 
     from ..markers import aruco_dictionary
@@ -282,28 +284,33 @@ def bench_marker_set(*, quick: bool = False) -> list[Row]:
         # per frame and repeat, each call's time; the figure is the sum over the frames of
         # each frame's median over the repeats (a machine shared with other jobs stalls a few
         # calls by 10-100x, which a mean over all calls would count)
-        times = np.zeros((repeats, len(frames), 3))
-        n_ok = n_one = 0
+        times = np.zeros((repeats, len(frames), 4))
+        n_ok = n_one = n_fast = 0
         for r in range(repeats):
-            est = MarkerSetEstimator(ep.camera, ep.markers, prior=ep.T_palm_object_initial)
-            one = ArucoEstimator(ep.camera, ep.markers[0], prior=ep.T_palm_object_initial)
+            prior = ep.T_palm_object_initial
+            est = MarkerSetEstimator(ep.camera, ep.markers, prior=prior)
+            fast = MarkerSetEstimator(ep.camera, ep.markers, prior=prior, inner_rounds=1)
+            one = ArucoEstimator(ep.camera, ep.markers[0], prior=prior)
             for j, img in enumerate(frames):
-                order = (r + j) % 3
-                for k in range(3):
-                    what = (order + k) % 3
+                order = (r + j) % 4
+                for k in range(4):
+                    what = (order + k) % 4
                     a = time.perf_counter()
                     if what == 0:
                         bare.detectMarkers(img)
                     elif what == 1:
                         e = est.estimate(img, j * dt)
                         n_ok += e.status == "ok"
-                    else:
+                    elif what == 2:
                         e1 = one.estimate(img, j * dt)
                         n_one += e1.status == "ok"
+                    else:
+                        e2 = fast.estimate(img, j * dt)
+                        n_fast += e2.status == "ok"
                     times[r, j, what] = time.perf_counter() - a
         med = np.median(times, axis=0).mean(axis=0)  # per frame: median over the repeats
         mean = times.mean(axis=(0, 1))
-        t_bare, t_set, t_one = med
+        t_bare, t_set, t_one, t_fast = med
         m = repeats * len(frames)
         rows.append(
             {
@@ -315,6 +322,17 @@ def bench_marker_set(*, quick: bool = False) -> list[Row]:
                 "target": "<= 1.5x",
                 "note": f"{len(frames)} frames x {repeats}, each frame's median; pose in "
                 f"{100 * n_ok / m:.0f} %; means over all calls {mean[1] / mean[0]:.2f}x",
+            }
+        )
+        rows.append(
+            {
+                "name": f"  the set with one all-edges round (inner_rounds=1, {name})",
+                "value": 1000 * t_fast,
+                "unit": "ms",
+                "baseline_name": "bare detectMarkers, same frames",
+                "baseline_value": 1000 * t_bare,
+                "target": "",
+                "note": f"pose in {100 * n_fast / m:.0f} %",
             }
         )
         rows.append(
