@@ -52,8 +52,35 @@ def profile_grid(
 
 @njit
 def _upper_median(a: np.ndarray) -> float:
-    """The element at sorted index ``len // 2`` (``np.partition(a, n // 2)[n // 2]``)."""
-    return np.sort(a)[a.shape[0] // 2]
+    """The element at sorted index ``len // 2`` (``np.partition(a, n // 2)[n // 2]``), by
+    selection on a copy (Hoare's), which costs a sixth of numba's ``np.sort`` on 130
+    elements; with a nan in ``a``, from the sorted copy (nan sorts last, as numpy's)."""
+    n = a.shape[0]
+    b = a.copy()
+    for i in range(n):
+        if math.isnan(b[i]):
+            return np.sort(a)[n // 2]
+    k = n // 2
+    lo, hi = 0, n - 1
+    while lo < hi:
+        piv = b[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while b[i] < piv:
+                i += 1
+            while b[j] > piv:
+                j -= 1
+            if i <= j:
+                b[i], b[j] = b[j], b[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return b[k]
 
 
 @njit
@@ -211,6 +238,42 @@ def fit_round(
 
 
 @njit
+def fit_round_next(
+    raw: np.ndarray,
+    M: np.ndarray,
+    Nm: np.ndarray,
+    seg: np.ndarray,
+    starts: np.ndarray,
+    mid: np.ndarray,
+    Hs: np.ndarray,
+    delta: np.ndarray,
+    keep: np.ndarray,
+    alive: np.ndarray,
+    rms: np.ndarray,
+    used: np.ndarray,
+    offs: np.ndarray,
+    distort: bool,
+    lp: np.ndarray,
+    grid: np.ndarray,
+    more: bool,
+) -> int:
+    """:func:`fit_round`, then, with ``more`` and a marker still alive, the next round's
+    sample map at the new ``Hs`` (:func:`profile_grid` into ``grid``): one call a round.
+    -1 when :func:`fit_round` gives False (a singular solve), 0 when no marker is alive,
+    else 1."""
+    if not fit_round(raw, M, Nm, seg, starts, mid, Hs, delta, keep, alive, rms, used):
+        return -1
+    any_alive = False
+    for k in range(alive.shape[0]):
+        any_alive = any_alive or alive[k]
+    if not any_alive:
+        return 0
+    if more:
+        profile_grid(Hs, seg, M, Nm, offs, distort, lp, grid)
+    return 1
+
+
+@njit
 def _grey(raw: np.ndarray) -> np.ndarray:
     """(N, O) float grey levels of ``remap`` samples (N, O, C) uint8 (C = 3: 0.299 R +
     0.587 G + 0.114 B)."""
@@ -247,6 +310,84 @@ def _principal(px: np.ndarray, py: np.ndarray, ok: np.ndarray) -> tuple[float, f
             syy += dy * dy
     th = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
     return cx, cy, math.cos(th), math.sin(th)
+
+
+@njit
+def _min4(a: np.ndarray) -> float:
+    """``a.min()`` of a (4,) array as numpy gives it: nan when any element is nan."""
+    m = a[0]
+    for k in range(1, 4):
+        if math.isnan(a[k]) or a[k] < m:
+            m = a[k]
+        if math.isnan(m):
+            return m
+    return m
+
+
+@njit
+def partial_grid(
+    c: np.ndarray,
+    n_mod: float,
+    s: np.ndarray,
+    offs: np.ndarray,
+    distort: bool,
+    lp: np.ndarray,
+    out: np.ndarray,
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The edge geometry and the sample map of :func:`workbench.vision.markerset.partial_corners`
+    from the marker's corners ``c`` (4, 2) [undistorted px, clockwise, y down], ``n_mod`` one
+    module over the side (1 / (bits + 2)), ``s`` (ns,) the sample positions along each edge
+    [fraction of it] and ``offs`` (O,) the profile offsets [module]: ``(status, pts (4, ns, 2),
+    nrm (4, 2), across (4,), d (4, 2))``, the points along the edges, their outward unit
+    normals, the module across each edge [px] and the edges' unit directions; the profiles
+    (4 ns, O) written into ``out`` (at least 4 ns O, 2; float32 [image px]), through
+    OpenCV's 5-coefficient distortion ``lp`` with ``distort``
+    (:func:`~workbench.vision._jit.distort_point`). ``status`` 0, or 1 with an edge shorter
+    than 4 px, 2 with a module across an edge narrower than 0.5 px (then ``out`` is not
+    written). Each value as the numpy version computes it (``tests/_ref_edges.py``)."""
+    ns, O = s.shape[0], offs.shape[0]
+    d = np.empty((4, 2))
+    L = np.empty(4)
+    nrm = np.empty((4, 2))
+    across = np.empty(4)
+    pts = np.empty((4, ns, 2))
+    for k in range(4):
+        j = (k + 1) % 4
+        d[k, 0] = c[j, 0] - c[k, 0]
+        d[k, 1] = c[j, 1] - c[k, 1]
+        L[k] = math.hypot(d[k, 0], d[k, 1])
+    if _min4(L) < 4.0:
+        return 1, pts, nrm, across, d
+    for k in range(4):
+        d[k, 0] /= L[k]
+        d[k, 1] /= L[k]
+        nrm[k, 0] = d[k, 1]  # outward (corners clockwise, y down)
+        nrm[k, 1] = d[k, 0] * -1.0
+    for k in range(4):
+        p, j, q = (k + 3) % 4, (k + 1) % 4, (k + 2) % 4
+        ep = (c[k, 0] - c[p, 0]) * nrm[k, 0] + (c[k, 1] - c[p, 1]) * nrm[k, 1]
+        en = (c[q, 0] - c[j, 0]) * nrm[k, 0] + (c[q, 1] - c[j, 1]) * nrm[k, 1]
+        across[k] = 0.5 * (abs(ep) + abs(en)) * n_mod
+    if _min4(across) < 0.5:
+        return 2, pts, nrm, across, d
+    r = 0
+    for k in range(4):
+        for i in range(ns):
+            sl = s[i] * L[k]
+            px = c[k, 0] + sl * d[k, 0]
+            py = c[k, 1] + sl * d[k, 1]
+            pts[k, i, 0] = px
+            pts[k, i, 1] = py
+            for o in range(O):
+                a = offs[o] * across[k]
+                u = px + a * nrm[k, 0]
+                v = py + a * nrm[k, 1]
+                if distort:
+                    u, v = distort_point(u, v, lp)
+                out[r, 0] = u
+                out[r, 1] = v
+                r += 1
+    return 0, pts, nrm, across, d
 
 
 @njit
@@ -356,3 +497,50 @@ def partial_lines(
         out[k, 0], out[k, 1] = x0, x1
         sigma[k] = math.sqrt(var) / abs(cross)
     return True, out, sigma
+
+
+@njit
+def partial_gate(
+    pc: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    c: np.ndarray,
+    sig: np.ndarray,
+    max_sigma_px: float,
+    gate_px: float,
+) -> np.ndarray:
+    """The corners of a partly hidden marker that the joint fit may take
+    (:meth:`workbench.vision.markerset.MarkerSetEstimator._with_partial`): the indices of the
+    corners ``c`` (4, 2) [undistorted px] with sigma ``sig`` (4,) at most ``max_sigma_px``
+    that lie within ``gate_px`` of the camera-frame corners ``pc`` (4, 3) [m] projected by the
+    pinhole (fx, fy, cx, cy); none when a corner is not in front of the camera (z at most
+    1e-6 m). A nan corner is never within the gate. The numpy version's values
+    (``tests/_ref_edges.py``)."""
+    z = pc[0, 2]
+    for i in range(1, pc.shape[0]):
+        if math.isnan(z):
+            break
+        if math.isnan(pc[i, 2]) or pc[i, 2] < z:
+            z = pc[i, 2]
+    out = np.empty(0, dtype=np.int64)
+    if z <= 1e-6:
+        return out
+    n = 0
+    ok = np.zeros(pc.shape[0], dtype=np.bool_)
+    for i in range(pc.shape[0]):
+        u = pc[i, 0] / pc[i, 2] * fx + cx
+        v = pc[i, 1] / pc[i, 2] * fy + cy
+        du, dv = c[i, 0] - u, c[i, 1] - v
+        off = math.sqrt(du * du + dv * dv)
+        if sig[i] <= max_sigma_px and off <= gate_px:
+            ok[i] = True
+            n += 1
+    out = np.empty(n, dtype=np.int64)
+    n = 0
+    for i in range(pc.shape[0]):
+        if ok[i]:
+            out[n] = i
+            n += 1
+    return out

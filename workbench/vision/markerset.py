@@ -323,12 +323,13 @@ def inner_edge_corners_many(
     (K, 4, 2), ``samples`` one per marker; one result per marker, in order. Each marker is
     fitted alone; the work is shared: per round one sample map for every marker's profiles
     (:func:`~workbench.vision._edges_jit.profile_grid`), one ``remap``, and one compiled
-    kernel for the centroids, the usable profiles and every marker's Gauss-Newton steps
-    (:func:`~workbench.vision._edges_jit.fit_round`). When a live marker's normal equations
-    are singular every result is None."""
+    call for the centroids, the usable profiles, every marker's Gauss-Newton steps
+    (:func:`~workbench.vision._edges_jit.fit_round`) and the next round's map
+    (:func:`~workbench.vision._edges_jit.fit_round_next`). When a live marker's normal
+    equations are singular every result is None."""
     import cv2
 
-    from ._edges_jit import fit_round, profile_grid
+    from ._edges_jit import fit_round_next, profile_grid
 
     K_ = len(corners_ideal)
     if K_ == 0:
@@ -336,10 +337,8 @@ def inner_edge_corners_many(
     M, Nm, seg, starts = _sample_layout(samples)
     Hs = np.empty((K_, 3, 3))
     for k, (c, sm) in enumerate(zip(corners_ideal, samples, strict=True)):
-        n = sm[2]
-        sq = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]], dtype=np.float32)
-        H = cv2.getPerspectiveTransform(sq, np.asarray(c, dtype=np.float32)).astype(np.float64)
-        Hs[k] = H / H[2, 2]
+        Hs[k] = cv2.getPerspectiveTransform(_square32(sm[2]), np.asarray(c, dtype=np.float32))
+    Hs /= Hs[:, 2:3, 2:3].copy()
     S, nO = len(M), len(_IEC_OFFS)
     keep = np.ones(S, dtype=bool)
     alive = np.ones(K_, dtype=bool)
@@ -347,17 +346,24 @@ def inner_edge_corners_many(
     rms = np.full(K_, math.nan)
     used = np.zeros(K_, dtype=np.int64)
     in_kernel = lens.ideal or lens._simple  # the kernel's lens model, or lens.distort's
+    distort = in_kernel and not lens.ideal
     # the map padded to whole rows of remap_points' layout (the padding samples pixel 0, 0)
     n_pts = S * nO
     buf = np.zeros((n_pts + (-n_pts % 64), 2), dtype=np.float32 if in_kernel else np.float64)
     grid = buf[:n_pts].reshape(S, nO, 2)
-    for _ in range(int(rounds)):
-        profile_grid(Hs, seg, M, Nm, _IEC_OFFS, in_kernel and not lens.ideal, lens._jit_lp, grid)
+    profile_grid(Hs, seg, M, Nm, _IEC_OFFS, distort, lens._jit_lp, grid)
+    rounds = int(rounds)
+    for r in range(rounds):
         g32 = buf if in_kernel else lens.distort(grid).astype(np.float32)
         raw = remap_points(image, g32, n_pts).reshape(S, nO, -1)
-        if not fit_round(raw, M, Nm, seg, starts, _IEC_MID, Hs, delta, keep, alive, rms, used):
+        # the round's fit and the next round's map (the new homographies'), one call
+        got = fit_round_next(
+            raw, M, Nm, seg, starts, _IEC_MID, Hs, delta, keep, alive, rms, used,
+            _IEC_OFFS, distort, lens._jit_lp, grid, r + 1 < rounds,
+        )  # fmt: skip
+        if got < 0:
             return [None] * K_
-        if not alive.any():
+        if got == 0:
             break
     out: list[tuple[Array, float, float, int] | None] = []
     for k in range(K_):
@@ -384,6 +390,24 @@ def _square(n: int) -> Array:
     if got is None:
         got = _SQUARES[n] = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]])
     return got
+
+
+#: the same in float32, for cv2.getPerspectiveTransform
+_SQUARES32: dict[int, NDArray[np.float32]] = {}
+
+
+def _square32(n: int) -> NDArray[np.float32]:
+    got = _SQUARES32.get(n)
+    if got is None:
+        got = _SQUARES32[n] = _square(n).astype(np.float32)
+    return got
+
+
+#: the profile offsets [module] of :func:`partial_corners` and their midpoints; its sample
+#: positions along an edge, per sample count
+_PC_OFFS = np.linspace(-0.6, 0.6, 13)
+_PC_MID = 0.5 * (_PC_OFFS[1:] + _PC_OFFS[:-1])
+_PC_S: dict[int, Array] = {}
 
 
 def partial_corners(
@@ -416,39 +440,37 @@ def partial_corners(
     corner reached only by extrapolating short lines past a finger gets a large sigma. The
     caller decides which corners to trust (:class:`MarkerSetEstimator` ``partial_*``). The
     lines and corners are one compiled kernel
-    (:func:`~workbench.vision._edges_jit.partial_lines`)."""
-    from ._edges_jit import partial_lines
+    (:func:`~workbench.vision._edges_jit.partial_lines`), and so are the sample map's
+    points (:func:`~workbench.vision._edges_jit.partial_grid`)."""
+    from ._edges_jit import partial_grid, partial_lines
 
     c = lens.undistort(np.asarray(corners_px, dtype=np.float64))
-    d = c[_NEXT4] - c
-    L = np.hypot(d[:, 0], d[:, 1])
-    if L.min() < 4.0:
-        return None
-    d = d / L[:, None]
-    nrm = d[:, ::-1] * np.array([1.0, -1.0])  # outward (corners clockwise, y down)
-    n_mod = 1.0 / (int(bits) + 2)
-    e_prev = c - c[_PREV4]
-    e_next = c[_NEXT24] - c[_NEXT4]
-    across = 0.5 * (np.abs((e_prev * nrm).sum(1)) + np.abs((e_next * nrm).sum(1))) * n_mod
-    if across.min() < 0.5:
-        return None
-    s = np.linspace(0.08, 0.92, int(n_samples))
-    offs = np.linspace(-0.6, 0.6, 13)
-    mid = 0.5 * (offs[1:] + offs[:-1])
-    pts = c[:, None, :] + (s[None, :, None] * L[:, None, None]) * d[:, None, :]
-    grid = (
-        pts[:, :, None, :]
-        + (offs[None, :] * across[:, None])[:, None, :, None] * nrm[:, None, None, :]
+    s = _PC_S.get(int(n_samples))
+    if s is None:
+        s = _PC_S[int(n_samples)] = np.linspace(0.08, 0.92, int(n_samples))
+    # the map (padded to whole rows of remap_points' layout), with the lens distortion in
+    # the kernel for the models it writes, else by lens.distort
+    in_kernel = lens.ideal or lens._simple
+    n_pts = 4 * len(s) * len(_PC_OFFS)
+    if in_kernel:
+        g_img = np.zeros((n_pts + (-n_pts % 64), 2), dtype=np.float32)
+    else:
+        g_img = np.empty((n_pts, 2))
+    status, pts, nrm, across, d = partial_grid(
+        c, 1.0 / (int(bits) + 2), s, _PC_OFFS, in_kernel and not lens.ideal, lens._jit_lp, g_img
     )
-    g_img = lens.distort(grid.reshape(-1, 2)).reshape(4 * len(s), len(offs), 2)
-    raw = remap_points(image, g_img.astype(np.float32)).reshape(4 * len(s), len(offs), -1)
+    if status:
+        return None
+    if not in_kernel:
+        g_img = lens.distort(g_img).astype(np.float32)
+    raw = remap_points(image, g_img, n_pts).reshape(4 * len(s), len(_PC_OFFS), -1)
     found, out, sigma = partial_lines(
         raw,
         pts,
         nrm,
         across,
         d,
-        mid,
+        _PC_MID,
         float(shift_px),
         float(min_contrast_levels),
         float(sigma_floor_px),
@@ -951,11 +973,14 @@ class MarkerSetEstimator:
         more than ``partial_gate_px`` (RMS) off it is left out and the fit redone. The new
         fit and, per partial marker used, its corners (indices 0-3); None when no partial
         corner is trusted."""
-        fin = [float(v) for v in shifts if math.isfinite(v)]
-        shift = float(np.median(fin)) if fin else 0.0
+        from ._edges_jit import partial_gate
+
+        fin = sorted(float(v) for v in shifts if math.isfinite(v))
+        # their median, as np.median gives it (the mean of the middle two of an even count)
+        h = len(fin) // 2
+        shift = (fin[h] if len(fin) % 2 else (fin[h - 1] + fin[h]) / 2) if fin else 0.0
         T_co = self._T_camera_palm @ fit.T_palm_object
         R, p = T_co[:3, :3], T_co[:3, 3]
-        K = self._K
         extra: dict[int, tuple[NDArray[np.intp], Array]] = {}
         for k in partial:
             e = self._per[k]
@@ -972,15 +997,13 @@ class MarkerSetEstimator:
                 n_all = len(self._edge_samples[k][0])
                 if ref_c is not None and ref_c[3] >= 0.5 * n_all:
                     c, sig = ref_c[0], np.zeros(4)
+            # the corners trusted and within the gate of where the fit puts them (none when
+            # a corner is behind the camera)
             pc = (self._X[k] + fit.edge_offset_m * self._D[k]) @ R.T + p
-            if pc[:, 2].min() <= 1e-6:
-                continue
-            uv = pc[:, :2] / pc[:, 2:3] * (K[0, 0], K[1, 1]) + K[:2, 2]
-            with np.errstate(invalid="ignore"):
-                off = np.linalg.norm(c - uv, axis=1)
-                keep = np.flatnonzero(
-                    (sig <= self.partial_max_sigma_px) & (off <= self.partial_gate_px)
-                )
+            keep = partial_gate(
+                pc, *self._fxy, c, sig, float(self.partial_max_sigma_px),
+                float(self.partial_gate_px),
+            )  # fmt: skip
             if len(keep) >= 2:
                 extra[k] = (keep, c[keep])
         while extra:
