@@ -359,3 +359,48 @@ def partial_corners(
         out[k] = x
         sigma[k] = math.hypot(sl[0], sl[1]) / abs(cross)
     return out, sigma
+
+
+def partial_grid(
+    corners_ideal: Array, bits: int, n_samples: int, lens: Any
+) -> tuple[Array, Array, Array, Array, Array] | None:
+    """The edge geometry and sample map of ``partial_corners`` above (its numpy steps up to
+    the ``remap``), as ``workbench.vision._edges_jit.partial_grid`` replaced them: ``(pts
+    (4, n, 2), nrm (4, 2), across (4,), d (4, 2), map (4 n 13, 2) float64 [image px])``,
+    None where that function gives None before sampling."""
+    c = np.asarray(corners_ideal, dtype=np.float64)
+    d = c[_NEXT4] - c
+    L = np.hypot(d[:, 0], d[:, 1])
+    if L.min() < 4.0:
+        return None
+    d = d / L[:, None]
+    nrm = d[:, ::-1] * np.array([1.0, -1.0])
+    n_mod = 1.0 / (int(bits) + 2)
+    e_prev = c - c[_PREV4]
+    e_next = c[_NEXT24] - c[_NEXT4]
+    across = 0.5 * (np.abs((e_prev * nrm).sum(1)) + np.abs((e_next * nrm).sum(1))) * n_mod
+    if across.min() < 0.5:
+        return None
+    s = np.linspace(0.08, 0.92, int(n_samples))
+    offs = np.linspace(-0.6, 0.6, 13)
+    pts = c[:, None, :] + (s[None, :, None] * L[:, None, None]) * d[:, None, :]
+    grid = (
+        pts[:, :, None, :]
+        + (offs[None, :] * across[:, None])[:, None, :, None] * nrm[:, None, None, :]
+    )
+    return pts, nrm, across, d, lens.distort(grid.reshape(-1, 2))
+
+
+def partial_gate(
+    pc: Array, K: Array, c: Array, sig: Array, max_sigma_px: float, gate_px: float
+) -> NDArray[np.intp] | None:
+    """The numpy gate of ``MarkerSetEstimator._with_partial`` before its kernel
+    (``workbench.vision._edges_jit.partial_gate``): the indices of the corners ``c`` with
+    sigma at most ``max_sigma_px`` within ``gate_px`` of the camera-frame corners ``pc``
+    projected by ``K``; None when a corner is not in front of the camera."""
+    if pc[:, 2].min() <= 1e-6:
+        return None
+    uv = pc[:, :2] / pc[:, 2:3] * (K[0, 0], K[1, 1]) + K[:2, 2]
+    with np.errstate(invalid="ignore"):
+        off = np.linalg.norm(c - uv, axis=1)
+        return np.flatnonzero((sig <= max_sigma_px) & (off <= gate_px))

@@ -358,3 +358,128 @@ def test_compiled_all_edges_fit_is_the_numpy_fit(lens_kind):
             n += 1
     assert n >= 10
     assert np.mean(e_all) < np.mean(e_line), (np.mean(e_all), np.mean(e_line))
+
+
+def _quads(rng, n):
+    """Marker quads (4, 2) [px] in ArUco order (clockwise, y down): squares of 6-200 px
+    under random projective distortion, anywhere in a 640 x 480 image."""
+    out = []
+    for _ in range(n):
+        side = rng.uniform(6.0, 200.0)
+        sq = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]) * side
+        q = sq + rng.normal(0.0, 0.08 * side, (4, 2)) + rng.uniform([0, 0], [640, 480])
+        out.append(q)
+    return out
+
+
+@pytest.mark.parametrize("lens_kind", ["ideal", "five", "eight"])
+def test_partial_corners_sample_map_kernel_is_the_numpy_map(lens_kind):
+    """``partial_grid`` (the kernel of ``partial_corners``' edge geometry and sample map)
+    gives the numpy steps it replaced (tests/_ref_edges.py) to 1e-12 (the map within a
+    float32 rounding), through an ideal lens, a 5-coefficient one (distorted in the kernel)
+    and an 8-coefficient one (``Lens.distort`` after it); and gives up (status 1, 2) on the
+    quads the numpy code returned None for: a side under 4 px, a module across an edge
+    under 0.5 px."""
+    from _ref_edges import partial_grid as ref_grid
+
+    from workbench.vision._edges_jit import partial_grid
+    from workbench.vision.aruco import Lens
+    from workbench.vision.markerset import _PC_OFFS
+
+    K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+    dist = {
+        "ideal": None,
+        "five": [0.08, -0.2, 0.003, -0.002, 0.3],
+        "eight": [0.08, -0.2, 0.003, -0.002, 0.3, 0.01, -0.02, 0.05],
+    }[lens_kind]
+    lens = Lens(K, dist)
+    in_kernel = lens.ideal or lens._simple
+    rng = np.random.default_rng(3)
+    small = np.array([[0.0, 0.0], [3.5, 0.0], [3.5, 3.5], [0.0, 3.5]]) + 100.0
+    thin = np.array([[0.0, 0.0], [40.0, 0.0], [44.0, 2.5], [4.0, 2.5]]) + 200.0
+    n_ok = 0
+    for c in [*_quads(rng, 200), small, thin]:
+        for bits, ns in ((4, 24), (6, 24), (4, 9)):
+            s = np.linspace(0.08, 0.92, ns)
+            n_pts = 4 * ns * len(_PC_OFFS)
+            buf = np.zeros((n_pts, 2), dtype=np.float32 if in_kernel else np.float64)
+            st, pts, nrm, across, d = partial_grid(
+                c, 1.0 / (bits + 2), s, _PC_OFFS, in_kernel and not lens.ideal, lens._jit_lp, buf
+            )
+            want = ref_grid(c, bits, ns, lens)
+            assert (st == 0) == (want is not None), (c, bits)
+            if want is None:
+                continue
+            for got, ref in zip((pts, nrm, across, d), want[:4], strict=True):
+                np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+            g = buf if in_kernel else lens.distort(buf)
+            np.testing.assert_allclose(
+                g, want[4].astype(g.dtype), rtol=1e-6 if in_kernel else 0, atol=1e-9
+            )
+            n_ok += 1
+    assert n_ok >= 500
+    # partial_corners gives None on those two as the numpy code did
+    from _ref_edges import partial_corners as ref_partial
+
+    from workbench.vision.markerset import partial_corners
+
+    img = np.full((480, 640, 3), 128, dtype=np.uint8)
+    for c in (small, thin):
+        assert partial_corners(img, c, lens, 4) is None
+        assert ref_partial(img, c, lens, 4) is None
+
+
+def test_partial_gate_kernel_is_the_numpy_gate():
+    """``partial_gate`` (which partly hidden corners the joint fit takes) gives the numpy
+    gate's indices (tests/_ref_edges.py) on random corners, with corners not found (nan,
+    sigma inf), untrusted sigmas, and corners behind the camera (none taken)."""
+    from _ref_edges import partial_gate as ref_gate
+
+    from workbench.vision._edges_jit import partial_gate
+
+    K = np.array([[600.0, 0.0, 320.0], [0.0, 610.0, 240.0], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(5)
+    n_taken = n_none = 0
+    for _ in range(3000):
+        pc = np.column_stack([rng.normal(0, 0.05, (4, 2)), rng.uniform(0.1, 0.6, 4)])
+        if rng.random() < 0.1:
+            pc[rng.integers(4), 2] = rng.choice([-0.1, 0.0, 1e-6, 2e-6])
+        uv = pc[:, :2] / np.abs(pc[:, 2:3]).clip(1e-6) * (K[0, 0], K[1, 1]) + K[:2, 2]
+        c = uv + rng.normal(0, 1.0, (4, 2))
+        sig = rng.uniform(0.0, 0.3, 4)
+        lost = rng.random(4) < 0.15
+        c[lost], sig[lost] = np.nan, np.inf
+        got = partial_gate(pc, K[0, 0], K[1, 1], K[0, 2], K[1, 2], c, sig, 0.15, 1.5)
+        want = ref_gate(pc, K, c, sig, 0.15, 1.5)
+        if want is None:
+            assert len(got) == 0
+            n_none += 1
+        else:
+            np.testing.assert_array_equal(got, want)
+            n_taken += len(want)
+    assert n_none > 100 and n_taken > 1000
+
+
+def test_upper_median_and_median_of_finite_values_are_numpys():
+    """The all-edges fit's median (``_edges_jit._upper_median``, by selection) is the element
+    at sorted index n // 2 (``np.partition``'s), ties and nan included; and the shift median
+    of ``_with_partial`` (``markerset._median_finite``) is ``np.median`` of the finite
+    values (0 with none)."""
+    from workbench.vision._edges_jit import _upper_median
+    from workbench.vision.markerset import _median_finite
+
+    rng = np.random.default_rng(8)
+    for _ in range(3000):
+        n = int(rng.integers(1, 300))
+        a = rng.normal(0.0, 1.0, n)
+        if rng.random() < 0.5:
+            a = np.round(a * 3.0)  # many ties
+        if rng.random() < 0.1:
+            a[rng.integers(n)] = np.nan
+        want = np.partition(a, n // 2)[n // 2]
+        got = _upper_median(a)
+        assert got == want or (np.isnan(got) and np.isnan(want)), (a, got, want)
+        v = rng.normal(0.0, 0.3, int(rng.integers(0, 7)))
+        v[rng.random(len(v)) < 0.2] = rng.choice([np.nan, np.inf, -np.inf])
+        fin = v[np.isfinite(v)]
+        assert _median_finite(list(v)) == (float(np.median(fin)) if len(fin) else 0.0)

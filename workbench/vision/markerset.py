@@ -403,6 +403,16 @@ def _square32(n: int) -> NDArray[np.float32]:
     return got
 
 
+def _median_finite(values: Sequence[float]) -> float:
+    """The median of the finite ``values`` as ``np.median`` gives it (the mean of the middle
+    two of an even count), 0 when none is finite; without numpy's fixed cost (a few values)."""
+    fin = sorted(float(v) for v in values if math.isfinite(v))
+    h = len(fin) // 2
+    if not fin:
+        return 0.0
+    return fin[h] if len(fin) % 2 else (fin[h - 1] + fin[h]) / 2
+
+
 #: the profile offsets [module] of :func:`partial_corners` and their midpoints; its sample
 #: positions along an edge, per sample count
 _PC_OFFS = np.linspace(-0.6, 0.6, 13)
@@ -975,10 +985,7 @@ class MarkerSetEstimator:
         corner is trusted."""
         from ._edges_jit import partial_gate
 
-        fin = sorted(float(v) for v in shifts if math.isfinite(v))
-        # their median, as np.median gives it (the mean of the middle two of an even count)
-        h = len(fin) // 2
-        shift = (fin[h] if len(fin) % 2 else (fin[h - 1] + fin[h]) / 2) if fin else 0.0
+        shift = _median_finite(shifts)
         T_co = self._T_camera_palm @ fit.T_palm_object
         R, p = T_co[:3, :3], T_co[:3, 3]
         extra: dict[int, tuple[NDArray[np.intp], Array]] = {}
