@@ -294,18 +294,22 @@ _LAYOUT_CACHE: dict[tuple[int, ...], tuple[Any, ...]] = {}
 
 def _sample_layout(samples: Sequence[tuple[Array, Array, int]]) -> tuple[Array, ...]:
     """Every marker's edge samples concatenated: points (S, 2), normals (S, 2), each sample's
-    marker (S,), each marker's first sample and the end (K + 1,); cached per set."""
+    marker (S,), each marker's first sample and the end (K + 1,), and every marker's square
+    (:func:`_square`, K, 4, 2) in float64 and float32; cached per set."""
     key = tuple(id(sm) for sm in samples)
     got = _LAYOUT_CACHE.get(key)
     if got is None:
         if len(_LAYOUT_CACHE) > 256:
             _LAYOUT_CACHE.clear()
         cnt = np.array([len(sm[0]) for sm in samples])
+        sq = np.array([_square(sm[2]) for sm in samples]).reshape(len(samples), 4, 2)
         lay = (
             np.ascontiguousarray(np.concatenate([sm[0] for sm in samples])),
             np.ascontiguousarray(np.concatenate([sm[1] for sm in samples])),
             np.repeat(np.arange(len(samples)), cnt),
             np.concatenate([[0], np.cumsum(cnt)]),
+            sq,
+            sq.astype(np.float32),
         )
         got = _LAYOUT_CACHE[key] = (list(samples), lay)
     return got[1]
@@ -334,10 +338,15 @@ def inner_edge_corners_many(
     K_ = len(corners_ideal)
     if K_ == 0:
         return []
-    M, Nm, seg, starts = _sample_layout(samples)
+    if len(samples) != K_:
+        raise VisionError(
+            f"inner_edge_corners_many: {K_} markers' corners_ideal but {len(samples)} samples"
+        )
+    M, Nm, seg, starts, sq, sq32 = _sample_layout(samples)
+    c32 = np.asarray(corners_ideal, dtype=np.float32).reshape(K_, 4, 2)
     Hs = np.empty((K_, 3, 3))
-    for k, (c, sm) in enumerate(zip(corners_ideal, samples, strict=True)):
-        Hs[k] = cv2.getPerspectiveTransform(_square32(sm[2]), np.asarray(c, dtype=np.float32))
+    for k in range(K_):
+        Hs[k] = cv2.getPerspectiveTransform(sq32[k], c32[k])
     Hs /= Hs[:, 2:3, 2:3].copy()
     S, nO = len(M), len(_IEC_OFFS)
     keep = np.ones(S, dtype=bool)
@@ -365,20 +374,14 @@ def inner_edge_corners_many(
             return [None] * K_
         if got == 0:
             break
-    out: list[tuple[Array, float, float, int] | None] = []
-    for k in range(K_):
-        if not alive[k] or not np.all(np.isfinite(Hs[k])):
-            out.append(None)
-            continue
-        out.append(
-            (
-                _homography_apply(Hs[k], _square(samples[k][2])),
-                float(delta[k]),
-                float(rms[k]),
-                int(used[k]),
-            )
-        )
-    return out
+    # every marker's square through its homography at once (the values of
+    # _homography_apply marker by marker: the same products, batched)
+    ok = (alive & np.isfinite(Hs).reshape(K_, 9).all(axis=1)).tolist()
+    with np.errstate(all="ignore"):  # (a dead marker's homography may not be finite)
+        h = sq @ Hs[:, :, :2].transpose(0, 2, 1) + Hs[:, None, :, 2]
+        cs = h[:, :, :2] / h[:, :, 2:3]
+    d_, r_, u_ = delta.tolist(), rms.tolist(), used.tolist()
+    return [(cs[k], d_[k], r_[k], u_[k]) if ok[k] else None for k in range(K_)]
 
 
 #: the marker square (0, 0)-(n, n) in module units, per module count n
@@ -389,17 +392,6 @@ def _square(n: int) -> Array:
     got = _SQUARES.get(n)
     if got is None:
         got = _SQUARES[n] = np.array([[0.0, 0.0], [n, 0.0], [n, n], [0.0, n]])
-    return got
-
-
-#: the same in float32, for cv2.getPerspectiveTransform
-_SQUARES32: dict[int, NDArray[np.float32]] = {}
-
-
-def _square32(n: int) -> NDArray[np.float32]:
-    got = _SQUARES32.get(n)
-    if got is None:
-        got = _SQUARES32[n] = _square(n).astype(np.float32)
     return got
 
 
