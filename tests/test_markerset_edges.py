@@ -483,3 +483,21 @@ def test_upper_median_and_median_of_finite_values_are_numpys():
         v[rng.random(len(v)) < 0.2] = rng.choice([np.nan, np.inf, -np.inf])
         fin = v[np.isfinite(v)]
         assert _median_finite(list(v)) == (float(np.median(fin)) if len(fin) else 0.0)
+
+
+def test_batched_square_corners_are_the_per_marker_homography():
+    """The all-edges fit's corners of every marker at once (``markerset._square_corners``)
+    are each marker's square through its homography (``_homography_apply``, the products the
+    fit gave marker by marker) within 1e-12 px, for squares of 5-9 modules."""
+    from workbench.vision.markerset import _homography_apply, _square, _square_corners
+
+    rng = np.random.default_rng(11)
+    for _ in range(500):
+        K = int(rng.integers(1, 6))
+        Hs = rng.normal(size=(K, 3, 3)) * [[30, 30, 300], [30, 30, 300], [1e-3, 1e-3, 1]]
+        Hs[:, 2, 2] = 1.0
+        ns = rng.integers(5, 10, K)
+        got = _square_corners(np.array([_square(int(n)) for n in ns]), Hs)
+        for k in range(K):
+            want = _homography_apply(Hs[k], _square(int(ns[k])))
+            np.testing.assert_allclose(got[k], want, rtol=0, atol=1e-12)

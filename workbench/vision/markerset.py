@@ -343,11 +343,10 @@ def inner_edge_corners_many(
             f"inner_edge_corners_many: {K_} markers' corners_ideal but {len(samples)} samples"
         )
     M, Nm, seg, starts, sq, sq32 = _sample_layout(samples)
-    c32 = np.asarray(corners_ideal, dtype=np.float32).reshape(K_, 4, 2)
     Hs = np.empty((K_, 3, 3))
-    for k in range(K_):
-        Hs[k] = cv2.getPerspectiveTransform(sq32[k], c32[k])
-    Hs /= Hs[:, 2:3, 2:3].copy()
+    for k, c in enumerate(corners_ideal):
+        H = cv2.getPerspectiveTransform(sq32[k], np.asarray(c, dtype=np.float32))
+        Hs[k] = H / H[2, 2]
     S, nO = len(M), len(_IEC_OFFS)
     keep = np.ones(S, dtype=bool)
     alive = np.ones(K_, dtype=bool)
@@ -374,14 +373,24 @@ def inner_edge_corners_many(
             return [None] * K_
         if got == 0:
             break
-    # every marker's square through its homography at once (the values of
-    # _homography_apply marker by marker: the same products, batched)
-    ok = (alive & np.isfinite(Hs).reshape(K_, 9).all(axis=1)).tolist()
-    with np.errstate(all="ignore"):  # (a dead marker's homography may not be finite)
-        h = sq @ Hs[:, :, :2].transpose(0, 2, 1) + Hs[:, None, :, 2]
-        cs = h[:, :, :2] / h[:, :, 2:3]
+    # every marker's square through its homography at once
+    fin = np.isfinite(Hs).reshape(K_, 9).all(axis=1)
+    ok = (alive & fin).tolist()
+    if fin.all():
+        cs = _square_corners(sq, Hs)
+    else:
+        with np.errstate(all="ignore"):  # (unused: that marker's result is None)
+            cs = _square_corners(sq, Hs)
     d_, r_, u_ = delta.tolist(), rms.tolist(), used.tolist()
     return [(cs[k], d_[k], r_[k], u_[k]) if ok[k] else None for k in range(K_)]
+
+
+def _square_corners(sq: Array, Hs: Array) -> Array:
+    """The squares ``sq`` (K, 4, 2) through the homographies ``Hs`` (K, 3, 3): (K, 4, 2), the
+    values of :func:`_homography_apply` marker by marker (the same products, batched)."""
+    h = sq @ Hs[:, :, :2].transpose(0, 2, 1)
+    h += Hs[:, None, :, 2]
+    return h[:, :, :2] / h[:, :, 2:3]
 
 
 #: the marker square (0, 0)-(n, n) in module units, per module count n
