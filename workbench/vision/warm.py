@@ -90,6 +90,11 @@ def warm() -> float:
             ids, corners = detect_markers(det, img, None)
             for c in corners[:1]:
                 partial_corners(img, c, est.lens, est.fitter.bits, shift_px=0.2)
+    # the covered label's gate (the warm frame covers no label, so the set never reaches it)
+    from ._edges_jit import partial_gate
+
+    pc = np.column_stack([np.zeros((4, 2)), np.ones(4)])
+    partial_gate(pc, 600.0, 600.0, 320.0, 240.0, np.zeros((4, 2)), np.zeros(4), 0.15, 1.5)
     return time.perf_counter() - t0
 
 
