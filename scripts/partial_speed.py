@@ -12,13 +12,12 @@ the pose, the corners used; each piece's values) and the largest difference prin
 call's time is the median over the repeats; the mean over the calls is printed. Not a
 test: it prints figures.
 
-    python scripts/partial_speed.py --base /work/main [--scene box_markers] [--repeats N]
+    python scripts/partial_speed.py --base ../other-checkout [--scene box_markers] [--repeats N]
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 import time
 from pathlib import Path
@@ -26,29 +25,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-
-def _load_as(root: Path, name: str):
-    """The package ``workbench`` of checkout ``root`` imported as ``name`` (its submodules
-    under that name too, so both checkouts' modules live in one process)."""
-    spec = importlib.util.spec_from_file_location(
-        name,
-        root / "workbench" / "__init__.py",
-        submodule_search_locations=[str(root / "workbench")],
-    )
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def _as(obj, base):
-    """The dataclass value ``obj`` rebuilt as the same-named class of package ``base``."""
-    import dataclasses
-
-    mod = sys.modules[type(obj).__module__.replace("workbench", base.__name__, 1)]
-    cls = getattr(mod, type(obj).__name__)
-    return cls(**{f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.init})
+from _twin import as_base as _as  # noqa: E402
+from _twin import load_as as _load_as  # noqa: E402
 
 
 def main() -> int:
