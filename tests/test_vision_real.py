@@ -68,6 +68,10 @@ def test_real_photo_every_marker_posed_corners_match_opencv_no_flip(shared_dir):
         c_bare, T_bare = bare_opencv_pose(bare, rgb, mk, cam)
         gold = np.array(gold, float).reshape(4, 2)
         np.testing.assert_allclose(c_bare, gold, atol=1.0)  # bare OpenCV is the gold
+        # without refinement OpenCV's corners are contour pixels: whole pixel positions, so a
+        # sub-pixel corner differs from them by up to half a pixel a coordinate on top of the
+        # contour's inward bias (why one of the 24 is more than 1 px from them)
+        np.testing.assert_array_equal(c_bare, np.round(c_bare))
         d = np.abs(e.corners_px - c_bare).max()
         diffs_bare.append(d)
         # OpenCV's contour corners sit on the dark pixels, inward of the edge (0.58 px on
