@@ -283,27 +283,14 @@ def partial_corners(
     import cv2
 
     c = lens.undistort(np.asarray(corners_px, dtype=np.float64))
-    d = c[_NEXT4] - c
-    L = np.hypot(d[:, 0], d[:, 1])
-    if L.min() < 4.0:
+    got = partial_grid(c, bits, n_samples, lens)  # the edge geometry and the sample map
+    if got is None:
         return None
-    d = d / L[:, None]
-    nrm = d[:, ::-1] * np.array([1.0, -1.0])  # outward (corners clockwise, y down)
-    n_mod = 1.0 / (int(bits) + 2)
-    e_prev = c - c[_PREV4]
-    e_next = c[_NEXT24] - c[_NEXT4]
-    across = 0.5 * (np.abs((e_prev * nrm).sum(1)) + np.abs((e_next * nrm).sum(1))) * n_mod
-    if across.min() < 0.5:
-        return None
+    pts, nrm, across, d, g_flat = got
     s = np.linspace(0.08, 0.92, int(n_samples))
     offs = np.linspace(-0.6, 0.6, 13)
     mid = 0.5 * (offs[1:] + offs[:-1])
-    pts = c[:, None, :] + (s[None, :, None] * L[:, None, None]) * d[:, None, :]
-    grid = (
-        pts[:, :, None, :]
-        + (offs[None, :] * across[:, None])[:, None, :, None] * nrm[:, None, None, :]
-    )
-    g_img = lens.distort(grid.reshape(-1, 2)).reshape(4 * len(s), len(offs), 2)
+    g_img = g_flat.reshape(4 * len(s), len(offs), 2)
     prof = cv2.remap(image, g_img.astype(np.float32), None, cv2.INTER_LINEAR)
     prof = prof @ np.array([0.299, 0.587, 0.114]) if prof.ndim == 3 else prof.astype(np.float64)
     step = (prof[:, -1] - prof[:, 0]).reshape(4, len(s))
@@ -374,7 +361,7 @@ def partial_grid(
     if L.min() < 4.0:
         return None
     d = d / L[:, None]
-    nrm = d[:, ::-1] * np.array([1.0, -1.0])
+    nrm = d[:, ::-1] * np.array([1.0, -1.0])  # outward (corners clockwise, y down)
     n_mod = 1.0 / (int(bits) + 2)
     e_prev = c - c[_PREV4]
     e_next = c[_NEXT24] - c[_NEXT4]
