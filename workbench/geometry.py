@@ -73,7 +73,7 @@ def axis_angle_to_R(axis: ArrayLike, angle: float) -> Array:
     a = np.asarray(axis, dtype=float)
     n = np.linalg.norm(a)
     if not np.isfinite(n) or n == 0.0:
-        raise ValueError(f"axis must be a non-zero finite 3-vector, got {a!r}")
+        raise ValueError(f"axis must be a non-zero finite 3-vector, got {describe(a)}")
     k = a / n
     K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
@@ -90,14 +90,26 @@ def R_to_quat_wxyz(R: ArrayLike) -> Array:
 
 
 def quat_wxyz_to_R(q: ArrayLike) -> Array:
-    """Quaternion(s) (w, x, y, z) -> rotation matrix (3,3) or batch. Normalizes; rejects zero."""
+    """Quaternion(s) (w, x, y, z) -> rotation matrix (3,3) or batch. Normalizes; rejects one
+    whose norm is not finite (a nan or inf component, or components so large their squares
+    overflow: corrupt data, not a rotation) or below 1e-12."""
     from scipy.spatial.transform import Rotation
 
     q = np.asarray(q, dtype=float)
-    n = np.linalg.norm(q, axis=-1)
+    with np.errstate(over="ignore"):
+        n = np.linalg.norm(q, axis=-1)
     if np.any(~np.isfinite(n)) or np.any(n < 1e-12):
-        raise ValueError(f"quaternion must be finite and non-zero, got {q!r}")
+        raise ValueError(f"quaternion must have a finite non-zero norm, got {describe(q)}")
     return Rotation.from_quat(np.roll(q, -1, axis=-1)).as_matrix()
+
+
+def describe(a: ArrayLike) -> str:
+    """An array for an error message, on one line (numpy's repr wraps long rows and puts
+    each row of a 2-D array on its own line), at most about 30 values shown."""
+    text = np.array2string(
+        np.asarray(a), precision=6, separator=", ", threshold=30, max_line_width=1 << 30
+    )
+    return " ".join(text.split())
 
 
 def T_to_pos_quat(T: ArrayLike) -> tuple[Array, Array]:

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import DegenerateContacts
+from ..geometry import describe
 
 Array = NDArray[np.float64]
 
@@ -103,7 +104,7 @@ class PoseEstimate:
 
 
 def _describe(a: np.ndarray) -> str:
-    return np.array2string(np.asarray(a), precision=6, separator=", ", threshold=30)
+    return describe(a)
 
 
 def check_contacts(
