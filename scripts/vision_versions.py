@@ -8,7 +8,10 @@ For speed work that must not change what vision decides: ``--base DIR`` is anoth
   (the single marker with and without the tracking window, and the set's estimator),
 - every cell of the vision sweep (``scenes/vision_sweep.toml``, degraded renders),
 - the real photo in ``shared/real_photos`` (``--shared``), each of its six markers,
-- a corpus of ``scripts/foreign_frames.py`` (``--foreign DIR``, frames MuJoCo rendered).
+- a corpus of ``scripts/foreign_frames.py`` (``--foreign DIR``, frames MuJoCo rendered),
+- with ``--realcam``, the marker-set scenes' frames through the real-camera model of
+  docs/marker-sets.md (JPEG 85, shot noise at 20000 e-, read noise 2, 1 px defocus, 30 %
+  vignetting; one seed per scene).
 
 It prints, per corpus, the estimates whose status, reason, ambiguity or markers used differ
 (there should be none) and the largest differences of every numeric field. With ``--time``
@@ -108,6 +111,7 @@ def main() -> int:
     ap.add_argument("--foreign", type=Path, action="append", default=[])
     ap.add_argument("--scenes", nargs="*", default=list(SCENES))
     ap.add_argument("--no-sweep", action="store_true")
+    ap.add_argument("--realcam", action="store_true", help="the set scenes through a real camera")
     ap.add_argument("--time", type=int, default=0, metavar="REPEATS")
     args = ap.parse_args()
 
@@ -169,6 +173,18 @@ def main() -> int:
             c = Compare()
             run(c, name, frames, times, markerset(ep.camera, ep.markers, prior))
             c.report(f"{name}, marker set")
+            if args.realcam:
+                from workbench.render.realcam import RealCameraModel
+
+                model = RealCameraModel(85, 20000.0, 2.0, 0.0, 1.0, 0.3)
+                rng = np.random.default_rng(0)
+                real = [
+                    model.apply(f, ep.camera, rng=rng, t=float(t))
+                    for f, t in zip(frames, times, strict=True)
+                ]
+                c = Compare()
+                run(c, name, real, times, markerset(ep.camera, ep.markers, prior))
+                c.report(f"{name}, marker set, real-camera model")
         if args.time:
             fr, ts = frames[::4], times[::4]
             bare = cv2.aruco.ArucoDetector(

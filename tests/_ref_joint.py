@@ -1,7 +1,8 @@
 """The marker set's joint fit as numpy code: the reference the compiled kernels
 (:mod:`workbench.vision._pnp_jit`) are tested against.
 
-A faithful copy of ``MarkerSetEstimator``'s ``_view_box``, ``_joint``, ``_residuals``, ``_solve``,
+A faithful copy of ``MarkerSetEstimator``'s ``_view_box`` (with the window's motion term and
+smallest marker side added since), ``_joint``, ``_residuals``, ``_solve``,
 ``_cov_of`` and ``_covariance`` (and ``_rodrigues``, ``_per_marker_rms``) as they were before
 the kernels replaced them (commit c9aa59c), as a subclass: :class:`RefMarkerSetEstimator`
 runs the whole estimator on this numpy fit. Not a test module (no ``test_`` prefix).
@@ -68,12 +69,11 @@ class RefMarkerSetEstimator(MarkerSetEstimator):
         self._f2 = np.array([self._K[0, 0], self._K[1, 1]])
         self._c2 = np.array([self._K[0, 2], self._K[1, 2]])
 
-    def _view_box(self, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
-        """Pixel box around the labels that face the camera at the last pose, grown by
-        ``roi_margin`` label sides (None: use the whole image)."""
-        if self._last_T is None:
-            return None
-        T_co = self._T_camera_palm @ self._last_T
+    def _extent(self, T_po: Array) -> tuple[float, ...] | None:
+        """The pixel extent of the labels facing the camera at ``T_po`` (u min, v min, u max,
+        v max) and the largest and smallest facing label's radius over its depth; None when
+        none faces it or a label is at the camera."""
+        T_co = self._T_camera_palm @ T_po
         R, p = T_co[:3, :3], T_co[:3, 3]
         centre = self._label_centres @ R.T + p  # (M, 3) camera frame
         # labels turned towards the camera (more than 15 deg from edge-on): the others are
@@ -89,11 +89,33 @@ class RefMarkerSetEstimator(MarkerSetEstimator):
         K = self._K
         u = ps[:, 0] / z * K[0, 0] + K[0, 2]
         v = ps[:, 1] / z * K[1, 1] + K[1, 2]
+        r = self._label_radius[facing] / centre[facing, 2]
+        return u.min(), v.min(), u.max(), v.max(), float(r.max()), float(r.min())
+
+    def _view_box(
+        self, shape: tuple[int, ...], t: float = math.nan
+    ) -> tuple[int, int, int, int] | None:
+        """Pixel box around the labels that face the camera at the last pose, grown by
+        ``roi_margin`` label sides, 8 px and the labels' motion between the two last poses
+        ahead by the time since the last (None: use the whole image)."""
+        if self._last_T is None:
+            return None
+        e = self._extent(self._last_T)
+        if e is None:
+            return None
+        K = self._K
         # margin: roi_margin sides of the largest label in view (its diagonal / sqrt 2)
-        side = float((self._label_radius[facing] / centre[facing, 2]).max()) * K[0, 0] * 1.4142
+        side = e[4] * K[0, 0] * 1.4142
         m = self.roi_margin * side + 8.0
-        x0, y0 = max(int(u.min() - m), 0), max(int(v.min() - m), 0)
-        x1, y1 = min(int(u.max() + m) + 1, shape[1]), min(int(v.max() + m) + 1, shape[0])
+        dt = self._last_t - self._prev_t
+        if self._prev_T is not None and 0.0 < dt <= self.jump_window_s:
+            ep = self._extent(self._prev_T)
+            ahead = (t - self._last_t) / dt if math.isfinite(t) else 1.0
+            if ep is not None and 0.0 <= ahead <= 10.0:
+                m += max(abs(e[i] - ep[i]) for i in range(4)) * ahead
+        self._side_min_px = e[5] * K[0, 0] * 1.4142 / 1.6
+        x0, y0 = max(int(e[0] - m), 0), max(int(e[1] - m), 0)
+        x1, y1 = min(int(e[2] + m) + 1, shape[1]), min(int(e[3] + m) + 1, shape[0])
         if x1 - x0 < 16 or y1 - y0 < 16:
             return None
         return x0, y0, x1, y1

@@ -612,3 +612,39 @@ def test_fig5_on_marker_set_scenes_meets_the_targets(name, tmp_path):
         s["vision"]["error_while_seen_deg"]["mean"]
         <= s["vision_single"]["error_while_seen_deg"]["mean"]
     )
+
+
+@pytest.mark.render
+def test_detection_window_follows_fast_motion():
+    """The set detects in a window around its last pose (the default): on a cube crossing
+    the image at about 25 px a frame the window, grown by the last motion, still holds every
+    marker, so from the third frame (the first with a motion measured) each frame gives what
+    whole-image detection gives."""
+    from workbench.vision.markerset import MarkerSetEstimator
+
+    surf, ms = _box_set()
+    poses = [
+        make_T(rot_z(np.radians(-25 + 2.0 * k)) @ rot_x(np.radians(10)), [-0.06 + 0.016 * k, 0, 0])
+        for k in range(8)
+    ]
+    cam, frames = _render_set(ms, surf, poses)
+    kw = dict(prior=poses[0], max_jump_m=1.0, max_speed_m_s=100.0)
+    win = MarkerSetEstimator(cam, ms, **kw)
+    whole = MarkerSetEstimator(cam, ms, roi=False, **kw)
+    H, W = frames[0].rgb.shape[:2]
+    for k, (T, f) in enumerate(zip(poses, frames, strict=True)):
+        t = k / 30.0
+        if k >= 2:
+            box = win._view_box(f.rgb.shape, t)
+            assert box is not None and (box[2] - box[0]) * (box[3] - box[1]) < 0.5 * H * W
+        a, b = win.estimate(f.rgb, t), whole.estimate(f.rgb, t)
+        assert a.status == b.status == "ok", (k, a.reason, b.reason)
+        if k < 2:
+            continue
+        assert a.markers_seen == b.markers_seen and len(a.markers_seen) >= 2, k
+        np.testing.assert_allclose(a.T_palm_object, b.T_palm_object, atol=1e-9)
+        assert rotation_error_deg(a.T_palm_object[:3, :3], T[:3, :3]) < 1.0
+    # the motion the window followed: the cube's centre in the image [px a frame]
+    c = np.array([(inv_T(cam.T_palm_camera) @ T)[:3, 3] for T in poses]) @ cam.K.T
+    uv = c[:, :2] / c[:, 2:]
+    assert np.linalg.norm(np.diff(uv, axis=0), axis=1).min() > 20.0

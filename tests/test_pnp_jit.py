@@ -246,13 +246,15 @@ def test_compiled_fit_decides_as_the_numpy_fit_on_the_shipped_scenes(name):
 def test_compiled_view_box_is_the_numpy_one():
     """The detection window around the labels facing the camera (``_view_box``) at random
     poses, on the box set and the shipped cylinder set, is the numpy code's box (or None:
-    nothing faces the camera, or a label at the camera), also for poses near and behind it."""
+    nothing faces the camera, or a label at the camera), also for poses near and behind it,
+    with and without a pose before it (the motion term) and one or three frames ahead; and so
+    is the smallest facing marker's side (the window's smallest candidate)."""
     from workbench.scene import load_scene
 
     sc = load_scene(SCENES / "cylinder_markers.toml")
     cams = [(_camera(), _box_set()[1]), (sc.camera, sc.markers)]
     rng = np.random.default_rng(5)
-    n_box = n_none = 0
+    n_box = n_none = n_moved = 0
     for cam, ms in cams:
         est, ref = MarkerSetEstimator(cam, ms), RefMarkerSetEstimator(cam, ms)
         for j in range(300):
@@ -263,12 +265,23 @@ def test_compiled_view_box_is_the_numpy_one():
             if j % 10 == 0:  # the object at (or behind) the camera
                 T[:3, 3] = cam.T_palm_camera[:3, 3] + rng.uniform(-0.02, 0.02, 3)
             est._last_T = ref._last_T = T
+            est._last_t = ref._last_t = 1.0
+            # half the time a pose before it, moved a little, for the window's motion term
+            prev = None
+            if j % 2:
+                prev = make_T(rot_z(rng.normal(0, 0.05)), rng.normal(0, 0.005, 3)) @ T
+            est._prev_T = ref._prev_T = prev
+            est._prev_t = ref._prev_t = 1.0 - 1 / 30
             for shape in ((480, 640, 3), (120, 160)):
-                a, b = est._view_box(shape), ref._view_box(shape)
-                assert a == b, (j, a, b)
-                n_box += a is not None
-                n_none += a is None
-    assert n_box > 300 and n_none > 20
+                for t in (1.0 + 1 / 30, 1.0 + 3 / 30, math.nan):
+                    a, b = est._view_box(shape, t), ref._view_box(shape, t)
+                    assert a == b, (j, a, b)
+                    if a is not None:
+                        assert est._side_min_px == pytest.approx(ref._side_min_px, rel=1e-12)
+                        n_moved += prev is not None
+                    n_box += a is not None
+                    n_none += a is None
+    assert n_box > 900 and n_none > 60 and n_moved > 400
 
 
 def test_position_variance_max_is_numpys_eigvalsh():

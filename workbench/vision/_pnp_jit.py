@@ -482,10 +482,11 @@ def view_extent(
     fy: float,
     cx: float,
     cy: float,
-) -> tuple[bool, float, float, float, float, float]:
+) -> tuple[bool, float, float, float, float, float, float]:
     """The pixel extent of the labels that face the camera at ``T_palm_object``
     (:meth:`~workbench.vision.markerset.MarkerSetEstimator._view_box`'s arithmetic): ``(ok,
-    u min, v min, u max, v max, the largest facing label's radius over its depth)``; ok False
+    u min, v min, u max, v max, the largest facing label's radius over its depth, the
+    smallest facing label's)``; ok False
     when no label faces the camera (more than 15 deg from edge-on: ``cos > 0.26 |centre|``)
     or a facing label's corner is within 1 mm of the camera plane. ``centres`` (M, 3),
     ``normals`` (M, 3), ``labels`` (M, 4, 3) in the object frame, ``radius`` (M,) [m]."""
@@ -504,6 +505,7 @@ def view_extent(
     umax = vmax = -math.inf
     zmin = math.inf
     side = -math.inf
+    small = math.inf
     any_facing = False
     for m in range(centres.shape[0]):
         c0, c1, c2 = centres[m, 0], centres[m, 1], centres[m, 2]
@@ -521,6 +523,8 @@ def view_extent(
         r = radius[m] / q2
         if r > side:
             side = r
+        if r < small:
+            small = r
         for k in range(labels.shape[1]):
             l0, l1, l2 = labels[m, k, 0], labels[m, k, 1], labels[m, k, 2]
             z = l0 * R[2, 0] + l1 * R[2, 1] + l2 * R[2, 2] + p[2]
@@ -533,8 +537,8 @@ def view_extent(
             vmin = min(vmin, v)
             vmax = max(vmax, v)
     if not any_facing or zmin <= 1e-3:
-        return False, 0.0, 0.0, 0.0, 0.0, 0.0
-    return True, umin, vmin, umax, vmax, side
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    return True, umin, vmin, umax, vmax, side, small
 
 
 @njit

@@ -498,7 +498,12 @@ class MarkerSetEstimator:
     [px] is dropped; ``min_sigma_px``: floor of the residual sigma in the covariance [px];
     ``edge_offset``: fit one edge offset shared by the markers (step 3 of the module
     docstring; two or more markers), with a Gaussian prior of ``edge_offset_sigma_m`` [m];
-    ``roi``: detect around the set's last pose. ``partial``: a marker whose edge fit is
+    ``roi``: detect around the set's last pose, in a window ``roi_margin`` label sides and
+    8 px wider than the labels facing the camera there, and wider by as far as they moved
+    between the two last poses (ahead by the time since the last), where a candidate of less than
+    ``roi_min_perimeter_sides`` times the smallest of those markers' sides is not decoded
+    (a marker's own bits are candidates too; a marker in view has 2-4 sides of perimeter,
+    2 only edge-on). ``partial``: a marker whose edge fit is
     rejected (a fingertip on its border) still gives the joint fit of two or more whole
     markers its corners that :func:`partial_corners` finds with a sigma of at most
     ``partial_max_sigma_px`` and that the whole markers' fit predicts within
@@ -523,7 +528,8 @@ class MarkerSetEstimator:
         edge_offset: bool = True,
         edge_offset_sigma_m: float = 0.25e-3,
         roi: bool = True,
-        roi_margin: float = 0.5,
+        roi_margin: float = 0.15,
+        roi_min_perimeter_sides: float = 1.5,
         partial: bool = True,
         partial_max_sigma_px: float = 0.1,
         partial_gate_px: float = 0.3,
@@ -544,6 +550,8 @@ class MarkerSetEstimator:
         self.min_sigma_px = float(min_sigma_px)
         self.roi = bool(roi)
         self.roi_margin = float(roi_margin)
+        self.roi_min_perimeter_sides = float(roi_min_perimeter_sides)
+        self._side_min_px = 0.0  # the smallest facing marker's side in the last window [px]
         self.partial = bool(partial)
         self.partial_max_sigma_px = float(partial_max_sigma_px)
         self.partial_gate_px = float(partial_gate_px)
@@ -609,6 +617,8 @@ class MarkerSetEstimator:
         self._prior = None if prior is None else check_transform(prior, name="prior")
         self._last_T: Array | None = None
         self._last_t = -math.inf
+        self._prev_T: Array | None = None  # the trusted pose before the last (window motion)
+        self._prev_t = -math.inf
         self._state = "lost"
 
     @property
@@ -620,6 +630,8 @@ class MarkerSetEstimator:
         """Forget the last pose (and set a new prior when given)."""
         self._last_T = None
         self._last_t = -math.inf
+        self._prev_T = None
+        self._prev_t = -math.inf
         self._state = "lost"
         self._ref_n = [0] * len(self.markers)
         if prior is not None:
@@ -628,29 +640,41 @@ class MarkerSetEstimator:
             e.reset(prior)
 
     # ------------------------------------------------------------------ detection
-    def _view_box(self, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
+    def _view_box(
+        self, shape: tuple[int, ...], t: float = math.nan
+    ) -> tuple[int, int, int, int] | None:
         """Pixel box around the labels that face the camera at the last pose, grown by
-        ``roi_margin`` label sides (None: use the whole image)."""
+        ``roi_margin`` label sides, 8 px, and how far the labels' extent moved between the two
+        last poses, scaled to the time since the last (None: use the whole image)."""
         if self._last_T is None:
             return None
         from ._pnp_jit import view_extent
 
         # labels turned towards the camera (more than 15 deg from edge-on): the others are
         # not detectable, and their outline would only widen the window
-        ok, u_lo, v_lo, u_hi, v_hi, r_max = view_extent(
-            self._T_camera_palm,
-            self._last_T,
-            self._label_centres,
-            self._normals,
-            self._labels,
-            self._label_radius,
-            *self._fxy,
+        args = (self._label_centres, self._normals, self._labels, self._label_radius, *self._fxy)
+        ok, u_lo, v_lo, u_hi, v_hi, r_max, r_min = view_extent(
+            self._T_camera_palm, self._last_T, *args
         )
         if not ok:
             return None
         # margin: roi_margin sides of the largest label in view (its diagonal / sqrt 2)
         side = r_max * self._fxy[0] * 1.4142
         m = self.roi_margin * side + 8.0
+        dt = self._last_t - self._prev_t
+        if self._prev_T is not None and 0.0 < dt <= self.jump_window_s:
+            # the motion since the pose before, ahead by the time since the last pose
+            okp, pu_lo, pv_lo, pu_hi, pv_hi, _, _ = view_extent(
+                self._T_camera_palm, self._prev_T, *args
+            )
+            ahead = (t - self._last_t) / dt if math.isfinite(t) else 1.0
+            if okp and 0.0 <= ahead <= 10.0:
+                moved = max(
+                    abs(u_lo - pu_lo), abs(v_lo - pv_lo), abs(u_hi - pu_hi), abs(v_hi - pv_hi)
+                )
+                m += moved * ahead
+        # the smallest facing marker's side (its label's over the quiet zone's 1.6)
+        self._side_min_px = r_min * self._fxy[0] * 1.4142 / 1.6
         x0, y0 = max(int(u_lo - m), 0), max(int(v_lo - m), 0)
         x1, y1 = min(int(u_hi + m) + 1, shape[1]), min(int(v_hi + m) + 1, shape[0])
         if x1 - x0 < 16 or y1 - y0 < 16:
@@ -663,7 +687,8 @@ class MarkerSetEstimator:
         """Detected corners per set index (full-image px) and the indices seen twice, with
         :func:`~workbench.vision.aruco.detect_markers`. In a window the detector keeps the
         whole image's smallest marker perimeter (OpenCV scales it with the image it is given:
-        in a small window every bit of a marker would become a candidate to decode)."""
+        in a small window every bit of a marker would become a candidate to decode), or
+        ``roi_min_perimeter_sides`` of the smallest facing marker's side when that is more."""
         found: dict[int, Array] = {}
         dup: set[int] = set()
         for name, det in self._detectors.items():
@@ -687,10 +712,11 @@ class MarkerSetEstimator:
     ) -> Any:
         det, params, rate = self._win[name]
         x0, y0, x1, y1 = box
-        r = min(
-            rate * max(shape[0], shape[1]) / max(x1 - x0, y1 - y0),
-            0.9 * params.maxMarkerPerimeterRate,
+        # the whole image's smallest perimeter [px], or a part of the smallest marker's
+        p_min = max(
+            rate * max(shape[0], shape[1]), self.roi_min_perimeter_sides * self._side_min_px
         )
+        r = min(p_min / max(x1 - x0, y1 - y0), 0.9 * params.maxMarkerPerimeterRate)
         r = round(r, 2)  # a new value only when the window's size changes noticeably
         if r != params.minMarkerPerimeterRate:
             params.minMarkerPerimeterRate = r
@@ -773,7 +799,7 @@ class MarkerSetEstimator:
         recent = (
             self._last_T is not None and math.isfinite(t) and t - self._last_t <= self.jump_window_s
         )
-        box = self._view_box(image.shape) if (self.roi and recent) else None
+        box = self._view_box(image.shape, t) if (self.roi and recent) else None
         found, dup = self._detect(image, box)
         if box is not None and not found:
             found, dup = self._detect(image, None)
@@ -950,6 +976,7 @@ class MarkerSetEstimator:
             return self._lost(t, "uncertain", t0, **common, **out_kw)
         if self._jumped(T_po, t):
             return self._lost(t, "jump", t0, **common, **out_kw)
+        self._prev_T, self._prev_t = self._last_T, self._last_t
         self._last_T = T_po
         self._last_t = t if math.isfinite(t) else self._last_t
         self._state = "ok"
