@@ -68,3 +68,48 @@ def test_warm_frame_is_posed_by_the_marker_set():
     assert e.status == "ok" and e.markers_used == (1, 2, 3)
     assert rotation_error_deg(e.T_palm_object[:3, :3], T[:3, :3]) < 0.2
     warm()
+
+
+def test_square_homographies_are_opencvs_to_the_bit():
+    """The compiled getPerspectiveTransform (the markers' square to their corners) gives
+    OpenCV's matrix to the bit on random quadrilaterals (squares seen in perspective, with
+    noise; arbitrary ones; near-degenerate: two corners coincident, three collinear), and
+    OpenCV's own answer where OpenCV solves another way (a NaN corner, all corners at one
+    point); rows not wanted are left alone."""
+    import cv2
+
+    from workbench.vision.aruco import square_homographies
+
+    rng = np.random.default_rng(11)
+    sq = np.array([[0, 0], [6, 0], [6, 6], [0, 6]], dtype=np.float32)
+    quads = []
+    for _ in range(3000):
+        th = rng.uniform(-np.pi, np.pi)
+        R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        s = rng.uniform(5.0, 80.0)
+        quads.append(
+            (sq - 3) / 6 * s @ R.T + rng.uniform(0, 640, 2) + rng.normal(0, 0.1 * s, (4, 2))
+        )
+    quads += list(rng.uniform(-100, 100, (500, 4, 2)))
+    for _ in range(300):
+        q = rng.uniform(0, 100, (4, 2))
+        q1, q2 = q.copy(), q.copy()
+        q1[1] = q1[0]
+        q2[2] = 0.5 * (q2[0] + q2[1])
+        quads += [q1, q2]
+    q_nan = rng.uniform(0, 100, (4, 2))
+    q_nan[2, 1] = np.nan
+    quads += [q_nan, np.zeros((4, 2))]
+    C = np.array(quads)  # float64, rounded to float32 as OpenCV is given them
+    for square in (sq, np.repeat(sq[None], len(C), axis=0)):
+        H = square_homographies(square, C)
+        for k in range(len(C)):
+            ref = cv2.getPerspectiveTransform(sq, C[k].astype(np.float32))
+            assert np.array_equal(H[k], ref, equal_nan=True), (k, H[k], ref)
+    want = np.zeros(len(C), dtype=bool)
+    want[::7] = True
+    H = square_homographies(sq, C.astype(np.float32), want)
+    for k in np.flatnonzero(want):
+        assert np.array_equal(
+            H[k], cv2.getPerspectiveTransform(sq, C[k].astype(np.float32)), equal_nan=True
+        )

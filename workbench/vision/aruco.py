@@ -318,6 +318,31 @@ def remap_points(
     return out.reshape(len(flat), -1)[:n]
 
 
+def square_homographies(
+    square: NDArray[np.float32], corners: Array, want: NDArray[np.bool_] | None = None
+) -> Array:
+    """``cv2.getPerspectiveTransform(square, corners[k])`` for every marker ``k`` (or those
+    ``want``): (K, 3, 3), each OpenCV's to the bit (the compiled
+    :func:`~workbench.vision._jit.perspective_many`; OpenCV itself for the degenerate ones it
+    solves another way). ``square`` (4, 2) or (K, 4, 2) float32; ``corners`` (K, 4, 2)
+    float64 (rounded to float32, as OpenCV is given them) or float32. Rows not wanted are
+    not written."""
+    import cv2
+
+    from ._jit import perspective_many
+
+    sq = square if square.ndim == 3 else square[None]
+    K = len(corners)
+    out = np.empty((K, 3, 3))
+    ok = np.ones(K, dtype=np.bool_) if want is None else want.copy()
+    if not perspective_many(sq, corners, out, ok):
+        for k in np.flatnonzero(~ok if want is None else want & ~ok).tolist():
+            out[k] = cv2.getPerspectiveTransform(
+                sq[k if len(sq) > 1 else 0], np.asarray(corners[k], dtype=np.float32)
+            )
+    return out
+
+
 # --------------------------------------------------------------------------- detection
 
 
@@ -652,14 +677,10 @@ def _border_shifts(
         st_l = st.tolist()
         idx = [k for k in range(M) if has[k] and not st_l[k]]
         if idx:
-            cv2 = f0._cv2
             use[idx] = True
             # OpenCV's own homographies (a solve of our own differs by 1e-8 px, which can move
             # a bilinear sample across remap's 1/32 px grid), each applied to its marker's points
-            H = np.empty((M, 3, 3))
-            sq = f0._inner_square
-            for k in idx:
-                H[k] = cv2.getPerspectiveTransform(sq, cf[k])
+            H = square_homographies(f0._inner_square, cf, use)
             R = len(hom) // npf
             grid = np.empty(J.grid_shape(len(hom)), np.float64 if mode == 2 else np.float32)
             span = np.empty(R)

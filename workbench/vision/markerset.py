@@ -113,6 +113,7 @@ from .aruco import (
     fit_edges,
     make_detector,
     remap_points,
+    square_homographies,
 )
 
 Array = NDArray[np.float64]
@@ -331,8 +332,6 @@ def inner_edge_corners_many(
     (:func:`~workbench.vision._edges_jit.fit_round`) and the next round's map
     (:func:`~workbench.vision._edges_jit.fit_round_next`). When a live marker's normal
     equations are singular every result is None."""
-    import cv2
-
     from ._edges_jit import fit_round_next, profile_grid
 
     K_ = len(corners_ideal)
@@ -343,10 +342,12 @@ def inner_edge_corners_many(
             f"inner_edge_corners_many: {K_} markers' corners_ideal but {len(samples)} samples"
         )
     M, Nm, seg, starts, sq, sq32 = _sample_layout(samples)
-    Hs = np.empty((K_, 3, 3))
-    for k, c in enumerate(corners_ideal):
-        H = cv2.getPerspectiveTransform(sq32[k], np.asarray(c, dtype=np.float32))
-        Hs[k] = H / H[2, 2]
+    # OpenCV's homographies (to the bit), over their [2, 2] (which is 1 but for degenerate ones)
+    Hs = square_homographies(sq32, np.asarray(corners_ideal, dtype=np.float64))
+    h22 = Hs[:, 2:3, 2:3]
+    if not (h22 == 1.0).all():
+        with np.errstate(all="ignore"):
+            Hs /= h22
     S, nO = len(M), len(_IEC_OFFS)
     keep = np.ones(S, dtype=bool)
     alive = np.ones(K_, dtype=bool)
