@@ -544,3 +544,23 @@ def partial_gate(
             out[n] = i
             n += 1
     return out
+
+
+@njit
+def square_corners(sq: np.ndarray, Hs: np.ndarray, alive: np.ndarray, out: np.ndarray) -> None:
+    """Every marker's square ``sq`` (K, 4, 2) through its homography ``Hs`` (K, 3, 3) into
+    ``out`` (K, 4, 2) (``H (x, y, 1)`` over its third coordinate, summed left to right), and
+    ``alive`` (K,) cleared for a homography that is not finite (its corners are then not
+    used)."""
+    for k in range(Hs.shape[0]):
+        for i in range(3):
+            for j in range(3):
+                if not math.isfinite(Hs[k, i, j]):
+                    alive[k] = False
+        for i in range(4):
+            x, y = sq[k, i, 0], sq[k, i, 1]
+            h0 = x * Hs[k, 0, 0] + y * Hs[k, 0, 1] + Hs[k, 0, 2]
+            h1 = x * Hs[k, 1, 0] + y * Hs[k, 1, 1] + Hs[k, 1, 2]
+            h2 = x * Hs[k, 2, 0] + y * Hs[k, 2, 1] + Hs[k, 2, 2]
+            out[k, i, 0] = h0 / h2
+            out[k, i, 1] = h1 / h2

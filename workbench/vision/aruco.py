@@ -318,28 +318,43 @@ def remap_points(
     return out.reshape(len(flat), -1)[:n]
 
 
+_PERSPECTIVE_MANY: Any = None
+
+
 def square_homographies(
-    square: NDArray[np.float32], corners: Array, want: NDArray[np.bool_] | None = None
+    square: NDArray[np.float32],
+    corners: Array,
+    want: NDArray[np.bool_] | None = None,
+    *,
+    normalize: bool = False,
 ) -> Array:
     """``cv2.getPerspectiveTransform(square, corners[k])`` for every marker ``k`` (or those
     ``want``): (K, 3, 3), each OpenCV's to the bit (the compiled
     :func:`~workbench.vision._jit.perspective_many`; OpenCV itself for the degenerate ones it
     solves another way). ``square`` (4, 2) or (K, 4, 2) float32; ``corners`` (K, 4, 2)
     float64 (rounded to float32, as OpenCV is given them) or float32. Rows not wanted are
-    not written."""
-    import cv2
+    not written. ``normalize``: each over its ``[2, 2]`` (already 1 but for OpenCV's
+    degenerate answers)."""
+    global _PERSPECTIVE_MANY
+    if _PERSPECTIVE_MANY is None:
+        from ._jit import perspective_many
 
-    from ._jit import perspective_many
-
+        _PERSPECTIVE_MANY = perspective_many
     sq = square if square.ndim == 3 else square[None]
     K = len(corners)
     out = np.empty((K, 3, 3))
     ok = np.ones(K, dtype=np.bool_) if want is None else want.copy()
-    if not perspective_many(sq, corners, out, ok):
+    if not _PERSPECTIVE_MANY(sq, corners, out, ok):
+        import cv2
+
         for k in np.flatnonzero(~ok if want is None else want & ~ok).tolist():
-            out[k] = cv2.getPerspectiveTransform(
+            H = cv2.getPerspectiveTransform(
                 sq[k if len(sq) > 1 else 0], np.asarray(corners[k], dtype=np.float32)
             )
+            if normalize:
+                with np.errstate(all="ignore"):
+                    H = H / H[2, 2]
+            out[k] = H
     return out
 
 

@@ -332,7 +332,7 @@ def inner_edge_corners_many(
     (:func:`~workbench.vision._edges_jit.fit_round`) and the next round's map
     (:func:`~workbench.vision._edges_jit.fit_round_next`). When a live marker's normal
     equations are singular every result is None."""
-    from ._edges_jit import fit_round_next, profile_grid
+    from ._edges_jit import fit_round_next, profile_grid, square_corners
 
     K_ = len(corners_ideal)
     if K_ == 0:
@@ -342,12 +342,8 @@ def inner_edge_corners_many(
             f"inner_edge_corners_many: {K_} markers' corners_ideal but {len(samples)} samples"
         )
     M, Nm, seg, starts, sq, sq32 = _sample_layout(samples)
-    # OpenCV's homographies (to the bit), over their [2, 2] (which is 1 but for degenerate ones)
-    Hs = square_homographies(sq32, np.asarray(corners_ideal, dtype=np.float64))
-    h22 = Hs[:, 2:3, 2:3]
-    if not (h22 == 1.0).all():
-        with np.errstate(all="ignore"):
-            Hs /= h22
+    # OpenCV's homographies (to the bit), over their [2, 2] (1 but for degenerate ones)
+    Hs = square_homographies(sq32, np.asarray(corners_ideal, dtype=np.float64), normalize=True)
     S, nO = len(M), len(_IEC_OFFS)
     keep = np.ones(S, dtype=bool)
     alive = np.ones(K_, dtype=bool)
@@ -374,24 +370,24 @@ def inner_edge_corners_many(
             return [None] * K_
         if got == 0:
             break
-    # every marker's square through its homography at once
-    fin = np.isfinite(Hs).reshape(K_, 9).all(axis=1)
-    ok = (alive & fin).tolist()
-    if fin.all():
-        cs = _square_corners(sq, Hs)
-    else:
-        with np.errstate(all="ignore"):  # (unused: that marker's result is None)
-            cs = _square_corners(sq, Hs)
+    # every marker's square through its homography at once (a homography that is not
+    # finite: that marker's result is None)
+    cs = np.empty((K_, 4, 2))
+    square_corners(sq, Hs, alive, cs)
+    ok = alive.tolist()
     d_, r_, u_ = delta.tolist(), rms.tolist(), used.tolist()
     return [(cs[k], d_[k], r_[k], u_[k]) if ok[k] else None for k in range(K_)]
 
 
 def _square_corners(sq: Array, Hs: Array) -> Array:
     """The squares ``sq`` (K, 4, 2) through the homographies ``Hs`` (K, 3, 3): (K, 4, 2), the
-    values of :func:`_homography_apply` marker by marker (the same products, batched)."""
-    h = sq @ Hs[:, :, :2].transpose(0, 2, 1)
-    h += Hs[:, None, :, 2]
-    return h[:, :, :2] / h[:, :, 2:3]
+    values of :func:`_homography_apply` marker by marker (the compiled
+    :func:`~workbench.vision._edges_jit.square_corners`)."""
+    from ._edges_jit import square_corners
+
+    out = np.empty((len(Hs), 4, 2))
+    square_corners(sq, Hs, np.ones(len(Hs), dtype=np.bool_), out)
+    return out
 
 
 #: the marker square (0, 0)-(n, n) in module units, per module count n
