@@ -7,9 +7,10 @@ whole set (``Episode.markers``, scene ``[[markers]]``) and per camera frame:
    and AprilTag families, ``DICT_APRILTAG_*``, alike) through
    :func:`~workbench.vision.aruco.detect_markers`; while the set is tracked, only on a view
    around the projection of every label that faces the camera at the last pose (every marker
-   is on the object, so a marker that comes into view shows there), with the whole image's
-   smallest marker perimeter (OpenCV scales that limit with the image it is given), and on
-   the whole image when nothing is found there;
+   is on the object, so a marker that comes into view shows there), grown by how far the
+   labels moved between the two last poses, with the whole image's smallest marker perimeter
+   (OpenCV scales that limit with the image it is given) or 1.5 sides of the smallest facing
+   marker when that is more, and on the whole image when nothing is found there;
 2. per marker, the single marker's own step with its thresholds: the image noise
    (:func:`~workbench.vision.aruco.estimate_noise`, once a frame, on the window the single
    estimator uses around the largest marker in view), its
