@@ -486,18 +486,29 @@ def test_upper_median_and_median_of_finite_values_are_numpys():
 
 
 def test_batched_square_corners_are_the_per_marker_homography():
-    """The all-edges fit's corners of every marker at once (``markerset._square_corners``)
-    are each marker's square through its homography (``_homography_apply``, the products the
-    fit gave marker by marker) within 1e-12 px, for squares of 5-9 modules."""
-    from workbench.vision.markerset import _homography_apply, _square, _square_corners
+    """The all-edges fit's corners of every marker at once (the compiled
+    ``_edges_jit.square_corners``) are each marker's square through its homography
+    (``_homography_apply``, the products the fit gave marker by marker) within 1e-12 px, for
+    squares of 5-9 modules; a homography that is not finite marks only its own marker dead."""
+    from workbench.vision._edges_jit import square_corners
+    from workbench.vision.markerset import _homography_apply, _square
 
     rng = np.random.default_rng(11)
+    n_dead = 0
     for _ in range(500):
         K = int(rng.integers(1, 6))
         Hs = rng.normal(size=(K, 3, 3)) * [[30, 30, 300], [30, 30, 300], [1e-3, 1e-3, 1]]
         Hs[:, 2, 2] = 1.0
+        bad = rng.random(K) < 0.1
+        Hs[bad, rng.integers(0, 3), rng.integers(0, 3)] = rng.choice([np.nan, np.inf])
         ns = rng.integers(5, 10, K)
-        got = _square_corners(np.array([_square(int(n)) for n in ns]), Hs)
-        for k in range(K):
+        alive = np.ones(K, dtype=bool)
+        got = np.empty((K, 4, 2))
+        with np.errstate(all="ignore"):
+            square_corners(np.array([_square(int(n)) for n in ns]), Hs, alive, got)
+        np.testing.assert_array_equal(alive, ~bad)
+        n_dead += int(bad.sum())
+        for k in np.flatnonzero(~bad):
             want = _homography_apply(Hs[k], _square(int(ns[k])))
             np.testing.assert_allclose(got[k], want, rtol=0, atol=1e-12)
+    assert n_dead > 20

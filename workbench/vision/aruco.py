@@ -208,21 +208,28 @@ def _bounds(c: Array) -> tuple[float, float, float, float]:
     return min(x0, x1, x2, x3), min(y0, y1, y2, y3), max(x0, x1, x2, x3), max(y0, y1, y2, y3)
 
 
+_KERNELS: dict[str, Any] = {}
+
+
+def _kernel(module: str, name: str) -> Any:
+    """The compiled kernel ``name`` of ``workbench.vision.<module>``, imported on its first
+    use (numba loads then, not when this module is imported) and kept: an import statement
+    per call costs about a microsecond, and these are called many times a frame."""
+    f = _KERNELS.get(name)
+    if f is None:
+        import importlib
+
+        f = _KERNELS[name] = getattr(importlib.import_module(f"{__package__}.{module}"), name)
+    return f
+
+
 def _angle_between(Ra: Array, Rb: Array) -> float:
     """Geodesic angle [rad] between two rotation matrices (3, 3) (or the rotation blocks of
     two (4, 4)): ``acos((trace(Ra^T Rb) - 1) / 2)``, the trace being the sum of the
     elementwise products, clamped to [-1, 1] (pi for a nan). The compiled
     :func:`~workbench.vision._pnp_jit.angle_between` (imported on the first call): a frame
     takes a dozen of these, and numpy's ``vdot`` of two (3, 3) slices costs 4x its sum."""
-    global _ANGLE
-    if _ANGLE is None:
-        from ._pnp_jit import angle_between
-
-        _ANGLE = angle_between
-    return float(_ANGLE(Ra, Rb))
-
-
-_ANGLE: Any = None
+    return float(_kernel("_pnp_jit", "angle_between")(Ra, Rb))
 
 
 # --------------------------------------------------------------------------- lens
@@ -318,9 +325,6 @@ def remap_points(
     return out.reshape(len(flat), -1)[:n]
 
 
-_PERSPECTIVE_MANY: Any = None
-
-
 def square_homographies(
     square: NDArray[np.float32],
     corners: Array,
@@ -335,16 +339,11 @@ def square_homographies(
     float64 (rounded to float32, as OpenCV is given them) or float32. Rows not wanted are
     not written. ``normalize``: each over its ``[2, 2]`` (already 1 but for OpenCV's
     degenerate answers)."""
-    global _PERSPECTIVE_MANY
-    if _PERSPECTIVE_MANY is None:
-        from ._jit import perspective_many
-
-        _PERSPECTIVE_MANY = perspective_many
     sq = square if square.ndim == 3 else square[None]
     K = len(corners)
     out = np.empty((K, 3, 3))
     ok = np.ones(K, dtype=np.bool_) if want is None else want.copy()
-    if not _PERSPECTIVE_MANY(sq, corners, out, ok):
+    if not _kernel("_jit", "perspective_many")(sq, corners, out, ok):
         import cv2
 
         for k in np.flatnonzero(~ok if want is None else want & ~ok).tolist():
@@ -814,18 +813,6 @@ def check_marker(
 
 
 _F64 = np.dtype(np.float64)
-_IPPE_SQUARE: list[Any] = []
-
-
-def _ippe_square() -> Any:
-    """:func:`workbench.vision._ippe_jit.ippe_square`, imported on the first call (numba
-    loads then, not on this module's import), kept (an import statement per call costs a
-    microsecond)."""
-    if not _IPPE_SQUARE:
-        from ._ippe_jit import ippe_square
-
-        _IPPE_SQUARE.append(ippe_square)
-    return _IPPE_SQUARE[0]
 
 
 def ippe_candidates(
@@ -853,7 +840,7 @@ def ippe_candidates(
     ):
         c64 = np.ascontiguousarray(corners_ideal, dtype=np.float64)
         if c64.shape == (4, 2) and obj_points.shape == (4, 3) and K.shape == (3, 3):
-            m, Ts_j, e_j = _ippe_square()(
+            m, Ts_j, e_j = _kernel("_ippe_jit", "ippe_square")(
                 np.ascontiguousarray(obj_points), c64, np.ascontiguousarray(K)
             )
             if m == 2:

@@ -380,17 +380,6 @@ def inner_edge_corners_many(
     return [(cs[k], d_[k], r_[k], u_[k]) if ok[k] else None for k in range(K_)]
 
 
-def _square_corners(sq: Array, Hs: Array) -> Array:
-    """The squares ``sq`` (K, 4, 2) through the homographies ``Hs`` (K, 3, 3): (K, 4, 2), the
-    values of :func:`_homography_apply` marker by marker (the compiled
-    :func:`~workbench.vision._edges_jit.square_corners`)."""
-    from ._edges_jit import square_corners
-
-    out = np.empty((len(Hs), 4, 2))
-    square_corners(sq, Hs, np.ones(len(Hs), dtype=np.bool_), out)
-    return out
-
-
 #: the marker square (0, 0)-(n, n) in module units, per module count n
 _SQUARES: dict[int, Array] = {}
 
